@@ -1,0 +1,33 @@
+# Two commands do all set-up on a machine with only Python: `make train` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+ARGS ?=
+
+.PHONY: install train test lint bench clean
+
+# torch==2.13.0 first: a looser pin would make pip pull a multi-GB CUDA build on CPU machines.
+# The stamp is newer than pyproject.toml once installed, so a second run installs nothing.
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check "torch==2.13.0"
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+train: $(STAMP)
+	$(PY) train.py $(ARGS)
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check surgformer tests train.py
+
+bench: $(STAMP)
+	$(PY) -m surgformer.bench $(ARGS)
+
+clean:
+	rm -rf $(VENV) outputs .pytest_cache

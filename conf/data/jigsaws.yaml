@@ -1,0 +1,5 @@
+# A JIGSAWS copy in the release's layout: python train.py data=jigsaws data.root=/path/to/JIGSAWS data.task=Suturing
+defaults:
+  - synthetic
+root: ???
+task: Suturing

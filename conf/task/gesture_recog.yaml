@@ -1,0 +1,18 @@
+# @package _global_
+# Gesture recognition (SPEC.md): K[t+1..t+T_obs] -> G[t+1..t+T_obs] at 30 Hz; teacher forcing in training,
+# autoregressive decoding from a start vector at test. Paper: N=1, h_enc=1, h_dec=1, 15 epochs.
+task:
+  name: gesture_recog
+  metric: test/acc           # end-to-end (autoregressive) accuracy; test/acc_teacher_forced is logged beside it
+  monitor: val/acc
+  monitor_mode: max
+  options:
+    start: random            # first decoder input at test: random (the paper's R) | zeros | learned
+data:
+  hz: 30
+model:
+  N: 1
+  h_enc: 1
+  h_dec: 1
+trainer:
+  max_epochs: 15

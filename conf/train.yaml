@@ -1,0 +1,36 @@
+# surgformer main config: `python train.py` trains gesture recognition on the embedded synthetic JIGSAWS.
+defaults:
+  - data: synthetic
+  - model: transformer
+  - trainer: default
+  - cv: louo
+  - task: gesture_recog      # after data/model/trainer: a task sets its paper defaults (hz, N, heads, epochs)
+  - _self_
+  - experiment: null
+
+seed: 42                     # null = random (recorded in metrics.json); 0 is a valid seed
+ckpt_path: null              # resume: ckpt_path=last hydra.run.dir=<the run's folder>, or a .ckpt path
+test_ckpt: last              # last (the paper: fixed epochs) | best (by task.monitor on the validation trials)
+optimized_metric: ${task.metric}   # what train() returns to sweepers
+
+optim:                       # Adam(0.9, 0.98, 1e-9) with lr = lr_factor * d_dec^-0.5 * min(s^-0.5, s * warmup^-1.5)
+  warmup: 2000
+  lr_factor: 1.0
+  betas: [0.9, 0.98]
+  eps: 1.0e-9
+
+paths:
+  output_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  run:
+    dir: outputs/${task.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        kv_sep: "="
+        item_sep: ","

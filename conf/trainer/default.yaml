@@ -1,0 +1,11 @@
+_target_: lightning.Trainer
+max_epochs: 15               # set by the task
+accelerator: auto            # cpu | gpu | auto
+devices: 1                   # GPUs per job; >1 with strategy=ddp
+strategy: auto
+precision: 32-true
+log_every_n_steps: 20
+enable_progress_bar: true
+enable_model_summary: false
+num_sanity_val_steps: 0
+deterministic: false

@@ -1,0 +1,409 @@
+"""Reader for the JIGSAWS release layout, for any task, with defect reports and a parsed cache.
+
+Layout (see the JIGSAWS readme):
+    <root>/<Task>/kinematics/AllGestures/<Task>_<User><Trial>.txt   76 floats per row, 30 Hz
+    <root>/<Task>/transcriptions/<Task>_<User><Trial>.txt           "start end G<k>", 1-based, inclusive
+    <root>/<Task>/meta_file_<Task>.txt                              trial, skill N/I/E, GRS, 6 GRS items
+    <root>/Experimental_setup/<Task>/unBalanced/GestureRecognition/UserOut/<k>_Out/itr_1/{Train,Test}.txt
+
+Nothing here writes into the data folder. Every defect becomes an `Issue` naming the file and line; the
+rest of the task is still loaded, and `TaskData.summary()` says what was used, repaired and skipped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import warnings
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+N_COLS = 76
+N_CLASSES = 16  # 0 = frame in no transcription segment, 1..15 = G1..G15
+N_FEATURES = 38  # one arm group: two manipulators x 19
+ARMS = {"mtm": slice(0, 38), "psm": slice(38, 76)}
+# xyz of the left and right tooltip of each arm group (0-based columns)
+POSITION_COLS = {"mtm": [0, 1, 2, 19, 20, 21], "psm": [38, 39, 40, 57, 58, 59]}
+CACHE_VERSION = "v1"
+_NAME = re.compile(r"^(?P<task>.+)_(?P<user>[A-Z])(?P<trial>\d{3})\.txt$")
+
+
+class DataError(ValueError):
+    """Input that cannot be used, with the file (and line) it comes from."""
+
+
+@dataclass(frozen=True)
+class Issue:
+    path: str
+    line: int | None  # 1-based, None for a whole-file issue
+    message: str
+    action: str  # "skipped" (file/trial/line left out), "repaired", "note"
+
+    def __str__(self) -> str:
+        where = f"{self.path}:{self.line}" if self.line else self.path
+        return f"{where}: {self.message} [{self.action}]"
+
+
+@dataclass
+class Trial:
+    task: str
+    user: str
+    number: int
+    kinematics: np.ndarray  # float32 [frames, 76]
+    labels: np.ndarray | None  # int64 [frames] in 0..15; None when there is no transcription
+    skill: str | None = None
+    grs: int | None = None
+
+    @property
+    def name(self) -> str:
+        return f"{self.task}_{self.user}{self.number:03d}"
+
+    def __len__(self) -> int:
+        return len(self.kinematics)
+
+    def features(self, arm: str) -> np.ndarray:
+        return self.kinematics[:, _arm(arm)]
+
+    def positions_mm(self, arm: str) -> np.ndarray:
+        return self.kinematics[:, POSITION_COLS[arm]] * 1000.0
+
+
+def _arm(arm: str) -> slice:
+    if arm not in ARMS:
+        raise DataError(f"data.arm must be one of {sorted(ARMS)}, got {arm!r}")
+    return ARMS[arm]
+
+
+@dataclass
+class TaskData:
+    root: Path
+    task: str
+    trials: list[Trial]  # labelled, usable trials
+    unlabelled: list[Trial] = field(default_factory=list)
+    issues: list[Issue] = field(default_factory=list)
+    official_folds: dict[str, str] = field(default_factory=dict)  # trial name -> user letter of its Test fold
+
+    @property
+    def users(self) -> list[str]:
+        return sorted({t.user for t in self.trials})
+
+    def summary(self) -> str:
+        per_user = Counter(t.user for t in self.trials)
+        frames = sum(len(t) for t in self.trials)
+        gestures = Counter()
+        for t in self.trials:
+            gestures.update(np.bincount(t.labels, minlength=N_CLASSES).nonzero()[0].tolist())
+        lines = [
+            f"{self.task} at {self.root}",
+            f"labelled trials used: {len(self.trials)} from {len(per_user)} users, {frames} frames",
+            "  per user: " + ", ".join(f"{u}={n}" for u, n in sorted(per_user.items())),
+            "  gestures present (trials): "
+            + ", ".join(f"{'G' + str(g) if g else 'G0(unannotated)'}={n}" for g, n in sorted(gestures.items())),
+        ]
+        if self.unlabelled:
+            lines.append("unlabelled trials (no transcription, not used for supervised tasks): "
+                         + ", ".join(t.name for t in self.unlabelled))
+        if self.official_folds:
+            lines.append(f"official UserOut split: {len(set(self.official_folds.values()))} folds checked")
+        by_action = {a: [i for i in self.issues if i.action == a] for a in ("skipped", "repaired", "note")}
+        for action, issues in by_action.items():
+            if issues:
+                lines.append(f"{action} ({len(issues)}):")
+                lines += [f"  {i}" for i in issues]
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- kinematics
+
+def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> tuple[np.ndarray, list[Issue]]:
+    """Parse a 76-column kinematics file. Bad rows (wrong column count, non-numeric, NaN/inf) are filled by
+    linear interpolation along time so frame numbers stay aligned with the transcription; more than
+    `max_bad_fraction` bad rows, or an empty file, raises DataError."""
+    lines = data.split(b"\n")
+    while lines and not lines[-1].strip():
+        lines.pop()  # trailing blank lines are not rows
+    if not lines:
+        raise DataError(f"{path}: empty kinematics file (expected rows of {N_COLS} numbers)")
+    body = b"\n".join(lines)
+    arr = _parse_fast(body, len(lines))
+    issues: list[Issue] = []
+    if arr is None:
+        arr, issues = _parse_slow(path, lines)
+    bad = ~np.isfinite(arr).all(axis=1)
+    for start, end in _runs(np.flatnonzero(bad)):
+        if not any(i.line is not None and start + 1 <= i.line <= end + 1 for i in issues):
+            issues.append(Issue(path, start + 1, _rows(start, end) + "non-finite value (NaN/inf)", "repaired"))
+    if bad.any():
+        if bad.mean() > max_bad_fraction:
+            raise DataError(f"{path}: {bad.sum()} of {len(arr)} rows are unusable (more than "
+                            f"{max_bad_fraction:.0%}); first: {issues[0]}")
+        good = np.flatnonzero(~bad)
+        rows = np.flatnonzero(bad)
+        for c in range(N_COLS):
+            arr[rows, c] = np.interp(rows, good, arr[good, c])
+        issues = [Issue(i.path, i.line, i.message + "; filled by interpolation from neighbouring rows", i.action)
+                  for i in issues]
+    return arr.astype(np.float32), issues
+
+
+def _parse_fast(body: bytes, n_rows: int) -> np.ndarray | None:
+    """Vectorised parse; None whenever anything is off, so the slow path can say exactly what."""
+    u = np.frombuffer(body, dtype=np.uint8)
+    space = (u == 32) | (u == 9) | (u == 13) | (u == 10) | (u == 11) | (u == 12)
+    starts = ~space & np.concatenate(([True], space[:-1]))
+    line_of = np.concatenate(([0], np.cumsum(u == 10)[:-1]))
+    counts = np.bincount(line_of[starts], minlength=n_rows)
+    if len(counts) != n_rows or (counts != N_COLS).any():
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy warns when it stops at a token it cannot read
+        try:
+            values = np.fromstring(body, dtype=np.float64, sep=" ")
+        except (DeprecationWarning, ValueError):
+            return None
+    if values.size != n_rows * N_COLS:
+        return None
+    return values.reshape(n_rows, N_COLS)
+
+
+def _parse_slow(path: str, lines: list[bytes]) -> tuple[np.ndarray, list[Issue]]:
+    arr = np.full((len(lines), N_COLS), np.nan)
+    issues = []
+    for i, raw in enumerate(lines):
+        tokens = raw.decode("utf-8", errors="replace").split()
+        if len(tokens) != N_COLS:
+            issues.append(Issue(path, i + 1, f"expected {N_COLS} numbers, found {len(tokens)}", "repaired"))
+            continue
+        try:
+            arr[i] = [float(t) for t in tokens]
+        except ValueError:
+            col = next(c for c, t in enumerate(tokens) if not _is_float(t))
+            issues.append(Issue(path, i + 1, f"column {col + 1}: {tokens[col][:20]!r} is not a number", "repaired"))
+            arr[i] = np.nan
+    return arr, issues
+
+
+def _is_float(token: str) -> bool:
+    try:
+        float(token)
+        return True
+    except ValueError:
+        return False
+
+
+def _runs(idx: np.ndarray):
+    """Consecutive runs in sorted indices, as (first, last)."""
+    if idx.size == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(idx) > 1)
+    return list(zip(idx[np.r_[0, cuts + 1]], idx[np.r_[cuts, idx.size - 1]]))
+
+
+def _rows(start: int, end: int) -> str:
+    return f"rows {start + 1}-{end + 1}: " if end > start else ""
+
+
+# ---------------------------------------------------------------- transcriptions and meta
+
+def parse_transcription(path: str, text: str, n_frames: int) -> tuple[np.ndarray, list[Issue]]:
+    """Per-frame labels 0..15 from "start end G<k>" lines. Segments past the last frame are clipped,
+    overlapping frames keep the earlier segment, reversed or malformed lines and unknown ids are skipped."""
+    labels = np.zeros(n_frames, dtype=np.int64)
+    owner = np.zeros(n_frames, dtype=np.int64)  # line that assigned each frame, 0 = none
+    issues = []
+    for no, line in enumerate(text.splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        m = re.fullmatch(r"G(\d+)", fields[2]) if len(fields) == 3 else None
+        if m is None or not (fields[0].isdigit() and fields[1].isdigit()):
+            issues.append(Issue(path, no, f"expected 'start end G<k>', got {line.strip()[:40]!r}", "skipped"))
+            continue
+        start, end, g = int(fields[0]), int(fields[1]), int(m.group(1))
+        if not 1 <= g < N_CLASSES:
+            issues.append(Issue(path, no, f"unknown gesture id G{g} (expected G1..G{N_CLASSES - 1}); "
+                                          "its frames stay unannotated", "skipped"))
+            continue
+        if start > end:
+            issues.append(Issue(path, no, f"reversed segment {start} > {end}", "skipped"))
+            continue
+        if start < 1 or start > n_frames:
+            issues.append(Issue(path, no, f"segment {start}-{end} starts outside the kinematics' frames "
+                                          f"1..{n_frames}", "skipped"))
+            continue
+        if end > n_frames:
+            issues.append(Issue(path, no, f"segment {start}-{end} ends past the kinematics' last frame "
+                                          f"{n_frames}; clipped", "repaired"))
+            end = n_frames
+        seg = slice(start - 1, end)
+        taken = owner[seg] > 0
+        if taken.any():
+            other = int(owner[seg][taken][0])
+            issues.append(Issue(path, no, f"segment {start}-{end} overlaps line {other} on {int(taken.sum())} "
+                                          "frames; they keep the earlier label", "repaired"))
+        free = np.flatnonzero(~taken) + start - 1
+        labels[free] = g
+        owner[free] = no
+    return labels, issues
+
+
+def parse_meta(path: str, text: str) -> tuple[dict[str, tuple[str, int]], list[Issue]]:
+    meta, issues = {}, []
+    for no, line in enumerate(text.splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) < 3 or fields[1] not in ("N", "I", "E") or not fields[2].isdigit():
+            issues.append(Issue(path, no, f"expected 'trial skill(N/I/E) GRS ...', got {line.strip()[:40]!r}",
+                                "skipped"))
+            continue
+        meta[fields[0]] = (fields[1], int(fields[2]))
+    return meta, issues
+
+
+# ---------------------------------------------------------------- cache
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("SURGFORMER_CACHE")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "surgformer"
+
+
+def _load_kinematics_cached(path: Path, cache: Path | None, max_bad_fraction: float):
+    """Parse through a cache keyed by the file's content hash: an edited or replaced file is never stale."""
+    data = path.read_bytes()
+    if cache is None:
+        return parse_kinematics(str(path), data, max_bad_fraction)
+    key = hashlib.sha1(data).hexdigest() + f"-{max_bad_fraction:g}"
+    npy, meta = cache / f"{key}.npy", cache / f"{key}.json"
+    if npy.exists() and meta.exists():
+        try:
+            issues = [Issue(str(path), i["line"], i["message"], i["action"]) for i in json.loads(meta.read_text())]
+            return np.load(npy), issues
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable cache entry: parse again and overwrite
+    arr, issues = parse_kinematics(str(path), data, max_bad_fraction)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = cache / f".{key}.{os.getpid()}.tmp.npy"
+        np.save(tmp, arr)
+        os.replace(tmp, npy)
+        meta.write_text(json.dumps([{"line": i.line, "message": i.message, "action": i.action} for i in issues]))
+    except OSError as e:
+        warnings.warn(f"surgformer: cannot write parse cache {cache}: {e}", stacklevel=2)
+    return arr, issues
+
+
+# ---------------------------------------------------------------- whole task
+
+def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike | None = None,
+              use_cache: bool = True, max_bad_fraction: float = 0.05) -> TaskData:
+    root = Path(root).expanduser()
+    tdir = root / task
+    kin_dir, tr_dir = tdir / "kinematics" / "AllGestures", tdir / "transcriptions"
+    if not kin_dir.is_dir() or not tr_dir.is_dir():
+        present = sorted(p.name for p in root.iterdir()) if root.is_dir() else "nothing (not a folder)"
+        raise DataError(
+            f"{root} is not a JIGSAWS layout for task {task!r}: expected {kin_dir} (76-column kinematics "
+            f"<Task>_<User><Trial>.txt) and {tr_dir} (transcriptions); found {present}")
+    cache = None
+    if use_cache:
+        cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
+        cache = cache / "parsed" / CACHE_VERSION
+    issues: list[Issue] = []
+
+    def names(folder: Path) -> dict[str, Path]:
+        out = {}
+        for p in sorted(folder.iterdir()):
+            m = _NAME.match(p.name)
+            if m and m.group("task") == task:
+                out[p.stem] = p
+            else:
+                issues.append(Issue(str(p), None, f"file name is not {task}_<User letter><3-digit trial>.txt",
+                                    "skipped"))
+        return out
+
+    kin_files, tr_files = names(kin_dir), names(tr_dir)
+    meta_path = tdir / f"meta_file_{task}.txt"
+    meta = {}
+    if meta_path.is_file():
+        meta, meta_issues = parse_meta(str(meta_path), meta_path.read_text(errors="replace"))
+        issues += meta_issues
+    else:
+        issues.append(Issue(str(meta_path), None, "meta file missing: skill levels unknown", "note"))
+
+    for name in sorted(set(tr_files) - set(kin_files)):
+        issues.append(Issue(str(tr_files[name]), None, "transcription has no kinematics file", "skipped"))
+
+    trials, unlabelled = [], []
+    for name, path in kin_files.items():
+        try:
+            kin, kin_issues = _load_kinematics_cached(path, cache, max_bad_fraction)
+        except DataError as e:
+            issues.append(Issue(str(path), None, str(e).removeprefix(f"{path}: "), "skipped"))
+            continue
+        issues += kin_issues
+        m = _NAME.match(path.name)
+        skill, grs = meta.get(name, (None, None))
+        trial = Trial(task, m.group("user"), int(m.group("trial")), kin, None, skill, grs)
+        if name not in tr_files:
+            issues.append(Issue(str(path), None, "kinematics have no transcription: unlabelled, not used for "
+                                                 "supervised tasks", "skipped"))
+            unlabelled.append(trial)
+            continue
+        tr_path = tr_files[name]
+        labels, tr_issues = parse_transcription(str(tr_path), tr_path.read_text(errors="replace"), len(kin))
+        issues += tr_issues
+        if not labels.any():
+            issues.append(Issue(str(tr_path), None, "transcription labels no frame: unlabelled", "skipped"))
+            unlabelled.append(trial)
+            continue
+        trial.labels = labels
+        trials.append(trial)
+
+    if not trials:
+        raise DataError(f"{tdir}: no usable labelled trial (kinematics and transcription pair); "
+                        f"problems found:\n" + "\n".join(f"  {i}" for i in issues))
+    data = TaskData(root, task, trials, unlabelled, issues)
+    _check_official_split(data)
+    return data
+
+
+def _check_official_split(data: TaskData) -> None:
+    """Compare our LOUO folds (by user letter) with the release's UserOut Test lists, where present."""
+    base = data.root / "Experimental_setup" / data.task / "unBalanced" / "GestureRecognition" / "UserOut"
+    if not base.is_dir():
+        return
+    usable = {t.name: t for t in data.trials}
+    for test in sorted(base.glob("*_Out/itr_1/Test.txt")):
+        listed = []
+        for no, line in enumerate(test.read_text(errors="replace").splitlines(), start=1):
+            fields = line.split()
+            if not fields:
+                continue
+            m = _NAME.match(fields[-1])
+            if m:
+                listed.append((no, fields[-1].removesuffix(".txt"), m.group("user")))
+            else:
+                data.issues.append(Issue(str(test), no, f"cannot read a trial name in {line.strip()[:60]!r}",
+                                         "note"))
+        fold_users = {user for _, _, user in listed}
+        for no, name, user in listed:
+            if name not in usable:
+                data.issues.append(Issue(str(test), no, f"official split lists {name}, absent or unusable here",
+                                         "note"))
+            elif fold_users != {usable[name].user}:
+                data.issues.append(Issue(str(test), no, f"official fold mixes users {sorted(fold_users)}; "
+                                                        f"our LOUO fold for {name} is user {usable[name].user}",
+                                         "note"))
+            else:
+                data.official_folds[name] = user
+    missing = sorted(set(usable) - set(data.official_folds))
+    for name in missing:
+        data.issues.append(Issue(str(base), None, f"{name} is in no official Test list", "note"))

@@ -1,0 +1,191 @@
+"""A synthetic JIGSAWS: a folder in exactly the release's layout, deterministic by seed, written in seconds.
+
+Gestures follow a Suturing-like grammar over the paper's Table I vocabulary (G1..G11 of Suturing, with
+unannotated G0 gaps). Each gesture moves each tooltip towards a gesture-specific place in the workspace with a
+minimum-jerk profile, turns it about a gesture-specific axis and sets the gripper; users differ in speed,
+amplitude, workspace offset, noise and their own version of every gesture's target, so leave-one-user-out is a
+real generalisation test. Kinematics are physically consistent: positions in metres, linear velocities are
+the time derivative of positions, rotation matrices are orthonormal and integrate the angular velocities.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from surgformer.data.jigsaws import N_COLS
+
+VERSION = "v1"
+HZ = 30
+USERS = "BCDEFGHI"
+SKILL = dict(zip(USERS, "EIINNNEN"))
+# Suturing grammar: successor probabilities (the paper's Table I ids used by Suturing: 1-6, 8-11).
+GRAMMAR = {
+    1: {5: 0.8, 2: 0.2},
+    5: {8: 0.5, 2: 0.5},
+    8: {2: 1.0},
+    2: {3: 0.9, 8: 0.1},
+    3: {6: 0.85, 2: 0.15},
+    6: {4: 0.7, 9: 0.2, 10: 0.1},
+    9: {4: 1.0},
+    10: {4: 1.0},
+    4: {2: 0.55, 8: 0.25, 11: 0.2},
+}
+MEAN_SECONDS = {1: 1.8, 2: 2.2, 3: 2.6, 4: 1.8, 5: 1.5, 6: 2.6, 8: 1.8, 9: 1.6, 10: 1.4, 11: 2.5}
+
+
+def _gesture_params(rng: np.random.Generator) -> dict:
+    """Population-level signature of each gesture: target offsets (m), rotation axes/rates, gripper."""
+    gestures = sorted(MEAN_SECONDS)
+    return {g: dict(target=rng.normal(0, 0.035, (2, 3)), omega=rng.normal(0, 0.8, (2, 3)),
+                    grip=rng.uniform(-0.3, 1.0, 2), wiggle=rng.uniform(0.5, 3.0)) for g in gestures}
+
+
+def _user_style(rng: np.random.Generator, gestures: dict) -> dict:
+    return dict(speed=rng.uniform(0.75, 1.35), amp=rng.uniform(0.75, 1.25), noise=rng.uniform(0.6, 1.6),
+                offset=rng.normal(0, 0.01, (2, 3)),
+                # each surgeon's own version of each gesture: the part LOUO cannot see in training
+                own={g: dict(target=rng.normal(0, 0.02, (2, 3)), omega=rng.normal(0, 0.5, (2, 3)))
+                     for g in gestures})
+
+
+def _gesture_sequence(rng: np.random.Generator, style: dict, max_frames: int) -> list[tuple[int, int]]:
+    """(gesture, frames) pairs, gesture 0 = unannotated gap."""
+    seq, g, total = [], 1, 0
+    while True:
+        n = int(HZ * MEAN_SECONDS[g] / style["speed"] * rng.lognormal(0, 0.25)) + 5
+        seq.append((g, n))
+        total += n
+        if rng.random() < 0.12:
+            gap = int(rng.integers(4, 16))
+            seq.append((0, gap))
+            total += gap
+        if g == 11:
+            break
+        if total > max_frames:  # every trial ends by dropping the suture (G11), as in the real task
+            seq.append((11, int(HZ * MEAN_SECONDS[11] / style["speed"])))
+            break
+        succ = GRAMMAR[g]
+        g = int(rng.choice(list(succ), p=list(succ.values())))
+    return seq
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    theta = np.linalg.norm(w)
+    if theta < 1e-12:
+        return np.eye(3)
+    k = w / theta
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+
+
+def _trial(rng: np.random.Generator, params: dict, style: dict, max_frames: int):
+    seq = _gesture_sequence(rng, style, max_frames)
+    n = sum(k for _, k in seq)
+    labels = np.concatenate([np.full(k, g) for g, k in seq])
+    home = np.array([[-0.05, 0.0, 0.40], [0.05, 0.0, 0.40]]) + style["offset"]
+    pos = np.empty((n, 2, 3))
+    omega = np.empty((n, 2, 3))
+    grip = np.empty((n, 2))
+    home = home + rng.normal(0, 0.01, (2, 3))  # where this trial's wound sits
+    cur, t0, prev_g = home.copy(), 0, 1
+    cur_grip = np.zeros(2)
+    for g, k in seq:
+        p = params[g if g else prev_g]
+        own = style["own"][g if g else prev_g]
+        # each execution lands somewhere else around the gesture's usual place
+        target = home + style["amp"] * (p["target"] + own["target"]) + rng.normal(0, 0.015, (2, 3))
+        if g == 0:  # a pause: hold still, small drift
+            target = cur
+        s = np.linspace(0, 1, k + 1)[1:]
+        mj = 10 * s**3 - 15 * s**4 + 6 * s**5  # minimum-jerk profile
+        wig = 0.004 * style["amp"] * np.sin(2 * np.pi * p["wiggle"] * np.arange(k) / HZ)[:, None, None]
+        pos[t0:t0 + k] = cur + mj[:, None, None] * (target - cur) + wig * (g != 0)
+        omega[t0:t0 + k] = (p["omega"] + own["omega"]) * rng.uniform(0.5, 1.5) * np.sin(np.pi * s)[:, None, None] * (g != 0)
+        grip[t0:t0 + k] = cur_grip + (1 - np.exp(-6 * s))[:, None] * (p["grip"] - cur_grip) * (g != 0)
+        cur, cur_grip, t0 = pos[t0 + k - 1].copy(), grip[t0 + k - 1].copy(), t0 + k
+        prev_g = g if g else prev_g
+    # smooth sensor-like noise (a random walk, then low-passed) so nothing is exactly piecewise
+    walk = np.cumsum(rng.normal(0, 2e-4 * style["noise"], (n, 2, 3)), axis=0)
+    pos += walk - np.linspace(0, 1, n)[:, None, None] * walk[-1]
+    omega += rng.normal(0, 0.05 * style["noise"], omega.shape)
+    grip += rng.normal(0, 0.02 * style["noise"], grip.shape)
+    return labels, _mtm_psm_columns(rng, pos, omega, grip)
+
+
+def _mtm_psm_columns(rng, pos, omega, grip) -> np.ndarray:
+    n = len(pos)
+    out = np.empty((n, N_COLS))
+    # PSM: the MTM motion scaled down and seen from the camera frame (a fixed rotation and offset).
+    A = _rodrigues(np.array([0.3, -0.2, 0.5]))
+    for group, (scale, shift, rot) in enumerate([(1.0, np.zeros(3), np.eye(3)),
+                                                 (0.2, np.array([0.02, -0.03, 0.08]), A)]):
+        for arm in range(2):
+            p = (pos[:, arm] - pos[0, arm]) * scale @ rot.T + pos[0, arm] * scale + shift
+            R = np.empty((n, 3, 3))
+            R[0] = rot @ _rodrigues(rng.normal(0, 0.5, 3))
+            for t in range(1, n):  # body-frame angular velocity integrated exactly over one frame
+                R[t] = R[t - 1] @ _rodrigues(omega[t, arm] / HZ)
+            c = 38 * group + 19 * arm
+            out[:, c:c + 3] = p
+            out[:, c + 3:c + 12] = R.reshape(n, 9)
+            out[:, c + 12:c + 15] = np.gradient(p, 1 / HZ, axis=0)
+            out[:, c + 15:c + 18] = omega[:, arm]
+            out[:, c + 18] = grip[:, arm] * (0.8 if group else 1.0)
+    return out
+
+
+def write_synthetic(root: str | os.PathLike, seed: int = 0, task: str = "Suturing", users: str = USERS,
+                    trials_per_user: int = 5, max_seconds: float = 30.0) -> Path:
+    """Write a synthetic task under `root` in the JIGSAWS layout and return `root`."""
+    root = Path(root)
+    rng = np.random.default_rng(seed)
+    params = _gesture_params(rng)
+    tdir = root / task
+    kin_dir, tr_dir = tdir / "kinematics" / "AllGestures", tdir / "transcriptions"
+    kin_dir.mkdir(parents=True, exist_ok=True)
+    tr_dir.mkdir(parents=True, exist_ok=True)
+    meta, names = [], {}
+    for u in users:
+        style = _user_style(rng, params)
+        for k in range(1, trials_per_user + 1):
+            name = f"{task}_{u}{k:03d}"
+            labels, kin = _trial(rng, params, style, int(max_seconds * HZ))
+            np.savetxt(kin_dir / f"{name}.txt", kin, fmt="%14.8f", delimiter=" ")
+            starts = np.flatnonzero(np.diff(np.r_[-1, labels]) != 0)
+            ends = np.r_[starts[1:], len(labels)]
+            with open(tr_dir / f"{name}.txt", "w") as f:
+                for s, e in zip(starts, ends):
+                    if labels[s]:
+                        f.write(f"{s + 1} {e} G{labels[s]} \n")
+            grs = int(rng.integers(18, 30) if SKILL[u] == "E" else rng.integers(8, 22))
+            meta.append(f"{name}\t\t{SKILL[u]}\t{grs}\t\t" + "\t".join(str(rng.integers(1, 6)) for _ in range(6)))
+            names.setdefault(u, []).append(name)
+    (tdir / f"meta_file_{task}.txt").write_text("\n".join(meta) + "\n")
+    split = root / "Experimental_setup" / task / "unBalanced" / "GestureRecognition" / "UserOut"
+    for i, u in enumerate(users, start=1):
+        d = split / f"{i}_Out" / "itr_1"
+        d.mkdir(parents=True, exist_ok=True)
+        for fname, keep in (("Test.txt", lambda v: v == u), ("Train.txt", lambda v: v != u)):
+            rows = [f"{n}.txt           {n}.txt" for v in users if keep(v) for n in names[v]]
+            (d / fname).write_text("\n".join(rows) + "\n")
+    return root
+
+
+def ensure_synthetic(cache_root: str | os.PathLike, seed: int = 0, task: str = "Suturing", **kw) -> Path:
+    """The synthetic dataset for these settings, generated once into the cache (atomically) and reused."""
+    tag = "-".join(f"{k}{v}" for k, v in sorted(kw.items()))
+    root = Path(cache_root).expanduser() / "synthetic" / f"{VERSION}-seed{seed}-{task}{'-' + tag if tag else ''}"
+    if (root / ".complete").exists():
+        return root
+    tmp = root.with_name(root.name + f".tmp{os.getpid()}")
+    write_synthetic(tmp, seed=seed, task=task, **kw)
+    (tmp / ".complete").touch()
+    try:
+        os.replace(tmp, root)
+    except OSError:  # another process finished first
+        import shutil
+        shutil.rmtree(tmp, ignore_errors=True)
+    return root

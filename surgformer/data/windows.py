@@ -1,0 +1,184 @@
+"""Sliding windows (stride 1, never across trials), LOUO / shuffled-holdout splits and normalisation.
+
+A window is `past + obs + pred` consecutive samples of one trial at the task's rate:
+  past  frames whose label is the decoder's first input (1 for recognition: G[t]; else 0),
+  obs   the observation K[t+1..t+T_obs] (and current gestures / positions),
+  pred  the future G / P[t+T_obs+1..t+T_obs+T_pred] (0 for recognition).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from surgformer.data.jigsaws import DataError, Trial
+
+RAW_HZ = 30
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    past: int
+    obs: int
+    pred: int
+
+    @property
+    def span(self) -> int:
+        return self.past + self.obs + self.pred
+
+
+def samples(seconds: float, hz: int) -> int:
+    n = round(seconds * hz)
+    if n < 1 or abs(n - seconds * hz) > 1e-6:
+        raise DataError(f"{seconds} s at {hz} Hz is not a whole, positive number of samples")
+    return n
+
+
+def rate_step(hz: int) -> int:
+    if hz <= 0 or RAW_HZ % hz:
+        raise DataError(f"data.hz must divide the recording rate {RAW_HZ} Hz (e.g. 30, 15, 10, 5), got {hz}")
+    return RAW_HZ // hz
+
+
+@dataclass
+class Sequences:
+    """All trials of a task at one rate, concatenated (frame arrays plus per-trial offsets)."""
+
+    feats: np.ndarray  # float32 [F, 38] kinematics of the chosen arm group
+    pos: np.ndarray  # float32 [F, 6] tooltip xyz (left, right) in mm
+    labels: np.ndarray  # int64 [F]
+    offsets: np.ndarray  # int64 [n_trials + 1]
+    names: list[str]
+    users: list[str]
+
+    @classmethod
+    def from_trials(cls, trials: list[Trial], arm: str, hz: int) -> Sequences:
+        step = rate_step(hz)  # 10 Hz keeps every 3rd frame, starting at the first
+        feats = [t.features(arm)[::step] for t in trials]
+        return cls(
+            feats=np.concatenate(feats).astype(np.float32),
+            pos=np.concatenate([t.positions_mm(arm)[::step] for t in trials]).astype(np.float32),
+            labels=np.concatenate([t.labels[::step] for t in trials]),
+            offsets=np.cumsum([0] + [len(f) for f in feats]),
+            names=[t.name for t in trials],
+            users=[t.user for t in trials],
+        )
+
+    def trial_of(self, starts: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.offsets, starts, side="right") - 1
+
+    def starts(self, span: int, trials=None) -> np.ndarray:
+        """Global start index of every window of `span` samples inside one trial."""
+        trials = range(len(self.names)) if trials is None else trials
+        out = [np.arange(self.offsets[i], self.offsets[i + 1] - span + 1) for i in trials]
+        return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+
+    def covered(self, starts: np.ndarray, span: int) -> np.ndarray:
+        """Boolean mask of the frames that any of these windows touches."""
+        diff = np.zeros(len(self.labels) + 1, dtype=np.int64)
+        np.add.at(diff, starts, 1)
+        np.add.at(diff, starts + span, -1)
+        return np.cumsum(diff[:-1]) > 0
+
+
+@dataclass
+class Split:
+    train: np.ndarray  # window starts
+    val: np.ndarray
+    test: np.ndarray
+    description: str
+
+
+def louo_split(seqs: Sequences, spec: WindowSpec, fold: str, val_frac: float, seed: int) -> Split:
+    users = sorted(set(seqs.users))
+    if fold not in users:
+        raise DataError(f"cv.fold={fold!r} is not a user of this data; users present: {users}")
+    test = [i for i, u in enumerate(seqs.users) if u == fold]
+    rest = [i for i, u in enumerate(seqs.users) if u != fold]
+    # validation trials come from the training users only, whole trials, so validation is not optimistic
+    n_val = min(len(rest) - 1, int(round(val_frac * len(rest)))) if val_frac > 0 else 0
+    perm = np.random.default_rng(seed).permutation(rest)
+    val, train = sorted(perm[:n_val].tolist()), sorted(perm[n_val:].tolist())
+    return Split(seqs.starts(spec.span, train), seqs.starts(spec.span, val), seqs.starts(spec.span, test),
+                 f"LOUO: test user {fold} ({len(test)} trials), {len(train)} train / {len(val)} val trials")
+
+
+def holdout_split(seqs: Sequences, spec: WindowSpec, train_frac: float, val_frac: float, seed: int) -> Split:
+    """The paper's grid-search split: shuffled windows of all trials, 70/30. Overlapping stride-1 windows put
+    near-identical samples on both sides, so its accuracy is optimistic: LOUO is the figure that counts."""
+    starts = np.random.default_rng(seed).permutation(seqs.starts(spec.span))
+    n_train = int(round(train_frac * len(starts)))
+    n_val = int(round(val_frac * n_train))
+    return Split(np.sort(starts[n_val:n_train]), np.sort(starts[:n_val]), np.sort(starts[n_train:]),
+                 f"shuffled holdout {train_frac:.0%}/{1 - train_frac:.0%} of windows (optimistic: windows overlap)")
+
+
+@dataclass
+class Normalizer:
+    """Per-feature z-score; fitted on the frames of the training windows only."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, x: np.ndarray) -> Normalizer:
+        if len(x) == 0:
+            raise DataError("no training frames to fit the normalisation on")
+        std = x.std(axis=0, dtype=np.float64)
+        return cls(x.mean(axis=0, dtype=np.float64).astype(np.float32),
+                   np.where(std > 1e-8, std, 1.0).astype(np.float32))  # constant columns stay constant
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.mean) / self.std).astype(np.float32)
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Windows gathered in one vectorised step per batch (`__getitems__`), as a dict of tensors:
+    k [B,obs,38], g_prev [B], g_obs [B,obs], g_fut [B,pred], p_obs [B,obs,6], p_fut [B,pred,6] (normalised),
+    trial [B] and t [B] (index of the first observed sample within its trial)."""
+
+    def __init__(self, feats: torch.Tensor, pos: torch.Tensor, labels: torch.Tensor, seqs: Sequences,
+                 starts: np.ndarray, spec: WindowSpec):
+        self.feats, self.pos, self.labels, self.spec = feats, pos, labels, spec
+        self.starts = torch.from_numpy(starts.astype(np.int64))
+        trial = seqs.trial_of(starts)
+        self.trial = torch.from_numpy(trial)
+        self.t = torch.from_numpy(starts - seqs.offsets[trial] + spec.past)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, i):
+        return self.__getitems__([i])
+
+    def __getitems__(self, indices) -> dict[str, torch.Tensor]:
+        s = self.spec
+        ix = torch.as_tensor(indices, dtype=torch.long)
+        obs = self.starts[ix, None] + s.past + torch.arange(s.obs)
+        fut = self.starts[ix, None] + s.past + s.obs + torch.arange(s.pred)
+        batch = {"k": self.feats[obs], "g_obs": self.labels[obs], "p_obs": self.pos[obs],
+                 "g_fut": self.labels[fut], "p_fut": self.pos[fut],
+                 "trial": self.trial[ix], "t": self.t[ix]}
+        batch["g_prev"] = self.labels[self.starts[ix] + s.past - 1] if s.past else torch.zeros_like(ix)
+        return batch
+
+
+class EpochSampler(torch.utils.data.Sampler):
+    """Shuffles by (seed, epoch) alone, so a run resumed from a checkpoint sees the same order."""
+
+    def __init__(self, n: int, seed: int, shuffle: bool = True):
+        self.n, self.seed, self.shuffle, self.epoch = n, seed, shuffle, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        if not self.shuffle:
+            return iter(range(self.n))
+        g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+        return iter(torch.randperm(self.n, generator=g).tolist())

@@ -1,0 +1,129 @@
+"""`train(cfg)`: one run from a composed Hydra config; returns the metric that sweeps optimise."""
+
+from __future__ import annotations
+
+import json
+import logging
+import random
+import time
+from pathlib import Path
+
+import lightning as L
+from hydra.utils import instantiate
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import TensorBoardLogger
+from omegaconf import DictConfig, OmegaConf
+
+from surgformer import plots
+from surgformer.baselines import baselines
+from surgformer.data.datamodule import WindowDataModule
+from surgformer.models.transformer import ConfigError
+from surgformer.tasks import TASKS
+
+log = logging.getLogger("surgformer")
+
+
+def build(cfg: DictConfig, seed: int):
+    """The task's LightningModule (checked first: a bad head count fails before any data is read) and its
+    data module, set up and with the training normalisation copied into the module."""
+    if cfg.task.name not in TASKS:
+        raise ConfigError(f"task.name must be one of {sorted(TASKS)}, got {cfg.task.name!r}")
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    module = TASKS[cfg.task.name](model=OmegaConf.to_container(cfg.model, resolve=True),
+                                  optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"],
+                                  t_obs=data["t_obs"], t_pred=data["t_pred"], seed=seed,
+                                  **OmegaConf.to_container(cfg.task.options, resolve=True))
+    dm = WindowDataModule(module.spec, cv=OmegaConf.to_container(cfg.cv, resolve=True), seed=seed, **data)
+    dm.setup()
+    module.set_normalization(dm.feat_norm, dm.pos_norm)
+    return module, dm
+
+
+def _resume_path(ckpt_path: str | None, ckpt_dir: Path) -> str | None:
+    if ckpt_path is None:
+        return None
+    path = ckpt_dir / "last.ckpt" if ckpt_path == "last" else Path(ckpt_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"ckpt_path={ckpt_path}: no checkpoint at {path} (to resume a run, pass its "
+                                "folder as hydra.run.dir=<run dir> together with ckpt_path=last)")
+    return str(path)
+
+
+def train(cfg: DictConfig) -> float:
+    t0 = time.time()
+    metric_name = cfg.get("optimized_metric")
+    if not metric_name:
+        raise ConfigError("optimized_metric is not set: name the test metric that train() returns")
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seed = cfg.seed if cfg.seed is not None else random.randrange(2**31)  # None = random, 0 is a seed
+    L.seed_everything(seed, workers=True)
+    OmegaConf.save(cfg, out / "config.yaml", resolve=True)
+
+    module, dm = build(cfg, seed)
+    log.info("%s on %s/%s (%s, %d Hz): %s; windows %s", cfg.task.name, dm.root or "synthetic", dm.task,
+             dm.arm, dm.hz, dm.description, dm.sizes)
+    ckpt_dir = out / "checkpoints"
+    has_val = dm.sizes["val"] > 0
+    checkpoint = ModelCheckpoint(dirpath=ckpt_dir, filename="best", save_last=True,
+                                 monitor=cfg.task.monitor if has_val else None, mode=cfg.task.monitor_mode)
+    logger = TensorBoardLogger(str(out), name="tb", version="", default_hp_metric=False)
+    trainer = instantiate(cfg.trainer, logger=logger, callbacks=[checkpoint], default_root_dir=str(out))
+    trainer.fit(module, datamodule=dm, ckpt_path=_resume_path(cfg.get("ckpt_path"), ckpt_dir))
+    use_best = cfg.test_ckpt == "best" and has_val and checkpoint.best_model_path
+    trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
+
+    metrics = {**module.final_test_metrics, **baselines(dm, cfg.task.name)}
+    if metric_name not in metrics:
+        raise ConfigError(f"optimized_metric={metric_name!r} is not a test metric of {cfg.task.name}; "
+                          f"available: {sorted(k for k in metrics if k.startswith('test/'))}")
+    figures = _plots(module, dm, cfg.task.name, out / "plots")
+    for tag, fig in figures.items():
+        logger.experiment.add_figure(tag, fig)
+    logger.log_hyperparams(_flat(OmegaConf.to_container(cfg, resolve=True)),
+                           {k: v for k, v in metrics.items() if k.startswith("test/")})
+    record = {
+        "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
+        "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name, "fold": cfg.cv.get("fold") if cfg.cv.name == "louo" else None,
+        "split": dm.description, "seed": seed, "metrics": metrics,
+        "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
+        "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
+    }
+    (out / "metrics.json").write_text(json.dumps(record, indent=2))
+    log.info("test metrics: %s", json.dumps({k: round(v, 4) for k, v in metrics.items()}))
+    return metrics[metric_name]
+
+
+def _plots(module, dm, task: str, folder: Path) -> dict:
+    """Timeline (gesture tasks) or tooltip paths (trajectory) of the first test trial."""
+    o = module.test_outputs()
+    trial = int(o["trial"].min())
+    sel = o["trial"] == trial
+    # each window's last decoded step sits this many samples after the window's first observed sample
+    offset = dm.spec.obs - 1 if task == "gesture_recog" else dm.spec.obs + dm.spec.pred - 1
+    frames = o["t"][sel] + offset
+    name = dm.seqs.names[trial]
+    folder.mkdir(parents=True, exist_ok=True)
+    if task == "traj_pred":
+        fig = plots.trajectory_paths(frames, o["pred"][sel], o["true"][sel], dm.hz,
+                                     f"{name}: tooltip positions {dm.spec.pred / dm.hz:g} s ahead")
+    else:
+        what = "online recognition (last step of each window)" if task == "gesture_recog" else \
+            f"prediction {dm.spec.pred / dm.hz:g} s ahead"
+        fig = plots.gesture_timeline(frames, o["pred"][sel], o["true"][sel], dm.hz, f"{name}: {what}")
+    fig.savefig(folder / f"{task}_{name}.png", dpi=100)
+    return {f"test/{task}_{name}": fig}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v if isinstance(v, (int, float, str, bool)) else str(v)
+    return out
+
+
+__all__ = ["train", "build"]

@@ -1,0 +1,64 @@
+"""Shared fixtures. Real-data tests read ../shared/data/jigsaws and skip with a reason where it is absent."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data" / "jigsaws"
+CONF = REPO / "conf"
+# a small synthetic dataset for training tests: 8 users x 2 trials of about 12 s
+TINY = ["data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=12"]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _cache(tmp_path_factory):
+    """Every test run parses and generates into its own cache, never the user's ~/.cache."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SURGFORMER_CACHE", str(tmp_path_factory.mktemp("cache")))
+    yield
+    mp.undo()
+
+
+@pytest.fixture(scope="session")
+def shared_root() -> Path:
+    if not (SHARED / "Knot_Tying").is_dir():
+        pytest.skip(f"real JIGSAWS copy not found at {SHARED} (only present on the project's machines)")
+    return SHARED
+
+
+@pytest.fixture(scope="session")
+def synthetic_root(tmp_path_factory) -> Path:
+    from surgformer.data.synthetic import write_synthetic
+
+    return write_synthetic(tmp_path_factory.mktemp("synthetic"), seed=0)
+
+
+@pytest.fixture
+def task_copy(tmp_path, synthetic_root):
+    """A writable copy of a few trials in the JIGSAWS layout, from the real Knot_Tying data when present,
+    else from the synthetic data. Returns (root, task, [trial names])."""
+    if (SHARED / "Knot_Tying").is_dir():
+        src_root, task, names = SHARED, "Knot_Tying", ["Knot_Tying_B001", "Knot_Tying_C001", "Knot_Tying_D001"]
+    else:
+        src_root, task, names = synthetic_root, "Suturing", ["Suturing_B001", "Suturing_C001", "Suturing_D001"]
+    for sub in ("kinematics/AllGestures", "transcriptions"):
+        (tmp_path / task / sub).mkdir(parents=True)
+        for n in names:
+            shutil.copy(src_root / task / sub / f"{n}.txt", tmp_path / task / sub / f"{n}.txt")
+    return tmp_path, task, names
+
+
+def compose_cfg(*overrides: str, output_dir: Path | None = None):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("train", overrides=list(overrides), return_hydra_config=False)
+    from omegaconf import OmegaConf
+
+    OmegaConf.set_struct(cfg, False)
+    if output_dir is not None:
+        cfg.paths.output_dir = str(output_dir)
+    return cfg

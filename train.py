@@ -1,0 +1,15 @@
+"""Hydra entry point: `python train.py [overrides]`, `python train.py -m <sweeps>`."""
+
+import hydra
+from omegaconf import DictConfig
+
+from surgformer.training import train
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+def main(cfg: DictConfig) -> float:
+    return train(cfg)
+
+
+if __name__ == "__main__":
+    main()
