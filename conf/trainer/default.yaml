@@ -9,3 +9,6 @@ enable_progress_bar: true
 enable_model_summary: false
 num_sanity_val_steps: 0
 deterministic: false
+limit_train_batches: null    # e.g. 0.1 or 20 for a quick look
+limit_val_batches: null
+limit_test_batches: null

@@ -9,8 +9,16 @@ from torch.utils.data import DataLoader
 
 from surgformer.data.jigsaws import DataError, TaskData, default_cache_dir, load_task
 from surgformer.data.synthetic import ensure_synthetic
-from surgformer.data.windows import (EpochSampler, Normalizer, Sequences, Split, WindowDataset, WindowSpec,
-                                     holdout_split, louo_split)
+from surgformer.data.windows import (
+    EpochSampler,
+    Normalizer,
+    Sequences,
+    Split,
+    WindowDataset,
+    WindowSpec,
+    holdout_split,
+    louo_split,
+)
 
 
 def _identity(batch):

@@ -103,7 +103,8 @@ def _trial(rng: np.random.Generator, params: dict, style: dict, max_frames: int)
         mj = 10 * s**3 - 15 * s**4 + 6 * s**5  # minimum-jerk profile
         wig = 0.004 * style["amp"] * np.sin(2 * np.pi * p["wiggle"] * np.arange(k) / HZ)[:, None, None]
         pos[t0:t0 + k] = cur + mj[:, None, None] * (target - cur) + wig * (g != 0)
-        omega[t0:t0 + k] = (p["omega"] + own["omega"]) * rng.uniform(0.5, 1.5) * np.sin(np.pi * s)[:, None, None] * (g != 0)
+        rate = (p["omega"] + own["omega"]) * rng.uniform(0.5, 1.5)
+        omega[t0:t0 + k] = rate * np.sin(np.pi * s)[:, None, None] * (g != 0)
         grip[t0:t0 + k] = cur_grip + (1 - np.exp(-6 * s))[:, None] * (p["grip"] - cur_grip) * (g != 0)
         cur, cur_grip, t0 = pos[t0 + k - 1].copy(), grip[t0 + k - 1].copy(), t0 + k
         prev_g = g if g else prev_g
@@ -168,8 +169,8 @@ def write_synthetic(root: str | os.PathLike, seed: int = 0, task: str = "Suturin
     for i, u in enumerate(users, start=1):
         d = split / f"{i}_Out" / "itr_1"
         d.mkdir(parents=True, exist_ok=True)
-        for fname, keep in (("Test.txt", lambda v: v == u), ("Train.txt", lambda v: v != u)):
-            rows = [f"{n}.txt           {n}.txt" for v in users if keep(v) for n in names[v]]
+        for fname, test in (("Test.txt", True), ("Train.txt", False)):
+            rows = [f"{n}.txt           {n}.txt" for v in users if (v == u) == test for n in names[v]]
             (d / fname).write_text("\n".join(rows) + "\n")
     return root
 

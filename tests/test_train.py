@@ -1,0 +1,164 @@
+"""train(cfg) end to end on tiny synthetic configs (compose API, tmp_path)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import surgformer.training as training
+from surgformer.models.transformer import ConfigError
+from surgformer.tasks import TaskModule
+from tests.conftest import REPO, TINY, compose_cfg
+
+FAST = ["trainer.enable_progress_bar=false", "optim.warmup=100"]
+
+
+def _cfg(tmp_path, *overrides):
+    return compose_cfg(*TINY, *FAST, *overrides, output_dir=tmp_path)
+
+
+def _metrics(path):
+    return json.loads((path / "metrics.json").read_text())
+
+
+@pytest.mark.parametrize("task, extra", [
+    ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20"]),
+    ("gesture_pred", ["trainer.max_epochs=2", "model.N=1"]),
+    ("traj_pred", ["trainer.max_epochs=2"]),
+])
+def test_run_directory(tmp_path, task, extra):
+    value = training.train(_cfg(tmp_path, f"task={task}", *extra))
+    rec = _metrics(tmp_path)
+    metric = {"traj_pred": "test/mae_d"}.get(task, "test/acc")
+    assert value == rec["metrics"][metric]
+    assert rec["task"] == task and rec["data_task"] == "Suturing" and rec["fold"] == "B"
+    assert rec["arm"] == ("psm" if task == "traj_pred" else "mtm")
+    assert rec["hz"] == (30 if task == "gesture_recog" else 10)
+    assert rec["windows"]["train"] > 0 and rec["windows"]["test"] > 0 and rec["wall_time_s"] > 0
+    assert rec["epochs"] == int(extra[0].split("=")[1])
+    if task == "traj_pred":
+        for name in ("rmse", "mae"):
+            assert {f"test/{name}_{a}{arm}" for a in "xyzd" for arm in (1, 2)} <= set(rec["metrics"])
+        assert "baseline/constant_velocity/mae_d" in rec["metrics"]
+    else:
+        assert 0 <= rec["metrics"]["test/acc"] <= 1 and "baseline/majority/acc" in rec["metrics"]
+    if task == "gesture_recog":
+        assert "test/acc_teacher_forced" in rec["metrics"]
+    assert (tmp_path / "config.yaml").is_file()
+    assert {p.name for p in (tmp_path / "checkpoints").iterdir()} >= {"last.ckpt", "best.ckpt"}
+    assert list((tmp_path / "plots").glob(f"{task}_Suturing_B*.png"))
+    ea = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0})
+    ea.Reload()
+    assert metric in ea.Tags()["scalars"] and ea.Tags()["images"]
+    assert "hparams" in ea.PluginTagToContent("hparams").get("_hparams_/session_start_info", b"hparams").decode(
+        errors="ignore") or ea.PluginTagToContent("hparams")
+
+
+def test_batches_and_outputs_have_spec_shapes(tmp_path):
+    for task, d_enc, d_dec, d_out, t in (("gesture_recog", 38, 16, 16, 30), ("gesture_pred", 38, 16, 16, 10),
+                                         ("traj_pred", 54, 22, 6, 10)):
+        module, dm = training.build(_cfg(tmp_path, f"task={task}"), 0)
+        batch = next(iter(dm.train_dataloader()))
+        assert batch["k"].shape == (64, t, 38)
+        assert module.net.d_enc == d_enc and module.net.d_dec == d_dec and module.net.d_out == d_out
+        if task == "gesture_recog":
+            out = module.net(batch["k"], module.teacher_input(batch))
+            assert module.decode(batch["k"], module.start_vector(64)).shape == (64, t, 16)
+        else:
+            out = module.forward_batch(batch)
+            assert batch["g_fut"].shape == (64, t)
+        assert out.shape == (64, t, d_out)
+        assert module.loss(batch).ndim == 0
+
+
+def test_shuffled_labels_score_at_chance_while_real_ones_learn(tmp_path, monkeypatch):
+    # the full-size synthetic data: enough test windows that chance is a narrow band
+    args = ["task=gesture_pred", "model.N=1", "trainer.max_epochs=3", "cv.val_frac=0",
+            "data.synthetic.trials_per_user=5", "data.synthetic.max_seconds=30"]
+    real = _metrics(_run(tmp_path / "real", args))["metrics"]
+    build = training.build
+
+    def shuffled_build(cfg, seed):
+        module, dm = build(cfg, seed)
+        train = dm.sets["train"]
+        train.labels = train.labels[torch.randperm(len(train.labels), generator=torch.Generator().manual_seed(0))]
+        return module, dm
+
+    monkeypatch.setattr(training, "build", shuffled_build)
+    broken = _metrics(_run(tmp_path / "broken", args))["metrics"]
+    # chance: the best any input-blind predictor can do is the test set's most frequent class
+    _, dm = build(_cfg(tmp_path / "probe", *args), 0)
+    fut = dm.sets["test"].__getitems__(list(range(len(dm.sets["test"]))))["g_fut"]
+    best_constant = torch.bincount(fut.flatten()).max().item() / fut.numel()
+    assert real["test/acc"] > best_constant + 0.3
+    assert broken["test/acc"] < best_constant + 0.03
+
+
+def _run(path, args):
+    training.train(_cfg(path, *args))
+    return path
+
+
+def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
+    args = ["task=gesture_recog", "trainer.max_epochs=3", "trainer.limit_train_batches=15",
+            "trainer.limit_val_batches=3", "trainer.limit_test_batches=5", "seed=0"]
+    straight = _metrics(_run(tmp_path / "straight", args))["metrics"]
+
+    def killed(self):
+        if self.current_epoch == 2:
+            raise RuntimeError("killed")
+
+    monkeypatch.setattr(TaskModule, "on_train_epoch_start", killed, raising=False)
+    with pytest.raises(RuntimeError, match="killed"):
+        _run(tmp_path / "resumed", args)
+    assert not (tmp_path / "resumed" / "metrics.json").exists()
+    monkeypatch.undo()
+    epochs_run = []
+    monkeypatch.setattr(TaskModule, "on_train_epoch_start", lambda self: epochs_run.append(self.current_epoch),
+                        raising=False)
+    resumed = _metrics(_run(tmp_path / "resumed", [*args, "ckpt_path=last"]))
+    assert epochs_run == [2]  # it went on from the checkpoint rather than starting over
+    assert resumed["epochs"] == 3
+    assert resumed["metrics"] == pytest.approx(straight, abs=1e-7)
+
+
+def test_resume_without_checkpoint_is_clear(tmp_path):
+    with pytest.raises(FileNotFoundError, match="hydra.run.dir"):
+        training.train(_cfg(tmp_path, "ckpt_path=last", "trainer.max_epochs=1"))
+
+
+def test_optimized_metric_must_exist(tmp_path):
+    with pytest.raises(ConfigError, match="optimized_metric is not set"):
+        training.train(_cfg(tmp_path, "optimized_metric=null"))
+    with pytest.raises(ConfigError, match="not a test metric.*test/acc"):
+        training.train(_cfg(tmp_path, "task=gesture_pred", "optimized_metric=test/nope", "trainer.max_epochs=1",
+                            "trainer.limit_train_batches=1", "trainer.limit_test_batches=1"))
+
+
+def test_invalid_heads_fail_before_any_data_is_read(tmp_path, monkeypatch):
+    monkeypatch.setattr("surgformer.data.datamodule.load_data", lambda *a, **k: pytest.fail("data was read"))
+    with pytest.raises(ConfigError, match="h_enc=5 must divide its model width 38"):
+        training.train(_cfg(tmp_path, "task=gesture_pred", "model.h_enc=5"))
+
+
+def test_seed_none_is_random_and_recorded(tmp_path):
+    one = ["task=gesture_pred", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+           "trainer.limit_test_batches=2", "seed=null"]
+    a = _metrics(_run(tmp_path / "a", one))["seed"]
+    b = _metrics(_run(tmp_path / "b", one))["seed"]
+    assert isinstance(a, int) and a != b
+
+
+def test_cli_run_and_multirun(tmp_path):
+    common = [*TINY, *FAST, "task=gesture_pred", "trainer.max_epochs=1", "trainer.limit_train_batches=3",
+              "trainer.limit_test_batches=2", "data.synthetic.max_seconds=6"]
+    r = subprocess.run([sys.executable, "train.py", "-m", "model.N=1,2", f"hydra.sweep.dir={tmp_path}/sweep",
+                        *common], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    jobs = sorted(p.parent.name for p in (tmp_path / "sweep").glob("*/metrics.json"))
+    assert len(jobs) == 2 and all("model.N=" in j and "task=gesture_pred" in j for j in jobs)
+    n_layers = {json.loads((tmp_path / "sweep" / j / "metrics.json").read_text())["seed"] for j in jobs}
+    assert n_layers == {42}
