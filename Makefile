@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ARGS ?=
 
-.PHONY: install train test lint bench clean
+.PHONY: install train test lint bench clean reproduce
 
 # torch==2.13.0 first: a looser pin would make pip pull a multi-GB CUDA build on CPU machines.
 # The stamp is newer than pyproject.toml once installed, so a second run installs nothing.
@@ -31,3 +31,14 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache
+
+# The paper's five LOUO rows on a JIGSAWS copy, then its three tables: make reproduce DATA=/path/to/JIGSAWS TASK=Suturing
+DATA ?= ../shared/data/jigsaws
+TASK ?= Suturing
+OUT ?= multirun/reproduce-$(TASK)
+reproduce: $(STAMP)
+	for row in recog_mtm recog_psm pred_mtm pred_psm traj_psm; do \
+	  $(PY) train.py -m +experiment=paper_$$row data=jigsaws data.root=$(DATA) data.task=$(TASK) \
+	    trainer.enable_progress_bar=false hydra.sweep.dir=$(OUT)/paper_$$row $(ARGS) || exit 1; \
+	done
+	$(PY) -m surgformer.report --paper $(OUT)

@@ -3,12 +3,12 @@
 import hydra
 from omegaconf import DictConfig
 
-from surgformer.training import train
+from surgformer.training import run_job
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 def main(cfg: DictConfig) -> float:
-    return train(cfg)
+    return run_job(cfg)
 
 
 if __name__ == "__main__":

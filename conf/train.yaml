@@ -6,7 +6,6 @@ defaults:
   - cv: louo
   - task: gesture_recog      # after data/model/trainer: a task sets its paper defaults (hz, N, heads, epochs)
   - _self_
-  - experiment: null
 
 seed: 42                     # null = random (recorded in metrics.json); 0 is a valid seed
 ckpt_path: null              # resume: ckpt_path=last hydra.run.dir=<the run's folder>, or a .ckpt path
@@ -26,11 +25,15 @@ hydra:
   run:
     dir: outputs/${task.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
-    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
+    dir: ${unique_dir:multirun/${now:%Y-%m-%d_%H-%M-%S}}   # -2, -3... when two sweeps start in the same second
+    subdir: ${job_dir:${hydra.job.override_dirname}}       # e.g. cv.fold=C,model.N=2,task=gesture_pred
+  callbacks:
+    report:
+      _target_: surgformer.report.ReportCallback         # report.md / report.csv when a multirun ends
   job:
     chdir: false
     config:
       override_dirname:
         kv_sep: "="
         item_sep: ","
+        exclude_keys: [trainer.enable_progress_bar]

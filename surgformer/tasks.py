@@ -234,13 +234,19 @@ class TrajectoryPrediction(TaskModule):
     """[K, onehot G][t+1..t+T_obs] and [P[t+1..t+T_obs], onehot G[t+T_obs+1..]] -> P[t+T_obs+1..t+T_obs+T_pred].
     L2 loss summed over T_pred; metrics in mm at the last predicted step."""
 
+    def __init__(self, residual: bool = False, **kw):
+        super().__init__(residual=residual, **kw)
+        self.residual = residual
+
     def dims(self):
         return self.n_feat + self.n_classes, 6 + self.n_classes, 6
 
     def forward_batch(self, batch):
         src = torch.cat([batch["k"], self.onehot(batch["g_obs"])], -1)
         tgt = torch.cat([batch["p_obs"], self.onehot(batch["g_fut"])], -1)
-        return self.net(src, tgt)
+        out = self.net(src, tgt)
+        # residual: predict the displacement from the last observed position rather than where the tooltip is
+        return out + batch["p_obs"][:, -1:] if self.residual else out
 
     def loss(self, batch):
         return ((self.forward_batch(batch) - batch["p_fut"]) ** 2).sum((1, 2)).mean()

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import os
 import random
 import time
+import traceback
 from pathlib import Path
 
 import lightning as L
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
@@ -16,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from surgformer import plots
 from surgformer.baselines import baselines
-from surgformer.data.datamodule import WindowDataModule
+from surgformer.data.datamodule import WindowDataModule, load_data
 from surgformer.models.transformer import ConfigError
 from surgformer.tasks import TASKS
 
@@ -33,6 +38,9 @@ def build(cfg: DictConfig, seed: int):
                                   optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"],
                                   t_obs=data["t_obs"], t_pred=data["t_pred"], seed=seed,
                                   **OmegaConf.to_container(cfg.task.options, resolve=True))
+    widths = (module.net.d_enc, module.net.d_dec)
+    if widths != (cfg.task.d_enc, cfg.task.d_dec):
+        raise ConfigError(f"task.d_enc/d_dec = {cfg.task.d_enc}/{cfg.task.d_dec} but {cfg.task.name} builds {widths}")
     dm = WindowDataModule(module.spec, cv=OmegaConf.to_container(cfg.cv, resolve=True), seed=seed, **data)
     dm.setup()
     module.set_normalization(dm.feat_norm, dm.pos_norm)
@@ -58,7 +66,9 @@ def train(cfg: DictConfig) -> float:
     out.mkdir(parents=True, exist_ok=True)
     seed = cfg.seed if cfg.seed is not None else random.randrange(2**31)  # None = random, 0 is a seed
     L.seed_everything(seed, workers=True)
-    OmegaConf.save(cfg, out / "config.yaml", resolve=True)
+    rank_zero = os.environ.get("LOCAL_RANK", "0") == "0" and os.environ.get("NODE_RANK", "0") == "0"
+    if rank_zero:  # DDP ranks share the job folder: one writer
+        OmegaConf.save(cfg, out / "config.yaml", resolve=True)
 
     module, dm = build(cfg, seed)
     log.info("%s on %s/%s (%s, %d Hz): %s; windows %s", cfg.task.name, dm.root or "synthetic", dm.task,
@@ -77,6 +87,8 @@ def train(cfg: DictConfig) -> float:
     if metric_name not in metrics:
         raise ConfigError(f"optimized_metric={metric_name!r} is not a test metric of {cfg.task.name}; "
                           f"available: {sorted(k for k in metrics if k.startswith('test/'))}")
+    if not trainer.is_global_zero:
+        return metrics[metric_name]
     figures = _plots(module, dm, cfg.task.name, out / "plots")
     for tag, fig in figures.items():
         logger.experiment.add_figure(tag, fig)
@@ -88,10 +100,98 @@ def train(cfg: DictConfig) -> float:
         "split": dm.description, "seed": seed, "metrics": metrics,
         "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
         "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
+        "config_hash": config_hash(cfg),
     }
     (out / "metrics.json").write_text(json.dumps(record, indent=2))
     log.info("test metrics: %s", json.dumps({k: round(v, 4) for k, v in metrics.items()}))
     return metrics[metric_name]
+
+
+def config_hash(cfg: DictConfig) -> str:
+    """Identity of a job's resolved config, less where it writes (so a re-run sweep can find it again)."""
+    c = OmegaConf.to_container(cfg, resolve=True)
+    c.pop("paths", None)
+    c.pop("ckpt_path", None)
+    return hashlib.sha1(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def run_job(cfg: DictConfig) -> float:
+    """The Hydra entry: a plain run raises as usual. In a multirun a job whose resolved config already has a
+    metrics.json under the multirun root is not trained again, an invalid configuration is skipped and a
+    crash is recorded (skipped.json / failed.json in the job folder) so the other jobs go on and the sweep
+    report lists them."""
+    hc = HydraConfig.get()
+    if hc.mode != RunMode.MULTIRUN:
+        return train(cfg)
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    done = _find_done(out.parent.parent, config_hash(cfg))  # <multirun root>/<sweep>/<job>
+    if done is not None:
+        record = json.loads(done.read_text())
+        record["reused_from"] = str(done.parent)
+        (out / "metrics.json").write_text(json.dumps(record, indent=2))
+        log.info("already done in %s: not trained again", done.parent)
+        return record["metrics"][cfg.optimized_metric]
+    try:
+        return train(cfg)
+    except ConfigError as e:
+        (out / "skipped.json").write_text(json.dumps({"reason": f"invalid configuration: {e}"}, indent=2))
+        log.error("skipped, invalid configuration: %s", e)
+    except Exception as e:  # noqa: BLE001 - one job's crash must not end the sweep
+        (out / "failed.json").write_text(json.dumps({"error": f"{type(e).__name__}: {e}",
+                                                     "traceback": traceback.format_exc()}, indent=2))
+        log.exception("job failed")
+    return float("nan")
+
+
+def _find_done(root: Path, key: str) -> Path | None:
+    for path in sorted(root.glob("*/*/metrics.json")):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if record.get("config_hash") == key and "reused_from" not in record:
+            return path
+    return None
+
+
+def louo_users(data: DictConfig) -> str:
+    """Resolver for LOUO sweeps: the users present in the configured data, as a Hydra choice list."""
+    d = OmegaConf.to_container(data, resolve=True)
+    users = load_data(d["root"], d["task"], d.get("cache_dir"), d.get("use_cache", True), d.get("synthetic"),
+                      d.get("max_bad_fraction", 0.05)).users
+    return ",".join(users)
+
+
+def unique_dir(base: str) -> str:
+    """Resolver: `base`, or `base-2`, `base-3`..., created atomically so two sweeps never share a folder."""
+    for i in range(1, 10_000):
+        path = Path(base if i == 1 else f"{base}-{i}")
+        try:
+            path.mkdir(parents=True, exist_ok=False)
+            return str(path)
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"no free sweep folder next to {base}")
+
+
+def job_dir(name: str) -> str:
+    """Resolver for sweep job folders: the job's overrides (`task=..,model.N=..,cv.fold=..`), shortened with a
+    hash where they would pass the file-name limit (the full list is in the job's .hydra/overrides.yaml)."""
+    if len(name) <= 200:
+        return name or "defaults"
+    return f"{name[:180]}..{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+
+
+def divisors(d: int) -> str:
+    """Resolver for head-count grids: the head counts that divide a model width."""
+    return ",".join(str(k) for k in range(1, int(d) + 1) if int(d) % k == 0)
+
+
+for _name, _fn in (("louo_users", louo_users), ("unique_dir", unique_dir), ("divisors", divisors),
+                   ("job_dir", job_dir)):
+    if not OmegaConf.has_resolver(_name):
+        OmegaConf.register_new_resolver(_name, _fn, use_cache=True)
 
 
 def _plots(module, dm, task: str, folder: Path) -> dict:
@@ -126,4 +226,4 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-__all__ = ["train", "build"]
+__all__ = ["train", "build", "run_job"]

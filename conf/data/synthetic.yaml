@@ -13,5 +13,6 @@ use_cache: true
 max_bad_fraction: 0.05       # a trial with more unusable kinematics rows than this is skipped
 synthetic:
   seed: 0
+  users: BCDEFGHI            # one letter a surgeon
   trials_per_user: 5
   max_seconds: 30.0

@@ -6,6 +6,9 @@ task:
   metric: test/acc
   monitor: val/acc
   monitor_mode: max
+  direction: maximize
+  d_enc: 38                  # encoder width (38 kinematic features), for head-count grids
+  d_dec: 16
   options: {}
 data:
   hz: 10

@@ -6,6 +6,9 @@ task:
   metric: test/acc           # end-to-end (autoregressive) accuracy; test/acc_teacher_forced is logged beside it
   monitor: val/acc
   monitor_mode: max
+  direction: maximize
+  d_enc: 38                  # encoder width (38 kinematic features), for head-count grids
+  d_dec: 16
   options:
     start: random            # first decoder input at test: random (the paper's R) | zeros | learned
 data:

@@ -7,7 +7,11 @@ task:
   metric: test/mae_d         # mean of MAE d1 and d2 (mm); every axis of both arms is in metrics.json
   monitor: val/mae_d
   monitor_mode: min
-  options: {}
+  direction: minimize
+  d_enc: 54                  # 38 kinematic features + 16 one-hot gestures
+  d_dec: 22                  # 6 positions + 16 one-hot gestures
+  options:
+    residual: false          # true: predict the displacement from the last observed position (not in the paper)
 data:
   hz: 10
   arm: psm

@@ -17,7 +17,7 @@ import numpy as np
 
 from surgformer.data.jigsaws import N_COLS
 
-VERSION = "v1"
+VERSION = "v2"
 HZ = 30
 USERS = "BCDEFGHI"
 SKILL = dict(zip(USERS, "EIINNNEN"))
@@ -55,7 +55,7 @@ def _gesture_sequence(rng: np.random.Generator, style: dict, max_frames: int) ->
     """(gesture, frames) pairs, gesture 0 = unannotated gap."""
     seq, g, total = [], 1, 0
     while True:
-        n = int(HZ * MEAN_SECONDS[g] / style["speed"] * rng.lognormal(0, 0.25)) + 5
+        n = int(HZ * MEAN_SECONDS[g] / style["speed"] * rng.lognormal(0, 0.15)) + 5
         seq.append((g, n))
         total += n
         if rng.random() < 0.12:
@@ -92,7 +92,8 @@ def _trial(rng: np.random.Generator, params: dict, style: dict, max_frames: int)
     home = home + rng.normal(0, 0.01, (2, 3))  # where this trial's wound sits
     cur, t0, prev_g = home.copy(), 0, 1
     cur_grip = np.zeros(2)
-    for g, k in seq:
+    upcoming = [next((h for h, _ in seq[i + 1:] if h), 11) for i in range(len(seq))]
+    for (g, k), g_next in zip(seq, upcoming):
         p = params[g if g else prev_g]
         own = style["own"][g if g else prev_g]
         # each execution lands somewhere else around the gesture's usual place
@@ -106,6 +107,11 @@ def _trial(rng: np.random.Generator, params: dict, style: dict, max_frames: int)
         rate = (p["omega"] + own["omega"]) * rng.uniform(0.5, 1.5)
         omega[t0:t0 + k] = rate * np.sin(np.pi * s)[:, None, None] * (g != 0)
         grip[t0:t0 + k] = cur_grip + (1 - np.exp(-6 * s))[:, None] * (p["grip"] - cur_grip) * (g != 0)
+        # surgeons prepare the next action: over the last ~0.6 s the gripper and wrist turn start towards it
+        ramp = np.clip((s - 1) * k / 18 + 1, 0, 1)[:, None]
+        nxt = params[g_next]
+        grip[t0:t0 + k] += 0.7 * ramp * (nxt["grip"] - grip[t0:t0 + k])
+        omega[t0:t0 + k] += 0.6 * ramp[:, :, None] * nxt["omega"]
         cur, cur_grip, t0 = pos[t0 + k - 1].copy(), grip[t0 + k - 1].copy(), t0 + k
         prev_g = g if g else prev_g
     # smooth sensor-like noise (a random walk, then low-passed) so nothing is exactly piecewise
@@ -161,8 +167,8 @@ def write_synthetic(root: str | os.PathLike, seed: int = 0, task: str = "Suturin
                 for s, e in zip(starts, ends):
                     if labels[s]:
                         f.write(f"{s + 1} {e} G{labels[s]} \n")
-            grs = int(rng.integers(18, 30) if SKILL[u] == "E" else rng.integers(8, 22))
-            meta.append(f"{name}\t\t{SKILL[u]}\t{grs}\t\t" + "\t".join(str(rng.integers(1, 6)) for _ in range(6)))
+            grs = int(rng.integers(18, 30) if SKILL.get(u) == "E" else rng.integers(8, 22))
+            meta.append(f"{name}\t\t{SKILL.get(u, 'I')}\t{grs}\t\t" + "\t".join(str(rng.integers(1, 6)) for _ in range(6)))
             names.setdefault(u, []).append(name)
     (tdir / f"meta_file_{task}.txt").write_text("\n".join(meta) + "\n")
     split = root / "Experimental_setup" / task / "unBalanced" / "GestureRecognition" / "UserOut"

@@ -1,0 +1,14 @@
+# @package _global_
+# The paper's gesture_recog row with the PSM arm, as a LOUO multirun over every user present (paper's settings from task/gesture_recog).
+#   python train.py +experiment=paper_recog_psm data=jigsaws data.root=/path/to/JIGSAWS data.task=Suturing
+# (or: make reproduce DATA=/path/to/JIGSAWS TASK=Suturing, which runs all five rows and writes the paper's tables)
+defaults:
+  - override /task: gesture_recog
+  - override /cv: louo
+data:
+  arm: psm
+hydra:
+  mode: MULTIRUN
+  sweeper:
+    params:
+      cv.fold: ${louo_users:${data}}

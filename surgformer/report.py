@@ -1,0 +1,283 @@
+"""Combine the jobs of a sweep into one report: `python -m surgformer.report MULTIRUN_DIR`.
+
+Written at the end of every multirun (the Hydra callback below) and on demand. Per configuration (a job's
+overrides less `cv.fold`): mean and standard deviation over folds of every metric, the number of folds, the
+per-fold table, and the paper's figure beside ours where SPEC.md has one. Failed, skipped (invalid config) and
+missing jobs are listed, never averaged in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+from hydra.experimental.callback import Callback
+
+from surgformer.tasks import AXES
+
+# The paper's numbers (JIGSAWS Suturing, LOUO; SPEC.md): (task, arm) -> {metric: value}
+PAPER_TRAJ = {"rmse": [3.15, 3.03, 3.30, 2.93, 3.93, 4.21, 4.22, 4.92], "mae": [2.86, 2.85, 3.00, 2.71, 3.60, 3.88,
+                                                                             3.84, 4.44]}
+PAPER = {
+    ("gesture_recog", "mtm"): {"test/acc": 0.893}, ("gesture_recog", "psm"): {"test/acc": 0.892},
+    ("gesture_pred", "mtm"): {"test/acc": 0.846}, ("gesture_pred", "psm"): {"test/acc": 0.840},
+    ("traj_pred", "psm"): {f"test/{m}_{a}": v for m, vals in PAPER_TRAJ.items() for a, v in zip(AXES, vals)},
+}
+STATUS_FILES = {"metrics.json": "done", "failed.json": "failed", "skipped.json": "skipped"}
+
+
+@dataclass
+class Job:
+    name: str
+    status: str  # done | failed | skipped | missing
+    overrides: dict[str, str] = field(default_factory=dict)
+    record: dict = field(default_factory=dict)
+
+    @property
+    def config(self) -> str:
+        """The configuration a fold belongs to: every override but the fold (and Hydra's own)."""
+        keep = [f"{k}={v}" for k, v in sorted(self.overrides.items()) if k != "cv.fold" and not k.startswith("hydra")]
+        return ",".join(keep) or "(defaults)"
+
+
+def _overrides(job_dir: Path) -> dict[str, str]:
+    path = job_dir / ".hydra" / "overrides.yaml"
+    items = yaml.safe_load(path.read_text()) if path.is_file() else []
+    return dict(item.lstrip("+~").split("=", 1) for item in items or [] if "=" in item)
+
+
+def expected_jobs(config) -> list[dict[str, str]]:
+    """The jobs a multirun asks for (its command-line sweeps times hydra.sweeper.params), as override dicts."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    args = list(config.hydra.overrides.task)
+    params = OmegaConf.to_container(config.hydra.sweeper.get("params") or {}, resolve=True)
+    given = {a.split("=", 1)[0].lstrip("+~") for a in args}
+    args += [f"{k}={v}" for k, v in params.items() if k not in given]
+    parsed = OverridesParser.create().parse_overrides(args)
+    jobs = []
+    for batch in BasicSweeper.split_arguments(parsed, None):
+        jobs += [dict(o.lstrip("+~").split("=", 1) for o in job) for job in batch]
+    return jobs
+
+
+def collect(sweep_dir: str | Path) -> list[Job]:
+    sweep_dir = Path(sweep_dir)
+    jobs = []
+    for d in sorted(p for p in sweep_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        status = next((s for f, s in STATUS_FILES.items() if (d / f).is_file()), None)
+        if status is None and not (d / ".hydra").is_dir():
+            continue
+        record = json.loads((d / next(f for f, s in STATUS_FILES.items() if s == status)).read_text()) if status else {}
+        jobs.append(Job(d.name, status or "missing", _overrides(d), record))
+    present = [j.overrides for j in jobs]
+    expected = sweep_dir / "expected_jobs.json"
+    for exp in json.loads(expected.read_text()) if expected.is_file() else []:
+        if not any(all(o.get(k) == v for k, v in exp.items()) for o in present):
+            jobs.append(Job(",".join(f"{k}={v}" for k, v in sorted(exp.items())), "missing", exp))
+    return jobs
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    n = len(values)
+    mean = sum(values) / n
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
+    return mean, std
+
+
+def aggregate(jobs: list[Job]) -> list[dict]:
+    """One row per configuration: folds present, and mean/std over folds of every metric."""
+    groups: dict[str, list[Job]] = {}
+    for j in jobs:
+        if j.status == "done":
+            groups.setdefault(j.config, []).append(j)
+    rows = []
+    for config, members in groups.items():
+        metrics = sorted({m for j in members for m in j.record["metrics"]})
+        row = {"config": config, "task": members[0].record["task"], "arm": members[0].record["arm"],
+               "data_task": members[0].record["data_task"], "folds": sorted(str(j.record.get("fold")) for j in members),
+               "n_folds": len(members), "mean": {}, "std": {}}
+        for m in metrics:
+            values = [j.record["metrics"][m] for j in members if m in j.record["metrics"]]
+            row["mean"][m], row["std"][m] = _mean_std(values)
+        real = members[0].record.get("data_root") != "synthetic"  # the paper's figures are for real Suturing
+        row["paper"] = PAPER.get((row["task"], row["arm"]), {}) if real else {}
+        rows.append(row)
+    return rows
+
+
+def _headline(task: str) -> list[str]:
+    if task == "traj_pred":
+        return ["test/mae_d1", "test/mae_d2", "test/rmse_d1", "test/rmse_d2", "test/mae_d",
+                "baseline/constant_position/mae_d", "baseline/constant_velocity/mae_d"]
+    out = ["test/acc"] + (["test/acc_teacher_forced", "baseline/previous_frame_teacher_forced/acc"]
+                          if task == "gesture_recog" else ["baseline/previous_gesture/acc"])
+    return out + ["baseline/majority/acc"]
+
+
+def render(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
+    lines = [f"# Sweep report: {sweep_dir}", ""]
+    counts = {s: sum(j.status == s for j in jobs) for s in ("done", "failed", "skipped", "missing")}
+    lines.append("jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+    lines.append("")
+    for row in rows:
+        lines += [f"## {row['config']}", "",
+                  f"{row['task']} on {row['data_task']} ({row['arm']}), {row['n_folds']} fold(s): "
+                  f"{', '.join(row['folds'])}", "",
+                  "| metric | mean | std | paper (Suturing) |", "|---|---|---|---|"]
+        for m in _headline(row["task"]):
+            if m in row["mean"]:
+                paper = row["paper"].get(m)
+                lines.append(f"| {m} | {row['mean'][m]:.4f} | {row['std'][m]:.4f} | "
+                             f"{'' if paper is None else paper} |")
+        lines += ["", "| fold | " + " | ".join(_headline(row["task"])) + " |",
+                  "|---|" + "---|" * len(_headline(row["task"]))]
+        for j in sorted((j for j in jobs if j.status == "done" and j.config == row["config"]),
+                        key=lambda j: str(j.record.get("fold"))):
+            vals = [f"{j.record['metrics'].get(m, float('nan')):.4f}" for m in _headline(row["task"])]
+            lines.append(f"| {j.record.get('fold')} | " + " | ".join(vals) + " |")
+        lines.append("")
+    problems = [j for j in jobs if j.status != "done"]
+    if problems:
+        lines += ["## Not averaged in", ""]
+        for j in problems:
+            why = j.record.get("reason") or j.record.get("error") or "no metrics.json (killed, or never run)"
+            lines.append(f"- {j.status}: `{j.name}`: {why}")
+        lines.append("")
+    if any("holdout" in str(j.record.get("split", "")) or j.overrides.get("cv") == "holdout" for j in jobs):
+        lines += ["Note: the shuffled holdout split puts overlapping windows on both sides; its figures are "
+                  "optimistic. LOUO is the figure that counts.", ""]
+    best = _best(rows)
+    if best:
+        lines += [f"Best configuration by {best[1]}: `{best[0]['config']}` ({best[0]['mean'][best[1]]:.4f})", ""]
+    return "\n".join(lines)
+
+
+def _best(rows: list[dict]):
+    if not rows:
+        return None
+    metric = "test/mae_d" if rows[0]["task"] == "traj_pred" else "test/acc"
+    cands = [r for r in rows if metric in r["mean"]]
+    if not cands:
+        return None
+    pick = min if metric == "test/mae_d" else max
+    return pick(cands, key=lambda r: r["mean"][metric]), metric
+
+
+def write_report(sweep_dir: str | Path) -> tuple[Path, Path]:
+    sweep_dir = Path(sweep_dir)
+    jobs = collect(sweep_dir)
+    rows = aggregate(jobs)
+    md = sweep_dir / "report.md"
+    md.write_text(render(sweep_dir, jobs, rows))
+    csv_path = sweep_dir / "report.csv"
+    metrics = sorted({m for r in rows for m in r["mean"]})
+    with open(csv_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["config", "task", "data_task", "arm", "n_folds", "folds"]
+                   + [f"{m} {s}" for m in metrics for s in ("mean", "std")] + [f"paper {m}" for m in metrics])
+        for r in rows:
+            w.writerow([r["config"], r["task"], r["data_task"], r["arm"], r["n_folds"], " ".join(r["folds"])]
+                       + [r[s].get(m, "") for m in metrics for s in ("mean", "std")]
+                       + [r["paper"].get(m, "") for m in metrics])
+        for j in jobs:
+            if j.status != "done":
+                w.writerow([j.name, j.status])
+    return md, csv_path
+
+
+class ReportCallback(Callback):
+    """Hydra callback: note the jobs a multirun asks for when it starts (so missing ones can be listed), and
+    write report.md / report.csv into the sweep folder when it ends."""
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        (sweep_dir / "expected_jobs.json").write_text(json.dumps(expected_jobs(config), indent=1))
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        md, _ = write_report(Path(config.hydra.sweep.dir))
+        print(f"surgformer: sweep report written to {md}")
+
+
+PAPER_ROWS = ["recog_mtm", "recog_psm", "pred_mtm", "pred_psm", "traj_psm"]
+PEERS = {"recog": [("Fusion-KVE", "PSMs+Video", "86.3%"), ("Forward LSTM", "PSMs", "80.5%"),
+                   ("Bidir. LSTM", "PSMs", "83.3%")],
+         "pred": [("daVinciNet", "PSMs+Video", "84.3%")]}
+DAVINCINET = {"rmse": [2.81, 2.42, 3.28, 4.16, 3.80, 4.26, 4.75, 5.92],
+              "mae": [2.19, 1.95, 2.86, 3.70, 3.42, 3.91, 4.31, 5.34]}
+
+
+def paper_tables(out_dir: str | Path) -> Path:
+    """The paper's three tables (recognition, prediction, trajectory) from the five `paper_*` LOUO sweeps
+    written by `make reproduce` into out_dir/paper_<row>/, ours beside the paper's."""
+    out_dir = Path(out_dir)
+    rows = {}
+    for name in PAPER_ROWS:
+        d = out_dir / f"paper_{name}"
+        if d.is_dir():
+            write_report(d)
+            agg = aggregate(collect(d))
+            rows[name] = agg[0] if agg else None
+    def acc(name):
+        r = rows.get(name)
+        if not r:
+            return "not run"
+        return (f"{100 * r['mean']['test/acc']:.1f}% ± {100 * r['std']['test/acc']:.1f} "
+                f"({r['n_folds']} folds, {r['data_task']})")
+    lines = ["# The paper's tables, reproduced", "",
+             "Ours: LOUO mean ± std over folds on the data named; the paper's: JIGSAWS Suturing, 39 trials.", "",
+             "## Gesture recognition (30 Hz; end to end: autoregressive decoding from the start vector)", "",
+             "| | data sources | accuracy |", "|---|---|---|"]
+    lines += [f"| {n} | {src} | {a} |" for n, src, a in PEERS["recog"]]
+    lines += ["| Transformer (paper) | MTMs | 89.3% |", "| Transformer (paper) | PSMs | 89.2% |",
+              f"| **surgformer** | MTMs | {acc('recog_mtm')} |", f"| **surgformer** | PSMs | {acc('recog_psm')} |", ""]
+    for name in ("recog_mtm", "recog_psm"):
+        r = rows.get(name)
+        if r and "test/acc_teacher_forced" in r["mean"]:
+            lines.append(f"Teacher-forced accuracy ({name[-3:].upper()}; the decoder fed true previous labels, "
+                         f"not an end-to-end figure): {100 * r['mean']['test/acc_teacher_forced']:.1f}%.")
+    lines += ["", "## Gesture prediction, 1 s ahead (10 Hz; the decoder fed ground-truth current gestures, "
+              "as in the paper)", "", "| | data sources | accuracy |", "|---|---|---|"]
+    lines += [f"| {n} | {src} | {a} |" for n, src, a in PEERS["pred"]]
+    lines += ["| Transformer (paper) | MTMs | 84.6% |", "| Transformer (paper) | PSMs | 84.0% |",
+              f"| **surgformer** | MTMs | {acc('pred_mtm')} |", f"| **surgformer** | PSMs | {acc('pred_psm')} |", ""]
+    lines += ["## Trajectory prediction, PSM, 1 s ahead, last step, mm (the decoder fed ground-truth future "
+              "gestures, as in the paper)", "", "| | metric | " + " | ".join(AXES) + " |",
+              "|---|---|" + "---|" * len(AXES)]
+    r = rows.get("traj_psm")
+    for metric in ("rmse", "mae"):
+        lines.append(f"| daVinciNet | {metric.upper()} | " + " | ".join(f"{v:.2f}" for v in DAVINCINET[metric]) + " |")
+        lines.append(f"| Transformer (paper) | {metric.upper()} | "
+                     + " | ".join(f"{v:.2f}" for v in PAPER_TRAJ[metric]) + " |")
+        ours = " | ".join(f"{r['mean'][f'test/{metric}_{a}']:.2f}" for a in AXES) if r else " | ".join(["not run"] * 8)
+        lines.append(f"| **surgformer** | {metric.upper()} | {ours} |")
+    path = out_dir / "paper_tables.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m surgformer.report", description=__doc__)
+    p.add_argument("sweep_dir", help="a multirun folder; with --paper, the folder holding the paper_* sweeps")
+    p.add_argument("--paper", action="store_true", help="write the paper's three tables (see make reproduce)")
+    a = p.parse_args(argv)
+    if a.paper:
+        path = paper_tables(a.sweep_dir)
+        print(path.read_text())
+        print(f"written: {path}")
+        return
+    md, csv_path = write_report(a.sweep_dir)
+    print(md.read_text())
+    print(f"written: {md}, {csv_path}")
+
+
+if __name__ == "__main__":
+    main()

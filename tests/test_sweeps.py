@@ -1,0 +1,132 @@
+"""Multiruns: LOUO over the users present, reports, failures, re-runs, grid search, launchers."""
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from surgformer.report import Job, aggregate, collect, write_report
+from surgformer.training import unique_dir
+from tests.conftest import REPO, compose_cfg
+
+TINY = ["data.synthetic.users=BCD", "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=6",
+        "task=gesture_pred", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=3",
+        "trainer.enable_progress_bar=false", "optim.warmup=10"]
+
+
+def _sweep(tmp_path: Path, *args: str, name: str = "sweep") -> Path:
+    sweep = tmp_path / name
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, *args, f"hydra.sweep.dir={sweep}"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-4000:]
+    return sweep
+
+
+def _records(sweep: Path) -> dict[str, dict]:
+    return {p.parent.name: json.loads(p.read_text()) for p in sweep.glob("*/metrics.json")}
+
+
+def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tmp_path):
+    sweep = _sweep(tmp_path, "+experiment=louo", "model.d_ff=16,32")
+    records = _records(sweep)
+    assert len(records) == 6  # users B, C, D (what the data holds) x 2 configurations
+    assert all("cv.fold=" in name and "model.d_ff=" in name for name in records)
+    rows = {r["config"]: r for r in aggregate(collect(sweep))}
+    assert len(rows) == 2
+    for config, row in rows.items():
+        ff = config.split("model.d_ff=")[1].split(",")[0]
+        folds = [r for n, r in records.items() if f"model.d_ff={ff}," in n + ","]
+        assert row["n_folds"] == 3 and row["folds"] == ["B", "C", "D"]
+        for metric in ("test/acc", "baseline/previous_gesture/acc"):
+            values = [r["metrics"][metric] for r in folds]
+            assert row["mean"][metric] == pytest.approx(sum(values) / 3)
+            m = sum(values) / 3
+            assert row["std"][metric] == pytest.approx(math.sqrt(sum((v - m) ** 2 for v in values) / 2))
+    report = (sweep / "report.md").read_text()
+    assert "3 fold(s): B, C, D" in report and "6 done, 0 failed, 0 skipped, 0 missing" in report
+    with open(sweep / "report.csv") as f:
+        assert len(list(csv.DictReader(f))) == 2
+    # TensorBoard run names say what they are
+    assert all((sweep / n / "tb").is_dir() for n in records)
+
+    again = _sweep(tmp_path, "+experiment=louo", "model.d_ff=16,32", name="again")
+    reused = _records(again)
+    assert len(reused) == 6 and all("reused_from" in r for r in reused.values())
+    assert not list(again.glob("*/checkpoints"))  # nothing trained
+    assert {n: r["metrics"] for n, r in reused.items()} == {n: r["metrics"] for n, r in records.items()}
+
+
+def test_failing_and_invalid_jobs_are_listed_not_averaged(tmp_path):
+    sweep = _sweep(tmp_path, "cv.fold=B", "data.hz=10,7", "model.h_enc=1,5")
+    report = (sweep / "report.md").read_text()
+    assert "1 done, 1 failed, 2 skipped, 0 missing" in report
+    failed = json.loads(next(sweep.glob("*data.hz=7,*model.h_enc=1,*/failed.json")).read_text())
+    assert "must divide the recording rate" in failed["error"]
+    assert "- failed: `" in report and "data.hz=7" in report
+    assert report.count("- skipped: `") == 2 and "h_enc=5 must divide its model width 38" in report
+    (row,) = aggregate(collect(sweep))
+    assert row["n_folds"] == 1
+
+
+def test_missing_jobs_are_listed(tmp_path):
+    sweep = tmp_path / "s"
+    done = sweep / "cv.fold=B"
+    (done / ".hydra").mkdir(parents=True)
+    (done / ".hydra" / "overrides.yaml").write_text("- cv.fold=B\n")
+    rec = {"task": "gesture_pred", "arm": "mtm", "data_task": "Suturing", "data_root": "synthetic", "fold": "B",
+           "metrics": {"test/acc": 0.5}}
+    (done / "metrics.json").write_text(json.dumps(rec))
+    killed = sweep / "cv.fold=C"
+    (killed / ".hydra").mkdir(parents=True)
+    (killed / ".hydra" / "overrides.yaml").write_text("- cv.fold=C\n")
+    (sweep / "expected_jobs.json").write_text(json.dumps([{"cv.fold": f} for f in "BCD"]))
+    jobs = collect(sweep)
+    assert sorted((j.status, j.overrides["cv.fold"]) for j in jobs) == [("done", "B"), ("missing", "C"),
+                                                                       ("missing", "D")]
+    md, _ = write_report(sweep)
+    text = md.read_text()
+    assert "1 done, 0 failed, 0 skipped, 2 missing" in text and "cv.fold=D" in text
+    assert Job("x", "done", {"cv.fold": "B", "model.N": "2"}).config == "model.N=2"
+
+
+def test_sweep_folders_never_collide(tmp_path):
+    base = str(tmp_path / "multirun" / "2026-01-01_00-00-00")
+    first, second = unique_dir(base), unique_dir(base)
+    assert first != second and Path(first).is_dir() and Path(second).is_dir()
+
+
+def test_grid_search_space_is_the_divisors_of_each_tasks_widths():
+    for task, h_enc, h_dec in (("gesture_pred", "1,2,19,38", "1,2,4,8,16"),
+                               ("traj_pred", "1,2,3,6,9,18,27,54", "1,2,11,22")):
+        from hydra import compose, initialize_config_dir
+
+        with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+            cfg = compose("train", overrides=["+hparams_search=grid", f"task={task}"], return_hydra_config=True)
+        params = OmegaConf.to_container(cfg.hydra.sweeper.params, resolve=True)
+        assert params == {"model.N": "1,2,4", "model.h_enc": h_enc, "model.h_dec": h_dec}
+        assert cfg.cv.name == "holdout"
+    assert compose_cfg("+hparams_search=optuna").cv.name == "holdout"
+
+
+def test_grid_search_skips_invalid_heads_and_names_the_best(tmp_path):
+    # a command-line list replaces the grid's own for that key
+    sweep = _sweep(tmp_path, "+hparams_search=grid", "model.N=1", "model.h_enc=1,5", "model.h_dec=2,4")
+    report = (sweep / "report.md").read_text()
+    assert "2 done, 0 failed, 2 skipped" in report and "Best configuration by test/acc" in report
+    assert "optimistic" in report
+
+
+def test_submitit_local_runs_a_two_job_sweep(tmp_path):
+    sweep = _sweep(tmp_path, "hydra/launcher=local", "cv.fold=B", "model.d_ff=16,32")
+    assert len(_records(sweep)) == 2
+    assert (sweep / ".submitit").is_dir() and "2 done" in (sweep / "report.md").read_text()
+
+
+def test_optuna_sweeper_runs(tmp_path):
+    sweep = _sweep(tmp_path, "+hparams_search=optuna", "hydra.sweeper.n_trials=2")
+    assert len(_records(sweep)) == 2 and (sweep / "optimization_results.yaml").is_file()
