@@ -168,7 +168,8 @@ def write_synthetic(root: str | os.PathLike, seed: int = 0, task: str = "Suturin
                     if labels[s]:
                         f.write(f"{s + 1} {e} G{labels[s]} \n")
             grs = int(rng.integers(18, 30) if SKILL.get(u) == "E" else rng.integers(8, 22))
-            meta.append(f"{name}\t\t{SKILL.get(u, 'I')}\t{grs}\t\t" + "\t".join(str(rng.integers(1, 6)) for _ in range(6)))
+            items = "\t".join(str(rng.integers(1, 6)) for _ in range(6))
+            meta.append(f"{name}\t\t{SKILL.get(u, 'I')}\t{grs}\t\t{items}")
             names.setdefault(u, []).append(name)
     (tdir / f"meta_file_{task}.txt").write_text("\n".join(meta) + "\n")
     split = root / "Experimental_setup" / task / "unBalanced" / "GestureRecognition" / "UserOut"
