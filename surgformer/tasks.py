@@ -30,9 +30,11 @@ class TaskModule(L.LightningModule):
     PAST = 0  # samples before the observation the window needs (recognition: 1, for G[t])
     STAGES = ("val", "test")
 
+    NAME = ""  # the task's config name
+
     def __init__(self, model: dict | None = None, optim: dict | None = None, hz: int = 10, t_obs: float = 1.0,
                  t_pred: float = 1.0, n_feat: int = N_FEATURES, n_classes: int = N_CLASSES, seed: int = 0,
-                 **task_kw):
+                 arm: str = "mtm", **task_kw):
         super().__init__()
         self.save_hyperparameters()
         self.model_cfg = dict(model or {})
@@ -129,6 +131,7 @@ class TaskModule(L.LightningModule):
     # exact resume: dropout and the random start vector draw from the global RNG
     def on_save_checkpoint(self, checkpoint):
         checkpoint["rng_torch"] = torch.get_rng_state()
+        checkpoint["surgformer"] = {"task": self.NAME, "arm": self.hparams.arm}  # checked when streaming
 
     def on_load_checkpoint(self, checkpoint):
         if "rng_torch" in checkpoint:
@@ -149,6 +152,8 @@ class _Gestures(TaskModule):
 class GestureRecognition(_Gestures):
     """K[t+1..t+T] -> G[t+1..t+T]. Teacher forcing in training (decoder input G[t..t+T-1]); at test the first
     decoder input is a start vector and each prediction is fed back (autoregressive, cached keys/values)."""
+
+    NAME = "gesture_recog"
 
     PAST = 1
 
@@ -211,6 +216,8 @@ class GestureRecognition(_Gestures):
 class GesturePrediction(_Gestures):
     """K[t+1..t+T_obs] and current G[t+1..t+T_obs] -> future G[t+T_obs+1..t+T_obs+T_pred], one pass."""
 
+    NAME = "gesture_pred"
+
     def dims(self):
         return self.n_feat, self.n_classes, self.n_classes
 
@@ -233,6 +240,8 @@ AXES = [f"{a}{arm}" for arm in (1, 2) for a in ("x", "y", "z", "d")]  # arm 1 = 
 class TrajectoryPrediction(TaskModule):
     """[K, onehot G][t+1..t+T_obs] and [P[t+1..t+T_obs], onehot G[t+T_obs+1..]] -> P[t+T_obs+1..t+T_obs+T_pred].
     L2 loss summed over T_pred; metrics in mm at the last predicted step."""
+
+    NAME = "traj_pred"
 
     def __init__(self, residual: bool = False, **kw):
         super().__init__(residual=residual, **kw)

@@ -36,7 +36,7 @@ def build(cfg: DictConfig, seed: int):
     data = OmegaConf.to_container(cfg.data, resolve=True)
     module = TASKS[cfg.task.name](model=OmegaConf.to_container(cfg.model, resolve=True),
                                   optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"],
-                                  t_obs=data["t_obs"], t_pred=data["t_pred"], seed=seed,
+                                  t_obs=data["t_obs"], t_pred=data["t_pred"], seed=seed, arm=data["arm"],
                                   **OmegaConf.to_container(cfg.task.options, resolve=True))
     widths = (module.net.d_enc, module.net.d_dec)
     if widths != (cfg.task.d_enc, cfg.task.d_dec):

@@ -1,0 +1,172 @@
+"""Streaming: equals the offline path on the same windows, survives bad frames, refuses unsafe checkpoints."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import surgformer.training as training
+from surgformer.data.jigsaws import load_task
+from surgformer.data.windows import Sequences
+from surgformer.export import example_inputs, export_torchscript
+from surgformer.stream import CheckpointError, FrameError, Pipeline, Streamer, load_module
+from tests.conftest import REPO, TINY, compose_cfg
+
+ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.limit_test_batches=2",
+       "trainer.enable_progress_bar=false"]
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    out = {}
+    for task, arm in (("gesture_recog", "psm"), ("gesture_pred", "psm"), ("traj_pred", "psm")):
+        d = tmp_path_factory.mktemp(task)
+        training.train(compose_cfg(*TINY, *ONE, f"task={task}", f"data.arm={arm}", "model.N=1",
+                                   output_dir=d))
+        out[task] = d / "checkpoints" / "last.ckpt"
+    return out
+
+
+def _trial(synthetic_root):
+    return load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+
+
+def _offline(module, trial, hz):
+    """Normalised windows of one trial as the data module builds them (from its first frame, stride 1)."""
+    seqs = Sequences.from_trials([trial], module.hparams.arm, hz)
+    k = (torch.from_numpy(seqs.feats) - module.feat_mean) / module.feat_std
+    p = (torch.from_numpy(seqs.pos) - module.pos_mean) / module.pos_std
+    return k, p, torch.from_numpy(seqs.labels)
+
+
+def _stream_recognition(ckpts, trial, frames=150):
+    s = Streamer.from_checkpoint(ckpts["gesture_recog"])
+    outs = [s.step(f) for f in trial.kinematics[:frames]]
+    T = s.spec.obs
+    assert all(o is None for o in outs[: T - 1]) and all(o is not None for o in outs[T - 1:])
+    k, _, _ = _offline(s.m, trial, 30)
+    k = k[:frames]
+    windows = k.unfold(0, T, 1).permute(0, 2, 1)  # window ending at frame i = row i - T + 1
+    offline = s.m.decode(windows, s.start.expand(len(windows), -1))[:, -1].softmax(-1)
+    online = torch.from_numpy(np.stack([o["probs"] for o in outs[T - 1:]]))
+    torch.testing.assert_close(online, offline, atol=1e-5, rtol=0)
+
+
+def test_recognition_stream_equals_offline_synthetic(ckpts, synthetic_root):
+    _stream_recognition(ckpts, _trial(synthetic_root))
+
+
+def test_recognition_stream_equals_offline_real_trial(ckpts, shared_root):
+    trial = load_task(shared_root, "Knot_Tying").trials[0]
+    _stream_recognition(ckpts, trial)
+
+
+def test_prediction_and_trajectory_streams_equal_offline(ckpts, synthetic_root):
+    trial = _trial(synthetic_root)
+    pred, traj = Streamer.from_checkpoint(ckpts["gesture_pred"]), Streamer.from_checkpoint(ckpts["traj_pred"])
+    T, P = pred.spec.obs, pred.spec.pred
+    k, p, g = _offline(pred.m, trial, 10)
+    n = len(k) - T - P + 1
+    got_pred, got_traj = [], []
+    for i, frame in enumerate(trial.kinematics[: 3 * (n + T - 2) + 1]):
+        j = i // 3  # the 10 Hz sample this frame is (when i % 3 == 0)
+        out = pred.step(frame, gesture=int(trial.labels[i]))
+        fut = g[j + 1: j + 1 + P] if i % 3 == 0 else None
+        out_t = traj.step(frame, gesture=int(trial.labels[i]), future=fut)
+        if out is not None:
+            got_pred.append(out["probs"])
+            got_traj.append(out_t["future_positions_mm"])
+        else:
+            assert out_t is None
+    assert len(got_pred) == n
+    idx = torch.arange(n)[:, None] + torch.arange(T)
+    fut_idx = idx[:, -1:] + 1 + torch.arange(P)
+    logits = pred.m.forward_batch({"k": k[idx], "g_obs": g[idx]})
+    torch.testing.assert_close(torch.from_numpy(np.stack(got_pred)), logits.softmax(-1), atol=1e-5, rtol=0)
+    pos = traj.m.to_mm(traj.m.forward_batch({"k": k[idx], "g_obs": g[idx], "p_obs": p[idx], "g_fut": g[fut_idx]}))
+    torch.testing.assert_close(torch.from_numpy(np.stack(got_traj)), pos, atol=1e-4, rtol=1e-6)
+
+
+def test_bad_frames_raise_and_change_nothing(ckpts, synthetic_root):
+    trial = _trial(synthetic_root)
+    a, b = Streamer.from_checkpoint(ckpts["gesture_recog"]), Streamer.from_checkpoint(ckpts["gesture_recog"])
+    for i, frame in enumerate(trial.kinematics[:40]):
+        if i == 20:
+            for bad in (frame[:75], np.r_[frame[:75], np.nan], ["x"] * 76):
+                with pytest.raises(FrameError):
+                    a.step(bad)
+        ra, rb = a.step(frame), b.step(frame)
+        if ra is not None:
+            np.testing.assert_array_equal(ra["probs"], rb["probs"])
+
+
+def test_pipeline_feeds_estimates(ckpts, synthetic_root):
+    trial = _trial(synthetic_root)
+    pipe = Pipeline(Streamer.from_checkpoint(ckpts["gesture_recog"]), Streamer.from_checkpoint(ckpts["gesture_pred"]),
+                    Streamer.from_checkpoint(ckpts["traj_pred"]))
+    outs = [pipe.step(f) for f in trial.kinematics[:120]]
+    assert outs[29]["recognition"] is not None and outs[29]["prediction"] is None  # the recogniser is warm first
+    assert any(o["trajectory"] is not None for o in outs)
+    with pytest.raises(ValueError, match="prediction stage"):
+        Pipeline(pipe.stages[0], None, pipe.stages[2])
+
+
+def test_replay_cli_reports_bad_frames(ckpts, synthetic_root, tmp_path):
+    src = synthetic_root / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
+    lines = src.read_text().splitlines()[:90]
+    lines[10] = " ".join(lines[10].split()[:70])
+    lines[20] = lines[20].replace(lines[20].split()[3], "nan", 1)
+    lines[30] = lines[30].replace(lines[30].split()[5], "oops", 1)
+    bad = tmp_path / "bad.txt"
+    bad.write_text("\n".join(lines) + "\n")
+    r = subprocess.run([sys.executable, "-m", "surgformer.stream", "--ckpt", str(ckpts["gesture_recog"]),
+                        "--replay", str(bad), "--out", str(tmp_path / "o.csv")], cwd=REPO, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    for line in (11, 21, 31):
+        assert f"bad.txt:{line}: bad frame skipped" in r.stderr
+    assert "87 frames, 58 outputs, 3 bad frames skipped" in r.stdout
+    assert len((tmp_path / "o.csv").read_text().splitlines()) == 59
+    r = subprocess.run([sys.executable, "-m", "surgformer.stream", "--ckpt", str(ckpts["gesture_recog"]),
+                        "--replay", str(bad), "--task", "traj_pred"], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 2 and "is a gesture_recog checkpoint" in r.stderr
+
+
+def test_checkpoints_load_weights_only_and_check_task(ckpts):
+    m = load_module(ckpts["traj_pred"], task="traj_pred", arm="psm")
+    assert m.NAME == "traj_pred" and m.pos_std.ne(1).any()  # the training normalisation came along
+    with pytest.raises(CheckpointError, match="traj_pred checkpoint for the psm arm; expected arm mtm"):
+        load_module(ckpts["traj_pred"], arm="mtm")
+    with pytest.raises(CheckpointError, match="expected task gesture_recog"):
+        load_module(ckpts["traj_pred"], task="gesture_recog")
+
+
+class _Payload:
+    def __reduce__(self):
+        return (exec, ("import pathlib; pathlib.Path('PWNED').touch()",))
+
+
+def test_pickled_object_payload_is_refused(ckpts, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ckpt = torch.load(ckpts["gesture_pred"], weights_only=True)
+    ckpt["extra"] = _Payload()
+    torch.save(ckpt, tmp_path / "evil.ckpt")
+    with pytest.raises(CheckpointError, match="refused"):
+        load_module(tmp_path / "evil.ckpt")
+    assert not (tmp_path / "PWNED").exists()
+
+
+@pytest.mark.parametrize("task", ["gesture_recog", "gesture_pred", "traj_pred"])
+def test_torchscript_export_parity(ckpts, tmp_path, task):
+    m = load_module(ckpts[task])
+    traced = export_torchscript(m, tmp_path / "m.pt")
+    loaded = torch.jit.load(str(tmp_path / "m.pt"))
+    torch.manual_seed(1)
+    x = example_inputs(m, batch=5)
+    from surgformer.export import Exportable
+
+    ref = Exportable(m)(*x)
+    torch.testing.assert_close(loaded(*x), ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(traced(*x), ref, atol=1e-5, rtol=1e-5)
