@@ -18,6 +18,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 
 from surgformer.data.datamodule import WindowDataModule
@@ -98,8 +99,54 @@ def bench_training(task: str, cache: str, batches: int) -> dict:
     plain_epoch()  # warm-up (allocator, kernels)
     t_light, _ = _timed(lightning_epoch, 2)
     t_plain, _ = _timed(plain_epoch, 2)
+    flops = _train_step_flops(module, next(iter(dm.train_dataloader()))) * batches
     return {"task": task, "batches": batches, "lightning_windows_per_s": round(n_windows / t_light),
-            "plain_windows_per_s": round(n_windows / t_plain), "lightning_over_plain": round(t_light / t_plain, 3)}
+            "plain_windows_per_s": round(n_windows / t_plain), "lightning_over_plain": round(t_light / t_plain, 3),
+            "train_GFLOP_per_s": round(flops / t_light / 1e9, 2)}
+
+
+def _train_step_flops(module, batch) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        module.loss(batch).backward()
+    module.zero_grad()
+    return fc.get_total_flops()
+
+
+def peak_mm_flops(n: int = 2048) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    t, _ = _timed(lambda: torch.mm(a, b), 5)
+    return 2 * n**3 / t
+
+
+def bench_streaming(cache: str, frames: int = 400) -> dict:
+    """Per-frame latency of Streamer.step at batch 1 on one thread, on a synthetic trial (frames that give an
+    output; a 10 Hz model gives one every third frame)."""
+    from surgformer.stream import Streamer
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    trial = load_task(ensure_synthetic(cache), "Suturing", cache_dir=cache).trials[0]
+    out = {}
+    try:
+        for task in TASKS:
+            module, _ = _module_and_data(task, cache)
+            s = Streamer(module)
+            lat = []
+            for i, frame in enumerate(trial.kinematics[:frames]):
+                fut = trial.labels[i + 3: i + 3 + 3 * s.spec.pred: 3]
+                t = time.perf_counter()
+                r = s.step(frame, gesture=int(trial.labels[i]), future=fut if len(fut) == s.spec.pred else None)
+                if r is not None:
+                    lat.append((time.perf_counter() - t) * 1000)
+            lat = np.array(lat)
+            out[task] = {"outputs": len(lat), "p50_ms": round(float(np.percentile(lat, 50)), 3),
+                         "p99_ms": round(float(np.percentile(lat, 99)), 3)}
+    finally:
+        torch.set_num_threads(threads)
+    return out
 
 
 def bench_decoding(cache: str, batches: int = 20) -> dict:
@@ -165,11 +212,14 @@ def main(argv=None) -> None:
         ensure_synthetic(cache)
         training = [bench_training(t, cache, a.batches) for t in TASKS]
         decoding = bench_decoding(cache)
+        streaming = bench_streaming(cache)
+        peak = peak_mm_flops()
         sweep = bench_sweep(cache, a.sweep_epochs) if a.sweep_epochs else None
     results = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
                           f"torch {torch.__version__}, python {platform.python_version()}",
-               "data": data, "training": training, "recognition_decoding": decoding}
+               "data": data, "training": training, "recognition_decoding": decoding, "streaming": streaming,
+               "peak_mm_GFLOP_per_s": round(peak / 1e9, 1)}
     if sweep:
         results["sweep"] = sweep
     (out / "results.json").write_text(json.dumps(results, indent=2))
@@ -187,10 +237,17 @@ def render(r: dict) -> str:
     for t in TASKS:
         lines.append(f"| build {d[f'windows_{t}']} windows ({t}) | {d[f'window_build_{t}_s']} s | |")
     lines += ["", "Training on the synthetic data (paper's N/heads per task, batch 64), same run:", "",
-              "| task | Lightning windows/s | plain loop windows/s | Lightning time / plain time (target <= 1.15) |",
-              "|---|---|---|---|"]
+              "| task | Lightning windows/s | plain loop windows/s | Lightning time / plain time (target <= 1.15) "
+              "| training GFLOP/s | share of the torch.mm peak |", "|---|---|---|---|---|---|"]
+    peak = r["peak_mm_GFLOP_per_s"]
     lines += [f"| {t['task']} | {t['lightning_windows_per_s']} | {t['plain_windows_per_s']} | "
-              f"{t['lightning_over_plain']} |" for t in r["training"]]
+              f"{t['lightning_over_plain']} | {t['train_GFLOP_per_s']} | {t['train_GFLOP_per_s'] / peak:.1%} |"
+              for t in r["training"]]
+    lines += ["", f"Machine limit: a 2048x2048 float32 torch.mm runs at {peak} GFLOP/s in the same run.", "",
+              "Streaming, batch 1, one thread (Streamer.step per frame that gives an output; 30 Hz frame period "
+              "33 ms; target p99 < 2 ms for recognition):", "", "| task | outputs | p50 ms | p99 ms |",
+              "|---|---|---|---|"]
+    lines += [f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} |" for t, v in r["streaming"].items()]
     c = r["recognition_decoding"]
     lines += ["", f"Recognition inference, autoregressive decoding of T_obs={c['T_obs']} steps, {c['windows']} "
               f"windows: {c['cached_windows_per_s']} windows/s with cached keys/values, "

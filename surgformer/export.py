@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from surgformer.stream import load_module
+from surgformer.checkpoints import load_module
 from surgformer.tasks import TaskModule
 
 
@@ -43,13 +43,18 @@ def example_inputs(module: TaskModule, batch: int = 2) -> tuple:
     return k, g, torch.randn(batch, s.obs, 6), torch.randint(0, c, (batch, s.pred))
 
 
-def export_torchscript(module: TaskModule, path: str | Path) -> torch.jit.ScriptModule:
+def trace(module: TaskModule, batch: int = 2) -> torch.jit.ScriptModule:
+    """TorchScript of the task's forward (recognition: its autoregressive decoding, unrolled over T_obs)."""
     module._jit_is_scripting = True  # Lightning's switch that keeps trace from touching `.trainer`
     try:
         with torch.no_grad():
-            traced = torch.jit.trace(Exportable(module), example_inputs(module), check_trace=False)
+            return torch.jit.trace(Exportable(module), example_inputs(module, batch), check_trace=False)
     finally:
         module._jit_is_scripting = False
+
+
+def export_torchscript(module: TaskModule, path: str | Path) -> torch.jit.ScriptModule:
+    traced = trace(module)
     traced.save(str(path))
     return traced
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import pickle
 import sys
 import time
 from collections import deque
@@ -26,38 +25,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.data.jigsaws import ARMS, N_COLS, POSITION_COLS, parse_transcription
 from surgformer.data.windows import rate_step
+from surgformer.export import Exportable, trace
 from surgformer.tasks import TASKS, TaskModule
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot or must not be used here."""
 
 
 class FrameError(ValueError):
     """A frame that is not 76 finite numbers."""
-
-
-def load_module(path: str | Path, task: str | None = None, arm: str | None = None) -> TaskModule:
-    """A trained task module from a checkpoint, loaded with weights_only=True (no code from the file runs)."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise CheckpointError(f"{path}: refused, it holds objects other than tensors and plain data "
-                              f"(loaded with weights_only=True): {str(e).splitlines()[0]}") from None
-    except (OSError, RuntimeError, EOFError) as e:
-        raise CheckpointError(f"{path}: not a readable checkpoint: {e}") from None
-    meta = ckpt.get("surgformer") if isinstance(ckpt, dict) else None
-    if not meta or meta.get("task") not in TASKS:
-        raise CheckpointError(f"{path}: not a surgformer checkpoint (no task/arm record)")
-    for what, want in (("task", task), ("arm", arm)):
-        if want is not None and meta[what] != want:
-            raise CheckpointError(f"{path} is a {meta['task']} checkpoint for the {meta['arm']} arm; "
-                                  f"expected {what} {want}")
-    module = TASKS[meta["task"]](**ckpt["hyper_parameters"])
-    module.load_state_dict(ckpt["state_dict"])
-    return module.eval()
 
 
 def check_frame(frame) -> np.ndarray:
@@ -73,8 +49,10 @@ def check_frame(frame) -> np.ndarray:
 
 
 class Streamer:
-    def __init__(self, module: TaskModule, start_seed: int = 0):
+    def __init__(self, module: TaskModule, start_seed: int = 0, jit: bool = True):
         self.m = module.eval()
+        # TorchScript at batch 1: the same arithmetic without Python's per-op cost (recognition's 30 decoder steps)
+        self.net = trace(module, batch=1) if jit else Exportable(module)
         self.task, self.arm, self.spec = module.NAME, module.hparams.arm, module.spec
         self.every = rate_step(module.hparams.hz)
         self.cols, self.pos_cols = ARMS[self.arm], POSITION_COLS[self.arm]
@@ -114,17 +92,16 @@ class Streamer:
             return None
         k = torch.stack(tuple(self.k))[None]
         if self.task == "gesture_recog":
-            probs = m.decode(k, self.start)[0, -1].softmax(-1)
+            probs = self.net(k, self.start)[0, -1].softmax(-1)
             return {"gesture": int(probs.argmax()), "probs": probs.numpy()}
         g = torch.tensor([list(self.g)])
         if self.task == "gesture_pred":
-            logits = m.forward_batch({"k": k, "g_obs": g})[0]
+            logits = self.net(k, g)[0]
             return {"future_gestures": logits.argmax(-1).numpy(), "probs": logits.softmax(-1).numpy()}
         fut = torch.as_tensor(np.asarray(future, dtype=np.int64))[None]
         if fut.shape != (1, self.spec.pred):
             raise ValueError(f"traj_pred needs {self.spec.pred} future gestures, got {tuple(fut.shape[1:])}")
-        out = m.forward_batch({"k": k, "g_obs": g, "p_obs": torch.stack(tuple(self.p))[None], "g_fut": fut})
-        return {"future_positions_mm": m.to_mm(out[0]).numpy()}
+        return {"future_positions_mm": self.net(k, g, torch.stack(tuple(self.p))[None], fut)[0].numpy()}
 
 
 class Pipeline:

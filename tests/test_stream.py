@@ -8,10 +8,11 @@ import pytest
 import torch
 
 import surgformer.training as training
+from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.data.jigsaws import load_task
 from surgformer.data.windows import Sequences
 from surgformer.export import example_inputs, export_torchscript
-from surgformer.stream import CheckpointError, FrameError, Pipeline, Streamer, load_module
+from surgformer.stream import FrameError, Pipeline, Streamer
 from tests.conftest import REPO, TINY, compose_cfg
 
 ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.limit_test_batches=2",
