@@ -13,7 +13,9 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from surgformer.data.jigsaws import N_CLASSES  # noqa: E402
 
-COLORS = ListedColormap(plt.get_cmap("tab20").colors[:N_CLASSES])
+# tab20's strong colours first, then its light ones: neighbouring gesture ids get different hues
+_TAB20 = plt.get_cmap("tab20").colors
+COLORS = ListedColormap([_TAB20[i] for i in list(range(0, 20, 2)) + list(range(1, 20, 2))][:N_CLASSES])
 
 
 def gesture_timeline(frames: np.ndarray, pred: np.ndarray, true: np.ndarray, hz: int, title: str):

@@ -58,7 +58,8 @@ def expected_jobs(config) -> list[dict[str, str]]:
     from omegaconf import OmegaConf
 
     args = list(config.hydra.overrides.task)
-    params = OmegaConf.to_container(config.hydra.sweeper.get("params") or {}, resolve=True)
+    params = config.hydra.sweeper.get("params")
+    params = OmegaConf.to_container(params, resolve=True) if params is not None else {}
     given = {a.split("=", 1)[0].lstrip("+~") for a in args}
     args += [f"{k}={v}" for k, v in params.items() if k not in given]
     parsed = OverridesParser.create().parse_overrides(args)

@@ -7,11 +7,13 @@ import json
 import logging
 import os
 import random
+import sys
 import time
 import traceback
 from pathlib import Path
 
 import lightning as L
+import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from hydra.utils import instantiate
@@ -123,6 +125,7 @@ def run_job(cfg: DictConfig) -> float:
     hc = HydraConfig.get()
     if hc.mode != RunMode.MULTIRUN:
         return train(cfg)
+    _ddp_ranks_run_this_job()
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     done = _find_done(out.parent.parent, config_hash(cfg))  # <multirun root>/<sweep>/<job>
@@ -132,6 +135,7 @@ def run_job(cfg: DictConfig) -> float:
         (out / "metrics.json").write_text(json.dumps(record, indent=2))
         log.info("already done in %s: not trained again", done.parent)
         return record["metrics"][cfg.optimized_metric]
+    env = dict(os.environ)
     try:
         return train(cfg)
     except ConfigError as e:
@@ -141,7 +145,29 @@ def run_job(cfg: DictConfig) -> float:
         (out / "failed.json").write_text(json.dumps({"error": f"{type(e).__name__}: {e}",
                                                      "traceback": traceback.format_exc()}, indent=2))
         log.exception("job failed")
+    finally:  # a DDP job leaves its process group and rank variables behind: the next job starts clean
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+        os.environ.clear()
+        os.environ.update(env)
     return float("nan")
+
+
+def _ddp_ranks_run_this_job() -> None:
+    """Lightning starts DDP ranks 1.. by re-running the script with sys.argv, which inside a multirun is the whole
+    sweep again. Start them with this job's own overrides, in its folder, as a single run instead."""
+    from hydra.utils import get_original_cwd, to_absolute_path
+    from lightning.fabric.strategies.launchers import subprocess_script as fabric_launcher
+    from lightning.pytorch.strategies.launchers import subprocess_script as trainer_launcher
+
+    def command(local_rank: int):
+        hc = HydraConfig.get()
+        cmd = [sys.executable, to_absolute_path(sys.argv[0]), *hc.overrides.task,
+               f"hydra.run.dir='{hc.runtime.output_dir}'", "hydra.output_subdir=null", "hydra.mode=RUN",
+               f"hydra.job.name=ddp_rank_{local_rank}"]
+        return cmd, get_original_cwd()
+
+    fabric_launcher._hydra_subprocess_cmd = trainer_launcher._hydra_subprocess_cmd = command
 
 
 def _find_done(root: Path, key: str) -> Path | None:

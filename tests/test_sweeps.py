@@ -130,3 +130,17 @@ def test_submitit_local_runs_a_two_job_sweep(tmp_path):
 def test_optuna_sweeper_runs(tmp_path):
     sweep = _sweep(tmp_path, "+hparams_search=optuna", "hydra.sweeper.n_trials=2")
     assert len(_records(sweep)) == 2 and (sweep / "optimization_results.yaml").is_file()
+
+
+def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
+    """Each job runs 2 DDP ranks; rank 1 must run that job in its folder, not the sweep again elsewhere."""
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "cv.fold=B,C", "trainer.accelerator=cpu",
+                        "trainer.devices=2", "trainer.strategy=ddp"], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert (r.stdout + r.stderr).count("Launching 2 jobs") == 1
+    (sweep,) = (tmp_path / "multirun").iterdir()
+    jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
+    assert len(jobs) == 2 and all("cv.fold=" in j for j in jobs)
+    assert len(_records(sweep)) == 2 and "2 done" in (sweep / "report.md").read_text()
+    assert not (tmp_path / "outputs").exists()

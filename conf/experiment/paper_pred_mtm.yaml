@@ -5,6 +5,8 @@
 defaults:
   - override /task: gesture_pred
   - override /cv: louo
+cv:
+  val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
 data:
   arm: mtm
 hydra:
