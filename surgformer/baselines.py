@@ -52,3 +52,34 @@ def trajectory_baselines(dm) -> dict[str, float]:
 
 def baselines(dm, task: str) -> dict[str, float]:
     return trajectory_baselines(dm) if task == "traj_pred" else gesture_baselines(dm, task)
+
+
+def main(argv=None) -> None:
+    """`python -m surgformer.baselines [--root R --task T --arm A]`: every task's trivial baselines on every
+    LOUO fold (no training), mean over folds; the embedded synthetic data by default."""
+    import argparse
+
+    from surgformer.data.datamodule import WindowDataModule, load_data
+    from surgformer.tasks import TASKS
+
+    p = argparse.ArgumentParser(prog="python -m surgformer.baselines", description=main.__doc__)
+    p.add_argument("--root", default=None, help="JIGSAWS root; default: the synthetic data")
+    p.add_argument("--task", default="Suturing")
+    p.add_argument("--arm", default="psm")
+    a = p.parse_args(argv)
+    users = load_data(a.root, a.task).users
+    for name, cls in TASKS.items():
+        hz = 30 if name == "gesture_recog" else 10
+        per_fold = []
+        for u in users:
+            dm = WindowDataModule(cls.window(hz, 1.0, 1.0), root=a.root, task=a.task, arm=a.arm, hz=hz,
+                                  cv={"name": "louo", "fold": u, "val_frac": 0.0})
+            dm.setup()
+            per_fold.append(baselines(dm, name))
+        keys = [k for k in per_fold[0] if k.endswith(("/acc", "/mae_d", "/rmse_d"))]
+        print(f"{name} ({hz} Hz, {len(users)} LOUO folds): " + ", ".join(
+            f"{k.removeprefix('baseline/')} {np.mean([f[k] for f in per_fold]):.4f}" for k in keys))
+
+
+if __name__ == "__main__":
+    main()

@@ -218,11 +218,20 @@ class GesturePrediction(_Gestures):
 
     NAME = "gesture_pred"
 
+    def __init__(self, hold_prior: bool = False, **kw):
+        super().__init__(hold_prior=hold_prior, **kw)
+        # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
+        # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
+        self.hold = nn.Parameter(torch.tensor(4.0)) if hold_prior else None
+
     def dims(self):
         return self.n_feat, self.n_classes, self.n_classes
 
     def forward_batch(self, batch):
-        return self.net(batch["k"], self.onehot(batch["g_obs"]))
+        logits = self.net(batch["k"], self.onehot(batch["g_obs"]))
+        if self.hold is not None:
+            logits = logits + self.hold * self.onehot(batch["g_obs"][:, -1:])
+        return logits
 
     def loss(self, batch):
         return _ce_sum(self.forward_batch(batch), batch["g_fut"])

@@ -102,3 +102,13 @@ def test_positional_encoding_odd_width():
     pe = sinusoidal(7, 5)
     assert pe.shape == (7, 5)
     assert pe[3, 0] == pytest.approx(math.sin(3)) and pe[3, 1] == pytest.approx(math.cos(3))
+
+
+def test_hold_prior_starts_from_the_last_observed_gesture():
+    m = GesturePrediction(hz=10, hold_prior=True).eval()
+    g = torch.randint(0, 16, (4, 10))
+    m.net.out.weight.data.zero_()
+    m.net.out.bias.data.zero_()  # the network itself says nothing: the prior alone decides
+    pred = m.forward_batch({"k": torch.randn(4, 10, 38), "g_obs": g}).argmax(-1)
+    assert torch.equal(pred, g[:, -1:].expand(-1, 10))
+    assert GesturePrediction(hz=10).hold is None  # the paper's model by default

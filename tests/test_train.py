@@ -53,8 +53,7 @@ def test_run_directory(tmp_path, task, extra):
     ea = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0})
     ea.Reload()
     assert metric in ea.Tags()["scalars"] and ea.Tags()["images"]
-    assert "hparams" in ea.PluginTagToContent("hparams").get("_hparams_/session_start_info", b"hparams").decode(
-        errors="ignore") or ea.PluginTagToContent("hparams")
+    assert "_hparams_/session_start_info" in ea.PluginTagToContent("hparams")  # runs comparable side by side
 
 
 def test_batches_and_outputs_have_spec_shapes(tmp_path):
@@ -160,5 +159,5 @@ def test_cli_run_and_multirun(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     jobs = sorted(p.parent.name for p in (tmp_path / "sweep").glob("*/metrics.json"))
     assert len(jobs) == 2 and all("model.N=" in j and "task=gesture_pred" in j for j in jobs)
-    n_layers = {json.loads((tmp_path / "sweep" / j / "metrics.json").read_text())["seed"] for j in jobs}
-    assert n_layers == {42}
+    seeds = {json.loads((tmp_path / "sweep" / j / "metrics.json").read_text())["seed"] for j in jobs}
+    assert seeds == {42}

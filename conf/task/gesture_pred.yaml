@@ -9,7 +9,8 @@ task:
   direction: maximize
   d_enc: 38                  # encoder width (38 kinematic features), for head-count grids
   d_dec: 16
-  options: {}
+  options:
+    hold_prior: false        # true: add a learned bonus to the last observed gesture's logit (not in the paper)
 data:
   hz: 10
 model:
