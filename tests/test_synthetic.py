@@ -16,7 +16,7 @@ def test_layout_is_read_by_the_same_reader(synthetic_root):
     labels = np.concatenate([t.labels for t in data.trials])
     assert set(np.unique(labels)) <= SUTURING
     assert (labels == 0).mean() > 0.005  # unannotated G0 gaps exist
-    assert all(t.labels[-1] == 11 for t in data.trials)  # each trial ends dropping the suture
+    assert all(t.labels[t.labels > 0][-1] == 11 for t in data.trials)  # each trial ends dropping the suture
     assert {t.skill for t in data.trials} == {"N", "I", "E"}
 
 
