@@ -134,6 +134,11 @@ def bench_streaming(cache: str, frames: int = 400) -> dict:
         for task in TASKS:
             module, _ = _module_and_data(task, cache)
             s = Streamer(module)
+            for i, frame in enumerate(trial.kinematics[:60]):  # warm-up: TorchScript optimises on early calls
+                fut = trial.labels[i + 3: i + 3 + 3 * s.spec.pred: 3]
+                s.step(frame, gesture=int(trial.labels[i]), future=fut if len(fut) == s.spec.pred else None)
+            s.reset()
+            s.frames = 0
             lat = []
             for i, frame in enumerate(trial.kinematics[:frames]):
                 fut = trial.labels[i + 3: i + 3 + 3 * s.spec.pred: 3]
@@ -179,7 +184,7 @@ def bench_sweep(cache: str, epochs: int) -> dict:
     wall, train_wall = {}, []
     with tempfile.TemporaryDirectory() as d:
         for name, extra in (("basic", []), ("joblib, 2 workers", ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"])):
-            sweep = Path(d) / name.split(",")[0]
+            sweep = Path(d) / name.split(",")[0] / "sweep"  # separate roots: a re-run would reuse finished jobs
             t = time.perf_counter()
             subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *args, *extra, f"hydra.sweep.dir={sweep}"],
                            check=True, env=env, capture_output=True, cwd=d)
