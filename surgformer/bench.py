@@ -208,7 +208,6 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(torch.get_num_threads())
     with tempfile.TemporaryDirectory() as cache:
         if (SHARED / "Knot_Tying").is_dir():
             data = bench_data(SHARED, "Knot_Tying")

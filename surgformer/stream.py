@@ -126,22 +126,22 @@ class Pipeline:
 
 # ---------------------------------------------------------------- replay CLI
 
-def _rows(path: Path):
-    with open(path, "rb") as f:
-        for no, raw in enumerate(f, start=1):
-            if not raw.strip():
-                continue
-            try:
-                yield no, check_frame([float(t) for t in raw.split()])
-            except (ValueError, FrameError) as e:
-                yield no, FrameError(str(e))
+def _rows(lines: list[bytes]):
+    for no, raw in enumerate(lines, start=1):
+        if not raw.strip():
+            continue
+        try:
+            yield no, check_frame([float(t) for t in raw.split()])
+        except (ValueError, FrameError) as e:
+            yield no, FrameError(str(e))
 
 
 def replay(args) -> int:
     s = Streamer.from_checkpoint(args.ckpt, args.task, args.arm)
+    lines = Path(args.replay).read_bytes().splitlines()
     labels = None
     if args.transcription:
-        n = sum(1 for line in open(args.replay, "rb") if line.strip())
+        n = sum(1 for line in lines if line.strip())
         labels, issues = parse_transcription(args.transcription, Path(args.transcription).read_text(), n)
         for i in issues:
             print(f"warning: {i}", file=sys.stderr)
@@ -155,7 +155,7 @@ def replay(args) -> int:
     if writer:
         writer.writerow(["line", "frame", "output", "latency_ms"])
     latencies, bad, frame_no, t0 = [], 0, 0, time.perf_counter()
-    for line, x in _rows(Path(args.replay)):
+    for line, x in _rows(lines):
         if isinstance(x, FrameError):
             bad += 1
             print(f"{args.replay}:{line}: bad frame skipped: {x}", file=sys.stderr)

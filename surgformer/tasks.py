@@ -209,7 +209,7 @@ class GestureRecognition(_Gestures):
         m = self.metrics[stage]
         m["acc_teacher_forced"].update(tf.argmax(-1).flatten(), y.flatten())
         m["acc"].update(ar.argmax(-1).flatten(), y.flatten())
-        self.keep(stage, batch, pred=ar.argmax(-1)[:, -1], true=y[:, -1], pred_all=ar.argmax(-1), true_all=y)
+        self.keep(stage, batch, pred=ar.argmax(-1)[:, -1], true=y[:, -1])
         return _ce_sum(tf, y)
 
 

@@ -13,7 +13,6 @@ from surgformer.data.windows import (
     EpochSampler,
     Normalizer,
     Sequences,
-    Split,
     WindowDataset,
     WindowSpec,
     holdout_split,
@@ -100,4 +99,4 @@ class WindowDataModule(L.LightningDataModule):
         return self.split.description
 
 
-__all__ = ["WindowDataModule", "load_data", "Split"]
+__all__ = ["WindowDataModule", "load_data"]
