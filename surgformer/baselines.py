@@ -14,7 +14,7 @@ import torch
 from surgformer.tasks import AXES, TrajectoryPrediction
 
 
-def _window_indices(dm, part: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def window_indices(dm, part: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     s, starts = dm.spec, getattr(dm.split, part)
     obs = starts[:, None] + s.past + np.arange(s.obs)
     fut = starts[:, None] + s.past + s.obs + np.arange(s.pred)
@@ -24,7 +24,7 @@ def _window_indices(dm, part: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def gesture_baselines(dm, task: str) -> dict[str, float]:
     labels = dm.seqs.labels
     majority = int(np.bincount(labels[dm.split_frames("train")]).argmax())
-    starts, obs, fut = _window_indices(dm, "test")
+    starts, obs, fut = window_indices(dm, "test")
     if task == "gesture_recog":
         target = labels[obs]
         prev = labels[obs - 1]  # the previous frame's true label
@@ -38,7 +38,7 @@ def gesture_baselines(dm, task: str) -> dict[str, float]:
 
 def trajectory_baselines(dm) -> dict[str, float]:
     pos = torch.from_numpy(dm.seqs.pos).double()  # mm, not normalised
-    starts, obs, fut = _window_indices(dm, "test")
+    starts, obs, fut = window_indices(dm, "test")
     true = pos[fut[:, -1]]
     last, before = pos[obs[:, -1]], pos[obs[:, -2]]
     out = {}

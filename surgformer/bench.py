@@ -154,21 +154,27 @@ def bench_streaming(cache: str, frames: int = 400) -> dict:
     return out
 
 
-def bench_decoding(cache: str, batches: int = 20) -> dict:
-    module, dm = _module_and_data("gesture_recog", cache)
-    module.eval()
-    loader = dm.test_dataloader()
-    data = [b for _, b in zip(range(batches), loader)]
-    n = sum(len(b["k"]) for b in data)
-    res = {}
-    for name, use_cache in (("cached", True), ("recompute", False)):
-        t, labels = _timed(lambda uc=use_cache: [module.decode(b["k"], module.start_vector(len(b["k"]),
-                           torch.Generator().manual_seed(0)), use_cache=uc).argmax(-1) for b in data], 2)
-        res[name] = (t, labels)
-    same = all(torch.equal(a, b) for a, b in zip(res["cached"][1], res["recompute"][1]))
-    return {"T_obs": dm.spec.obs, "windows": n, "cached_windows_per_s": round(n / res["cached"][0]),
-            "recompute_windows_per_s": round(n / res["recompute"][0]),
-            "speedup": round(res["recompute"][0] / res["cached"][0], 2), "identical_labels": same}
+def bench_decoding(cache: str, windows: int = 1280, batch_sizes=(64, 256)) -> list[dict]:
+    """Greedy autoregressive decoding of the same test windows with cached keys/values and with every prefix
+    recomputed, at the training batch size and at a larger evaluation batch (the cache saves O(T^2) compute,
+    which per-op overhead hides at small batches)."""
+    out = []
+    for bs in batch_sizes:
+        module, dm = _module_and_data("gesture_recog", cache, batch_size=bs)
+        module.eval()
+        data = [b for _, b in zip(range(windows // bs), dm.test_dataloader())]
+        n = sum(len(b["k"]) for b in data)
+        def run(use_cache, module=module, data=data):
+            return [module.decode(b["k"], module.start_vector(len(b["k"]), torch.Generator().manual_seed(0)),
+                                  use_cache=use_cache).argmax(-1) for b in data]
+
+        res = {name: _timed(lambda uc=uc: run(uc), 2) for name, uc in (("cached", True), ("recompute", False))}
+        same = all(torch.equal(a, b) for a, b in zip(res["cached"][1], res["recompute"][1]))
+        out.append({"T_obs": dm.spec.obs, "batch": bs, "windows": n,
+                    "cached_windows_per_s": round(n / res["cached"][0]),
+                    "recompute_windows_per_s": round(n / res["recompute"][0]),
+                    "speedup": round(res["recompute"][0] / res["cached"][0], 2), "identical_labels": same})
+    return out
 
 
 def bench_sweep(cache: str, epochs: int) -> dict:
@@ -252,11 +258,14 @@ def render(r: dict) -> str:
               "33 ms; target p99 < 2 ms for recognition):", "", "| task | outputs | p50 ms | p99 ms |",
               "|---|---|---|---|"]
     lines += [f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} |" for t, v in r["streaming"].items()]
-    c = r["recognition_decoding"]
-    lines += ["", f"Recognition inference, autoregressive decoding of T_obs={c['T_obs']} steps, {c['windows']} "
-              f"windows: {c['cached_windows_per_s']} windows/s with cached keys/values, "
-              f"{c['recompute_windows_per_s']} recomputing every prefix ({c['speedup']}x; identical labels: "
-              f"{c['identical_labels']}).", ""]
+    lines += ["", "Recognition inference, greedy autoregressive decoding of T_obs steps, cached keys/values versus "
+              "recomputing every prefix (target >= 3x, identical labels):", "",
+              "| T_obs | batch | windows | cached windows/s | recompute windows/s | speedup | identical labels |",
+              "|---|---|---|---|---|---|---|"]
+    lines += [f"| {c['T_obs']} | {c['batch']} | {c['windows']} | {c['cached_windows_per_s']} | "
+              f"{c['recompute_windows_per_s']} | {c['speedup']}x | {c['identical_labels']} |"
+              for c in r["recognition_decoding"]]
+    lines.append("")
     if "sweep" in r:
         w = r["sweep"]
         lines += [f"LOUO sweep ({w['command']}; {w['jobs']} jobs):", "",

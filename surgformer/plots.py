@@ -1,4 +1,5 @@
-"""Figures written as PNG files and to TensorBoard: gesture timelines and tooltip paths of a test trial."""
+"""Figures written as PNG files and to TensorBoard: gesture timelines of test trials, tooltip paths, and
+trajectory errors per gesture."""
 
 from __future__ import annotations
 
@@ -18,21 +19,36 @@ _TAB20 = plt.get_cmap("tab20").colors
 COLORS = ListedColormap([_TAB20[i] for i in list(range(0, 20, 2)) + list(range(1, 20, 2))][:N_CLASSES])
 
 
-def gesture_timeline(frames: np.ndarray, pred: np.ndarray, true: np.ndarray, hz: int, title: str):
-    """Two rows, as in the paper's figures: the estimate on top, the ground truth below; one colour a gesture.
-    Frames with no estimate (e.g. before the first full window) are left white."""
-    n = int(frames.max()) + 1
-    rows = np.full((2, n), np.nan)
-    rows[0, frames], rows[1, frames] = pred, true
-    fig, ax = plt.subplots(figsize=(12, 2.2))
-    ax.imshow(np.ma.masked_invalid(rows), aspect="auto", cmap=COLORS, vmin=-0.5, vmax=N_CLASSES - 0.5,
-              interpolation="nearest", extent=(0, n / hz, 1.5, -0.5))
-    ax.set_yticks([0, 1], ["estimate", "ground truth"])
+def gesture_timeline(rows: dict[str, np.ndarray], hz: int, title: str):
+    """One row per labelling (estimates on top, the ground truth last), as in the paper's figures; one colour a
+    gesture. Frames labelled -1 (no estimate, e.g. before the first full window) are left white."""
+    names = list(rows)
+    grid = np.ma.masked_less(np.stack([np.asarray(rows[k], dtype=float) for k in names]), 0)
+    n = grid.shape[1]
+    fig, ax = plt.subplots(figsize=(12, 0.6 + 0.55 * len(names)))
+    ax.imshow(grid, aspect="auto", cmap=COLORS, vmin=-0.5, vmax=N_CLASSES - 0.5, interpolation="nearest",
+              extent=(0, n / hz, len(names) - 0.5, -0.5))
+    ax.set_yticks(range(len(names)), names)
     ax.set_xlabel("time (s)")
     ax.set_title(title)
-    present = sorted(set(np.asarray(pred).tolist()) | set(np.asarray(true).tolist()))
+    present = sorted({int(g) for k in names for g in np.unique(rows[k]) if g >= 0})
     ax.legend(handles=[Patch(color=COLORS(g), label=f"G{g}") for g in present], loc="upper left",
               bbox_to_anchor=(1.0, 1.0), fontsize=7, frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def per_gesture_errors(gestures: list[int], model: list[float], baseline: list[float], counts: list[int],
+                       metric: str, title: str):
+    """Bars of a trajectory error per gesture being performed, the model beside constant position."""
+    fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(gestures) + 2), 3.2))
+    x = np.arange(len(gestures))
+    ax.bar(x - 0.2, model, 0.4, label="model", color="tab:red")
+    ax.bar(x + 0.2, baseline, 0.4, label="constant position", color="tab:gray")
+    ax.set_xticks(x, [f"G{g}\n(n={c})" for g, c in zip(gestures, counts)], fontsize=8)
+    ax.set_ylabel(f"{metric} (mm)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
 

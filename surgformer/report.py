@@ -114,13 +114,54 @@ def aggregate(jobs: list[Job]) -> list[dict]:
     return rows
 
 
+CASCADE = ["recog/teacher_forced/acc", "recog/end_to_end/acc", "pred/gt_fed/acc", "pred/estimate_fed/acc",
+           "traj/gt_fed/mae_d", "traj/estimate_fed/mae_d", "traj/gt_fed/rmse_d", "traj/estimate_fed/rmse_d",
+           "pred/windows", "traj/windows"]
+
+
 def _headline(task: str) -> list[str]:
+    if task == "cascade":  # surgformer/cascade.py: every stage ground-truth-fed beside estimate-fed
+        return CASCADE
     if task == "traj_pred":
         return ["test/mae_d1", "test/mae_d2", "test/rmse_d1", "test/rmse_d2", "test/mae_d",
                 "baseline/constant_position/mae_d", "baseline/constant_velocity/mae_d"]
     out = ["test/acc"] + (["test/acc_teacher_forced", "baseline/previous_frame_teacher_forced/acc"]
                           if task == "gesture_recog" else ["baseline/previous_gesture/acc"])
-    return out + ["baseline/majority/acc"]
+    segmental = [f"test/trial/{mode}/{k}" for mode in ("online", "offline")
+                 for k in ("frame_acc", "edit", "f1@10", "f1@25", "f1@50")]
+    return out + ["baseline/majority/acc"] + segmental
+
+
+def _side_by_side(rows: list[dict]) -> list[str]:
+    """One line per configuration of a task, its headline metrics as mean ± std over folds."""
+    lines = []
+    for task in dict.fromkeys(r["task"] for r in rows):
+        members = [r for r in rows if r["task"] == task]
+        cols = [m for m in _headline(task) if any(m in r["mean"] for r in members)]
+        lines += [f"## Side by side: {task}", "", "| configuration | folds | " + " | ".join(cols) + " |",
+                  "|---|---|" + "---|" * len(cols)]
+        for r in members:
+            cells = [f"{r['mean'][m]:.4f} ± {r['std'][m]:.4f}" if m in r["mean"] else "" for m in cols]
+            lines.append(f"| {r['config']} | {r['n_folds']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _by_gesture(row: dict) -> list[str]:
+    """Trajectory error by the gesture performed at the predicted step, mean over folds."""
+    gestures = sorted({m.split("/")[2] for m in row["mean"] if m.startswith("test/by_gesture/")},
+                      key=lambda g: int(g[1:]))
+    if not gestures:
+        return []
+    lines = ["By gesture performed at the last predicted step (mean over folds; mm):", "",
+             "| gesture | windows | MAE d | RMSE d | constant position MAE d |", "|---|---|---|---|---|"]
+    for g in gestures:
+        m = row["mean"]
+        lines.append(f"| {g} | {m.get(f'test/by_gesture/{g}/windows', 0):.0f} | "
+                     f"{m.get(f'test/by_gesture/{g}/mae_d', float('nan')):.3f} | "
+                     f"{m.get(f'test/by_gesture/{g}/rmse_d', float('nan')):.3f} | "
+                     f"{m.get(f'baseline/by_gesture/{g}/constant_position/mae_d', float('nan')):.3f} |")
+    return lines + [""]
 
 
 def render(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
@@ -128,6 +169,8 @@ def render(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
     counts = {s: sum(j.status == s for j in jobs) for s in ("done", "failed", "skipped", "missing")}
     lines.append("jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
     lines.append("")
+    if len(rows) > 1:
+        lines += _side_by_side(rows)
     for row in rows:
         lines += [f"## {row['config']}", "",
                   f"{row['task']} on {row['data_task']} ({row['arm']}), {row['n_folds']} fold(s): "
@@ -145,6 +188,7 @@ def render(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
             vals = [f"{j.record['metrics'].get(m, float('nan')):.4f}" for m in _headline(row["task"])]
             lines.append(f"| {j.record.get('fold')} | " + " | ".join(vals) + " |")
         lines.append("")
+        lines += _by_gesture(row)
     problems = [j for j in jobs if j.status != "done"]
     if problems:
         lines += ["## Not averaged in", ""]

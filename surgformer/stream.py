@@ -52,7 +52,7 @@ class Streamer:
     def __init__(self, module: TaskModule, start_seed: int = 0, jit: bool = True):
         self.m = module.eval()
         # TorchScript at batch 1: the same arithmetic without Python's per-op cost (recognition's 30 decoder steps)
-        self.net = trace(module, batch=1) if jit else Exportable(module)
+        self.net = trace(module, batch=1, optimize=True) if jit else Exportable(module)
         self.task, self.arm, self.spec = module.NAME, module.hparams.arm, module.spec
         self.every = rate_step(module.hparams.hz)
         self.cols, self.pos_cols = ARMS[self.arm], POSITION_COLS[self.arm]

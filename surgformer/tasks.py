@@ -17,7 +17,7 @@ from torchmetrics.regression import MeanAbsoluteError, MeanSquaredError
 
 from surgformer.data.jigsaws import N_CLASSES, N_FEATURES
 from surgformer.data.windows import WindowSpec, samples
-from surgformer.models.transformer import ConfigError, Transformer
+from surgformer.models import ConfigError, Transformer, build_model
 
 
 def noam(step: int, d: int, warmup: int) -> float:
@@ -31,6 +31,7 @@ class TaskModule(L.LightningModule):
     STAGES = ("val", "test")
 
     NAME = ""  # the task's config name
+    ALIGNED = False  # baselines (LSTM/TCN) tag each input step (recognition) rather than forecast the window
 
     def __init__(self, model: dict | None = None, optim: dict | None = None, hz: int = 10, t_obs: float = 1.0,
                  t_pred: float = 1.0, n_feat: int = N_FEATURES, n_classes: int = N_CLASSES, seed: int = 0,
@@ -42,12 +43,13 @@ class TaskModule(L.LightningModule):
         self.n_feat, self.n_classes = n_feat, n_classes
         self.spec = self.window(hz, t_obs, t_pred)
         d_enc, d_dec, d_out = self.dims()
-        self.net = Transformer(d_enc, d_dec, d_out, max_len=max(self.spec.obs, self.spec.pred, 1) + 1,
-                               **self.model_cfg)
+        self.net = build_model(self.model_cfg, d_enc, d_dec, d_out, max(self.spec.obs, self.spec.pred, 1),
+                               aligned=self.ALIGNED)
         self.metrics = nn.ModuleDict({s: nn.ModuleDict(self.make_metrics()) for s in self.STAGES})
         # normalisation of the training split, set by train() and saved in every checkpoint
         for name, dim in (("feat_mean", n_feat), ("feat_std", n_feat), ("pos_mean", 6), ("pos_std", 6)):
             self.register_buffer(name, torch.zeros(dim) if "mean" in name else torch.ones(dim))
+        self.register_buffer("eye", torch.eye(n_classes), persistent=False)  # onehot by row lookup: one op
         self.outputs: dict[str, list] = {}
 
     # -- what each task defines
@@ -82,7 +84,13 @@ class TaskModule(L.LightningModule):
             getattr(self, name).copy_(torch.as_tensor(value))
 
     def onehot(self, g: torch.Tensor) -> torch.Tensor:
-        return F.one_hot(g, self.n_classes).float()
+        return self.eye[g]
+
+    def transfer_batch_to_device(self, batch, device, dataloader_idx):
+        # batches are flat dicts of tensors: skip Lightning's generic collection walk (~5% of a CPU step)
+        if device.type == "cpu":
+            return batch
+        return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
     def training_step(self, batch, batch_idx):
         loss = self.loss(batch)
@@ -122,8 +130,9 @@ class TaskModule(L.LightningModule):
 
     def configure_optimizers(self):
         o = self.optim
-        opt = torch.optim.Adam(self.parameters(), lr=1.0, betas=tuple(o["betas"]), eps=o["eps"])
-        d_dec = self.net.d_dec
+        opt = torch.optim.Adam(self.parameters(), lr=1.0, betas=tuple(o["betas"]), eps=o["eps"],
+                               foreach=True)  # one fused update per step also on CPU (the default is per tensor)
+        d_dec = self.dims()[1]
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda s: o["lr_factor"] * noam(s + 1, d_dec, o["warmup"]))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
@@ -150,22 +159,36 @@ class _Gestures(TaskModule):
 
 
 class GestureRecognition(_Gestures):
-    """K[t+1..t+T] -> G[t+1..t+T]. Teacher forcing in training (decoder input G[t..t+T-1]); at test the first
-    decoder input is a start vector and each prediction is fed back (autoregressive, cached keys/values)."""
+    """K[t+1..t+T] -> G[t+1..t+T]. The paper's decoder: teacher forcing in training (decoder input G[t..t+T-1]);
+    at test the first decoder input is a start vector and each prediction is fed back (autoregressive, cached
+    keys/values). Beyond the paper (task.options): scheduled sampling in training, beam search at test, and a
+    parallel decoder (no label input, one pass); LSTM/BiLSTM/TCN models tag each frame from the kinematics."""
 
     NAME = "gesture_recog"
-
+    ALIGNED = True
     PAST = 1
 
-    def __init__(self, start: str = "random", **kw):
-        super().__init__(start=start, **kw)
-        if not self.net.causal:
+    def __init__(self, start: str = "random", decoder: str = "autoregressive", scheduled_sampling: float = 0.0,
+                 beam: int = 1, **kw):
+        super().__init__(start=start, decoder=decoder, scheduled_sampling=scheduled_sampling, beam=beam, **kw)
+        if decoder not in ("autoregressive", "parallel"):
+            raise ConfigError(f"task.options.decoder must be autoregressive or parallel, got {decoder!r}")
+        if start not in ("random", "zeros", "learned"):
+            raise ConfigError(f"task.options.start must be random, zeros or learned, got {start!r}")
+        if not 0.0 <= scheduled_sampling <= 1.0 or int(beam) < 1:
+            raise ConfigError(f"task.options.scheduled_sampling must be in [0, 1] and beam >= 1, got "
+                              f"{scheduled_sampling}, {beam}")
+        if not self.autoregressive and (scheduled_sampling > 0 or beam > 1):
+            raise ConfigError("scheduled sampling and beam search need the autoregressive Transformer decoder")
+        if self.autoregressive and not self.net.causal:
             raise ConfigError("gesture_recog needs model.causal=true: without the look-ahead mask teacher "
                               "forcing shows the decoder the very labels it must output")
-        if start not in ("random", "zeros", "learned"):
-            raise ConfigError(f"task.start must be random, zeros or learned, got {start!r}")
-        self.start = start
+        self.start, self.p_sample, self.beam = start, float(scheduled_sampling), int(beam)
         self.start_vec = nn.Parameter(torch.zeros(self.n_classes), requires_grad=start == "learned")
+
+    @property
+    def autoregressive(self) -> bool:
+        return isinstance(self.net, Transformer) and self.hparams.get("decoder", "autoregressive") == "autoregressive"
 
     @classmethod
     def window(cls, hz, t_obs, t_pred):
@@ -175,13 +198,35 @@ class GestureRecognition(_Gestures):
         return self.n_feat, self.n_classes, self.n_classes
 
     def make_metrics(self):
-        return {**super().make_metrics(), "acc_teacher_forced": MulticlassAccuracy(self.n_classes, average="micro")}
+        extra = {"acc_teacher_forced": MulticlassAccuracy(self.n_classes, average="micro")} if self.autoregressive \
+            else {}
+        return {**super().make_metrics(), **extra}
 
     def teacher_input(self, batch):
         return self.onehot(torch.cat([batch["g_prev"][:, None], batch["g_obs"][:, :-1]], 1))
 
+    def parallel_logits(self, k: torch.Tensor) -> torch.Tensor:
+        """One pass without label input: the decoder sees only its positional encodings (LSTM/TCN: ignored)."""
+        return self.net(k, k.new_zeros(*k.shape[:2], self.n_classes))
+
+    def sampling_prob(self) -> float:
+        """Scheduled sampling (Bengio et al. 2015): the chance that a decoder input is the model's own label,
+        rising linearly from 0 to task.options.scheduled_sampling over training."""
+        if self.p_sample == 0.0 or self._trainer is None:
+            return self.p_sample
+        return self.p_sample * min(1.0, self.trainer.global_step / max(1, self.trainer.estimated_stepping_batches))
+
     def loss(self, batch):
-        return _ce_sum(self.net(batch["k"], self.teacher_input(batch)), batch["g_obs"])
+        k, y = batch["k"], batch["g_obs"]
+        if not self.autoregressive:
+            return _ce_sum(self.parallel_logits(k), y)
+        tgt, p = self.teacher_input(batch), self.sampling_prob()
+        if p > 0:  # two-pass scheduled sampling for Transformers (Mihaylova & Martins 2019)
+            with torch.no_grad():
+                own = self.onehot(self.net(k, tgt).argmax(-1)[:, :-1])
+            own = torch.cat([self.start_vector(len(y))[:, None], own], 1)  # at test step 0 gets the start vector
+            tgt = torch.where(torch.rand(*y.shape, 1, device=k.device) < p, own, tgt)
+        return _ce_sum(self.net(k, tgt), y)
 
     def start_vector(self, batch_size: int, generator: torch.Generator | None = None) -> torch.Tensor:
         if self.start == "random":  # the paper's R
@@ -192,25 +237,66 @@ class GestureRecognition(_Gestures):
     def decode(self, k: torch.Tensor, start: torch.Tensor, use_cache: bool = True) -> torch.Tensor:
         """Greedy autoregressive decoding; logits [B,T,16]. use_cache=False recomputes every prefix."""
         memory = self.net.encode(k)
-        x, T = start[:, None], k.shape[1]
-        cache = self.net.new_cache() if use_cache else None
-        logits = []
-        for j in range(T):
-            step = (self.net.decode_step(x[:, -1:], memory, j, cache) if use_cache
-                    else self.net.decode(x, memory)[:, -1])
-            logits.append(step)
-            x = torch.cat([x, self.onehot(step.argmax(-1))[:, None]], 1)
+        logits, x = [], start[:, None]
+        if not use_cache:
+            for _ in range(k.shape[1]):
+                logits.append(self.net.decode(x, memory)[:, -1])
+                x = torch.cat([x, self.onehot(logits[-1].argmax(-1))[:, None]], 1)
+        else:
+            cache, x = self.net.new_cache(), start
+            for j in range(k.shape[1]):
+                logits.append(self.net.decode_step(x, memory, j, cache))
+                x = self.onehot(logits[-1].argmax(-1))
         return torch.stack(logits, 1)
 
+    @torch.no_grad()
+    def beam_decode(self, k: torch.Tensor, start: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Beam search for the label sequence of highest total log-probability. Returns labels [B,T] and the
+        distributions [B,T,16] the model gave at each step of the chosen sequence."""
+        B, T, C = k.shape[0], k.shape[1], self.n_classes
+        memory = self.net.encode(k).repeat_interleave(width, 0)
+        cache, x = self.net.new_cache(), start.repeat_interleave(width, 0)
+        score = torch.full((B, width), float("-inf"), device=k.device)
+        score[:, 0] = 0.0  # one live hypothesis at the start
+        labels = torch.zeros(B, width, 0, dtype=torch.long, device=k.device)
+        dists = torch.zeros(B, width, 0, C, device=k.device)
+        rows = torch.arange(B, device=k.device)[:, None] * width
+        for j in range(T):
+            logp = self.net.decode_step(x, memory, j, cache).log_softmax(-1).view(B, width, C)
+            score, idx = (score[..., None] + logp).view(B, -1).topk(width, -1)
+            parent, token = idx // C, idx % C
+            flat = (rows + parent).view(-1)
+            for c_self, _ in cache:  # each hypothesis continues its parent's keys/values
+                c_self["k"], c_self["v"] = c_self["k"][flat], c_self["v"][flat]
+            labels = torch.cat([labels.gather(1, parent[..., None].expand_as(labels)), token[..., None]], 2)
+            step = logp.gather(1, parent[..., None].expand(-1, -1, C)).exp()
+            dists = torch.cat([dists.gather(1, parent[..., None, None].expand_as(dists)), step[:, :, None]], 2)
+            x = self.onehot(token.view(-1))
+        return labels[:, 0], dists[:, 0]  # topk is sorted: hypothesis 0 is the best
+
+    def predict(self, k: torch.Tensor, start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """End-to-end labels [B,T] and probabilities [B,T,16], with the configured decoder."""
+        if not self.autoregressive:
+            logits = self.parallel_logits(k)
+        elif self.beam > 1:
+            return self.beam_decode(k, start, self.beam)
+        else:
+            logits = self.decode(k, start)
+        return logits.argmax(-1), logits.softmax(-1)
+
     def evaluate(self, batch, stage, batch_idx):
-        y = batch["g_obs"]
-        tf = self.net(batch["k"], self.teacher_input(batch))
-        ar = self.decode(batch["k"], self.start_vector(len(y), torch.Generator().manual_seed(batch_idx)))
-        m = self.metrics[stage]
-        m["acc_teacher_forced"].update(tf.argmax(-1).flatten(), y.flatten())
-        m["acc"].update(ar.argmax(-1).flatten(), y.flatten())
-        self.keep(stage, batch, pred=ar.argmax(-1)[:, -1], true=y[:, -1])
-        return _ce_sum(tf, y)
+        k, y, m = batch["k"], batch["g_obs"], self.metrics[stage]
+        if self.autoregressive:
+            labels, probs = self.predict(k, self.start_vector(len(y), torch.Generator().manual_seed(batch_idx)))
+            tf = self.net(k, self.teacher_input(batch))
+            m["acc_teacher_forced"].update(tf.argmax(-1).flatten(), y.flatten())
+            loss = _ce_sum(tf, y)
+        else:
+            logits = self.parallel_logits(k)
+            labels, probs, loss = logits.argmax(-1), logits.softmax(-1), _ce_sum(logits, y)
+        m["acc"].update(labels.flatten(), y.flatten())
+        self.keep(stage, batch, pred=labels[:, -1], true=y[:, -1], probs=probs)
+        return loss
 
 
 class GesturePrediction(_Gestures):
@@ -239,7 +325,7 @@ class GesturePrediction(_Gestures):
     def evaluate(self, batch, stage, batch_idx):
         logits, y = self.forward_batch(batch), batch["g_fut"]
         self.metrics[stage]["acc"].update(logits.argmax(-1).flatten(), y.flatten())
-        self.keep(stage, batch, pred=logits.argmax(-1)[:, -1], true=y[:, -1])
+        self.keep(stage, batch, pred=logits.argmax(-1)[:, -1], true=y[:, -1], probs=logits.softmax(-1))
         return _ce_sum(logits, y)
 
 
@@ -286,7 +372,8 @@ class TrajectoryPrediction(TaskModule):
         pred, true = self.to_mm(out[:, -1]), self.to_mm(batch["p_fut"][:, -1])
         for m in self.metrics[stage].values():
             m.update(self.with_distance(pred), self.with_distance(true))
-        self.keep(stage, batch, pred=pred, true=true)
+        self.keep(stage, batch, pred=pred, true=true, gesture=batch["g_fut"][:, -1],
+                  held=self.to_mm(batch["p_obs"][:, -1]))  # the last observed position: constant-position guess
         return ((out - batch["p_fut"]) ** 2).sum((1, 2)).mean()
 
     def compute_metrics(self, stage):

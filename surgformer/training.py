@@ -13,6 +13,7 @@ import traceback
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
@@ -21,11 +22,11 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 
-from surgformer import plots
+from surgformer import plots, segmental
 from surgformer.baselines import baselines
 from surgformer.data.datamodule import WindowDataModule, load_data
 from surgformer.models.transformer import ConfigError
-from surgformer.tasks import TASKS
+from surgformer.tasks import TASKS, TrajectoryPrediction
 
 log = logging.getLogger("surgformer")
 
@@ -40,7 +41,7 @@ def build(cfg: DictConfig, seed: int):
                                   optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"],
                                   t_obs=data["t_obs"], t_pred=data["t_pred"], seed=seed, arm=data["arm"],
                                   **OmegaConf.to_container(cfg.task.options, resolve=True))
-    widths = (module.net.d_enc, module.net.d_dec)
+    widths = module.dims()[:2]
     if widths != (cfg.task.d_enc, cfg.task.d_dec):
         raise ConfigError(f"task.d_enc/d_dec = {cfg.task.d_enc}/{cfg.task.d_dec} but {cfg.task.name} builds {widths}")
     dm = WindowDataModule(module.spec, cv=OmegaConf.to_container(cfg.cv, resolve=True), seed=seed, **data)
@@ -91,11 +92,13 @@ def train(cfg: DictConfig) -> float:
                           f"available: {sorted(k for k in metrics if k.startswith('test/'))}")
     if not trainer.is_global_zero:
         return metrics[metric_name]
-    figures = _plots(module, dm, cfg.task.name, out / "plots")
+    extra, figures = _trial_outputs(module, dm, cfg.task.name, out)
+    metrics.update(extra)
     for tag, fig in figures.items():
         logger.experiment.add_figure(tag, fig)
     logger.log_hyperparams(_flat(OmegaConf.to_container(cfg, resolve=True)),
                            {k: v for k, v in metrics.items() if k.startswith("test/")})
+    logger.experiment.flush()  # on disk when train() returns, not when the writer's thread gets to it
     record = {
         "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
         "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name, "fold": cfg.cv.get("fold") if cfg.cv.name == "louo" else None,
@@ -203,7 +206,9 @@ def unique_dir(base: str) -> str:
 
 def job_dir(name: str) -> str:
     """Resolver for sweep job folders: the job's overrides (`task=..,model.N=..,cv.fold=..`), shortened with a
-    hash where they would pass the file-name limit (the full list is in the job's .hydra/overrides.yaml)."""
+    hash where they would pass the file-name limit (the full list is in the job's .hydra/overrides.yaml).
+    A path in an override (data.root=/a/b) keeps one folder level: its slashes become '_'."""
+    name = name.replace("/", "_")
     if len(name) <= 200:
         return name or "defaults"
     return f"{name[:180]}..{hashlib.sha1(name.encode()).hexdigest()[:8]}"
@@ -220,25 +225,58 @@ for _name, _fn in (("louo_users", louo_users), ("unique_dir", unique_dir), ("div
         OmegaConf.register_new_resolver(_name, _fn, use_cache=True)
 
 
-def _plots(module, dm, task: str, folder: Path) -> dict:
-    """Timeline (gesture tasks) or tooltip paths (trajectory) of the first test trial."""
+def _trial_outputs(module, dm, task: str, out: Path) -> tuple[dict, dict]:
+    """What the test windows say about whole trials: per-frame labels and segmental metrics (gesture tasks,
+    trials.json and a timeline per trial) or errors per gesture being performed and tooltip paths
+    (trajectory). Returns (metrics, figures)."""
     o = module.test_outputs()
-    trial = int(o["trial"].min())
-    sel = o["trial"] == trial
-    # each window's last decoded step sits this many samples after the window's first observed sample
-    offset = dm.spec.obs - 1 if task == "gesture_recog" else dm.spec.obs + dm.spec.pred - 1
-    frames = o["t"][sel] + offset
-    name = dm.seqs.names[trial]
+    folder = out / "plots"
     folder.mkdir(parents=True, exist_ok=True)
+    figures = {}
     if task == "traj_pred":
-        fig = plots.trajectory_paths(frames, o["pred"][sel], o["true"][sel], dm.hz,
-                                     f"{name}: tooltip positions {dm.spec.pred / dm.hz:g} s ahead")
+        metrics, fig = _per_gesture(o, dm)
+        figures[f"test/{task}_errors_by_gesture"] = fig
+        trial = int(o["trial"].min())
+        sel = o["trial"] == trial
+        name = dm.seqs.names[trial]
+        figures[f"test/{task}_{name}"] = plots.trajectory_paths(
+            o["t"][sel] + dm.spec.obs + dm.spec.pred - 1, o["pred"][sel], o["true"][sel], dm.hz,
+            f"{name}: tooltip positions {dm.spec.pred / dm.hz:g} s ahead")
     else:
-        what = "online recognition (last step of each window)" if task == "gesture_recog" else \
-            f"prediction {dm.spec.pred / dm.hz:g} s ahead"
-        fig = plots.gesture_timeline(frames, o["pred"][sel], o["true"][sel], dm.hz, f"{name}: {what}")
-    fig.savefig(folder / f"{task}_{name}.png", dpi=100)
-    return {f"test/{task}_{name}": fig}
+        first = 0 if task == "gesture_recog" else dm.spec.obs
+        trials, metrics = segmental.whole_trials(o, dm.seqs, first)
+        what = "recognition" if task == "gesture_recog" else f"prediction {dm.spec.pred / dm.hz:g} s ahead"
+        for name, tr in trials.items():
+            figures[f"test/{task}_{name}"] = plots.gesture_timeline(
+                {"online": tr["online"], "offline": tr["offline"], "ground truth": tr["true"]}, dm.hz,
+                f"{name}: {what}, online (window ending at each frame) and offline (windows averaged)")
+        (out / "trials.json").write_text(json.dumps({n: tr["metrics"] for n, tr in trials.items()}, indent=2))
+    for tag, fig in figures.items():
+        fig.savefig(folder / f"{tag.removeprefix('test/')}.png", dpi=100)
+    return metrics, figures
+
+
+def _per_gesture(o: dict, dm) -> tuple[dict, object]:
+    """Trajectory MAE/RMSE of d at the last predicted step, by the gesture performed then, beside constant
+    position (the paper's planned ablation: which gestures are hard to forecast)."""
+    held, true = torch.from_numpy(o["held"]).double(), torch.from_numpy(o["true"]).double()
+    d = TrajectoryPrediction.with_distance
+    err = {"model": (d(torch.from_numpy(o["pred"]).double()) - d(true))[:, [3, 7]],
+           "constant_position": (d(held) - d(true))[:, [3, 7]]}
+    metrics, rows = {}, []
+    for g in np.unique(o["gesture"]):
+        sel = torch.from_numpy(o["gesture"] == g)
+        for name, e in err.items():
+            prefix = f"test/by_gesture/G{g}/" if name == "model" else f"baseline/by_gesture/G{g}/{name}/"
+            metrics[prefix + "mae_d"] = float(e[sel].abs().mean())
+            metrics[prefix + "rmse_d"] = float(e[sel].pow(2).mean(0).sqrt().mean())
+        metrics[f"test/by_gesture/G{g}/windows"] = int(sel.sum())
+        rows.append((int(g), metrics[f"test/by_gesture/G{g}/mae_d"],
+                     metrics[f"baseline/by_gesture/G{g}/constant_position/mae_d"], int(sel.sum())))
+    g, model, base, n = zip(*rows)
+    fig = plots.per_gesture_errors(list(g), list(model), list(base), list(n), "MAE d",
+                                   "trajectory error at the last predicted step, by gesture performed")
+    return metrics, fig
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

@@ -43,7 +43,7 @@ def test_cached_step_decoding_equals_full_prefix():
     memory = net.encode(src)
     full = net.decode(tgt, memory)
     cache = net.new_cache()
-    steps = torch.stack([net.decode_step(tgt[:, j: j + 1], memory, j, cache) for j in range(12)], 1)
+    steps = torch.stack([net.decode_step(tgt[:, j], memory, j, cache) for j in range(12)], 1)
     torch.testing.assert_close(steps, full, atol=1e-5, rtol=1e-5)
 
 

@@ -11,7 +11,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from surgformer.report import Job, aggregate, collect, write_report
-from surgformer.training import unique_dir
+from surgformer.training import job_dir, unique_dir
 from tests.conftest import REPO, compose_cfg
 
 TINY = ["data.synthetic.users=BCD", "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=6",
@@ -49,6 +49,11 @@ def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tm
             assert row["std"][metric] == pytest.approx(math.sqrt(sum((v - m) ** 2 for v in values) / 2))
     report = (sweep / "report.md").read_text()
     assert "3 fold(s): B, C, D" in report and "6 done, 0 failed, 0 skipped, 0 missing" in report
+    side = report.split("## Side by side: gesture_pred")[1].split("\n## ")[0]
+    for config, row in rows.items():  # one line per configuration, means over folds
+        line = next(ln for ln in side.splitlines() if ln.startswith(f"| {config} |"))
+        assert f"{row['mean']['test/acc']:.4f} ± {row['std']['test/acc']:.4f}" in line
+        assert f"{row['mean']['test/trial/online/edit']:.4f}" in line
     with open(sweep / "report.csv") as f:
         assert len(list(csv.DictReader(f))) == 2
     # TensorBoard run names say what they are
@@ -98,6 +103,13 @@ def test_sweep_folders_never_collide(tmp_path):
     base = str(tmp_path / "multirun" / "2026-01-01_00-00-00")
     first, second = unique_dir(base), unique_dir(base)
     assert first != second and Path(first).is_dir() and Path(second).is_dir()
+
+
+def test_job_folder_names_stay_one_level_and_short():
+    assert job_dir("cv.fold=B,data.root=/data/JIGSAWS") == "cv.fold=B,data.root=_data_JIGSAWS"
+    long_a, long_b = "model.N=1," + "x" * 300, "model.N=2," + "x" * 300
+    assert len(job_dir(long_a)) < 200 and job_dir(long_a) != job_dir(long_b)
+    assert job_dir("") == "defaults"
 
 
 def test_grid_search_space_is_the_divisors_of_each_tasks_widths():

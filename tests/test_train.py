@@ -1,5 +1,6 @@
 """train(cfg) end to end on tiny synthetic configs (compose API, tmp_path)."""
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -28,6 +29,8 @@ def _metrics(path):
     ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20"]),
     ("gesture_pred", ["trainer.max_epochs=2", "model.N=1"]),
     ("traj_pred", ["trainer.max_epochs=2"]),
+    ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20", "model=tcn"]),
+    ("gesture_pred", ["trainer.max_epochs=2", "model=bilstm"]),
 ])
 def test_run_directory(tmp_path, task, extra):
     value = training.train(_cfg(tmp_path, f"task={task}", *extra))
@@ -43,17 +46,33 @@ def test_run_directory(tmp_path, task, extra):
         for name in ("rmse", "mae"):
             assert {f"test/{name}_{a}{arm}" for a in "xyzd" for arm in (1, 2)} <= set(rec["metrics"])
         assert "baseline/constant_velocity/mae_d" in rec["metrics"]
+        by = {k.split("/")[2] for k in rec["metrics"] if k.startswith("test/by_gesture/")}
+        assert by and all(f"baseline/by_gesture/{g}/constant_position/mae_d" in rec["metrics"] for g in by)
+        assert sum(rec["metrics"][f"test/by_gesture/{g}/windows"] for g in by) == rec["windows"]["test"]
+        assert (tmp_path / "plots" / "traj_pred_errors_by_gesture.png").is_file()
     else:
         assert 0 <= rec["metrics"]["test/acc"] <= 1 and "baseline/majority/acc" in rec["metrics"]
-    if task == "gesture_recog":
-        assert "test/acc_teacher_forced" in rec["metrics"]
+        for mode in ("online", "offline"):
+            assert {f"test/trial/{mode}/{k}" for k in ("frame_acc", "edit", "f1@10", "f1@25", "f1@50")} <= \
+                set(rec["metrics"])
+        trials = json.loads((tmp_path / "trials.json").read_text())
+        assert trials and len(list((tmp_path / "plots").glob(f"{task}_*.png"))) == len(trials)
+    if task == "gesture_recog":  # teacher forcing exists only for the autoregressive Transformer
+        assert ("test/acc_teacher_forced" in rec["metrics"]) == ("model=tcn" not in extra)
     assert (tmp_path / "config.yaml").is_file()
     assert {p.name for p in (tmp_path / "checkpoints").iterdir()} >= {"last.ckpt", "best.ckpt"}
     assert list((tmp_path / "plots").glob(f"{task}_Suturing_B*.png"))
-    ea = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0})
-    ea.Reload()
-    assert metric in ea.Tags()["scalars"] and ea.Tags()["images"]
-    assert "_hparams_/session_start_info" in ea.PluginTagToContent("hparams")  # runs comparable side by side
+    # Lightning and the figure writer may use separate event files: read each one
+    scalars, images, hparams = set(), set(), set()
+    for f in (tmp_path / "tb").glob("events.out.tfevents.*"):
+        ea = EventAccumulator(str(f), size_guidance={"images": 0})
+        ea.Reload()
+        scalars |= set(ea.Tags()["scalars"])
+        images |= set(ea.Tags()["images"])
+        with contextlib.suppress(KeyError):  # a file without the hparams plugin
+            hparams |= set(ea.PluginTagToContent("hparams"))
+    assert metric in scalars and images
+    assert "_hparams_/session_start_info" in hparams  # runs comparable side by side
 
 
 def test_batches_and_outputs_have_spec_shapes(tmp_path):

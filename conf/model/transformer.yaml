@@ -1,4 +1,5 @@
 # The paper's Transformer (surgformer/models/transformer.py). d_enc/d_dec/d_out follow from the task.
+name: transformer            # transformer | lstm | bilstm | tcn (conf/model/*.yaml; baselines for the gesture tasks)
 N: 1                         # encoder and decoder layers (each task sets the paper's value)
 h_enc: 1                     # must divide d_enc (38 gestures tasks, 54 trajectory)
 h_dec: 1                     # must divide d_dec (16 gesture tasks, 22 trajectory)

@@ -11,6 +11,9 @@ task:
   d_dec: 16
   options:
     start: random            # first decoder input at test: random (the paper's R) | zeros | learned
+    decoder: autoregressive  # autoregressive (the paper) | parallel (no label input, one pass, no exposure bias)
+    scheduled_sampling: 0.0  # max chance a training decoder input is the model's own label (0: teacher forcing)
+    beam: 1                  # test-time beam width (1: greedy, as the paper)
 data:
   hz: 30
 model:

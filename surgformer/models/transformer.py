@@ -38,30 +38,46 @@ def sinusoidal(length: int, d: int) -> torch.Tensor:
 class Attention(nn.Module):
     def __init__(self, d: int, heads: int, dropout: float):
         super().__init__()
-        self.h, self.dropout = heads, dropout
+        self.h, self.dropout, self.scale = heads, dropout, (d // heads) ** -0.5
         self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
 
-    def split(self, x: torch.Tensor) -> torch.Tensor:
-        b, t, d = x.shape
-        return x.view(b, t, self.h, d // self.h).transpose(1, 2)
+    def heads(self, x: torch.Tensor) -> torch.Tensor:
+        """[B,T,d] -> [B,h,T,d/h], without shape arithmetic (a traced graph then has no size ops)."""
+        return x.unflatten(-1, (self.h, -1)).transpose(1, 2)
 
-    def forward(self, x, kv=None, causal=False, cache=None):
-        """x [B,Tq,d] attends to kv (default x). With `cache` (a dict), keys/values of earlier calls are
-        kept and the new ones appended: x is then only the newest query step(s)."""
-        q = self.split(self.q(x))
-        src = x if kv is None else kv
-        if cache is not None and kv is not None and "k" in cache:  # cross-attention: memory fixed
-            k, v = cache["k"], cache["v"]
+    def qkv(self, x: torch.Tensor):
+        """Self-attention's q/k/v in one fused projection (one constant weight once traced and frozen)."""
+        w = torch.cat((self.q.weight, self.k.weight, self.v.weight))
+        b = torch.cat((self.q.bias, self.k.bias, self.v.bias))
+        return F.linear(x, w, b).chunk(3, -1)
+
+    def forward(self, x, kv=None, causal=False):
+        """x [B,T,d] attends to kv (default x): training and full-sequence decoding."""
+        if kv is None:
+            q, k, v = (self.heads(t) for t in self.qkv(x))
         else:
-            k, v = self.split(self.k(src)), self.split(self.v(src))
-            if cache is not None:
-                if kv is None and "k" in cache:  # self-attention: append this step's keys/values
-                    k, v = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)
-                cache["k"], cache["v"] = k, v
+            q, k, v = self.heads(self.q(x)), self.heads(self.k(kv)), self.heads(self.v(kv))
         y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0,
-                                           is_causal=causal and cache is None)
-        b, h, t, dh = y.shape
-        return self.o(y.transpose(1, 2).reshape(b, t, h * dh))
+                                           is_causal=causal)
+        return self.o(y.transpose(1, 2).flatten(2))
+
+    def step(self, x, cache: dict, memory=None):
+        """One new query x [B,d] (2-D, so each projection is one addmm). Self-attention (memory None) appends
+        this step's keys/values to `cache`; cross-attention projects `memory` once and reuses it. Keys are
+        cached transposed ([B,h,d/h,T]) so no per-step op reshapes them."""
+        if memory is None:
+            q, k, v = self.qkv(x)
+            k, v = k.unflatten(-1, (self.h, -1, 1)), v.unflatten(-1, (self.h, 1, -1))
+            if "k" in cache:
+                k, v = torch.cat([cache["k"], k], 3), torch.cat([cache["v"], v], 2)
+            cache["k"], cache["v"] = k, v
+        else:
+            q = self.q(x)
+            if "k" not in cache:
+                cache["k"], cache["v"] = self.heads(self.k(memory)).transpose(-2, -1), self.heads(self.v(memory))
+            k, v = cache["k"], cache["v"]
+        att = (q.unflatten(-1, (self.h, 1, -1)) @ k * self.scale).softmax(-1)  # [B,h,1,T]
+        return self.o((att @ v).flatten(1))
 
 
 class FeedForward(nn.Sequential):
@@ -90,11 +106,16 @@ class DecoderLayer(nn.Module):
         self.n1, self.n2, self.n3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, memory, causal=True, cache=None):
-        c_self, c_cross = (None, None) if cache is None else cache
-        x = self.n1(x + self.drop(self.self_attn(x, causal=causal, cache=c_self)))
-        x = self.n2(x + self.drop(self.cross(x, memory, cache=c_cross)))
+    def forward(self, x, memory, causal=True):
+        x = self.n1(x + self.drop(self.self_attn(x, causal=causal)))
+        x = self.n2(x + self.drop(self.cross(x, memory)))
         return self.n3(x + self.drop(self.ff(x)))
+
+    def step(self, x, memory, cache):
+        """Inference step on x [B,d] (no dropout: decode_step is only used in eval)."""
+        x = self.n1(x + self.self_attn.step(x, cache[0]))
+        x = self.n2(x + self.cross.step(x, cache[1], memory))
+        return self.n3(x + self.ff(x))
 
 
 class Transformer(nn.Module):
@@ -132,9 +153,9 @@ class Transformer(nn.Module):
         return [({}, {}) for _ in self.decoder]
 
     def decode_step(self, tgt_step: torch.Tensor, memory: torch.Tensor, pos: int, cache: list) -> torch.Tensor:
-        """Output for decoder position `pos` given its input [B,1,d_dec]; earlier positions live in `cache`.
-        Equals decode(...)[:, pos] of the full causal prefix, without recomputing it."""
-        x = self.drop(tgt_step + self.pe_dec[pos: pos + 1])
+        """Output [B,d_out] for decoder position `pos` given its input [B,d_dec]; earlier positions live in
+        `cache`. Equals decode(...)[:, pos] of the full causal prefix (in eval), without recomputing it."""
+        x = tgt_step + self.pe_dec[pos]
         for layer, c in zip(self.decoder, cache):
-            x = layer(x, memory, causal=True, cache=c)
-        return self.out(x)[:, 0]
+            x = layer.step(x, memory, c)
+        return self.out(x)

@@ -1,0 +1,68 @@
+"""The cascade: each stage's decoder input is the previous stage's estimate, never the test ground truth."""
+
+import json
+import subprocess
+import sys
+
+import torch
+
+from surgformer.cascade import cascade_fold
+from surgformer.data.datamodule import WindowDataModule
+from surgformer.tasks import GesturePrediction, GestureRecognition, TrajectoryPrediction
+from tests.conftest import REPO
+
+SYN = {"users": "BCD", "trials_per_user": 2, "max_seconds": 8.0}
+
+
+def _stage(cls, hz, **model):
+    torch.manual_seed(0)
+    m = cls(model={"N": 1, "d_ff": 16, **model}, hz=hz, arm="psm").eval()
+    dm = WindowDataModule(m.spec, task="Suturing", arm="psm", hz=hz, synthetic=SYN,
+                          cv={"name": "louo", "fold": "B", "val_frac": 0.0})
+    dm.setup()
+    m.set_normalization(dm.feat_norm, dm.pos_norm)
+    return m, dm
+
+
+def _set_test_labels(dm, new_labels):
+    """Overwrite the ground truth of the test trials (every dataset shares one label tensor)."""
+    ds = dm.sets["test"]
+    frames = torch.from_numpy(dm.seqs.covered(dm.split.test, dm.spec.span))
+    ds.labels[frames] = new_labels(ds.labels[frames])
+
+
+def test_cascade_outputs_do_not_depend_on_test_ground_truth():
+    recog, dm_r = _stage(GestureRecognition, 30, h_enc=1, h_dec=1)
+    pred, dm_p = _stage(GesturePrediction, 10, h_dec=4)
+    traj, dm_t = _stage(TrajectoryPrediction, 10, h_enc=6, h_dec=11)
+    metrics, out = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
+    assert {"recog/end_to_end/acc", "recog/teacher_forced/acc", "pred/gt_fed/acc", "pred/estimate_fed/acc",
+            "traj/gt_fed/mae_d", "traj/estimate_fed/mae_d"} <= set(metrics)
+    assert metrics["pred/windows"] > 0 and metrics["traj/windows"] == metrics["pred/windows"]
+    # a window at the trial start has no recogniser estimate yet: fewer cascade windows than test windows
+    assert metrics["pred/windows"] < len(dm_p.split.test)
+
+    for dm in (dm_r, dm_p, dm_t):
+        _set_test_labels(dm, lambda y: (y + 5) % 16)
+    metrics2, out2 = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
+    assert torch.equal(out2["pred"], out["pred"]) and torch.equal(out2["traj"], out["traj"])
+    assert metrics2["traj/gt_fed/mae_d"] != metrics["traj/gt_fed/mae_d"]  # the ground-truth-fed row did change
+
+
+def test_cascade_cli_from_louo_sweeps(tmp_path):
+    base = [sys.executable, str(REPO / "train.py"), "-m", "+experiment=louo", "data.synthetic.users=BC",
+            "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=8", "data.arm=psm", "model.N=1",
+            "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false"]
+    for task in ("gesture_recog", "gesture_pred", "traj_pred"):
+        r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}"], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr[-3000:]
+    r = subprocess.run([sys.executable, "-m", "surgformer.cascade", "--recog", str(tmp_path / "gesture_recog"),
+                        "--pred", str(tmp_path / "gesture_pred"), "--traj", str(tmp_path / "traj_pred"),
+                        "--out", str(tmp_path / "cascade")], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    folds = {p.parent.name: json.loads(p.read_text()) for p in (tmp_path / "cascade").glob("*/metrics.json")}
+    assert set(folds) == {"cv.fold=B", "cv.fold=C"}
+    report = (tmp_path / "cascade" / "report.md").read_text()
+    mean = sum(f["metrics"]["pred/estimate_fed/acc"] for f in folds.values()) / 2
+    assert f"| pred/estimate_fed/acc | {mean:.4f} |" in report
