@@ -24,17 +24,9 @@ import numpy as np
 import torch
 
 from surgformer import segmental
-from surgformer.checkpoints import load_module
-from surgformer.data.datamodule import WindowDataModule
+from surgformer.checkpoints import load_run
 from surgformer.data.windows import rate_step
 from surgformer.tasks import TrajectoryPrediction
-
-
-def _datamodule(module, data: dict, fold: str) -> WindowDataModule:
-    """The test windows of a run: its own data config (root, task, arm, synthetic settings), fold `fold`."""
-    dm = WindowDataModule(module.spec, cv={"name": "louo", "fold": fold, "val_frac": 0.0}, **data)
-    dm.setup()
-    return dm
 
 
 @torch.no_grad()
@@ -129,15 +121,6 @@ def _runs(folder: Path, task: str) -> dict[str, Path]:
     return runs
 
 
-def _load(run: Path):
-    from omegaconf import OmegaConf
-
-    rec = json.loads((run / "metrics.json").read_text())
-    module = load_module(run / "checkpoints" / f"{rec.get('tested_checkpoint', 'last')}.ckpt", rec["task"])
-    data = OmegaConf.to_container(OmegaConf.load(run / "config.yaml").data, resolve=True)
-    return module, rec, _datamodule(module, data, str(rec["fold"]))
-
-
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m surgformer.cascade", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -155,7 +138,7 @@ def main(argv=None) -> None:
     from surgformer.report import write_report
 
     for fold in folds:
-        loaded = {k: _load(v[fold]) for k, v in stages.items()}
+        loaded = {k: load_run(v[fold]) for k, v in stages.items()}
         traj = loaded.get("traj", (None, None, None))
         metrics, _ = cascade_fold(loaded["recog"][0], loaded["pred"][0], traj[0],
                                   loaded["recog"][2], loaded["pred"][2], traj[2])

@@ -3,6 +3,7 @@ code, and a record of the task and arm it was trained for, checked before use.""
 
 from __future__ import annotations
 
+import json
 import pickle
 from pathlib import Path
 
@@ -34,3 +35,24 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
     module = TASKS[meta["task"]](**ckpt["hyper_parameters"])
     module.load_state_dict(ckpt["state_dict"])
     return module.eval()
+
+
+def load_run(run: str | Path):
+    """A finished run folder: its trained module (the checkpoint it was tested with), its metrics.json record
+    and its test data (the run's own data config, its fold)."""
+    from omegaconf import OmegaConf
+
+    from surgformer.data.datamodule import WindowDataModule
+
+    run = Path(run)
+    rec = json.loads((run / "metrics.json").read_text())
+    module = load_module(run / "checkpoints" / f"{rec.get('tested_checkpoint', 'last')}.ckpt", rec["task"])
+    cfg = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"), resolve=True)
+    # the run's own split (validation trials included), so the normalisation fitted here is the run's
+    dm = WindowDataModule(module.spec, cv=cfg["cv"], seed=rec.get("seed") or 0, **cfg["data"])
+    dm.setup()
+    for name, norm in (("feat", dm.feat_norm), ("pos", dm.pos_norm)):
+        if not torch.allclose(getattr(module, f"{name}_mean"), torch.as_tensor(norm.mean), atol=1e-4):
+            raise CheckpointError(f"{run}: its data ({cfg['data'].get('root') or 'synthetic'}) no longer gives the "
+                                  f"normalisation the checkpoint was trained with (data changed?)")
+    return module, rec, dm

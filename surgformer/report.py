@@ -181,11 +181,11 @@ def render(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
                 paper = row["paper"].get(m)
                 lines.append(f"| {m} | {row['mean'][m]:.4f} | {row['std'][m]:.4f} | "
                              f"{'' if paper is None else paper} |")
-        lines += ["", "| fold | " + " | ".join(_headline(row["task"])) + " |",
-                  "|---|" + "---|" * len(_headline(row["task"]))]
+        cols = [m for m in _headline(row["task"]) if m in row["mean"]]
+        lines += ["", "| fold | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
         for j in sorted((j for j in jobs if j.status == "done" and j.config == row["config"]),
                         key=lambda j: str(j.record.get("fold"))):
-            vals = [f"{j.record['metrics'].get(m, float('nan')):.4f}" for m in _headline(row["task"])]
+            vals = [f"{j.record['metrics'].get(m, float('nan')):.4f}" for m in cols]
             lines.append(f"| {j.record.get('fold')} | " + " | ".join(vals) + " |")
         lines.append("")
         lines += _by_gesture(row)
@@ -260,6 +260,18 @@ DAVINCINET = {"rmse": [2.81, 2.42, 3.28, 4.16, 3.80, 4.26, 4.75, 5.92],
               "mae": [2.19, 1.95, 2.86, 3.70, 3.42, 3.91, 4.31, 5.34]}
 
 
+def _baseline_lines(rows: dict, names: tuple, metrics: tuple) -> list[str]:
+    """The trivial baselines on the same test windows as each row (LOUO means)."""
+    out = []
+    for name in names:
+        r = rows.get(name)
+        if r:
+            vals = ", ".join(f"{m.split('/')[1].replace('_', ' ')} {100 * r['mean'][m]:.1f}%" for m in metrics
+                             if m in r["mean"])
+            out.append(f"Trivial baselines on the same test windows ({name[-3:].upper()}): {vals}.")
+    return out
+
+
 def paper_tables(out_dir: str | Path) -> Path:
     """The paper's three tables (recognition, prediction, trajectory) from the five `paper_*` LOUO sweeps
     written by `make reproduce` into out_dir/paper_<row>/, ours beside the paper's."""
@@ -289,12 +301,14 @@ def paper_tables(out_dir: str | Path) -> Path:
         if r and "test/acc_teacher_forced" in r["mean"]:
             lines.append(f"Teacher-forced accuracy ({name[-3:].upper()}; the decoder fed true previous labels, "
                          f"not an end-to-end figure): {100 * r['mean']['test/acc_teacher_forced']:.1f}%.")
+    lines += _baseline_lines(rows, ("recog_mtm", "recog_psm"), ("baseline/majority/acc",))
     lines += ["", "## Gesture prediction, 1 s ahead (10 Hz; the decoder fed ground-truth current gestures, "
               "as in the paper)", "", "| | data sources | accuracy |", "|---|---|---|"]
     lines += [f"| {n} | {src} | {a} |" for n, src, a in PEERS["pred"]]
     lines += ["| Transformer (paper) | MTMs | 84.6% |", "| Transformer (paper) | PSMs | 84.0% |",
               f"| **surgformer** | MTMs | {acc('pred_mtm')} |", f"| **surgformer** | PSMs | {acc('pred_psm')} |", ""]
-    lines += ["## Trajectory prediction, PSM, 1 s ahead, last step, mm (the decoder fed ground-truth future "
+    lines += _baseline_lines(rows, ("pred_mtm", "pred_psm"), ("baseline/majority/acc", "baseline/previous_gesture/acc"))
+    lines += ["", "## Trajectory prediction, PSM, 1 s ahead, last step, mm (the decoder fed ground-truth future "
               "gestures, as in the paper)", "", "| | metric | " + " | ".join(AXES) + " |",
               "|---|---|" + "---|" * len(AXES)]
     r = rows.get("traj_psm")
@@ -304,6 +318,11 @@ def paper_tables(out_dir: str | Path) -> Path:
                      + " | ".join(f"{v:.2f}" for v in PAPER_TRAJ[metric]) + " |")
         ours = " | ".join(f"{r['mean'][f'test/{metric}_{a}']:.2f}" for a in AXES) if r else " | ".join(["not run"] * 8)
         lines.append(f"| **surgformer** | {metric.upper()} | {ours} |")
+    if r:
+        lines += ["", "Trivial baselines on the same test windows (MAE d, mean of both arms): constant position "
+                  f"{r['mean']['baseline/constant_position/mae_d']:.2f} mm, constant velocity "
+                  f"{r['mean']['baseline/constant_velocity/mae_d']:.2f} mm; "
+                  f"surgformer {r['mean']['test/mae_d']:.2f} mm."]
     path = out_dir / "paper_tables.md"
     path.write_text("\n".join(lines) + "\n")
     return path

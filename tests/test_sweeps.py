@@ -156,3 +156,45 @@ def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
     assert len(jobs) == 2 and all("cv.fold=" in j for j in jobs)
     assert len(_records(sweep)) == 2 and "2 done" in (sweep / "report.md").read_text()
     assert not (tmp_path / "outputs").exists()
+
+
+PAPER_SETTINGS = {  # SPEC.md's table: task, arm, rate, N, h_enc, h_dec, epochs
+    "recog_mtm": ("gesture_recog", "mtm", 30, 1, 1, 1, 15), "recog_psm": ("gesture_recog", "psm", 30, 1, 1, 1, 15),
+    "pred_mtm": ("gesture_pred", "mtm", 10, 4, 1, 4, 40), "pred_psm": ("gesture_pred", "psm", 10, 4, 1, 4, 40),
+    "traj_psm": ("traj_pred", "psm", 10, 1, 6, 11, 50),
+}
+
+
+@pytest.mark.parametrize("row", list(PAPER_SETTINGS))
+def test_paper_experiments_have_the_papers_settings(row):
+    cfg = compose_cfg(f"+experiment=paper_{row}")
+    task, arm, hz, n, h_enc, h_dec, epochs = PAPER_SETTINGS[row]
+    assert (cfg.task.name, cfg.data.arm, cfg.data.hz) == (task, arm, hz)
+    assert (cfg.model.N, cfg.model.h_enc, cfg.model.h_dec, cfg.trainer.max_epochs) == (n, h_enc, h_dec, epochs)
+    assert cfg.cv.name == "louo" and cfg.cv.val_frac == 0 and cfg.model.name == "transformer"
+
+
+def _fake_job(sweep: Path, row: str, fold: str, metrics: dict):
+    job = sweep / f"paper_{row}" / f"cv.fold={fold}"
+    (job / ".hydra").mkdir(parents=True)
+    (job / ".hydra" / "overrides.yaml").write_text(f"- +experiment=paper_{row}\n- cv.fold={fold}\n")
+    task, arm = PAPER_SETTINGS[row][:2]
+    (job / "metrics.json").write_text(json.dumps({"task": task, "arm": arm, "data_task": "Knot_Tying",
+                                                  "data_root": "/data", "fold": fold, "metrics": metrics}))
+
+
+def test_paper_tables_put_fold_means_beside_the_papers_numbers(tmp_path):
+    from surgformer.report import AXES, paper_tables
+
+    for fold, acc in (("B", 0.5), ("C", 0.7)):
+        _fake_job(tmp_path, "recog_mtm", fold, {"test/acc": acc, "test/acc_teacher_forced": 0.9,
+                                                 "baseline/majority/acc": 0.25})
+    traj = {f"test/{m}_{a}": 1.0 + i for m in ("rmse", "mae") for i, a in enumerate(AXES)}
+    traj.update({"test/mae_d": 2.0, "baseline/constant_position/mae_d": 3.0, "baseline/constant_velocity/mae_d": 4.0})
+    _fake_job(tmp_path, "traj_psm", "B", traj)
+    text = paper_tables(tmp_path).read_text()
+    assert "| **surgformer** | MTMs | 60.0% ± 14.1 (2 folds, Knot_Tying) |" in text
+    assert "| **surgformer** | PSMs | not run |" in text  # recognition PSM: no sweep
+    assert "| Transformer (paper) | MTMs | 89.3% |" in text and "| Transformer (paper) | MTMs | 84.6% |" in text
+    assert "| **surgformer** | MAE | 1.00 | 2.00 | 3.00 | 4.00 | 5.00 | 6.00 | 7.00 | 8.00 |" in text
+    assert "constant position 3.00 mm" in text and "majority 25.0%" in text

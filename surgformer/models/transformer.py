@@ -74,7 +74,9 @@ class Attention(nn.Module):
         else:
             q = self.q(x)
             if "k" not in cache:
-                cache["k"], cache["v"] = self.heads(self.k(memory)).transpose(-2, -1), self.heads(self.v(memory))
+                # contiguous once here, or every step's matmul copies them
+                cache["k"] = self.heads(self.k(memory)).transpose(-2, -1).contiguous()
+                cache["v"] = self.heads(self.v(memory)).contiguous()
             k, v = cache["k"], cache["v"]
         att = (q.unflatten(-1, (self.h, 1, -1)) @ k * self.scale).softmax(-1)  # [B,h,1,T]
         return self.o((att @ v).flatten(1))

@@ -1,0 +1,90 @@
+"""Test finished runs again, with other test-time settings and the current metrics, without training:
+
+    python -m surgformer.evaluate SWEEP_OR_RUN --out DIR [beam=4] [start=zeros]
+
+Every run under SWEEP_OR_RUN (a folder with metrics.json and checkpoints/) is loaded from the checkpoint it was
+tested with and tested on its own test split; the options (recognition: `beam`, `start` = random | zeros) change
+only decoding. Each run writes DIR/<run name>[,options]/metrics.json (plus trials.json and plots), so
+`DIR/report.md` aggregates the folds like any sweep and sits beside the original sweep's report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import lightning as L
+import matplotlib.pyplot as plt
+
+from surgformer.baselines import baselines
+from surgformer.checkpoints import load_run
+from surgformer.models import ConfigError
+
+TEST_TIME = {"beam": int, "start": str}  # recognition options that act only when decoding
+
+
+def apply_options(module, options: dict[str, str]) -> None:
+    for key, value in options.items():
+        if key not in TEST_TIME or module.NAME != "gesture_recog":
+            raise ConfigError(f"{key}={value}: only {sorted(TEST_TIME)} (gesture_recog) change at test time")
+        value = TEST_TIME[key](value)
+        if key == "start" and value not in ("random", "zeros"):
+            raise ConfigError("start=learned needs training (the start vector is a trained parameter)")
+        if key == "beam" and (value < 1 or not module.autoregressive):
+            raise ConfigError("beam needs an autoregressive Transformer and a width >= 1")
+        setattr(module, key, value)
+        module.hparams[key] = value
+
+
+def evaluate_run(run: Path, out: Path, options: dict[str, str]) -> dict:
+    from surgformer.training import _trial_outputs
+
+    module, rec, dm = load_run(run)
+    apply_options(module, options)
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, accelerator="cpu")
+    trainer.test(module, datamodule=dm, verbose=False)
+    metrics = {**module.final_test_metrics, **baselines(dm, rec["task"])}
+    out.mkdir(parents=True, exist_ok=True)
+    extra, figures = _trial_outputs(module, dm, rec["task"], out)
+    plt.close("all")
+    metrics.update(extra)
+    record = {**{k: v for k, v in rec.items() if k not in ("metrics", "reused_from", "wall_time_s")},
+              "metrics": metrics, "evaluated_from": str(run), "test_options": options}
+    (out / "metrics.json").write_text(json.dumps(record, indent=2))
+    # the report groups folds by their overrides: the original ones, plus the test-time options
+    hydra = out / ".hydra"
+    hydra.mkdir(exist_ok=True)
+    overrides = run / ".hydra" / "overrides.yaml"
+    items = overrides.read_text().splitlines() if overrides.is_file() else []
+    items += [f"- test.{k}={v}" for k, v in options.items()]
+    (hydra / "overrides.yaml").write_text("\n".join(items) + "\n")
+    return record
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m surgformer.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", help="a run folder or a sweep of them")
+    p.add_argument("--out", required=True)
+    p.add_argument("options", nargs="*", help="key=value test-time options")
+    a = p.parse_intermixed_args(argv)
+    options = dict(o.split("=", 1) for o in a.options)
+    runs = sorted(m.parent for m in Path(a.runs).glob("**/metrics.json")
+                  if (m.parent / "checkpoints").is_dir() and "reused_from" not in json.loads(m.read_text()))
+    if not runs:
+        raise SystemExit(f"{a.runs}: no finished run (metrics.json beside checkpoints/)")
+    suffix = "".join(f",test.{k}={v}" for k, v in options.items())
+    for run in runs:
+        rec = evaluate_run(run, Path(a.out) / f"{run.name}{suffix}", options)
+        print(run.name, {k: round(v, 4) for k, v in rec["metrics"].items() if k.startswith("test/")
+                         and "by_gesture" not in k})
+    from surgformer.report import write_report
+
+    md, _ = write_report(a.out)
+    print(f"written {md}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,44 @@
+"""Re-testing finished runs: the same options give the run's own metrics; test-time options change decoding."""
+
+import json
+
+import pytest
+
+import surgformer.training as training
+from surgformer.evaluate import evaluate_run, main
+from surgformer.models import ConfigError
+from surgformer.report import aggregate, collect
+from tests.conftest import TINY, compose_cfg
+
+ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.enable_progress_bar=false"]
+
+
+@pytest.fixture(scope="module")
+def recog_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("recog")
+    training.train(compose_cfg(*TINY, *ONE, "task=gesture_recog", "model.d_ff=32", output_dir=d))
+    return d
+
+
+def test_evaluating_again_reproduces_the_runs_metrics(recog_run, tmp_path):
+    rec = evaluate_run(recog_run, tmp_path / "again", {})
+    original = json.loads((recog_run / "metrics.json").read_text())["metrics"]
+    assert rec["metrics"] == pytest.approx(original)
+
+
+def test_test_time_options_change_decoding_only(recog_run, tmp_path):
+    main([str(recog_run), "--out", str(tmp_path / "ev"), "beam=3", "start=zeros"])
+    (job,) = (tmp_path / "ev").glob("*/metrics.json")
+    rec = json.loads(job.read_text())
+    original = json.loads((recog_run / "metrics.json").read_text())["metrics"]
+    assert rec["test_options"] == {"beam": "3", "start": "zeros"}
+    assert rec["metrics"]["test/acc_teacher_forced"] == pytest.approx(original["test/acc_teacher_forced"])
+    (row,) = aggregate(collect(tmp_path / "ev"))
+    assert "test.beam=3" in row["config"] and "test.start=zeros" in row["config"]
+
+
+def test_options_that_need_training_are_refused(recog_run, tmp_path):
+    with pytest.raises(ConfigError, match="needs training"):
+        evaluate_run(recog_run, tmp_path / "x", {"start": "learned"})
+    with pytest.raises(ConfigError, match="only"):
+        evaluate_run(recog_run, tmp_path / "y", {"decoder": "parallel"})
