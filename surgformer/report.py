@@ -328,17 +328,34 @@ def paper_tables(out_dir: str | Path) -> Path:
     return path
 
 
+def compare(sweep_dirs: list[str | Path]) -> str:
+    """Side-by-side tables of several sweeps (e.g. decoders and baselines run separately): one line per
+    configuration, named by its sweep folder (and its overrides when the folder holds several)."""
+    rows = []
+    for d in sweep_dirs:
+        agg = aggregate(collect(d))
+        rows += [dict(r, config=Path(d).name if len(agg) == 1 else f"{Path(d).name}: {r['config']}") for r in agg]
+    return "\n".join(_side_by_side(rows))
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m surgformer.report", description=__doc__)
-    p.add_argument("sweep_dir", help="a multirun folder; with --paper, the folder holding the paper_* sweeps")
+    p.add_argument("sweep_dir", nargs="+", help="a multirun folder; with --paper, the folder holding the paper_* "
+                                                "sweeps; with --compare, several")
     p.add_argument("--paper", action="store_true", help="write the paper's three tables (see make reproduce)")
+    p.add_argument("--compare", action="store_true", help="print the sweeps' configurations side by side")
     a = p.parse_args(argv)
+    if a.compare:
+        print(compare(a.sweep_dir))
+        return
+    if len(a.sweep_dir) > 1:
+        p.error("several folders need --compare")
     if a.paper:
-        path = paper_tables(a.sweep_dir)
+        path = paper_tables(a.sweep_dir[0])
         print(path.read_text())
         print(f"written: {path}")
         return
-    md, csv_path = write_report(a.sweep_dir)
+    md, csv_path = write_report(a.sweep_dir[0])
     print(md.read_text())
     print(f"written: {md}, {csv_path}")
 

@@ -1,4 +1,4 @@
-"""Thin LightningModules: one per task, all driving the same Transformer (SPEC.md's task table).
+"""Thin LightningModules: one per task, all driving one model (the paper's Transformer, or an LSTM/TCN baseline).
 
 Batches are the dicts of `surgformer.data.windows.WindowDataset`; each task only assembles its encoder and
 decoder inputs, its loss and its metrics. Shared here: Adam + the Noam schedule, metric logging, the per-window
@@ -6,6 +6,8 @@ outputs of the test set (for plots and reports) and the normalisation buffers th
 """
 
 from __future__ import annotations
+
+import warnings
 
 import lightning as L
 import numpy as np
@@ -18,6 +20,9 @@ from torchmetrics.regression import MeanAbsoluteError, MeanSquaredError
 from surgformer.data.jigsaws import N_CLASSES, N_FEATURES
 from surgformer.data.windows import WindowSpec, samples
 from surgformer.models import ConfigError, Transformer, build_model
+
+# TaskModule overrides transfer_batch_to_device on purpose; Lightning warns whenever a DataModule comes with it
+warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
 
 
 def noam(step: int, d: int, warmup: int) -> float:

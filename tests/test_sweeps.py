@@ -198,3 +198,13 @@ def test_paper_tables_put_fold_means_beside_the_papers_numbers(tmp_path):
     assert "| Transformer (paper) | MTMs | 89.3% |" in text and "| Transformer (paper) | MTMs | 84.6% |" in text
     assert "| **surgformer** | MAE | 1.00 | 2.00 | 3.00 | 4.00 | 5.00 | 6.00 | 7.00 | 8.00 |" in text
     assert "constant position 3.00 mm" in text and "majority 25.0%" in text
+
+
+def test_compare_puts_separate_sweeps_side_by_side(tmp_path):
+    from surgformer.report import compare
+
+    for row, accs in (("recog_mtm", (0.4, 0.6)), ("recog_psm", (0.7, 0.9))):
+        for fold, acc in zip("BC", accs):
+            _fake_job(tmp_path, row, fold, {"test/acc": acc})
+    text = compare([tmp_path / "paper_recog_mtm", tmp_path / "paper_recog_psm"])
+    assert "| paper_recog_mtm | 2 | 0.5000 ± 0.1414 |" in text and "| paper_recog_psm | 2 | 0.8000 ± 0.1414 |" in text

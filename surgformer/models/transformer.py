@@ -45,10 +45,11 @@ class Attention(nn.Module):
         """[B,T,d] -> [B,h,T,d/h], without shape arithmetic (a traced graph then has no size ops)."""
         return x.unflatten(-1, (self.h, -1)).transpose(1, 2)
 
-    def qkv(self, x: torch.Tensor):
-        """Self-attention's q/k/v in one fused projection (one constant weight once traced and frozen)."""
-        w = torch.cat((self.q.weight, self.k.weight, self.v.weight))
-        b = torch.cat((self.q.bias, self.k.bias, self.v.bias))
+    def qkv(self, x: torch.Tensor, q_scale: float = 1.0):
+        """Self-attention's q/k/v in one fused projection (one constant weight once traced and frozen);
+        q_scale folds the attention scale into the query weights."""
+        w = torch.cat((self.q.weight * q_scale, self.k.weight, self.v.weight))
+        b = torch.cat((self.q.bias * q_scale, self.k.bias, self.v.bias))
         return F.linear(x, w, b).chunk(3, -1)
 
     def forward(self, x, kv=None, causal=False):
@@ -65,20 +66,20 @@ class Attention(nn.Module):
         """One new query x [B,d] (2-D, so each projection is one addmm). Self-attention (memory None) appends
         this step's keys/values to `cache`; cross-attention projects `memory` once and reuses it. Keys are
         cached transposed ([B,h,d/h,T]) so no per-step op reshapes them."""
-        if memory is None:
-            q, k, v = self.qkv(x)
+        if memory is None:  # the attention scale rides on the query weights (frozen into them when traced)
+            q, k, v = self.qkv(x, self.scale)
             k, v = k.unflatten(-1, (self.h, -1, 1)), v.unflatten(-1, (self.h, 1, -1))
             if "k" in cache:
                 k, v = torch.cat([cache["k"], k], 3), torch.cat([cache["v"], v], 2)
             cache["k"], cache["v"] = k, v
         else:
-            q = self.q(x)
+            q = F.linear(x, self.q.weight * self.scale, self.q.bias * self.scale)
             if "k" not in cache:
                 # contiguous once here, or every step's matmul copies them
                 cache["k"] = self.heads(self.k(memory)).transpose(-2, -1).contiguous()
                 cache["v"] = self.heads(self.v(memory)).contiguous()
             k, v = cache["k"], cache["v"]
-        att = (q.unflatten(-1, (self.h, 1, -1)) @ k * self.scale).softmax(-1)  # [B,h,1,T]
+        att = (q.unflatten(-1, (self.h, 1, -1)) @ k).softmax(-1)  # [B,h,1,T]
         return self.o((att @ v).flatten(1))
 
 
