@@ -10,6 +10,7 @@ with and without cached keys/values.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import platform
 import tempfile
@@ -76,12 +77,25 @@ def bench_training(task: str, cache: str, batches: int) -> dict:
     batches = batches or len(dm.train_dataloader())
     n_windows = batches * dm.batch_size
 
-    def lightning_epoch():
+    def lightning_epoch() -> float:
+        """Seconds of Lightning's steady-state epoch: the faster of two, timed from epoch start to end by a
+        callback (Trainer construction and fit set-up happen once per run, not per epoch)."""
+        times = []
+
+        class EpochTimer(L.Callback):
+            def on_train_epoch_start(self, trainer, pl_module):
+                self.t = time.perf_counter()
+
+            def on_train_epoch_end(self, trainer, pl_module):
+                times.append(time.perf_counter() - self.t)
+
         with tempfile.TemporaryDirectory() as d:
-            trainer = L.Trainer(max_epochs=1, limit_train_batches=batches, limit_val_batches=0, logger=
+            trainer = L.Trainer(max_epochs=2, limit_train_batches=batches, limit_val_batches=0, logger=
                                 L.pytorch.loggers.TensorBoardLogger(d), enable_checkpointing=False,
-                                enable_progress_bar=False, enable_model_summary=False, accelerator="cpu")
+                                enable_progress_bar=False, enable_model_summary=False, accelerator="cpu",
+                                callbacks=[EpochTimer()])
             trainer.fit(module, datamodule=dm)
+        return min(times)
 
     def plain_epoch():
         opt_cfg = module.configure_optimizers()
@@ -97,7 +111,7 @@ def bench_training(task: str, cache: str, batches: int) -> dict:
             sched.step()
 
     plain_epoch()  # warm-up (allocator, kernels)
-    t_light, _ = _timed(lightning_epoch, 2)
+    t_light = lightning_epoch()
     t_plain, _ = _timed(plain_epoch, 2)
     flops = _train_step_flops(module, next(iter(dm.train_dataloader()))) * batches
     return {"task": task, "batches": batches, "lightning_windows_per_s": round(n_windows / t_light),
@@ -121,14 +135,15 @@ def peak_mm_flops(n: int = 2048) -> float:
     return 2 * n**3 / t
 
 
-def bench_streaming(cache: str, frames: int = 400) -> dict:
+def bench_streaming(cache: str, frames: int = 900) -> dict:
     """Per-frame latency of Streamer.step at batch 1 on one thread, on a synthetic trial (frames that give an
     output; a 10 Hz model gives one every third frame)."""
     from surgformer.stream import Streamer
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    trial = load_task(ensure_synthetic(cache), "Suturing", cache_dir=cache).trials[0]
+    trial = max(load_task(ensure_synthetic(cache), "Suturing", cache_dir=cache).trials,
+                key=lambda t: len(t.kinematics))  # the longest: the most frames to take percentiles over
     out = {}
     try:
         for task in TASKS:
@@ -140,16 +155,20 @@ def bench_streaming(cache: str, frames: int = 400) -> dict:
             s.reset()
             s.frames = 0
             lat = []
+            gc.collect()
+            gc.disable()  # as a real-time loop would: no cyclic-GC pause inside a frame (refcounting still frees)
             for i, frame in enumerate(trial.kinematics[:frames]):
                 fut = trial.labels[i + 3: i + 3 + 3 * s.spec.pred: 3]
                 t = time.perf_counter()
                 r = s.step(frame, gesture=int(trial.labels[i]), future=fut if len(fut) == s.spec.pred else None)
                 if r is not None:
                     lat.append((time.perf_counter() - t) * 1000)
+            gc.enable()
             lat = np.array(lat)
             out[task] = {"outputs": len(lat), "p50_ms": round(float(np.percentile(lat, 50)), 3),
                          "p99_ms": round(float(np.percentile(lat, 99)), 3)}
     finally:
+        gc.enable()
         torch.set_num_threads(threads)
     return out
 

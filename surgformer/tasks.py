@@ -100,7 +100,6 @@ class TaskModule(L.LightningModule):
     def training_step(self, batch, batch_idx):
         loss = self.loss(batch)
         self.log("train/loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=len(batch["k"]))
-        self.log("train/lr", self.optimizers().param_groups[0]["lr"], on_step=True, on_epoch=False)
         return loss
 
     def validation_step(self, batch, batch_idx):
@@ -140,7 +139,9 @@ class TaskModule(L.LightningModule):
         d_dec = self.dims()[1]
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda s: o["lr_factor"] * noam(s + 1, d_dec, o["warmup"]))
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        # the lr is logged by LearningRateMonitor at Lightning's logging interval under this name (a self.log
+        # every step costs ~0.7 ms of Lightning bookkeeping, 3% of a recognition step)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "name": "train/lr"}}
 
     # exact resume: dropout and the random start vector draw from the global RNG
     def on_save_checkpoint(self, checkpoint):

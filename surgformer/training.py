@@ -18,7 +18,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 
@@ -81,7 +81,8 @@ def train(cfg: DictConfig) -> float:
     checkpoint = ModelCheckpoint(dirpath=ckpt_dir, filename="best", save_last=True,
                                  monitor=cfg.task.monitor if has_val else None, mode=cfg.task.monitor_mode)
     logger = TensorBoardLogger(str(out), name="tb", version="", default_hp_metric=False)
-    trainer = instantiate(cfg.trainer, logger=logger, callbacks=[checkpoint], default_root_dir=str(out))
+    trainer = instantiate(cfg.trainer, logger=logger, callbacks=[checkpoint, LearningRateMonitor("step")],
+                          default_root_dir=str(out))
     trainer.fit(module, datamodule=dm, ckpt_path=_resume_path(cfg.get("ckpt_path"), ckpt_dir))
     use_best = cfg.test_ckpt == "best" and has_val and checkpoint.best_model_path
     trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)

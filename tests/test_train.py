@@ -71,7 +71,7 @@ def test_run_directory(tmp_path, task, extra):
         images |= set(ea.Tags()["images"])
         with contextlib.suppress(KeyError):  # a file without the hparams plugin
             hparams |= set(ea.PluginTagToContent("hparams"))
-    assert metric in scalars and images
+    assert metric in scalars and "train/lr" in scalars and images
     assert "_hparams_/session_start_info" in hparams  # runs comparable side by side
 
 
