@@ -64,23 +64,24 @@ class Attention(nn.Module):
 
     def step(self, x, cache: dict, memory=None):
         """One new query x [B,d] (2-D, so each projection is one addmm). Self-attention (memory None) appends
-        this step's keys/values to `cache`; cross-attention projects `memory` once and reuses it. Keys are
-        cached transposed ([B,h,d/h,T]) so no per-step op reshapes them."""
+        this step's keys/values to `cache`; cross-attention projects `memory` once and reuses it. Heads are
+        folded into the batch (3-D tensors, plain bmm) and keys cached transposed ([B*h, d/h, T]), so a traced
+        step carries no shape arithmetic and no per-step reshaping of the cache."""
+        dh = self.q.in_features // self.h
         if memory is None:  # the attention scale rides on the query weights (frozen into them when traced)
             q, k, v = self.qkv(x, self.scale)
-            k, v = k.unflatten(-1, (self.h, -1, 1)), v.unflatten(-1, (self.h, 1, -1))
+            k, v = k.reshape(-1, dh, 1), v.reshape(-1, 1, dh)
             if "k" in cache:
-                k, v = torch.cat([cache["k"], k], 3), torch.cat([cache["v"], v], 2)
+                k, v = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 1)
             cache["k"], cache["v"] = k, v
         else:
             q = F.linear(x, self.q.weight * self.scale, self.q.bias * self.scale)
-            if "k" not in cache:
-                # contiguous once here, or every step's matmul copies them
-                cache["k"] = self.heads(self.k(memory)).transpose(-2, -1).contiguous()
-                cache["v"] = self.heads(self.v(memory)).contiguous()
+            if "k" not in cache:  # [B,T,d] -> [B*h, d/h, T] and [B*h, T, d/h], contiguous once
+                cache["k"] = self.heads(self.k(memory)).transpose(-2, -1).flatten(0, 1).contiguous()
+                cache["v"] = self.heads(self.v(memory)).flatten(0, 1).contiguous()
             k, v = cache["k"], cache["v"]
-        att = (q.unflatten(-1, (self.h, 1, -1)) @ k).softmax(-1)  # [B,h,1,T]
-        return self.o((att @ v).flatten(1))
+        att = torch.bmm(q.reshape(-1, 1, dh), k).softmax(-1)  # [B*h, 1, T]
+        return self.o(torch.bmm(att, v).reshape(-1, self.q.in_features))
 
 
 class FeedForward(nn.Sequential):
@@ -154,6 +155,13 @@ class Transformer(nn.Module):
 
     def new_cache(self) -> list:
         return [({}, {}) for _ in self.decoder]
+
+    def reorder_cache(self, cache: list, index: torch.Tensor) -> None:
+        """Keep the batch rows `index` of the self-attention caches (beam search: each hypothesis continues its
+        parent's keys/values). Cross-attention caches are the same for every row of one input and stay."""
+        for layer, (c_self, _) in zip(self.decoder, cache):
+            for key in ("k", "v"):  # heads are folded into the batch: [B*h, ...]
+                c_self[key] = c_self[key].unflatten(0, (-1, layer.self_attn.h))[index].flatten(0, 1)
 
     def decode_step(self, tgt_step: torch.Tensor, memory: torch.Tensor, pos: int, cache: list) -> torch.Tensor:
         """Output [B,d_out] for decoder position `pos` given its input [B,d_dec]; earlier positions live in
