@@ -328,12 +328,14 @@ def paper_tables(out_dir: str | Path) -> Path:
     return path
 
 
-def compare(sweep_dirs: list[str | Path]) -> str:
+def compare(sweep_dirs: list[str | Path], folds: str | None = None) -> str:
     """Side-by-side tables of several sweeps (e.g. decoders and baselines run separately): one line per
-    configuration, named by its sweep folder (and its overrides when the folder holds several)."""
+    configuration, named by its sweep folder (and its overrides when the folder holds several); `folds`
+    (e.g. "B" or "BCD") keeps only those folds, so sweeps of different extent compare on the same users."""
     rows = []
     for d in sweep_dirs:
-        agg = aggregate(collect(d))
+        jobs = [j for j in collect(d) if folds is None or str(j.record.get("fold")) in folds]
+        agg = aggregate(jobs)
         rows += [dict(r, config=Path(d).name if len(agg) == 1 else f"{Path(d).name}: {r['config']}") for r in agg]
     return "\n".join(_side_by_side(rows))
 
@@ -344,9 +346,10 @@ def main(argv=None) -> None:
                                                 "sweeps; with --compare, several")
     p.add_argument("--paper", action="store_true", help="write the paper's three tables (see make reproduce)")
     p.add_argument("--compare", action="store_true", help="print the sweeps' configurations side by side")
+    p.add_argument("--folds", help="with --compare: only these folds (e.g. B or BCD)")
     a = p.parse_args(argv)
     if a.compare:
-        print(compare(a.sweep_dir))
+        print(compare(a.sweep_dir, a.folds))
         return
     if len(a.sweep_dir) > 1:
         p.error("several folders need --compare")

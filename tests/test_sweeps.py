@@ -208,3 +208,5 @@ def test_compare_puts_separate_sweeps_side_by_side(tmp_path):
             _fake_job(tmp_path, row, fold, {"test/acc": acc})
     text = compare([tmp_path / "paper_recog_mtm", tmp_path / "paper_recog_psm"])
     assert "| paper_recog_mtm | 2 | 0.5000 ± 0.1414 |" in text and "| paper_recog_psm | 2 | 0.8000 ± 0.1414 |" in text
+    only_c = compare([tmp_path / "paper_recog_mtm", tmp_path / "paper_recog_psm"], folds="C")
+    assert "| paper_recog_mtm | 1 | 0.6000 ± 0.0000 |" in only_c and "| paper_recog_psm | 1 | 0.9000" in only_c
