@@ -172,6 +172,9 @@ def test_paper_experiments_have_the_papers_settings(row):
     assert (cfg.task.name, cfg.data.arm, cfg.data.hz) == (task, arm, hz)
     assert (cfg.model.N, cfg.model.h_enc, cfg.model.h_dec, cfg.trainer.max_epochs) == (n, h_enc, h_dec, epochs)
     assert cfg.cv.name == "louo" and cfg.cv.val_frac == 0 and cfg.model.name == "transformer"
+    if task == "gesture_recog":  # the paper's decoding, whatever the default for new users is
+        assert cfg.task.options.start == "random" and cfg.task.options.decoder == "autoregressive"
+        assert cfg.task.options.beam == 1 and cfg.task.options.scheduled_sampling == 0
 
 
 def _fake_job(sweep: Path, row: str, fold: str, metrics: dict):

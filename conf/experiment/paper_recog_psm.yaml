@@ -7,6 +7,9 @@ defaults:
   - override /cv: louo
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
+task:
+  options:
+    start: random            # the paper's random start vector R
 data:
   arm: psm
 hydra:
