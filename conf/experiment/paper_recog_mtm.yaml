@@ -10,6 +10,7 @@ cv:
 task:
   options:
     start: random            # the paper's random start vector R
+    beam: 1                  # and greedy decoding
 data:
   arm: mtm
 hydra:

@@ -10,12 +10,12 @@ task:
   d_enc: 38                  # encoder width (38 kinematic features), for head-count grids
   d_dec: 16
   options:
-    start: zeros             # first decoder input at test: zeros (default: on Knot_Tying LOUO it matches the
-                             # paper's window accuracy and its online labels stop flickering) | random (the
-                             # paper's R, drawn anew for every window) | learned
+    start: zeros             # first decoder input at test: zeros (default: with beam 4 the best on Knot_Tying
+                             # LOUO, and online labels stop flickering) | random (the paper's R, drawn anew for
+                             # every window) | learned
     decoder: autoregressive  # autoregressive (the paper) | parallel (no label input, one pass, no exposure bias)
     scheduled_sampling: 0.0  # max chance a training decoder input is the model's own label (0: teacher forcing)
-    beam: 1                  # test-time beam width (1: greedy, as the paper)
+    beam: 4                  # test-time beam width (default 4: best on Knot_Tying LOUO; 1: greedy, the paper)
 data:
   hz: 30
 model:
