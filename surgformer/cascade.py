@@ -2,6 +2,7 @@
 
     python -m surgformer.cascade --recog SWEEP --pred SWEEP [--traj SWEEP] --out DIR
 
+Options after the folders (beam=4 start=zeros) set the recogniser's test-time decoding (surgformer.evaluate).
 SWEEP folders are LOUO multiruns (or single runs) of gesture_recog, gesture_pred and traj_pred on the same data
 and arm; folds are matched by cv.fold. Per fold, on that fold's test trials:
   recognition  teacher-forced accuracy beside end-to-end (autoregressive) accuracy;
@@ -26,6 +27,7 @@ import torch
 from surgformer import segmental
 from surgformer.checkpoints import load_run
 from surgformer.data.windows import rate_step
+from surgformer.evaluate import apply_options
 from surgformer.tasks import TrajectoryPrediction
 
 
@@ -128,7 +130,9 @@ def main(argv=None) -> None:
     p.add_argument("--pred", required=True)
     p.add_argument("--traj")
     p.add_argument("--out", required=True)
-    a = p.parse_args(argv)
+    p.add_argument("options", nargs="*", help="the recogniser's test-time decoding, e.g. beam=4 start=zeros")
+    a = p.parse_intermixed_args(argv)
+    options = dict(o.split("=", 1) for o in a.options)
     stages = {"recog": _runs(a.recog, "gesture_recog"), "pred": _runs(a.pred, "gesture_pred")}
     if a.traj:
         stages["traj"] = _runs(a.traj, "traj_pred")
@@ -139,6 +143,7 @@ def main(argv=None) -> None:
 
     for fold in folds:
         loaded = {k: load_run(v[fold]) for k, v in stages.items()}
+        apply_options(loaded["recog"][0], options)
         traj = loaded.get("traj", (None, None, None))
         metrics, _ = cascade_fold(loaded["recog"][0], loaded["pred"][0], traj[0],
                                   loaded["recog"][2], loaded["pred"][2], traj[2])
@@ -146,7 +151,7 @@ def main(argv=None) -> None:
         folder = Path(a.out) / f"cv.fold={fold}"
         folder.mkdir(parents=True, exist_ok=True)
         record = {"task": "cascade", "data_task": rec["data_task"], "data_root": rec["data_root"],
-                  "arm": rec["arm"], "fold": fold, "metrics": metrics,
+                  "arm": rec["arm"], "fold": fold, "metrics": metrics, "recognizer_options": options,
                   "runs": {k: str(v[fold]) for k, v in stages.items()}}
         (folder / "metrics.json").write_text(json.dumps(record, indent=2))
         print(fold, json.dumps({k: round(v, 4) for k, v in metrics.items()}))
