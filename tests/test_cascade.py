@@ -59,7 +59,8 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
         assert r.returncode == 0, r.stderr[-3000:]
     r = subprocess.run([sys.executable, "-m", "surgformer.cascade", "--recog", str(tmp_path / "gesture_recog"),
                         "--pred", str(tmp_path / "gesture_pred"), "--traj", str(tmp_path / "traj_pred"),
-                        "--out", str(tmp_path / "cascade"), "beam=2", "start=zeros"], cwd=REPO, capture_output=True, text=True, timeout=900)
+                        "--out", str(tmp_path / "cascade"), "beam=2", "start=zeros"],
+                       cwd=REPO, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     folds = {p.parent.name: json.loads(p.read_text()) for p in (tmp_path / "cascade").glob("*/metrics.json")}
     assert set(folds) == {"cv.fold=B", "cv.fold=C"}
