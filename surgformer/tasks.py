@@ -184,12 +184,14 @@ class GestureRecognition(_Gestures):
         if not 0.0 <= scheduled_sampling <= 1.0 or int(beam) < 1:
             raise ConfigError(f"task.options.scheduled_sampling must be in [0, 1] and beam >= 1, got "
                               f"{scheduled_sampling}, {beam}")
-        if not self.autoregressive and (scheduled_sampling > 0 or beam > 1):
-            raise ConfigError("scheduled sampling and beam search need the autoregressive Transformer decoder")
+        if not self.autoregressive and scheduled_sampling > 0:
+            raise ConfigError("scheduled sampling needs the autoregressive Transformer decoder")
         if self.autoregressive and not self.net.causal:
             raise ConfigError("gesture_recog needs model.causal=true: without the look-ahead mask teacher "
                               "forcing shows the decoder the very labels it must output")
-        self.start, self.p_sample, self.beam = start, float(scheduled_sampling), int(beam)
+        # beam search applies where labels are fed back: the parallel decoder and the taggers decode in one pass
+        self.start, self.p_sample = start, float(scheduled_sampling)
+        self.beam = int(beam) if self.autoregressive else 1
         self.start_vec = nn.Parameter(torch.zeros(self.n_classes), requires_grad=start == "learned")
 
     @property

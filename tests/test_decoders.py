@@ -49,6 +49,7 @@ def test_beam_width_one_is_greedy_and_wider_beams_score_at_least_as_well():
 
 
 def test_parallel_decoder_never_sees_labels():
+    assert _recog(decoder="parallel", beam=3).beam == 1  # one pass: nothing for a beam to search
     m = _recog(decoder="parallel")
     b = _batch()
     labels, probs = m.predict(b["k"], m.start_vector(4))
@@ -74,7 +75,6 @@ def test_scheduled_sampling_feeds_the_models_own_labels():
 
 
 @pytest.mark.parametrize("options, match", [
-    ({"decoder": "parallel", "beam": 3}, "autoregressive"),
     ({"decoder": "sideways"}, "decoder"),
     ({"scheduled_sampling": 1.5}, "scheduled_sampling"),
     ({"model": {"name": "gru"}}, "model.name"),
