@@ -45,12 +45,13 @@ class Attention(nn.Module):
         """[B,T,d] -> [B,h,T,d/h], without shape arithmetic (a traced graph then has no size ops)."""
         return x.unflatten(-1, (self.h, -1)).transpose(1, 2)
 
-    def qkv(self, x: torch.Tensor, q_scale: float = 1.0):
-        """Self-attention's q/k/v in one fused projection (one constant weight once traced and frozen);
-        q_scale folds the attention scale into the query weights."""
-        w = torch.cat((self.q.weight * q_scale, self.k.weight, self.v.weight))
-        b = torch.cat((self.q.bias * q_scale, self.k.bias, self.v.bias))
-        return F.linear(x, w, b).chunk(3, -1)
+    def fused(self, q_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Self-attention's q/k/v weights as one projection; q_scale folds the attention scale into the query."""
+        return (torch.cat((self.q.weight * q_scale, self.k.weight, self.v.weight)),
+                torch.cat((self.q.bias * q_scale, self.k.bias, self.v.bias)))
+
+    def qkv(self, x: torch.Tensor):
+        return F.linear(x, *self.fused()).chunk(3, -1)
 
     def forward(self, x, kv=None, causal=False):
         """x [B,T,d] attends to kv (default x): training and full-sequence decoding."""
@@ -68,14 +69,17 @@ class Attention(nn.Module):
         folded into the batch (3-D tensors, plain bmm) and keys cached transposed ([B*h, d/h, T]), so a traced
         step carries no shape arithmetic and no per-step reshaping of the cache."""
         dh = self.q.in_features // self.h
-        if memory is None:  # the attention scale rides on the query weights (frozen into them when traced)
-            q, k, v = self.qkv(x, self.scale)
+        if "w" not in cache:  # the attention scale rides on the query weights, built once per decode
+            cache["w"], cache["b"] = (self.fused(self.scale) if memory is None else
+                                      (self.q.weight * self.scale, self.q.bias * self.scale))
+        if memory is None:
+            q, k, v = F.linear(x, cache["w"], cache["b"]).chunk(3, -1)
             k, v = k.reshape(-1, dh, 1), v.reshape(-1, 1, dh)
             if "k" in cache:
                 k, v = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 1)
             cache["k"], cache["v"] = k, v
         else:
-            q = F.linear(x, self.q.weight * self.scale, self.q.bias * self.scale)
+            q = F.linear(x, cache["w"], cache["b"])
             if "k" not in cache:  # [B,T,d] -> [B*h, d/h, T] and [B*h, T, d/h], contiguous once
                 cache["k"] = self.heads(self.k(memory)).transpose(-2, -1).flatten(0, 1).contiguous()
                 cache["v"] = self.heads(self.v(memory)).flatten(0, 1).contiguous()
