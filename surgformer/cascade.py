@@ -27,23 +27,14 @@ import torch
 from surgformer import segmental
 from surgformer.checkpoints import load_run
 from surgformer.data.windows import rate_step
-from surgformer.evaluate import apply_options
+from surgformer.evaluate import apply_options, run_test
 from surgformer.tasks import TrajectoryPrediction
 
 
-@torch.no_grad()
 def recognise(recog, dm) -> tuple[dict[int, np.ndarray], dict]:
     """Online labels per test trial (index -> labels at the recogniser's rate, NONE before the first window)
-    and the recognition metrics."""
-    recog.outputs, correct_tf, correct, n = {}, 0, 0, 0
-    for i, batch in enumerate(dm.test_dataloader()):
-        y = batch["g_obs"]
-        labels, probs = recog.predict(batch["k"], recog.start_vector(len(y), torch.Generator().manual_seed(i)))
-        recog.keep("test", batch, probs=probs)
-        correct += int((labels == y).sum())
-        if recog.autoregressive:
-            correct_tf += int((recog.net(batch["k"], recog.teacher_input(batch)).argmax(-1) == y).sum())
-        n += y.numel()
+    and the recognition metrics, from the recogniser's own test loop."""
+    m = run_test(recog, dm)
     o = recog.test_outputs()
     steps = np.arange(o["probs"].shape[1])
     online = {}
@@ -51,9 +42,9 @@ def recognise(recog, dm) -> tuple[dict[int, np.ndarray], dict]:
         sel = o["trial"] == t
         length = int(dm.seqs.offsets[t + 1] - dm.seqs.offsets[t])
         online[int(t)] = segmental.frame_labels(o["t"][sel][:, None] + steps, o["probs"][sel], length)[0]
-    metrics = {"recog/end_to_end/acc": correct / n}
-    if recog.autoregressive:
-        metrics["recog/teacher_forced/acc"] = correct_tf / n
+    metrics = {"recog/end_to_end/acc": m["test/acc"]}
+    if "test/acc_teacher_forced" in m:
+        metrics["recog/teacher_forced/acc"] = m["test/acc_teacher_forced"]
     return online, metrics
 
 

@@ -37,15 +37,20 @@ def apply_options(module, options: dict[str, str]) -> None:
         module.hparams[key] = value
 
 
+def run_test(module, dm) -> dict[str, float]:
+    """The module's own test loop on dm's test split (its outputs stay in module.test_outputs())."""
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, accelerator="cpu")
+    trainer.test(module, datamodule=dm, verbose=False)
+    return module.final_test_metrics
+
+
 def evaluate_run(run: Path, out: Path, options: dict[str, str]) -> dict:
     from surgformer.training import _trial_outputs
 
     module, rec, dm = load_run(run)
     apply_options(module, options)
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, accelerator="cpu")
-    trainer.test(module, datamodule=dm, verbose=False)
-    metrics = {**module.final_test_metrics, **baselines(dm, rec["task"])}
+    metrics = {**run_test(module, dm), **baselines(dm, rec["task"])}
     out.mkdir(parents=True, exist_ok=True)
     extra, figures = _trial_outputs(module, dm, rec["task"], out)
     plt.close("all")

@@ -168,7 +168,9 @@ class GestureRecognition(_Gestures):
     """K[t+1..t+T] -> G[t+1..t+T]. The paper's decoder: teacher forcing in training (decoder input G[t..t+T-1]);
     at test the first decoder input is a start vector and each prediction is fed back (autoregressive, cached
     keys/values). Beyond the paper (task.options): scheduled sampling in training, beam search at test, and a
-    parallel decoder (no label input, one pass); LSTM/BiLSTM/TCN models tag each frame from the kinematics."""
+    parallel decoder (no label input, one pass); LSTM/BiLSTM/TCN models tag each frame from the kinematics.
+    The keyword defaults are the paper's recipe (random start, greedy); conf/task/gesture_recog.yaml sets the
+    recommended zeros start and beam 4 (docs/knot_tying_louo.md), +experiment=paper_recog_* the paper's."""
 
     NAME = "gesture_recog"
     ALIGNED = True
