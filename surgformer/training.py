@@ -102,7 +102,8 @@ def train(cfg: DictConfig) -> float:
     logger.experiment.flush()  # on disk when train() returns, not when the writer's thread gets to it
     record = {
         "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
-        "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name, "fold": cfg.cv.get("fold") if cfg.cv.name == "louo" else None,
+        "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name,
+        "fold": str(cfg.cv.fold) if cfg.cv.name in ("louo", "loso") else None,
         "split": dm.description, "seed": seed, "metrics": metrics,
         "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
         "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
@@ -193,6 +194,14 @@ def louo_users(data: DictConfig) -> str:
     return ",".join(users)
 
 
+def loso_trials(data: DictConfig) -> str:
+    """Resolver for LOSO sweeps: the trial numbers (JIGSAWS' super trials) present in the configured data."""
+    d = OmegaConf.to_container(data, resolve=True)
+    trials = load_data(d["root"], d["task"], d.get("cache_dir"), d.get("use_cache", True), d.get("synthetic"),
+                       d.get("max_bad_fraction", 0.05)).trials
+    return ",".join(str(n) for n in sorted({t.number for t in trials}))
+
+
 def unique_dir(base: str) -> str:
     """Resolver: `base`, or `base-2`, `base-3`..., created atomically so two sweeps never share a folder."""
     for i in range(1, 10_000):
@@ -220,8 +229,8 @@ def divisors(d: int) -> str:
     return ",".join(str(k) for k in range(1, int(d) + 1) if int(d) % k == 0)
 
 
-for _name, _fn in (("louo_users", louo_users), ("unique_dir", unique_dir), ("divisors", divisors),
-                   ("job_dir", job_dir)):
+for _name, _fn in (("louo_users", louo_users), ("loso_trials", loso_trials), ("unique_dir", unique_dir),
+                   ("divisors", divisors), ("job_dir", job_dir)):
     if not OmegaConf.has_resolver(_name):
         OmegaConf.register_new_resolver(_name, _fn, use_cache=True)
 

@@ -158,6 +158,15 @@ def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
     assert not (tmp_path / "outputs").exists()
 
 
+def test_loso_multirun_sweeps_the_trial_numbers_present(tmp_path):
+    sweep = _sweep(tmp_path, "+experiment=loso")  # 3 users x 2 trials: trial numbers 1 and 2
+    recs = _records(sweep)
+    assert sorted(r["fold"] for r in recs.values()) == ["1", "2"]
+    for r in recs.values():
+        assert r["cv"] == "loso" and r["split"].startswith(f"LOSO: test trial {r['fold']} of every user (3 trials)")
+    assert "| 2 |" in (sweep / "report.md").read_text()  # one configuration, 2 folds
+
+
 PAPER_SETTINGS = {  # SPEC.md's table: task, arm, rate, N, h_enc, h_dec, epochs
     "recog_mtm": ("gesture_recog", "mtm", 30, 1, 1, 1, 15), "recog_psm": ("gesture_recog", "psm", 30, 1, 1, 1, 15),
     "pred_mtm": ("gesture_pred", "mtm", 10, 4, 1, 4, 40), "pred_psm": ("gesture_pred", "psm", 10, 4, 1, 4, 40),

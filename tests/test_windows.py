@@ -6,7 +6,7 @@ import torch
 
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.data.jigsaws import DataError, load_task
-from surgformer.data.windows import Sequences, WindowSpec, holdout_split, louo_split, samples
+from surgformer.data.windows import Sequences, WindowSpec, holdout_split, leave_out_split, louo_split, samples
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +81,23 @@ def test_unknown_fold_is_an_error(data):
     seqs = Sequences.from_trials(data.trials, "mtm", 10)
     with pytest.raises(DataError, match=r"cv.fold='Z'.*users present: \['B'"):
         louo_split(seqs, WindowSpec(0, 10, 10), "Z", 0.1, 0)
+
+
+def test_loso_tests_one_trial_number_of_every_user_and_trains_on_the_others(data):
+    seqs = Sequences.from_trials(data.trials, "mtm", 10)
+    spec = WindowSpec(0, 10, 10)
+    split = leave_out_split(seqs, spec, "trial", "2", 0.2, 0)
+    numbers, users = np.array(seqs.numbers), np.array(seqs.users)
+    test = set(seqs.trial_of(split.test))
+    assert test == {i for i, n in enumerate(seqs.numbers) if n == 2}
+    assert set(users[list(test)]) == set(seqs.users)  # every surgeon is in the test (and in training)
+    assert set(users[seqs.trial_of(split.train)]) == set(seqs.users)
+    for part in (split.train, split.val):
+        assert 2 not in set(numbers[seqs.trial_of(part)])
+    assert len(split.val) and not set(seqs.trial_of(split.val)) & set(seqs.trial_of(split.train))
+    assert "LOSO: test trial 2" in split.description
+    with pytest.raises(DataError, match=r"cv.fold='9' is not a trial number.*present: \['1', '2'"):
+        leave_out_split(seqs, spec, "trial", "9", 0.1, 0)
 
 
 def test_holdout_is_the_papers_shuffled_70_30(data):

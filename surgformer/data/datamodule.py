@@ -16,7 +16,7 @@ from surgformer.data.windows import (
     WindowDataset,
     WindowSpec,
     holdout_split,
-    louo_split,
+    leave_out_split,
 )
 
 
@@ -52,13 +52,14 @@ class WindowDataModule(L.LightningDataModule):
         self.data = load_data(self.root, self.task, **self.load_kw)
         seqs = self.seqs = Sequences.from_trials(self.data.trials, self.arm, self.hz)
         cv = self.cv
-        if cv["name"] == "louo":
-            self.split = louo_split(seqs, self.spec, str(cv["fold"]), cv.get("val_frac", 0.0), self.seed)
+        if cv["name"] in ("louo", "loso"):
+            self.split = leave_out_split(seqs, self.spec, "user" if cv["name"] == "louo" else "trial",
+                                         str(cv["fold"]), cv.get("val_frac", 0.0), self.seed)
         elif cv["name"] == "holdout":
             self.split = holdout_split(seqs, self.spec, cv.get("train_frac", 0.7), cv.get("val_frac", 0.0),
                                        self.seed)
         else:
-            raise DataError(f"cv.name must be 'louo' or 'holdout', got {cv['name']!r}")
+            raise DataError(f"cv.name must be 'louo', 'loso' or 'holdout', got {cv['name']!r}")
         for part in ("train", "test"):
             if len(getattr(self.split, part)) == 0:
                 raise DataError(f"{self.split.description}: no {part} window of {self.spec.span} samples at "

@@ -52,6 +52,7 @@ class Sequences:
     offsets: np.ndarray  # int64 [n_trials + 1]
     names: list[str]
     users: list[str]
+    numbers: list[int]  # the trial number of each name (B003 -> 3): JIGSAWS' super trial
 
     @classmethod
     def from_trials(cls, trials: list[Trial], arm: str, hz: int) -> Sequences:
@@ -64,6 +65,7 @@ class Sequences:
             offsets=np.cumsum([0] + [len(f) for f in feats]),
             names=[t.name for t in trials],
             users=[t.user for t in trials],
+            numbers=[t.number for t in trials],
         )
 
     def trial_of(self, starts: np.ndarray) -> np.ndarray:
@@ -91,18 +93,27 @@ class Split:
     description: str
 
 
-def louo_split(seqs: Sequences, spec: WindowSpec, fold: str, val_frac: float, seed: int) -> Split:
-    users = sorted(set(seqs.users))
-    if fold not in users:
-        raise DataError(f"cv.fold={fold!r} is not a user of this data; users present: {users}")
-    test = [i for i, u in enumerate(seqs.users) if u == fold]
-    rest = [i for i, u in enumerate(seqs.users) if u != fold]
-    # validation trials come from the training users only, whole trials, so validation is not optimistic
+def leave_out_split(seqs: Sequences, spec: WindowSpec, by: str, fold: str, val_frac: float, seed: int) -> Split:
+    """LOUO (by="user": test every trial of user `fold`) or LOSO (by="trial": test every user's trial number
+    `fold`, JIGSAWS' super trial out: the surgeons are seen in training, the test trials are not)."""
+    groups = [str(g) for g in (seqs.users if by == "user" else seqs.numbers)]
+    present = sorted(set(groups), key=lambda g: (len(g), g))
+    kind = "user" if by == "user" else "trial number"
+    if str(fold) not in present:
+        raise DataError(f"cv.fold={fold!r} is not a {kind} of this data; {kind}s present: {present}")
+    test = [i for i, g in enumerate(groups) if g == str(fold)]
+    rest = [i for i, g in enumerate(groups) if g != str(fold)]
+    # validation trials come from the training trials only, whole trials, so validation is not optimistic
     n_val = min(len(rest) - 1, int(round(val_frac * len(rest)))) if val_frac > 0 else 0
     perm = np.random.default_rng(seed).permutation(rest)
     val, train = sorted(perm[:n_val].tolist()), sorted(perm[n_val:].tolist())
+    what = f"LOUO: test user {fold}" if by == "user" else f"LOSO: test trial {fold} of every user"
     return Split(seqs.starts(spec.span, train), seqs.starts(spec.span, val), seqs.starts(spec.span, test),
-                 f"LOUO: test user {fold} ({len(test)} trials), {len(train)} train / {len(val)} val trials")
+                 f"{what} ({len(test)} trials), {len(train)} train / {len(val)} val trials")
+
+
+def louo_split(seqs: Sequences, spec: WindowSpec, fold: str, val_frac: float, seed: int) -> Split:
+    return leave_out_split(seqs, spec, "user", fold, val_frac, seed)
 
 
 def holdout_split(seqs: Sequences, spec: WindowSpec, train_frac: float, val_frac: float, seed: int) -> Split:
