@@ -108,8 +108,9 @@ def aggregate(jobs: list[Job]) -> list[dict]:
         for m in metrics:
             values = [j.record["metrics"][m] for j in members if m in j.record["metrics"]]
             row["mean"][m], row["std"][m] = _mean_std(values)
-        real = members[0].record.get("data_root") != "synthetic"  # the paper's figures are for real Suturing
-        row["paper"] = PAPER.get((row["task"], row["arm"]), {}) if real else {}
+        # the paper's figures are LOUO means on real Suturing: not beside synthetic, LOSO or holdout results
+        comparable = members[0].record.get("data_root") != "synthetic" and members[0].record.get("cv", "louo") == "louo"
+        row["paper"] = PAPER.get((row["task"], row["arm"]), {}) if comparable else {}
         rows.append(row)
     return rows
 

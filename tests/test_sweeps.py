@@ -195,6 +195,15 @@ def _fake_job(sweep: Path, row: str, fold: str, metrics: dict):
                                                   "data_root": "/data", "fold": fold, "metrics": metrics}))
 
 
+def test_paper_figures_stand_only_beside_real_louo_results():
+    rec = {"task": "gesture_pred", "arm": "mtm", "data_task": "Knot_Tying", "data_root": "/data", "fold": "1",
+           "metrics": {"test/acc": 0.5}}
+    paper = {(cv, root): aggregate([Job("j", "done", {}, {**rec, "cv": cv, "data_root": root})])[0]["paper"]
+             for cv in ("louo", "loso", "holdout") for root in ("/data", "synthetic")}
+    assert paper.pop(("louo", "/data")) == {"test/acc": 0.846}
+    assert all(p == {} for p in paper.values())
+
+
 def test_paper_tables_put_fold_means_beside_the_papers_numbers(tmp_path):
     from surgformer.report import AXES, paper_tables
 
