@@ -149,21 +149,24 @@ def bench_streaming(cache: str, frames: int = 900) -> dict:
         for task in TASKS:
             module, _ = _module_and_data(task, cache)
             s = Streamer(module)
-            for i, frame in enumerate(trial.kinematics[:60]):  # warm-up: TorchScript optimises on early calls
+
+            def inputs(i, s=s):  # frame i's true gesture and (trajectory) the next second's gestures
                 fut = trial.labels[i + 3: i + 3 + 3 * s.spec.pred: 3]
-                s.step(frame, gesture=int(trial.labels[i]), future=fut if len(fut) == s.spec.pred else None)
+                return {"gesture": int(trial.labels[i]), "future": fut if len(fut) == s.spec.pred else None}
+
+            for i, frame in enumerate(trial.kinematics[:60]):  # warm-up: TorchScript optimises on early calls
+                s.step(frame, **inputs(i))
             s.reset()
             s.frames = 0
             lat = []
             gc.collect()
             gc.disable()  # as a real-time loop would: no cyclic-GC pause inside a frame (refcounting still frees)
             for i, frame in enumerate(trial.kinematics[:frames]):
-                fut = trial.labels[i + 3: i + 3 + 3 * s.spec.pred: 3]
+                kw = inputs(i)
                 t = time.perf_counter()
-                r = s.step(frame, gesture=int(trial.labels[i]), future=fut if len(fut) == s.spec.pred else None)
+                r = s.step(frame, **kw)
                 if r is not None:
                     lat.append((time.perf_counter() - t) * 1000)
-            gc.enable()
             lat = np.array(lat)
             out[task] = {"outputs": len(lat), "p50_ms": round(float(np.percentile(lat, 50)), 3),
                          "p99_ms": round(float(np.percentile(lat, 99)), 3)}

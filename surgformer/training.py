@@ -186,20 +186,20 @@ def _find_done(root: Path, key: str) -> Path | None:
     return None
 
 
+def _configured_data(data: DictConfig):
+    d = OmegaConf.to_container(data, resolve=True)
+    return load_data(d["root"], d["task"], d.get("cache_dir"), d.get("use_cache", True), d.get("synthetic"),
+                     d.get("max_bad_fraction", 0.05))
+
+
 def louo_users(data: DictConfig) -> str:
     """Resolver for LOUO sweeps: the users present in the configured data, as a Hydra choice list."""
-    d = OmegaConf.to_container(data, resolve=True)
-    users = load_data(d["root"], d["task"], d.get("cache_dir"), d.get("use_cache", True), d.get("synthetic"),
-                      d.get("max_bad_fraction", 0.05)).users
-    return ",".join(users)
+    return ",".join(_configured_data(data).users)
 
 
 def loso_trials(data: DictConfig) -> str:
     """Resolver for LOSO sweeps: the trial numbers (JIGSAWS' super trials) present in the configured data."""
-    d = OmegaConf.to_container(data, resolve=True)
-    trials = load_data(d["root"], d["task"], d.get("cache_dir"), d.get("use_cache", True), d.get("synthetic"),
-                       d.get("max_bad_fraction", 0.05)).trials
-    return ",".join(str(n) for n in sorted({t.number for t in trials}))
+    return ",".join(str(n) for n in sorted({t.number for t in _configured_data(data).trials}))
 
 
 def unique_dir(base: str) -> str:

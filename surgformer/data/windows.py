@@ -97,12 +97,13 @@ def leave_out_split(seqs: Sequences, spec: WindowSpec, by: str, fold: str, val_f
     """LOUO (by="user": test every trial of user `fold`) or LOSO (by="trial": test every user's trial number
     `fold`, JIGSAWS' super trial out: the surgeons are seen in training, the test trials are not)."""
     groups = [str(g) for g in (seqs.users if by == "user" else seqs.numbers)]
-    present = sorted(set(groups), key=lambda g: (len(g), g))
+    present = sorted(set(groups), key=lambda g: (len(g), g))  # numerically for trial numbers
     kind = "user" if by == "user" else "trial number"
     if str(fold) not in present:
         raise DataError(f"cv.fold={fold!r} is not a {kind} of this data; {kind}s present: {present}")
-    test = [i for i, g in enumerate(groups) if g == str(fold)]
-    rest = [i for i, g in enumerate(groups) if g != str(fold)]
+    fold = str(fold)
+    test = [i for i, g in enumerate(groups) if g == fold]
+    rest = [i for i, g in enumerate(groups) if g != fold]
     # validation trials come from the training trials only, whole trials, so validation is not optimistic
     n_val = min(len(rest) - 1, int(round(val_frac * len(rest)))) if val_frac > 0 else 0
     perm = np.random.default_rng(seed).permutation(rest)
