@@ -148,21 +148,42 @@ def _side_by_side(rows: list[dict]) -> list[str]:
     return lines
 
 
-def _by_gesture(row: dict) -> list[str]:
-    """Trajectory error by the gesture performed at the predicted step, mean over folds."""
-    gestures = sorted({m.split("/")[2] for m in row["mean"] if m.startswith("test/by_gesture/")},
-                      key=lambda g: int(g[1:]))
+def _gestures(row: dict) -> list[str]:
+    return sorted({m.split("/")[2] for m in row["mean"] if m.startswith("test/by_gesture/")}, key=lambda g: int(g[1:]))
+
+
+def _by_gesture_png(i: int) -> str:
+    return f"by_gesture_{i}.png"
+
+
+def _by_gesture(row: dict, i: int) -> list[str]:
+    """Trajectory error by the gesture performed at the predicted step, mean over folds (plot: write_report)."""
+    gestures, m = _gestures(row), row["mean"]
     if not gestures:
         return []
     lines = ["By gesture performed at the last predicted step (mean over folds; mm):", "",
              "| gesture | windows | MAE d | RMSE d | constant position MAE d |", "|---|---|---|---|---|"]
     for g in gestures:
-        m = row["mean"]
         lines.append(f"| {g} | {m.get(f'test/by_gesture/{g}/windows', 0):.0f} | "
                      f"{m.get(f'test/by_gesture/{g}/mae_d', float('nan')):.3f} | "
                      f"{m.get(f'test/by_gesture/{g}/rmse_d', float('nan')):.3f} | "
                      f"{m.get(f'baseline/by_gesture/{g}/constant_position/mae_d', float('nan')):.3f} |")
-    return lines + [""]
+    return lines + ["", f"![MAE d by gesture]({_by_gesture_png(i)})", ""]
+
+
+def _plot_by_gesture(sweep_dir: Path, rows: list[dict]) -> None:
+    from surgformer import plots
+
+    for i, row in enumerate(rows):
+        gestures, m = _gestures(row), row["mean"]
+        if gestures:
+            fig = plots.per_gesture_errors(
+                [int(g[1:]) for g in gestures], [m[f"test/by_gesture/{g}/mae_d"] for g in gestures],
+                [m.get(f"baseline/by_gesture/{g}/constant_position/mae_d", float("nan")) for g in gestures],
+                [round(m.get(f"test/by_gesture/{g}/windows", 0)) for g in gestures], "MAE d",
+                f"{row['data_task']} ({row['arm']}), mean over {row['n_folds']} fold(s); n: windows per fold")
+            fig.savefig(sweep_dir / _by_gesture_png(i), dpi=120)
+            plots.plt.close(fig)
 
 
 def render(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
@@ -172,7 +193,7 @@ def render(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
     lines.append("")
     if len(rows) > 1:
         lines += _side_by_side(rows)
-    for row in rows:
+    for i, row in enumerate(rows):
         lines += [f"## {row['config']}", "",
                   f"{row['task']} on {row['data_task']} ({row['arm']}), {row['n_folds']} fold(s): "
                   f"{', '.join(row['folds'])}", "",
@@ -189,7 +210,7 @@ def render(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
             vals = [f"{j.record['metrics'].get(m, float('nan')):.4f}" for m in cols]
             lines.append(f"| {j.record.get('fold')} | " + " | ".join(vals) + " |")
         lines.append("")
-        lines += _by_gesture(row)
+        lines += _by_gesture(row, i)
     problems = [j for j in jobs if j.status != "done"]
     if problems:
         lines += ["## Not averaged in", ""]
@@ -223,6 +244,7 @@ def write_report(sweep_dir: str | Path) -> tuple[Path, Path]:
     rows = aggregate(jobs)
     md = sweep_dir / "report.md"
     md.write_text(render(sweep_dir, jobs, rows))
+    _plot_by_gesture(sweep_dir, rows)
     csv_path = sweep_dir / "report.csv"
     metrics = sorted({m for r in rows for m in r["mean"]})
     with open(csv_path, "w", newline="") as f:

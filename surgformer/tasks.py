@@ -169,8 +169,9 @@ class GestureRecognition(_Gestures):
     at test the first decoder input is a start vector and each prediction is fed back (autoregressive, cached
     keys/values). Beyond the paper (task.options): scheduled sampling in training, beam search at test, and a
     parallel decoder (no label input, one pass); LSTM/BiLSTM/TCN models tag each frame from the kinematics.
-    The keyword defaults are the paper's recipe (random start, greedy); conf/task/gesture_recog.yaml sets the
-    recommended zeros start and beam 4 (docs/knot_tying_louo.md), +experiment=paper_recog_* the paper's."""
+    The keyword defaults are the paper's recipe (autoregressive, random start, greedy); conf/task/gesture_recog.yaml
+    sets the recommended parallel decoder (and, for the autoregressive one, zeros start and beam 4; measured in
+    docs/knot_tying_louo.md), +experiment=paper_recog_* the paper's."""
 
     NAME = "gesture_recog"
     ALIGNED = True

@@ -54,7 +54,9 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
             "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=8", "data.arm=psm", "model.N=1",
             "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false"]
     for task in ("gesture_recog", "gesture_pred", "traj_pred"):
-        r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}"], cwd=tmp_path,
+        # an autoregressive recogniser, so the cascade's test-time decoding options below apply
+        extra = ["task.options.decoder=autoregressive"] if task == "gesture_recog" else []
+        r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}", *extra], cwd=tmp_path,
                            capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr[-3000:]
     r = subprocess.run([sys.executable, "-m", "surgformer.cascade", "--recog", str(tmp_path / "gesture_recog"),

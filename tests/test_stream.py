@@ -22,11 +22,14 @@ ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.limit_t
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
     out = {}
-    for task, arm in (("gesture_recog", "psm"), ("gesture_pred", "psm"), ("traj_pred", "psm")):
-        d = tmp_path_factory.mktemp(task)
-        training.train(compose_cfg(*TINY, *ONE, f"task={task}", f"data.arm={arm}", "model.N=1",
+    # recognition twice: the default parallel decoder and the paper's autoregressive one (cached decoding)
+    for key, task, extra in (("gesture_recog", "gesture_recog", []),
+                             ("gesture_recog_ar", "gesture_recog", ["task.options.decoder=autoregressive"]),
+                             ("gesture_pred", "gesture_pred", []), ("traj_pred", "traj_pred", [])):
+        d = tmp_path_factory.mktemp(key)
+        training.train(compose_cfg(*TINY, *ONE, f"task={task}", "data.arm=psm", "model.N=1", *extra,
                                    output_dir=d))
-        out[task] = d / "checkpoints" / "last.ckpt"
+        out[key] = d / "checkpoints" / "last.ckpt"
     return out
 
 
@@ -42,26 +45,30 @@ def _offline(module, trial, hz):
     return k, p, torch.from_numpy(seqs.labels)
 
 
-def _stream_recognition(ckpts, trial, frames=150):
-    s = Streamer.from_checkpoint(ckpts["gesture_recog"])
+def _stream_recognition(ckpt, trial, frames=150):
+    s = Streamer.from_checkpoint(ckpt)
     outs = [s.step(f) for f in trial.kinematics[:frames]]
     T = s.spec.obs
     assert all(o is None for o in outs[: T - 1]) and all(o is not None for o in outs[T - 1:])
     k, _, _ = _offline(s.m, trial, 30)
     k = k[:frames]
     windows = k.unfold(0, T, 1).permute(0, 2, 1)  # window ending at frame i = row i - T + 1
-    offline = s.m.decode(windows, s.start.expand(len(windows), -1))[:, -1].softmax(-1)
+    logits = s.m.decode(windows, s.start.expand(len(windows), -1)) if s.m.autoregressive else \
+        s.m.parallel_logits(windows)
+    offline = logits[:, -1].softmax(-1)
     online = torch.from_numpy(np.stack([o["probs"] for o in outs[T - 1:]]))
     torch.testing.assert_close(online, offline, atol=1e-5, rtol=0)
 
 
-def test_recognition_stream_equals_offline_synthetic(ckpts, synthetic_root):
-    _stream_recognition(ckpts, _trial(synthetic_root))
+@pytest.mark.parametrize("key", ["gesture_recog", "gesture_recog_ar"])
+def test_recognition_stream_equals_offline_synthetic(ckpts, synthetic_root, key):
+    _stream_recognition(ckpts[key], _trial(synthetic_root))
 
 
-def test_recognition_stream_equals_offline_real_trial(ckpts, shared_root):
+@pytest.mark.parametrize("key", ["gesture_recog", "gesture_recog_ar"])
+def test_recognition_stream_equals_offline_real_trial(ckpts, shared_root, key):
     trial = load_task(shared_root, "Knot_Tying").trials[0]
-    _stream_recognition(ckpts, trial)
+    _stream_recognition(ckpts[key], trial)
 
 
 def test_prediction_and_trajectory_streams_equal_offline(ckpts, synthetic_root):
@@ -159,9 +166,9 @@ def test_pickled_object_payload_is_refused(ckpts, tmp_path, monkeypatch):
     assert not (tmp_path / "PWNED").exists()
 
 
-@pytest.mark.parametrize("task", ["gesture_recog", "gesture_pred", "traj_pred"])
-def test_torchscript_export_parity(ckpts, tmp_path, task):
-    m = load_module(ckpts[task])
+@pytest.mark.parametrize("key", ["gesture_recog", "gesture_recog_ar", "gesture_pred", "traj_pred"])
+def test_torchscript_export_parity(ckpts, tmp_path, key):
+    m = load_module(ckpts[key])
     traced = export_torchscript(m, tmp_path / "m.pt")
     loaded = torch.jit.load(str(tmp_path / "m.pt"))
     torch.manual_seed(1)

@@ -231,3 +231,17 @@ def test_compare_puts_separate_sweeps_side_by_side(tmp_path):
     assert "| paper_recog_mtm | 2 | 0.5000 ± 0.1414 |" in text and "| paper_recog_psm | 2 | 0.8000 ± 0.1414 |" in text
     only_c = compare([tmp_path / "paper_recog_mtm", tmp_path / "paper_recog_psm"], folds="C")
     assert "| paper_recog_mtm | 1 | 0.6000 ± 0.0000 |" in only_c and "| paper_recog_psm | 1 | 0.9000" in only_c
+
+
+def test_report_breaks_trajectory_error_down_by_gesture_with_a_plot(tmp_path):
+    for fold, (g1, g2) in (("B", (2.0, 5.0)), ("C", (4.0, 7.0))):
+        _fake_job(tmp_path, "traj_psm", fold, {"test/mae_d": 3.0, "test/by_gesture/G1/mae_d": g1,
+                                                "test/by_gesture/G11/mae_d": g2, "test/by_gesture/G1/rmse_d": 9.0,
+                                                "test/by_gesture/G1/windows": 10, "test/by_gesture/G11/windows": 20,
+                                                "baseline/by_gesture/G1/constant_position/mae_d": 1.5})
+    md, _ = write_report(tmp_path / "paper_traj_psm")
+    text = md.read_text()
+    # fold means per gesture, numerically ordered (G1 before G11), the plot beside the table
+    assert "| G1 | 10 | 3.000 | 9.000 | 1.500 |\n| G11 | 20 | 6.000 | nan | nan |" in text
+    assert "![MAE d by gesture](by_gesture_0.png)" in text
+    assert (tmp_path / "paper_traj_psm" / "by_gesture_0.png").stat().st_size > 1000

@@ -26,7 +26,8 @@ def _metrics(path):
 
 
 @pytest.mark.parametrize("task, extra", [
-    ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20"]),
+    ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20",
+                       "task.options.decoder=autoregressive"]),
     ("gesture_pred", ["trainer.max_epochs=2", "model.N=1"]),
     ("traj_pred", ["trainer.max_epochs=2"]),
     ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20", "model=tcn"]),
@@ -58,7 +59,7 @@ def test_run_directory(tmp_path, task, extra):
         trials = json.loads((tmp_path / "trials.json").read_text())
         assert trials and len(list((tmp_path / "plots").glob(f"{task}_*.png"))) == len(trials)
     if task == "gesture_recog":  # teacher forcing exists only for the autoregressive Transformer
-        assert ("test/acc_teacher_forced" in rec["metrics"]) == ("model=tcn" not in extra)
+        assert ("test/acc_teacher_forced" in rec["metrics"]) == ("task.options.decoder=autoregressive" in extra)
     assert (tmp_path / "config.yaml").is_file()
     assert {p.name for p in (tmp_path / "checkpoints").iterdir()} >= {"last.ckpt", "best.ckpt"}
     assert list((tmp_path / "plots").glob(f"{task}_Suturing_B*.png"))

@@ -9,6 +9,7 @@ cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
 task:
   options:
+    decoder: autoregressive  # the paper's decoder, fed its own previous labels at test
     start: random            # the paper's random start vector R
     beam: 1                  # and greedy decoding
 data:
