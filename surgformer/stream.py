@@ -5,8 +5,8 @@
         out = s.step(frame)            # None while the first window fills (and between 10 Hz samples)
 
 The streamer keeps the rolling window, the decimation to the model's rate and the training normalisation (all
-carried by the checkpoint). Each frame normalises only the new row; recognition decodes autoregressively with
-cached keys/values. `Pipeline` chains recognition -> prediction -> trajectory so each stage is fed the previous
+carried by the checkpoint). Each frame normalises only the new row; recognition runs the parallel decoder in one
+pass, or the paper's autoregressive one greedily with cached keys/values. `Pipeline` chains recognition -> prediction -> trajectory so each stage is fed the previous
 stage's estimates (the paper's future work). Checkpoints load with `torch.load(weights_only=True)`.
 
 Replay a recorded trial: `python -m surgformer.stream --ckpt PATH --replay KINEMATICS_FILE [--realtime]`.
