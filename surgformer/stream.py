@@ -6,8 +6,9 @@
 
 The streamer keeps the rolling window, the decimation to the model's rate and the training normalisation (all
 carried by the checkpoint). Each frame normalises only the new row; recognition runs the parallel decoder in one
-pass, or the paper's autoregressive one greedily with cached keys/values. `Pipeline` chains recognition -> prediction -> trajectory so each stage is fed the previous
-stage's estimates (the paper's future work). Checkpoints load with `torch.load(weights_only=True)`.
+pass, or the paper's autoregressive one greedily with cached keys/values. `Pipeline` chains recognition ->
+prediction -> trajectory so each stage is fed the previous stage's estimates (the paper's future work).
+Checkpoints load with `torch.load(weights_only=True)`.
 
 Replay a recorded trial: `python -m surgformer.stream --ckpt PATH --replay KINEMATICS_FILE [--realtime]`.
 """
