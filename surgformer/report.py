@@ -178,7 +178,7 @@ def _plot_by_gesture(sweep_dir: Path, rows: list[dict]) -> None:
         gestures, m = _gestures(row), row["mean"]
         if gestures:
             fig = plots.per_gesture_errors(
-                [int(g[1:]) for g in gestures], [m[f"test/by_gesture/{g}/mae_d"] for g in gestures],
+                [int(g[1:]) for g in gestures], [m.get(f"test/by_gesture/{g}/mae_d", float("nan")) for g in gestures],
                 [m.get(f"baseline/by_gesture/{g}/constant_position/mae_d", float("nan")) for g in gestures],
                 [round(m.get(f"test/by_gesture/{g}/windows", 0)) for g in gestures], "MAE d",
                 f"{row['data_task']} ({row['arm']}), mean over {row['n_folds']} fold(s); n: windows per fold")
