@@ -3,7 +3,9 @@
 import hydra
 from omegaconf import DictConfig
 
-from surgformer.training import run_job
+from surgformer.sweep import register_resolvers, run_job
+
+register_resolvers()
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")

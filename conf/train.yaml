@@ -4,19 +4,25 @@ defaults:
   - model: transformer
   - trainer: default
   - cv: louo
+  - callbacks: default       # conf/callbacks/: add one from the command line, e.g. +callbacks=early_stopping
+  - logger: tensorboard      # conf/logger/: tensorboard | csv | wandb | many (tensorboard + csv) | none
   - task: gesture_recog      # after data/model/trainer: a task sets its paper defaults (hz, N, heads, epochs)
   - _self_
+  - optional debug: null     # +debug=tiny: one short epoch on a small synthetic set (tests and quick looks)
 
 seed: 42                     # null = random (recorded in metrics.json); 0 is a valid seed
 ckpt_path: null              # resume: ckpt_path=last hydra.run.dir=<the run's folder>, or a .ckpt path
 test_ckpt: last              # last (the paper: fixed epochs) | best (by task.monitor on the validation trials)
 optimized_metric: ${task.metric}   # what train() returns to sweepers
 
-optim:                       # Adam(0.9, 0.98, 1e-9) with lr = lr_factor * d_dec^-0.5 * min(s^-0.5, s * warmup^-1.5)
+optim:
+  # window models: Adam(0.9, 0.98, 1e-9) with lr = lr_factor * d_dec^-0.5 * min(s^-0.5, s * warmup^-1.5) (the paper)
   warmup: 2000
   lr_factor: 1.0
   betas: [0.9, 0.98]
   eps: 1.0e-9
+  lr: 5.0e-4                 # whole-trial models: Adam at this constant rate (MS-TCN's)
+  weight_decay: 0.0          # L2 penalty of Adam, both kinds of model
 
 paths:
   output_dir: ${hydra:runtime.output_dir}
@@ -29,7 +35,7 @@ hydra:
     subdir: ${job_dir:${hydra.job.override_dirname}}       # e.g. cv.fold=C,model.N=2,task=gesture_pred
   callbacks:
     report:
-      _target_: surgformer.report.ReportCallback         # report.md / report.csv when a multirun ends
+      _target_: surgformer.report.callback.ReportCallback  # report.md / report.csv when a multirun ends
   job:
     chdir: false
     config:

@@ -1,18 +1,19 @@
-"""The cascade (the paper's future work): each stage fed the previous stage's estimates, not ground truth.
+"""The cascade (the paper's future work), end to end: each stage fed the previous stage's estimates, never the
+test ground truth, beside the same stages fed ground truth on the same windows.
 
-    python -m surgformer.cascade --recog SWEEP --pred SWEEP [--traj SWEEP] --out DIR
+    python -m surgformer.cascade --recog SWEEP --pred SWEEP [--traj SWEEP] --out DIR [beam=4 start=zeros]
 
-Options after the folders (beam=4 start=zeros) set the recogniser's test-time decoding (surgformer.evaluate).
 SWEEP folders are LOUO multiruns (or single runs) of gesture_recog, gesture_pred and traj_pred on the same data
-and arm; folds are matched by cv.fold. Per fold, on that fold's test trials:
-  recognition  teacher-forced accuracy beside end-to-end (autoregressive) accuracy;
-  prediction   the current gestures G[t+1..t+T_obs] are the recogniser's online labels (frame f labelled by
-               the window ending at f: usable live) instead of the ground truth;
-  trajectory   the encoder's gestures are the recogniser's labels and the decoder's future gestures the
-               prediction model's estimates.
-Ground-truth-fed and estimate-fed figures are computed on the same windows (those whose every input frame
-has a recogniser estimate). Each fold writes DIR/cv.fold=<user>/metrics.json, and DIR/report.md aggregates them
-like any sweep (`python -m surgformer.report DIR`).
+and arm, window or whole-trial models alike; folds are matched by cv.fold. Options after the folders set the
+recogniser's test-time decoding (surgformer.evaluate). Per fold, on that fold's test trials:
+  recognition  end-to-end accuracy (and teacher-forced, for the paper's autoregressive decoder);
+  prediction   the current gestures are the recogniser's online labels (each frame from frames up to it:
+               usable live), held to the predictor's rate, instead of the ground truth;
+  trajectory   the current gestures are those labels and the future gestures the predictor's forecasts.
+Ground-truth-fed and estimate-fed figures are computed on the same windows (those whose every observed sample
+has a recogniser estimate), each beside its trivial baseline: holding the true current gesture and holding
+the recogniser's estimate; the tooltip staying put. Each fold writes DIR/cv.fold=<user>/metrics.json; DIR/report.md
+aggregates them like any sweep and DIR/cascade.md puts one row per stage, ground-truth-fed beside estimate-fed.
 """
 
 from __future__ import annotations
@@ -24,36 +25,32 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from surgformer import segmental
 from surgformer.checkpoints import load_run
-from surgformer.data.windows import rate_step
 from surgformer.evaluate import apply_options, run_test
-from surgformer.tasks import TrajectoryPrediction
+from surgformer.metrics import trajectory_errors
+from surgformer.tasks.gestures import hold
+
+TRAJ = ("fde", "ade", "mae_d")
 
 
 def recognise(recog, dm) -> tuple[dict[int, np.ndarray], dict]:
-    """Online labels per test trial (index -> labels at the recogniser's rate, NONE before the first window)
-    and the recognition metrics, from the recogniser's own test loop."""
+    """Online labels per test trial at 30 Hz (NONE before the first estimate) and the recognition metrics, from
+    the recogniser's own test loop."""
     m = run_test(recog, dm)
-    o = recog.test_outputs()
-    steps = np.arange(o["probs"].shape[1])
-    online = {}
-    for t in np.unique(o["trial"]):
-        sel = o["trial"] == t
-        length = int(dm.seqs.offsets[t + 1] - dm.seqs.offsets[t])
-        online[int(t)] = segmental.frame_labels(o["t"][sel][:, None] + steps, o["probs"][sel], length)[0]
+    online = {t: hold(v, recog.rate_step, len(dm.data.trials[t].labels)) for t, v in recog.online_labels(dm).items()}
     metrics = {"recog/end_to_end/acc": m["test/acc"]}
     if "test/acc_teacher_forced" in m:
         metrics["recog/teacher_forced/acc"] = m["test/acc_teacher_forced"]
     return online, metrics
 
 
-def _estimates(online: dict[int, np.ndarray], batch, every: int, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The recogniser's labels for each window's observed samples (at the 10 Hz model's rate) and a mask of
-    the windows where all of them exist."""
-    est = torch.stack([torch.from_numpy(online[int(tr)][(int(t) + np.arange(steps)) * every])
-                       for tr, t in zip(batch["trial"], batch["t"])])
-    return est.clamp(min=0), (est >= 0).all(1)
+def at_rate(labels30: dict[int, np.ndarray], module) -> dict[int, np.ndarray]:
+    """30 Hz labels -> the samples a model at its own rate reads (every rate_step-th frame from the first)."""
+    return {t: v[:: module.rate_step].astype(np.int64) for t, v in labels30.items()}
+
+
+def _windows(forecast: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    return {t: np.flatnonzero((f >= 0).all(1)) for t, f in forecast.items()}
 
 
 @torch.no_grad()
@@ -62,44 +59,80 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
     online, metrics = recognise(recog, dm_recog)
     if dm_recog.seqs.names != dm_pred.seqs.names:
         raise ValueError("the recognition and prediction runs were tested on different trials")
-    every = rate_step(pred.hparams.hz) // rate_step(recog.hparams.hz)
-    out = {"pred": [], "traj": []}
-    hits = {"gt_fed": 0, "estimate_fed": 0}
-    n = 0
-    for batch in dm_pred.test_dataloader():
-        est, ok = _estimates(online, batch, every, pred.spec.obs)
-        b = {k: v[ok] for k, v in batch.items()}
-        if not len(b["k"]):
-            continue
-        for name, g in (("gt_fed", b["g_obs"]), ("estimate_fed", est[ok])):
-            labels = pred.forward_batch(dict(b, g_obs=g)).argmax(-1)
-            hits[name] += int((labels == b["g_fut"]).sum())
-            if name == "estimate_fed":
-                out["pred"].append(labels)
-        n += b["g_fut"].numel()
+    current = at_rate(online, pred)
+    est, gt = pred.forecast(dm_pred, current), pred.forecast(dm_pred)
+    rows = _windows(est)  # the windows every estimate exists for
+    hits = {"gt_fed": 0, "estimate_fed": 0, "baseline/hold_true": 0, "baseline/hold_estimate": 0}
+    n, kept = 0, []
+    P = pred.spec.pred
+    for t, ends in rows.items():
+        labels = dm_pred.seqs.labels[dm_pred.seqs.offsets[t]: dm_pred.seqs.offsets[t + 1]]
+        true = labels[ends[:, None] + 1 + np.arange(P)]
+        hits["gt_fed"] += int((gt[t][ends] == true).sum())
+        hits["estimate_fed"] += int((est[t][ends] == true).sum())
+        hits["baseline/hold_true"] += int((labels[ends][:, None] == true).sum())
+        hits["baseline/hold_estimate"] += int((current[t][ends][:, None] == true).sum())
+        n += true.size
+        kept.append(torch.from_numpy(est[t][ends]))
     metrics.update({f"pred/{k}/acc": v / max(n, 1) for k, v in hits.items()})
-    metrics["pred/windows"] = n // pred.spec.pred
+    metrics["pred/windows"] = n // P
+    out = {"pred": torch.cat(kept) if kept else None, "traj": None}
     if traj is not None and dm_traj is not None:
-        errs = {"gt_fed": [], "estimate_fed": []}
-        for batch in dm_traj.test_dataloader():
-            est, ok = _estimates(online, batch, every, traj.spec.obs)
-            b = {k: v[ok] for k, v in batch.items()}
-            if not len(b["k"]):
-                continue
-            g_fut = pred.forward_batch(dict(b, g_obs=est[ok])).argmax(-1)  # the prediction stage's estimate
-            true = traj.to_mm(b["p_fut"][:, -1])
-            for name, inputs in (("gt_fed", b), ("estimate_fed", dict(b, g_obs=est[ok], g_fut=g_fut))):
-                p = traj.to_mm(traj.forward_batch(inputs)[:, -1])
-                d = TrajectoryPrediction.with_distance
-                errs[name].append((d(p) - d(true))[:, [3, 7]])
-                if name == "estimate_fed":
-                    out["traj"].append(p)
-        for name, e in errs.items():
-            e = torch.cat(e) if e else torch.zeros(0, 2)
-            metrics[f"traj/{name}/mae_d"] = float(e.abs().mean())
-            metrics[f"traj/{name}/rmse_d"] = float(e.pow(2).mean(0).sqrt().mean())
-        metrics["traj/windows"] = sum(len(e) for e in errs["gt_fed"])
-    return metrics, {k: torch.cat(v) if v else None for k, v in out.items()}
+        if traj.hz != pred.hz or traj.spec != pred.spec:
+            raise ValueError("the trajectory and prediction runs must share the rate and window (data.hz, t_obs, "
+                             "t_pred) for the forecasts to feed the trajectory model")
+        est_paths = traj.paths(dm_traj, at_rate(online, traj), est)
+        gt_paths = traj.paths(dm_traj)
+        paths = {"gt_fed": [], "estimate_fed": [], "true": [], "last": []}
+        for t, path in est_paths.items():
+            ends = np.flatnonzero(~np.isnan(path).any((1, 2)))
+            pos = dm_traj.seqs.pos[dm_traj.seqs.offsets[t]: dm_traj.seqs.offsets[t + 1]]
+            paths["estimate_fed"].append(path[ends])
+            paths["gt_fed"].append(gt_paths[t][ends])
+            paths["true"].append(pos[ends[:, None] + 1 + np.arange(traj.spec.pred)])
+            paths["last"].append(np.repeat(pos[ends][:, None], traj.spec.pred, 1))
+        p = {k: torch.from_numpy(np.concatenate(v)) if v else torch.zeros(0, traj.spec.pred, 6)
+             for k, v in paths.items()}
+        for name in ("gt_fed", "estimate_fed"):
+            errs = trajectory_errors(p[name], p["true"], "") if len(p["true"]) else {}
+            metrics.update({f"traj/{name}/{k}": errs.get(k, float("nan")) for k in (*TRAJ, "rmse_d")})
+        base = trajectory_errors(p["last"], p["true"], "") if len(p["true"]) else {}
+        metrics.update({f"traj/baseline/constant_position/{k}": base.get(k, float("nan")) for k in TRAJ})
+        metrics["traj/windows"] = len(p["true"])
+        out["traj"] = p["estimate_fed"].float()
+    return metrics, out
+
+
+HEADLINE = ["recog/end_to_end/acc", "recog/teacher_forced/acc", "pred/gt_fed/acc", "pred/baseline/hold_true/acc",
+            "pred/estimate_fed/acc", "pred/baseline/hold_estimate/acc", "traj/gt_fed/fde", "traj/estimate_fed/fde",
+            "traj/baseline/constant_position/fde", "traj/gt_fed/mae_d", "traj/estimate_fed/mae_d",
+            "traj/baseline/constant_position/mae_d", "traj/gt_fed/ade", "traj/estimate_fed/ade", "pred/windows",
+            "traj/windows"]
+
+
+def stage_table(records: list[dict]) -> str:
+    """One row per stage: ground-truth-fed beside estimate-fed (mean ± std over folds) and its baseline."""
+    from surgformer.report.aggregate import mean_std
+
+    def cell(key, pct=False):
+        vals = [r["metrics"][key] for r in records if key in r["metrics"] and np.isfinite(r["metrics"][key])]
+        if not vals:
+            return ""
+        m, s = mean_std(vals)
+        return f"{100 * m:.1f}% ± {100 * s:.1f}" if pct else f"{m:.2f} ± {s:.2f} mm"
+
+    lines = [f"Cascade, {len(records)} fold(s): {', '.join(sorted(str(r['fold']) for r in records))}", "",
+             "| stage | fed ground truth | fed the previous stage's estimates | trivial baseline (fed truth / "
+             "fed estimates) |", "|---|---|---|---|",
+             f"| recognition, window accuracy (end to end) | | {cell('recog/end_to_end/acc', True)} | |",
+             f"| prediction 1 s ahead, accuracy | {cell('pred/gt_fed/acc', True)} | "
+             f"{cell('pred/estimate_fed/acc', True)} | hold the current gesture: "
+             f"{cell('pred/baseline/hold_true/acc', True)} / {cell('pred/baseline/hold_estimate/acc', True)} |"]
+    for k in TRAJ:
+        lines.append(f"| trajectory 1 s ahead, {k.upper().replace('_', ' ')} | {cell(f'traj/gt_fed/{k}')} | "
+                     f"{cell(f'traj/estimate_fed/{k}')} | constant position: "
+                     f"{cell(f'traj/baseline/constant_position/{k}')} |")
+    return "\n".join(lines) + "\n"
 
 
 def _runs(folder: Path, task: str) -> dict[str, Path]:
@@ -132,6 +165,7 @@ def main(argv=None) -> None:
         raise SystemExit("no fold is present in every stage's runs")
     from surgformer.report import write_report
 
+    records = []
     for fold in folds:
         loaded = {k: load_run(v[fold]) for k, v in stages.items()}
         apply_options(loaded["recog"][0], options)
@@ -143,11 +177,15 @@ def main(argv=None) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         record = {"task": "cascade", "data_task": rec["data_task"], "data_root": rec["data_root"],
                   "arm": rec["arm"], "fold": fold, "metrics": metrics, "recognizer_options": options,
+                  "headline": [k for k in HEADLINE if k in metrics], "direction": "maximize",
                   "runs": {k: str(v[fold]) for k, v in stages.items()}}
         (folder / "metrics.json").write_text(json.dumps(record, indent=2))
+        records.append(record)
         print(fold, json.dumps({k: round(v, 4) for k, v in metrics.items()}))
     md, _ = write_report(a.out)
-    print(f"written {md}")
+    (Path(a.out) / "cascade.md").write_text(stage_table(records))
+    print(stage_table(records))
+    print(f"written {md} and {Path(a.out) / 'cascade.md'}")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
 """Loading trained checkpoints safely: `torch.load(weights_only=True)`, so a file someone sent you cannot run
-code, and a record of the task and arm it was trained for, checked before use."""
+code, a clear message for a file that is not a usable checkpoint, and a record of the task and arm it was
+trained for, checked before use."""
 
 from __future__ import annotations
 
 import json
 import pickle
+import zipfile
 from pathlib import Path
 
 import torch
@@ -16,16 +18,53 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot or must not be used here."""
 
 
-def load_module(path: str | Path, task: str | None = None, arm: str | None = None) -> TaskModule:
-    """A trained task module from a checkpoint, loaded with weights_only=True (no code from the file runs)."""
+def read_checkpoint(path: str | Path) -> dict:
+    """The checkpoint's contents, loaded with weights_only=True; one clear CheckpointError per kind of bad file:
+    missing, empty, not a checkpoint, truncated or damaged, or holding objects other than tensors."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    size = path.stat().st_size
+    if size == 0:
+        raise CheckpointError(f"{path}: empty file (0 bytes), not a checkpoint: the run that wrote it was stopped "
+                              "mid-write? Delete it (or resume from another .ckpt)")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head[:2] != b"PK" and head[:1] != b"\x80":
+        raise CheckpointError(f"{path}: not a checkpoint (neither torch's zip format nor a pickle; {size} bytes)")
+    if head[:2] == b"PK":
+        try:
+            with zipfile.ZipFile(path) as z:
+                bad = z.testzip()
+        except (zipfile.BadZipFile, OSError, EOFError):
+            bad = "?"
+        if bad is not None:
+            raise CheckpointError(f"{path}: truncated or damaged checkpoint ({size} bytes): written only in part?")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        raise CheckpointError(f"{path}: refused, it holds objects other than tensors and plain data "
-                              f"(loaded with weights_only=True): {str(e).splitlines()[0]}") from None
-    except (OSError, RuntimeError, EOFError) as e:
-        raise CheckpointError(f"{path}: not a readable checkpoint: {e}") from None
-    meta = ckpt.get("surgformer") if isinstance(ckpt, dict) else None
+        if "weights only" in str(e).lower():
+            raise CheckpointError(f"{path}: refused: it holds objects other than tensors and plain data (read "
+                                  "with weights_only=True, so nothing in it ran)") from None
+        raise CheckpointError(f"{path}: not a checkpoint (unreadable pickle)") from None
+    except (OSError, RuntimeError, EOFError, ValueError) as e:
+        raise CheckpointError(f"{path}: truncated or damaged checkpoint: {str(e).splitlines()[0][:120]}") from None
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{path}: not a checkpoint (it holds a {type(ckpt).__name__}, not a dict)")
+    return ckpt
+
+
+def check_checkpoint_file(path: str | Path) -> None:
+    """Raise CheckpointError unless `path` is a readable Lightning checkpoint (before Lightning reads it)."""
+    ckpt = read_checkpoint(path)
+    if "state_dict" not in ckpt:
+        raise CheckpointError(f"{path}: not a Lightning checkpoint (no state_dict)")
+
+
+def load_module(path: str | Path, task: str | None = None, arm: str | None = None) -> TaskModule:
+    """A trained task module from a checkpoint, loaded with weights_only=True (no code from the file runs)."""
+    ckpt = read_checkpoint(path)
+    meta = ckpt.get("surgformer")
     if not meta or meta.get("task") not in TASKS:
         raise CheckpointError(f"{path}: not a surgformer checkpoint (no task/arm record)")
     for what, want in (("task", task), ("arm", arm)):
@@ -42,14 +81,12 @@ def load_run(run: str | Path):
     and its test data (the run's own data config, its fold)."""
     from omegaconf import OmegaConf
 
-    from surgformer.data.datamodule import WindowDataModule
-
     run = Path(run)
     rec = json.loads((run / "metrics.json").read_text())
     module = load_module(run / "checkpoints" / f"{rec.get('tested_checkpoint', 'last')}.ckpt", rec["task"])
     cfg = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"), resolve=True)
     # the run's own split (validation trials included), so the normalisation fitted here is the run's
-    dm = WindowDataModule(module.spec, cv=cfg["cv"], seed=rec.get("seed") or 0, **cfg["data"])
+    dm = module.make_datamodule(cfg["cv"], rec.get("seed") or 0, **cfg["data"])
     dm.setup()
     for name, norm in (("feat", dm.feat_norm), ("pos", dm.pos_norm)):
         if not torch.allclose(getattr(module, f"{name}_mean"), torch.as_tensor(norm.mean), atol=1e-4):

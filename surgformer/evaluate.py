@@ -3,9 +3,10 @@
     python -m surgformer.evaluate SWEEP_OR_RUN --out DIR [beam=4] [start=zeros]
 
 Every run under SWEEP_OR_RUN (a folder with metrics.json and checkpoints/) is loaded from the checkpoint it was
-tested with and tested on its own test split; the options (recognition: `beam`, `start` = random | zeros) change
-only decoding. Each run writes DIR/<run name>[,options]/metrics.json (plus trials.json and plots), so
-`DIR/report.md` aggregates the folds like any sweep and sits beside the original sweep's report.
+tested with and tested on its own test split; the options (the task's TEST_TIME options: for recognition `beam`
+and `start` = random | zeros) change only decoding. Each run writes DIR/<run name>[,options]/metrics.json (plus
+trials.json and plots), so `DIR/report.md` aggregates the folds like any sweep and sits beside the original
+sweep's report.
 """
 
 from __future__ import annotations
@@ -15,26 +16,17 @@ import json
 from pathlib import Path
 
 import lightning as L
-import matplotlib.pyplot as plt
 
-from surgformer.baselines import baselines
 from surgformer.checkpoints import load_run
 from surgformer.models import ConfigError
-
-TEST_TIME = {"beam": int, "start": str}  # recognition options that act only when decoding
 
 
 def apply_options(module, options: dict[str, str]) -> None:
     for key, value in options.items():
-        if key not in TEST_TIME or module.NAME != "gesture_recog":
-            raise ConfigError(f"{key}={value}: only {sorted(TEST_TIME)} (gesture_recog) change at test time")
-        value = TEST_TIME[key](value)
-        if key == "start" and value not in ("random", "zeros"):
-            raise ConfigError("start=learned needs training (the start vector is a trained parameter)")
-        if key == "beam" and (value < 1 or not module.autoregressive):
-            raise ConfigError("beam needs an autoregressive Transformer and a width >= 1")
-        setattr(module, key, value)
-        module.hparams[key] = value
+        if key not in module.TEST_TIME:
+            raise ConfigError(f"{key}={value}: only {sorted(module.TEST_TIME) or 'no options'} change at test time "
+                              f"for {module.NAME}")
+        module.set_test_option(key, value)
 
 
 def run_test(module, dm) -> dict[str, float]:
@@ -46,14 +38,13 @@ def run_test(module, dm) -> dict[str, float]:
 
 
 def evaluate_run(run: Path, out: Path, options: dict[str, str]) -> dict:
-    from surgformer.training import _trial_outputs
+    from surgformer.run import analyse
 
     module, rec, dm = load_run(run)
     apply_options(module, options)
-    metrics = {**run_test(module, dm), **baselines(dm, rec["task"])}
+    metrics = {**run_test(module, dm), **module.baselines(dm)}
     out.mkdir(parents=True, exist_ok=True)
-    extra, figures = _trial_outputs(module, dm, rec["task"], out)
-    plt.close("all")
+    extra, _ = analyse(module, dm, out)
     metrics.update(extra)
     record = {**{k: v for k, v in rec.items() if k not in ("metrics", "reused_from", "wall_time_s")},
               "metrics": metrics, "evaluated_from": str(run), "test_options": options}

@@ -38,17 +38,18 @@ def gesture_timeline(rows: dict[str, np.ndarray], hz: int, title: str):
     return fig
 
 
-def per_gesture_errors(gestures: list[int], model: list[float], baseline: list[float], counts: list[int],
-                       metric: str, title: str):
-    """Bars of a trajectory error per gesture being performed, the model beside constant position."""
-    fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(gestures) + 2), 3.2))
-    x = np.arange(len(gestures))
-    ax.bar(x - 0.2, model, 0.4, label="model", color="tab:red")
-    ax.bar(x + 0.2, baseline, 0.4, label="constant position", color="tab:gray")
+def per_gesture_errors(gestures: list[int], bars: dict[str, list[float]], counts: list[int], metric: str,
+                       title: str):
+    """Bars of a trajectory error per gesture being performed: the model beside its baselines (one bar each)."""
+    fig, ax = plt.subplots(figsize=(max(5, 0.25 * len(bars) * len(gestures) + 2), 3.2))
+    x, w = np.arange(len(gestures)), 0.8 / len(bars)
+    colours = ["tab:red", "tab:gray", "tab:blue", "tab:green", "tab:orange"]
+    for i, (name, values) in enumerate(bars.items()):
+        ax.bar(x + (i - (len(bars) - 1) / 2) * w, values, w, label=name, color=colours[i % len(colours)])
     ax.set_xticks(x, [f"G{g}\n(n={c})" for g, c in zip(gestures, counts)], fontsize=8)
     ax.set_ylabel(f"{metric} (mm)")
     ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
 

@@ -2,12 +2,14 @@
 
     s = Streamer.from_checkpoint("run/checkpoints/last.ckpt", task="gesture_recog", arm="psm")
     for frame in frames:               # 76 floats each, as in a JIGSAWS kinematics row
-        out = s.step(frame)            # None while the first window fills (and between 10 Hz samples)
+        out = s.step(frame)            # None while a window fills (and between two samples of a 10 Hz model)
 
-The streamer keeps the rolling window, the decimation to the model's rate and the training normalisation (all
-carried by the checkpoint). Each frame normalises only the new row; recognition runs the parallel decoder in one
-pass, or the paper's autoregressive one greedily with cached keys/values. `Pipeline` chains recognition ->
-prediction -> trajectory so each stage is fed the previous stage's estimates (the paper's future work).
+The streamer keeps the file's clock, the decimation to the model's rate and the training normalisation (all
+carried by the checkpoint). A window model keeps the rolling window and runs a TorchScript trace of itself at
+batch 1 (recognition: the parallel decoder in one pass, or the paper's autoregressive one greedily with cached
+keys/values); a whole-trial online model keeps its state (convolution rings, attention keys/values, LSTM state),
+so every frame costs the same however long the trial. `Pipeline` chains recognition -> prediction ->
+trajectory so each stage is fed the previous stage's estimates (the paper's future work).
 Checkpoints load with `torch.load(weights_only=True)`.
 
 Replay a recorded trial: `python -m surgformer.stream --ckpt PATH --replay KINEMATICS_FILE [--realtime]`.
@@ -27,14 +29,16 @@ import numpy as np
 import torch
 
 from surgformer.checkpoints import CheckpointError, load_module
-from surgformer.data.jigsaws import ARMS, N_COLS, POSITION_COLS, parse_transcription
-from surgformer.data.windows import rate_step
+from surgformer.data.jigsaws import ARMS, N_COLS, parse_transcription
 from surgformer.export import Exportable, trace
 from surgformer.tasks import TASKS, TaskModule
 
 
 class FrameError(ValueError):
-    """A frame that is not 76 finite numbers."""
+    """A frame that is not 76 finite numbers within float32's range."""
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def check_frame(frame) -> np.ndarray:
@@ -46,63 +50,102 @@ def check_frame(frame) -> np.ndarray:
         raise FrameError(f"expected {N_COLS} numbers, got {x.size}")
     if not np.isfinite(x).all():
         raise FrameError(f"non-finite value in column {int(np.flatnonzero(~np.isfinite(x))[0]) + 1}")
+    if (np.abs(x) > FLOAT32_MAX).any():
+        raise FrameError(f"value out of float32 range in column {int(np.flatnonzero(np.abs(x) > FLOAT32_MAX)[0]) + 1}")
     return x
+
+
+class WindowAdapter:
+    """A window model: the last T_obs samples (normalised), the task's traced forward at batch 1."""
+
+    def __init__(self, module: TaskModule, jit: bool = True, start_seed: int = 0):
+        self.m = module
+        # TorchScript at batch 1: the same arithmetic without Python's per-op cost (recognition's 30 decoder steps)
+        self.net = trace(module, batch=1, optimize=True) if jit else Exportable(module)
+        n = module.spec.obs
+        self.k, self.p, self.g = deque(maxlen=n), deque(maxlen=n), deque(maxlen=n)
+        self.context = {}
+        if hasattr(module, "start_vector"):  # a fixed start vector, so a replay is reproducible
+            self.context["start"] = module.start_vector(1, torch.Generator().manual_seed(start_seed))
+
+    def reset(self) -> None:
+        self.k.clear(), self.p.clear(), self.g.clear()
+
+    def step(self, k, p, gesture, future):
+        self.k.append(k)
+        self.p.append(p)
+        if gesture is not None:
+            self.g.append(int(gesture))
+        if len(self.k) < self.m.spec.obs:
+            return None
+        ctx = dict(self.context, g=torch.tensor([list(self.g)]) if self.g else None,
+                   p=torch.stack(tuple(self.p))[None], future=future)
+        return self.m.stream_window(self.net, torch.stack(tuple(self.k))[None], ctx)
+
+
+class TrialAdapter:
+    """A whole-trial online model: its streaming state; one step per sample, from the trial's first sample."""
+
+    def __init__(self, module: TaskModule):
+        self.m = module
+        self.reset()
+
+    def reset(self) -> None:
+        self.state, self.task_state = self.m.net.stream_state(), {}
+
+    def step(self, k, p, gesture, future):
+        x = self.m.stream_frame_input(self.task_state, k, p, gesture, future)
+        return self.m.stream_output(self.m.net.stream_step(x, self.state), self.task_state)
 
 
 class Streamer:
     def __init__(self, module: TaskModule, start_seed: int = 0, jit: bool = True):
         self.m = module.eval()
-        # TorchScript at batch 1: the same arithmetic without Python's per-op cost (recognition's 30 decoder steps)
-        self.net = trace(module, batch=1, optimize=True) if jit else Exportable(module)
         self.task, self.arm, self.spec = module.NAME, module.hparams.arm, module.spec
-        self.every = rate_step(module.hparams.hz)
-        self.cols, self.pos_cols = ARMS[self.arm], POSITION_COLS[self.arm]
-        n = self.spec.obs
-        self.k, self.p, self.g = deque(maxlen=n), deque(maxlen=n), deque(maxlen=n)
-        self.frames = 0
-        if self.task == "gesture_recog":  # a fixed start vector, so a replay is reproducible
-            self.start = module.start_vector(1, torch.Generator().manual_seed(start_seed))
+        self.every, self.needs = module.rate_step, module.STREAM_INPUTS
+        self.adapter = module.stream_adapter(jit=jit, start_seed=start_seed)
+        self.frames, self.last_good = 0, None
 
     @classmethod
     def from_checkpoint(cls, path, task: str | None = None, arm: str | None = None, **kw) -> Streamer:
         return cls(load_module(path, task, arm), **kw)
 
     def reset(self) -> None:
-        self.k.clear(), self.p.clear(), self.g.clear()
+        self.adapter.reset()
+
+    @property
+    def start(self) -> torch.Tensor | None:
+        """The autoregressive recogniser's fixed start vector (None for other models)."""
+        return getattr(self.adapter, "context", {}).get("start")
 
     @torch.inference_mode()
     def step(self, frame, gesture: int | None = None, future=None) -> dict | None:
-        """One raw 30 Hz frame. gesture_pred and traj_pred need the current gesture of this frame (`gesture`);
-        traj_pred also the T_pred future gestures (`future`). Returns None until a full window is in (and on
-        frames between two samples of a 10 Hz model); a bad frame raises FrameError and changes nothing."""
-        x = check_frame(frame)
+        """One raw 30 Hz frame. A prediction model needs the current gesture of this frame (`gesture`), a
+        trajectory model also the T_pred future gestures (`future`). Returns None until a window is full (and
+        on frames between two samples of a 10 Hz model). A bad frame raises FrameError and changes nothing:
+        call gap() for it to keep the stream's clock."""
+        return self._advance(check_frame(frame), gesture, future)
+
+    @torch.inference_mode()
+    def gap(self, gesture: int | None = None, future=None) -> None:
+        """A frame that was lost (unreadable): the clock moves on, so frame numbers and the decimation stay the
+        file's; where the model takes a sample at this frame, the last good frame stands in for it."""
+        if self.last_good is None:
+            self.frames += 1
+            return
+        self._advance(self.last_good, gesture, future)
+
+    def _advance(self, x: np.ndarray, gesture, future):
         i = self.frames
         self.frames += 1
+        self.last_good = x
         if i % self.every:
             return None
-        m = self.m
-        if self.task != "gesture_recog" and gesture is None:
+        if ("gesture" in self.needs and gesture is None) or ("future" in self.needs and future is None):
             self.reset()  # no current gesture (e.g. the recogniser is still warming up): start the window again
             return None
-        x = torch.from_numpy(x).float()
-        self.k.append((x[self.cols] - m.feat_mean) / m.feat_std)
-        self.p.append((x[self.pos_cols] * 1000.0 - m.pos_mean) / m.pos_std)
-        if self.task != "gesture_recog":
-            self.g.append(int(gesture))
-        if len(self.k) < self.spec.obs:
-            return None
-        k = torch.stack(tuple(self.k))[None]
-        if self.task == "gesture_recog":
-            probs = self.net(k, self.start)[0, -1].softmax(-1)
-            return {"gesture": int(probs.argmax()), "probs": probs.numpy()}
-        g = torch.tensor([list(self.g)])
-        if self.task == "gesture_pred":
-            logits = self.net(k, g)[0]
-            return {"future_gestures": logits.argmax(-1).numpy(), "probs": logits.softmax(-1).numpy()}
-        fut = torch.as_tensor(np.asarray(future, dtype=np.int64))[None]
-        if fut.shape != (1, self.spec.pred):
-            raise ValueError(f"traj_pred needs {self.spec.pred} future gestures, got {tuple(fut.shape[1:])}")
-        return {"future_positions_mm": self.net(k, g, torch.stack(tuple(self.p))[None], fut)[0].numpy()}
+        k, p = self.m.normalise_frame(torch.from_numpy(x).float())
+        return self.adapter.step(k, p, gesture, future)
 
 
 class Pipeline:
@@ -128,9 +171,8 @@ class Pipeline:
 # ---------------------------------------------------------------- replay CLI
 
 def _rows(lines: list[bytes]):
+    """(line number, frame or FrameError) for every row: each line is a frame, as in the reader."""
     for no, raw in enumerate(lines, start=1):
-        if not raw.strip():
-            continue
         try:
             yield no, check_frame([float(t) for t in raw.split()])
         except (ValueError, FrameError) as e:
@@ -140,69 +182,73 @@ def _rows(lines: list[bytes]):
 def replay(args) -> int:
     s = Streamer.from_checkpoint(args.ckpt, args.task, args.arm)
     lines = Path(args.replay).read_bytes().splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()  # trailing blank lines are not rows
     labels = None
     if args.transcription:
-        n = sum(1 for line in lines if line.strip())
-        labels, issues = parse_transcription(args.transcription, Path(args.transcription).read_text(), n)
+        labels, issues = parse_transcription(args.transcription, Path(args.transcription).read_text(), len(lines))
         for i in issues:
             print(f"warning: {i}", file=sys.stderr)
     recog = Streamer.from_checkpoint(args.recognizer, "gesture_recog", s.arm) if args.recognizer else None
     pred = Streamer.from_checkpoint(args.predictor, "gesture_pred", s.arm) if args.predictor else None
-    if s.task != "gesture_recog" and labels is None and recog is None:
+    if "gesture" in s.needs and labels is None and recog is None:
         raise CheckpointError(f"{s.task} needs current gestures: pass --transcription or --recognizer")
-    if s.task == "traj_pred" and pred is None and labels is None:
-        raise CheckpointError("traj_pred needs future gestures: pass --predictor or --transcription")
-    writer = csv.writer(open(args.out, "w", newline="")) if args.out else None
+    if "future" in s.needs and pred is None and labels is None:
+        raise CheckpointError(f"{s.task} needs future gestures: pass --predictor or --transcription")
+    out_file = open(args.out, "w", newline="") if args.out else None
+    try:
+        return _replay(args, s, lines, labels, recog, pred, out_file)
+    finally:
+        if out_file:
+            out_file.close()
+
+
+def _replay(args, s, lines, labels, recog, pred, out_file) -> int:
+    writer = csv.writer(out_file) if out_file else None
     if writer:
         writer.writerow(["line", "frame", "output", "latency_ms"])
-    latencies, bad, frame_no, t0 = [], 0, 0, time.perf_counter()
-    for line, x in _rows(lines):
-        if isinstance(x, FrameError):
-            bad += 1
-            print(f"{args.replay}:{line}: bad frame skipped: {x}", file=sys.stderr)
-            continue
+    latencies, bad, t0 = [], 0, time.perf_counter()
+    for frame_no, (line, x) in enumerate(_rows(lines)):  # the file's clock: frame = line - 1
         if args.realtime:
             time.sleep(max(0.0, t0 + frame_no / 30.0 - time.perf_counter()))
         t = time.perf_counter()
         current = future = None
+        ok = not isinstance(x, FrameError)
         if recog is not None:
-            r = recog.step(x)
+            r = recog.step(x) if ok else recog.gap()
             current = r["gesture"] if r else None
         elif labels is not None and frame_no < len(labels):
             current = int(labels[frame_no])
-        if s.task == "traj_pred":
+        if "future" in s.needs:
             if pred is not None:
-                p = pred.step(x, gesture=current)
+                p = pred.step(x, gesture=current) if ok else pred.gap(gesture=current)
                 future = p["future_gestures"] if p else None
             elif labels is not None:
                 idx = frame_no + s.every * np.arange(1, s.spec.pred + 1)
                 future = labels[np.minimum(idx, len(labels) - 1)]
-            if future is None:
-                current = None
+        if not ok:
+            bad += 1
+            print(f"{args.replay}:{line}: bad frame skipped: {x}", file=sys.stderr)
+            s.gap(gesture=current, future=future)
+            continue
         out = s.step(x, gesture=current, future=future)
         ms = (time.perf_counter() - t) * 1000
-        frame_no += 1
         if out is None:
             continue
         latencies.append(ms)
-        text = _describe(s.task, out)
+        text = s.m.describe(out)
         if writer:
-            writer.writerow([line, frame_no - 1, text, f"{ms:.3f}"])
+            writer.writerow([line, frame_no, text, f"{ms:.3f}"])
         elif not args.quiet:
-            print(f"frame {frame_no - 1}: {text} ({ms:.2f} ms)")
+            print(f"frame {frame_no}: {text} ({ms:.2f} ms)")
+    n = len(lines)
     lat = np.array(latencies) if latencies else np.array([math.nan])
-    print(f"{frame_no} frames, {len(latencies)} outputs, {bad} bad frames skipped; latency per output "
+    print(f"{n} frames, {len(latencies)} outputs, {bad} bad frames skipped; latency per output "
           f"p50 {np.percentile(lat, 50):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms")
+    if n == 0 or bad == n:
+        print(f"error: {args.replay}: no usable frame ({n} rows, {bad} bad)", file=sys.stderr)
+        return 1
     return 0
-
-
-def _describe(task: str, out: dict) -> str:
-    if task == "gesture_recog":
-        return f"G{out['gesture']} p={out['probs'].max():.2f}"
-    if task == "gesture_pred":
-        return "next: " + " ".join(f"G{g}" for g in out["future_gestures"])
-    last = out["future_positions_mm"][-1]
-    return "in 1 s (mm): " + " ".join(f"{v:.1f}" for v in last)
 
 
 def main(argv=None) -> int:
@@ -212,7 +258,7 @@ def main(argv=None) -> int:
     p.add_argument("--replay", required=True, help="a 76-column kinematics file, replayed frame by frame")
     p.add_argument("--task", choices=sorted(TASKS), help="refuse a checkpoint of another task")
     p.add_argument("--arm", choices=sorted(ARMS), help="refuse a checkpoint of another arm")
-    p.add_argument("--transcription", help="ground-truth gestures for the prediction tasks' decoder inputs")
+    p.add_argument("--transcription", help="ground-truth gestures for the prediction tasks' inputs")
     p.add_argument("--recognizer", help="gesture_recog checkpoint whose estimates feed a prediction model")
     p.add_argument("--predictor", help="gesture_pred checkpoint whose estimates feed a trajectory model")
     p.add_argument("--realtime", action="store_true", help="pace the replay at 30 frames per second")

@@ -8,6 +8,10 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from surgformer.sweep import register_resolvers
+
+register_resolvers()  # what train.py does before composing: the tests compose configs themselves
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data" / "jigsaws"
 CONF = REPO / "conf"

@@ -4,7 +4,8 @@ baselines behind the same task interface."""
 import pytest
 import torch
 
-from surgformer.models import ConfigError, build_model
+from surgformer.models import ConfigError
+from surgformer.models import build_window_model as build_model
 from surgformer.tasks import GesturePrediction, GestureRecognition
 
 SMALL = {"N": 1, "h_enc": 2, "h_dec": 2, "d_ff": 32}

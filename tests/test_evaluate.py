@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-import surgformer.training as training
+import surgformer.run as training
 from surgformer.evaluate import evaluate_run, main
 from surgformer.models import ConfigError
 from surgformer.report import aggregate, collect

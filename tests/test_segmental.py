@@ -54,7 +54,7 @@ def test_frame_labels_online_and_offline():
 
 def test_online_labels_of_frame_t_use_no_later_kinematics():
     cfg = compose_cfg(*TINY, "task=gesture_recog", "task.options.start=zeros")
-    from surgformer.training import build
+    from surgformer.run import build
 
     module, dm = build(cfg, seed=0)
     module.eval()

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-import surgformer.training as training
+import surgformer.run as training
 from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.data.jigsaws import load_task
 from surgformer.data.windows import Sequences
@@ -135,8 +135,10 @@ def test_replay_cli_reports_bad_frames(ckpts, synthetic_root, tmp_path):
     assert r.returncode == 0, r.stderr
     for line in (11, 21, 31):
         assert f"bad.txt:{line}: bad frame skipped" in r.stderr
-    assert "87 frames, 58 outputs, 3 bad frames skipped" in r.stdout
-    assert len((tmp_path / "o.csv").read_text().splitlines()) == 59
+    # a bad frame is a gap on the file's clock (issue 14.6): 90 frames, outputs from frame 29 on but frame 30
+    assert "90 frames, 60 outputs, 3 bad frames skipped" in r.stdout
+    rows = (tmp_path / "o.csv").read_text().splitlines()[1:]
+    assert len(rows) == 60 and all(int(row.split(",")[1]) == int(row.split(",")[0]) - 1 for row in rows)
     r = subprocess.run([sys.executable, "-m", "surgformer.stream", "--ckpt", str(ckpts["gesture_recog"]),
                         "--replay", str(bad), "--task", "traj_pred"], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 2 and "is a gesture_recog checkpoint" in r.stderr

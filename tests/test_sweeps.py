@@ -11,7 +11,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from surgformer.report import Job, aggregate, collect, write_report
-from surgformer.training import job_dir, unique_dir
+from surgformer.sweep import job_dir, unique_dir
 from tests.conftest import REPO, compose_cfg
 
 TINY = ["data.synthetic.users=BCD", "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=6",
@@ -19,11 +19,11 @@ TINY = ["data.synthetic.users=BCD", "data.synthetic.trials_per_user=2", "data.sy
         "trainer.enable_progress_bar=false", "optim.warmup=10"]
 
 
-def _sweep(tmp_path: Path, *args: str, name: str = "sweep") -> Path:
+def _sweep(tmp_path: Path, *args: str, name: str = "sweep", rc: int = 0) -> Path:
     sweep = tmp_path / name
     r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, *args, f"hydra.sweep.dir={sweep}"],
                        cwd=tmp_path, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-4000:]
+    assert r.returncode == rc, r.stderr[-4000:]
     return sweep
 
 
@@ -50,8 +50,12 @@ def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tm
     report = (sweep / "report.md").read_text()
     assert "3 fold(s): B, C, D" in report and "6 done, 0 failed, 0 skipped, 0 missing" in report
     side = report.split("## Side by side: gesture_pred")[1].split("\n## ")[0]
-    for config, row in rows.items():  # one line per configuration, means over folds
-        line = next(ln for ln in side.splitlines() if ln.startswith(f"| {config} |"))
+    # one line per configuration, named by the overrides that differ (issue 15.3), the shared ones stated once
+    shared = side.split("Shared by every row: `")[1].split("`")[0]
+    assert "experiment=louo" in shared and "model.d_ff" not in shared
+    for config, row in rows.items():  # means over folds
+        ff = config.split("model.d_ff=")[1].split(",")[0]
+        line = next(ln for ln in side.splitlines() if ln.startswith(f"| model.d_ff={ff} |"))
         assert f"{row['mean']['test/acc']:.4f} ± {row['std']['test/acc']:.4f}" in line
         assert f"{row['mean']['test/trial/online/edit']:.4f}" in line
     with open(sweep / "report.csv") as f:
@@ -67,7 +71,8 @@ def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tm
 
 
 def test_failing_and_invalid_jobs_are_listed_not_averaged(tmp_path):
-    sweep = _sweep(tmp_path, "cv.fold=B", "data.hz=10,7", "model.h_enc=1,5")
+    # a failed job makes the multirun exit 1 once the report is written (issue 14.11)
+    sweep = _sweep(tmp_path, "cv.fold=B", "data.hz=10,7", "model.h_enc=1,5", rc=1)
     report = (sweep / "report.md").read_text()
     assert "1 done, 1 failed, 2 skipped, 0 missing" in report
     failed = json.loads(next(sweep.glob("*data.hz=7,*model.h_enc=1,*/failed.json")).read_text())
@@ -205,7 +210,8 @@ def test_paper_figures_stand_only_beside_real_louo_results():
 
 
 def test_paper_tables_put_fold_means_beside_the_papers_numbers(tmp_path):
-    from surgformer.report import AXES, paper_tables
+    from surgformer.metrics import AXES
+    from surgformer.report import paper_tables
 
     for fold, acc in (("B", 0.5), ("C", 0.7)):
         _fake_job(tmp_path, "recog_mtm", fold, {"test/acc": acc, "test/acc_teacher_forced": 0.9,

@@ -9,7 +9,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-import surgformer.training as training
+import surgformer.run as training
 from surgformer.models.transformer import ConfigError
 from surgformer.tasks import TaskModule
 from tests.conftest import REPO, TINY, compose_cfg
@@ -36,7 +36,7 @@ def _metrics(path):
 def test_run_directory(tmp_path, task, extra):
     value = training.train(_cfg(tmp_path, f"task={task}", *extra))
     rec = _metrics(tmp_path)
-    metric = {"traj_pred": "test/mae_d"}.get(task, "test/acc")
+    metric = {"traj_pred": "test/fde"}.get(task, "test/acc")  # trajectory sweeps optimise FDE (issue 13)
     assert value == rec["metrics"][metric]
     assert rec["task"] == task and rec["data_task"] == "Suturing" and rec["fold"] == "B"
     assert rec["arm"] == ("psm" if task == "traj_pred" else "mtm")

@@ -1,5 +1,6 @@
 # A JIGSAWS copy in the release's layout: python train.py data=jigsaws data.root=/path/to/JIGSAWS data.task=Suturing
 defaults:
   - synthetic
-root: ???
+source: jigsaws
+root: null                   # required: the folder holding <Task>/kinematics and <Task>/transcriptions
 task: Suturing

@@ -7,10 +7,12 @@ task:
   monitor: val/acc
   monitor_mode: max
   direction: maximize
-  d_enc: 38                  # encoder width (38 kinematic features), for head-count grids
+  d_enc: ${feature_width:${data.arm},${data.features}}   # encoder width (38 features of one arm group), for grids
   d_dec: 16
   options:
     hold_prior: false        # true: add a learned bonus to the last observed gesture's logit (not in the paper)
+    head: classifier         # whole-trial models: classifier (each future step's gesture) | duration (per step the
+                             # chance the current gesture has ended, and which gesture comes next)
 data:
   hz: 10
 model:

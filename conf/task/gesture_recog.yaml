@@ -8,7 +8,7 @@ task:
   monitor: val/acc
   monitor_mode: max
   direction: maximize
-  d_enc: 38                  # encoder width (38 kinematic features), for head-count grids
+  d_enc: ${feature_width:${data.arm},${data.features}}   # encoder width (38 features of one arm group), for grids
   d_dec: 16
   options:
     decoder: parallel        # parallel (default: no label input, one pass, no exposure bias; the best end-to-end
@@ -19,6 +19,7 @@ task:
                              # anew for every window) | learned
     scheduled_sampling: 0.0  # max chance a training decoder input is the model's own label (0: teacher forcing)
     beam: 4                  # test-time beam width (4: best autoregressive decoding on Knot_Tying LOUO; 1: greedy)
+    smoothing: 0.15          # whole-trial models: weight of MS-TCN's truncated smoothing loss (0: cross-entropy only)
 data:
   hz: 30
 model:

@@ -1,4 +1,6 @@
-"""The LightningDataModule that every task uses, parametrised by the task's window (`WindowSpec`)."""
+"""The LightningDataModules every task uses: stride-1 windows (window models) or whole trials (whole-trial
+models), on the same reader, folds, validation trials and normalisation (fitted on the training split only).
+The task picks one (TaskModule.make_datamodule) and parametrises it by its window (`WindowSpec`)."""
 
 from __future__ import annotations
 
@@ -7,16 +9,19 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from surgformer.data.jigsaws import DataError, TaskData, default_cache_dir, load_task
+from surgformer.data.jigsaws import DataError, TaskData, default_cache_dir, feature_columns, load_task
 from surgformer.data.synthetic import ensure_synthetic
+from surgformer.data.trials import Augment, Columns, TrialDataset
 from surgformer.data.windows import (
     EpochSampler,
     Normalizer,
     Sequences,
+    Split,
+    TrialSplit,
     WindowDataset,
     WindowSpec,
     holdout_split,
-    leave_out_split,
+    trial_split,
 )
 
 
@@ -37,10 +42,10 @@ class WindowDataModule(L.LightningDataModule):
     def __init__(self, spec: WindowSpec, root: str | None = None, task: str = "Suturing", arm: str = "mtm",
                  hz: int = 30, batch_size: int = 64, num_workers: int = 0, cache_dir: str | None = None,
                  use_cache: bool = True, synthetic: dict | None = None, max_bad_fraction: float = 0.05,
-                 cv: dict | None = None, seed: int = 0, **_ignored):
+                 cv: dict | None = None, seed: int = 0, features: str = "group", **_ignored):
         super().__init__()
         self.spec, self.root, self.task, self.arm, self.hz = spec, root, task, arm, hz
-        self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
+        self.batch_size, self.num_workers, self.seed, self.features = batch_size, num_workers, seed, features
         self.load_kw = dict(cache_dir=cache_dir, use_cache=use_cache, synthetic=synthetic,
                             max_bad_fraction=max_bad_fraction)
         self.cv = dict(cv or {"name": "louo", "fold": "B", "val_frac": 0.1})
@@ -50,20 +55,26 @@ class WindowDataModule(L.LightningDataModule):
         if self.data is not None:
             return  # idempotent: Lightning calls setup for fit and again for test
         self.data = load_data(self.root, self.task, **self.load_kw)
-        seqs = self.seqs = Sequences.from_trials(self.data.trials, self.arm, self.hz)
-        cv = self.cv
-        if cv["name"] in ("louo", "loso"):
-            self.split = leave_out_split(seqs, self.spec, "user" if cv["name"] == "louo" else "trial",
-                                         str(cv["fold"]), cv.get("val_frac", 0.0), self.seed)
-        elif cv["name"] == "holdout":
-            self.split = holdout_split(seqs, self.spec, cv.get("train_frac", 0.7), cv.get("val_frac", 0.0),
-                                       self.seed)
-        else:
-            raise DataError(f"cv.name must be 'louo', 'loso' or 'holdout', got {cv['name']!r}")
+        self.seqs = Sequences.from_trials(self.data.trials, self.arm, self.hz, self.features)
+        self.trial_split, self.split = self.make_split()
         for part in ("train", "test"):
             if len(getattr(self.split, part)) == 0:
                 raise DataError(f"{self.split.description}: no {part} window of {self.spec.span} samples at "
                                 f"{self.hz} Hz (trials too short?)")
+        self.make_sets()
+
+    def make_split(self) -> tuple[TrialSplit | None, Split]:
+        seqs, cv = self.seqs, self.cv
+        if cv["name"] in ("louo", "loso"):
+            t = trial_split(seqs, "user" if cv["name"] == "louo" else "trial", str(cv["fold"]),
+                            cv.get("val_frac", 0.0), self.seed)
+            return t, Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description)
+        if cv["name"] == "holdout":
+            return None, holdout_split(seqs, self.spec, cv.get("train_frac", 0.7), cv.get("val_frac", 0.0), self.seed)
+        raise DataError(f"cv.name must be 'louo', 'loso' or 'holdout', got {cv['name']!r}")
+
+    def make_sets(self) -> None:
+        seqs = self.seqs
         frames = seqs.covered(self.split.train, self.spec.span)
         self.feat_norm = Normalizer.fit(seqs.feats[frames])
         self.pos_norm = Normalizer.fit(seqs.pos[frames])
@@ -100,4 +111,51 @@ class WindowDataModule(L.LightningDataModule):
         return self.split.description
 
 
-__all__ = ["WindowDataModule", "load_data"]
+class TrialDataModule(WindowDataModule):
+    """Batches of `trials_per_batch` whole trials, padded and masked; in training, random crops of `crop_s`
+    seconds (null: whole trials) and augmentation (`augment`: rotation, scaling, time warping; off at
+    validation and test). The windows of the same trials are kept too (`split`), so baselines and scores
+    cover exactly the windows the window models see."""
+
+    def __init__(self, spec: WindowSpec, trials_per_batch: int = 4, crop_s: float | None = None,
+                 augment: dict | None = None, **kw):
+        super().__init__(spec, **kw)
+        if trials_per_batch < 1:
+            raise DataError(f"data.trials_per_batch must be >= 1, got {trials_per_batch}")
+        if crop_s is not None and crop_s <= 0:
+            raise DataError(f"data.crop_s must be positive seconds (or null: whole trials), got {crop_s}")
+        self.trials_per_batch, self.augment = trials_per_batch, Augment(**(augment or {}))
+        self.crop = None if crop_s is None else max(1, round(crop_s * self.hz))
+
+    def make_split(self):
+        if self.cv["name"] == "holdout":
+            raise DataError("cv=holdout splits windows; whole-trial models need whole trials (cv=louo or cv=loso)")
+        return super().make_split()
+
+    def make_sets(self) -> None:
+        seqs, t = self.seqs, self.trial_split
+        frames = np.zeros(len(seqs.labels), dtype=bool)
+        for i in t.train:
+            frames[seqs.offsets[i]: seqs.offsets[i + 1]] = True
+        self.feat_norm = Normalizer.fit(seqs.feats[frames])
+        self.pos_norm = Normalizer.fit(seqs.pos[frames])
+        cols = Columns(feature_columns(self.arm, self.features))
+        labels30 = [tr.labels for tr in self.data.trials]
+        self.sets = {"train": TrialDataset(seqs, t.train, self.feat_norm, self.pos_norm, cols, self.augment,
+                                           self.crop, self.seed)}
+        for part in ("val", "test"):
+            self.sets[part] = TrialDataset(seqs, getattr(t, part), self.feat_norm, self.pos_norm, cols,
+                                           labels30=labels30)
+
+    def _loader(self, part: str, shuffle: bool) -> DataLoader:
+        ds = self.sets[part]
+        sampler = EpochSampler(len(ds), self.seed, shuffle, on_epoch=ds.set_epoch)
+        return DataLoader(ds, batch_size=self.trials_per_batch, sampler=sampler, collate_fn=_identity,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        return {part: len(ds) for part, ds in self.sets.items()} | {"test_windows": len(self.split.test)}
+
+
+__all__ = ["TrialDataModule", "WindowDataModule", "load_data"]

@@ -29,6 +29,25 @@ N_FEATURES = 38  # one arm group: two manipulators x 19
 ARMS = {"mtm": slice(0, 38), "psm": slice(38, 76)}
 # xyz of the left and right tooltip of each arm group (0-based columns)
 POSITION_COLS = {"mtm": [0, 1, 2, 19, 20, 21], "psm": [38, 39, 40, 57, 58, 59]}
+M_TO_MM = 1000.0  # positions are stored in metres; every position the project shows or predicts is in mm
+# the 19 columns of one manipulator (0-based within it), by what they hold
+FIELDS = {"pos": range(0, 3), "rot": range(3, 12), "vel": range(12, 15), "angvel": range(15, 18), "grip": range(18, 19)}
+# data.features: which columns the models read. group: the 38 of data.arm's two manipulators (the paper);
+# dipietro: their tooltip positions, linear velocities and gripper angles (14; DiPietro et al. 2016);
+# both: all 76 (MTM and PSM)
+FEATURE_SETS = {"group": ("pos", "rot", "vel", "angvel", "grip"), "dipietro": ("pos", "vel", "grip")}
+
+
+def feature_columns(arm: str, features: str = "group") -> list[tuple[int, str, int]]:
+    """The kinematics columns a feature set reads, as (0-based column of the 76, field, component)."""
+    groups = {"mtm": [0], "psm": [1]}.get(arm) if features != "both" else [0, 1]
+    if groups is None:
+        raise DataError(f"data.arm must be one of {sorted(ARMS)}, got {arm!r}")
+    fields = FEATURE_SETS.get("group" if features == "both" else features)
+    if fields is None:
+        raise DataError(f"data.features must be one of {sorted([*FEATURE_SETS, 'both'])}, got {features!r}")
+    return [(38 * g + 19 * m + c, f, i) for g in groups for m in (0, 1) for f in fields
+            for i, c in enumerate(FIELDS[f])]
 CACHE_VERSION = "v1"
 _NAME = re.compile(r"^(?P<task>.+)_(?P<user>[A-Z])(?P<trial>\d{3})\.txt$")
 
@@ -66,17 +85,17 @@ class Trial:
     def __len__(self) -> int:
         return len(self.kinematics)
 
-    def features(self, arm: str) -> np.ndarray:
-        return self.kinematics[:, _arm(arm)]
+    def features(self, arm: str, features: str = "group") -> np.ndarray:
+        return self.kinematics[:, [c for c, _, _ in feature_columns(arm, features)]]
 
     def positions_mm(self, arm: str) -> np.ndarray:
-        return self.kinematics[:, POSITION_COLS[arm]] * 1000.0
+        return self.kinematics[:, POSITION_COLS[_arm(arm)]] * M_TO_MM
 
 
-def _arm(arm: str) -> slice:
+def _arm(arm: str) -> str:
     if arm not in ARMS:
         raise DataError(f"data.arm must be one of {sorted(ARMS)}, got {arm!r}")
-    return ARMS[arm]
+    return arm
 
 
 @dataclass

@@ -1,11 +1,13 @@
 """A synthetic JIGSAWS: a folder in exactly the release's layout, deterministic by seed, written in seconds.
 
 Gestures follow a Suturing-like grammar over the paper's Table I vocabulary (G1..G11 of Suturing, with
-unannotated G0 gaps). Each gesture moves each tooltip towards a gesture-specific place in the workspace with a
-minimum-jerk profile, turns it about a gesture-specific axis and sets the gripper; users differ in speed,
-amplitude, workspace offset, noise and their own version of every gesture's target, so leave-one-user-out is a
-real generalisation test. Kinematics are physically consistent: positions in metres, linear velocities are
-the time derivative of positions, rotation matrices are orthonormal and integrate the angular velocities.
+unannotated G0 gaps): four stitches, so a trial lasts one to three minutes and its phase matters (what follows
+a stitch's G6 depends on how many came before). Each gesture moves each tooltip towards a gesture-specific place
+in the workspace with a minimum-jerk profile, turns it about a gesture-specific axis and sets the gripper; users
+differ in speed, amplitude, workspace offset, noise and their own version of every gesture's target, so
+leave-one-user-out is a real generalisation test. Kinematics are physically consistent: positions in metres,
+linear velocities are the time derivative of positions, rotation matrices are orthonormal and integrate the
+angular velocities.
 """
 
 from __future__ import annotations
@@ -17,23 +19,13 @@ import numpy as np
 
 from surgformer.data.jigsaws import N_COLS
 
-VERSION = "v2"
+VERSION = "v3"
 HZ = 30
 USERS = "BCDEFGHI"
 SKILL = dict(zip(USERS, "EIINNNEN"))
-# Suturing grammar: successor probabilities (the paper's Table I ids used by Suturing: 1-6, 8-11).
-GRAMMAR = {
-    1: {5: 0.8, 2: 0.2},
-    5: {8: 0.5, 2: 0.5},
-    8: {2: 1.0},
-    2: {3: 0.9, 8: 0.1},
-    3: {6: 0.85, 2: 0.15},
-    6: {4: 0.7, 9: 0.2, 10: 0.1},
-    9: {4: 1.0},
-    10: {4: 1.0},
-    4: {2: 0.55, 8: 0.25, 11: 0.2},
-}
-MEAN_SECONDS = {1: 1.8, 2: 2.2, 3: 2.6, 4: 1.8, 5: 1.5, 6: 2.6, 8: 1.8, 9: 1.6, 10: 1.4, 11: 2.5}
+THROWS = 4  # stitches per trial, as in JIGSAWS Suturing
+# mean seconds of each gesture at speed 1 (the paper's Table I ids used by Suturing: 1-6, 8-11)
+MEAN_SECONDS = {1: 3.0, 2: 4.5, 3: 6.0, 4: 4.5, 5: 3.0, 6: 6.0, 8: 2.5, 9: 2.5, 10: 2.0, 11: 5.0}
 
 
 def _gesture_params(rng: np.random.Generator) -> dict:
@@ -52,23 +44,39 @@ def _user_style(rng: np.random.Generator, gestures: dict) -> dict:
 
 
 def _gesture_sequence(rng: np.random.Generator, style: dict, max_frames: int) -> list[tuple[int, int]]:
-    """(gesture, frames) pairs, gesture 0 = unannotated gap."""
-    seq, g, total = [], 1, 0
-    while True:
-        n = int(HZ * MEAN_SECONDS[g] / style["speed"] * rng.lognormal(0, 0.15)) + 5
+    """(gesture, frames) pairs, gesture 0 = unannotated gap. The task's phase matters: the trial opens with G1
+    (reach for the needle) and G5, then THROWS stitches of [G8] G2 G3 G6 [G9|G10]; each stitch but the last
+    ends by transferring the needle (G4), the last by dropping the suture (G11), so what follows G6 depends on
+    how many stitches came before, and the first stitch's push (G3) is slower."""
+    seq: list[tuple[int, int]] = []
+
+    def add(g: int, scale: float = 1.0) -> bool:
+        n = int(HZ * MEAN_SECONDS[g] * scale / style["speed"] * rng.lognormal(0, 0.15)) + 5
         seq.append((g, n))
-        total += n
-        if rng.random() < 0.12:
-            gap = int(rng.integers(4, 16))
-            seq.append((0, gap))
-            total += gap
-        if g == 11:
+        if g != 11 and rng.random() < 0.1:
+            seq.append((0, int(rng.integers(4, 16))))
+        return sum(k for _, k in seq) > max_frames
+
+    def steps():
+        yield 1, 1.0
+        yield 5, 1.0
+        for k in range(THROWS):
+            if k and rng.random() < 0.3:
+                yield 8, 1.0  # orient the needle before positioning it
+            yield 2, 1.0
+            if rng.random() < 0.15:  # a second try at positioning
+                yield 8, 1.0
+                yield 2, 0.7
+            yield 3, 1.4 if k == 0 else 1.0
+            yield 6, 1.0
+            if rng.random() < 0.3:
+                yield (9 if rng.random() < 0.5 else 10), 1.0
+            yield (4 if k < THROWS - 1 else 11), 1.0
+
+    for g, scale in steps():
+        if add(g, scale) and g != 11:  # cut short: every trial still ends by dropping the suture (G11)
+            add(11)
             break
-        if total > max_frames:  # every trial ends by dropping the suture (G11), as in the real task
-            seq.append((11, int(HZ * MEAN_SECONDS[11] / style["speed"])))
-            break
-        succ = GRAMMAR[g]
-        g = int(rng.choice(list(succ), p=list(succ.values())))
     return seq
 
 
@@ -145,7 +153,7 @@ def _mtm_psm_columns(rng, pos, omega, grip) -> np.ndarray:
 
 
 def write_synthetic(root: str | os.PathLike, seed: int = 0, task: str = "Suturing", users: str = USERS,
-                    trials_per_user: int = 5, max_seconds: float = 30.0) -> Path:
+                    trials_per_user: int = 5, max_seconds: float = 180.0) -> Path:
     """Write a synthetic task under `root` in the JIGSAWS layout and return `root`."""
     root = Path(root)
     rng = np.random.default_rng(seed)

@@ -55,9 +55,9 @@ class Sequences:
     numbers: list[int]  # the trial number of each name (B003 -> 3): JIGSAWS' super trial
 
     @classmethod
-    def from_trials(cls, trials: list[Trial], arm: str, hz: int) -> Sequences:
+    def from_trials(cls, trials: list[Trial], arm: str, hz: int, features: str = "group") -> Sequences:
         step = rate_step(hz)  # 10 Hz keeps every 3rd frame, starting at the first
-        feats = [t.features(arm)[::step] for t in trials]
+        feats = [t.features(arm, features)[::step] for t in trials]
         return cls(
             feats=np.concatenate(feats).astype(np.float32),
             pos=np.concatenate([t.positions_mm(arm)[::step] for t in trials]).astype(np.float32),
@@ -93,9 +93,18 @@ class Split:
     description: str
 
 
-def leave_out_split(seqs: Sequences, spec: WindowSpec, by: str, fold: str, val_frac: float, seed: int) -> Split:
+@dataclass
+class TrialSplit:
+    train: list[int]  # trial indices
+    val: list[int]
+    test: list[int]
+    description: str
+
+
+def trial_split(seqs: Sequences, by: str, fold: str, val_frac: float, seed: int) -> TrialSplit:
     """LOUO (by="user": test every trial of user `fold`) or LOSO (by="trial": test every user's trial number
-    `fold`, JIGSAWS' super trial out: the surgeons are seen in training, the test trials are not)."""
+    `fold`, JIGSAWS' super trial out: the surgeons are seen in training, the test trials are not). Validation
+    trials are whole trials of the training users, drawn by `seed`."""
     groups = [str(g) for g in (seqs.users if by == "user" else seqs.numbers)]
     present = sorted(set(groups), key=lambda g: (len(g), g))  # numerically for trial numbers
     kind = "user" if by == "user" else "trial number"
@@ -109,8 +118,13 @@ def leave_out_split(seqs: Sequences, spec: WindowSpec, by: str, fold: str, val_f
     perm = np.random.default_rng(seed).permutation(rest)
     val, train = sorted(perm[:n_val].tolist()), sorted(perm[n_val:].tolist())
     what = f"LOUO: test user {fold}" if by == "user" else f"LOSO: test trial {fold} of every user"
-    return Split(seqs.starts(spec.span, train), seqs.starts(spec.span, val), seqs.starts(spec.span, test),
-                 f"{what} ({len(test)} trials), {len(train)} train / {len(val)} val trials")
+    return TrialSplit(train, val, test, f"{what} ({len(test)} trials), {len(train)} train / {len(val)} val trials")
+
+
+def leave_out_split(seqs: Sequences, spec: WindowSpec, by: str, fold: str, val_frac: float, seed: int) -> Split:
+    """The windows of `trial_split`'s trials."""
+    t = trial_split(seqs, by, fold, val_frac, seed)
+    return Split(*(seqs.starts(spec.span, part) for part in (t.train, t.val, t.test)), t.description)
 
 
 def louo_split(seqs: Sequences, spec: WindowSpec, fold: str, val_frac: float, seed: int) -> Split:
@@ -180,11 +194,13 @@ class WindowDataset(torch.utils.data.Dataset):
 class EpochSampler(torch.utils.data.Sampler):
     """Shuffles by (seed, epoch) alone, so a run resumed from a checkpoint sees the same order."""
 
-    def __init__(self, n: int, seed: int, shuffle: bool = True):
-        self.n, self.seed, self.shuffle, self.epoch = n, seed, shuffle, 0
+    def __init__(self, n: int, seed: int, shuffle: bool = True, on_epoch=None):
+        self.n, self.seed, self.shuffle, self.epoch, self.on_epoch = n, seed, shuffle, 0, on_epoch
 
-    def set_epoch(self, epoch: int) -> None:
+    def set_epoch(self, epoch: int) -> None:  # Lightning calls it at every epoch start
         self.epoch = epoch
+        if self.on_epoch is not None:
+            self.on_epoch(epoch)
 
     def __len__(self) -> int:
         return self.n

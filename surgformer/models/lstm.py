@@ -47,3 +47,38 @@ class LSTMNet(SequenceHead):
         # the window's summary: the last layer's final state (both directions when bidirectional)
         last = torch.cat([hn[-2], hn[-1]], -1) if self.lstm.bidirectional else hn[-1]
         return self.outputs(self.drop(h), self.drop(last))
+
+
+class TrialLSTM(nn.Module):
+    """An LSTM over the whole trial (DiPietro et al. 2016): forward (causal: the output at t reads frames up to
+    t; streams with its recurrent state) or bidirectional (causal=false: offline). Padded batches are packed, so
+    each trial's outputs are its own. forward(x [B,T,d_in], mask [B,T]) -> [out [B,T,d_out]]."""
+
+    whole_trial = True
+
+    def __init__(self, d_in: int, d_out: int, refine=None, hidden: int = 128, layers: int = 1, dropout: float = 0.3,
+                 causal: bool = True, **_ignored):
+        super().__init__()
+        if hidden < 1 or layers < 1:
+            raise ConfigError(f"model.hidden and model.layers must be >= 1, got {hidden}, {layers}")
+        self.causal = causal
+        self.lstm = nn.LSTM(d_in, hidden, layers, batch_first=True, bidirectional=not causal,
+                            dropout=dropout if layers > 1 else 0.0)
+        self.drop = nn.Dropout(dropout)
+        self.out = nn.Linear(hidden * (1 if causal else 2), d_out)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> list[torch.Tensor]:
+        lengths = mask.sum(1).cpu()
+        packed = nn.utils.rnn.pack_padded_sequence(x, lengths, batch_first=True, enforce_sorted=False)
+        h, _ = self.lstm(packed)
+        h, _ = nn.utils.rnn.pad_packed_sequence(h, batch_first=True, total_length=x.shape[1])
+        return [self.out(self.drop(h))]
+
+    def stream_state(self) -> list:
+        if not self.causal:
+            raise ConfigError("streaming needs a causal (online) model: model.causal=true")
+        return [None]
+
+    def stream_step(self, x: torch.Tensor, state: list) -> torch.Tensor:
+        h, state[0] = self.lstm(x[:, None], state[0])
+        return self.out(h[:, 0])

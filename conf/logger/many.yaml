@@ -1,0 +1,4 @@
+# TensorBoard and CSV together.
+defaults:
+  - tensorboard
+  - csv

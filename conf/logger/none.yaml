@@ -1,0 +1,2 @@
+# No logger: metrics.json, plots and checkpoints are still written.
+{}

@@ -1,0 +1,11 @@
+# The paper's Transformer encoder layers over whole trials (surgformer/models/long_transformer.py), ALiBi
+# positions (any trial length). causal=true: online, each frame attends to the last window_s seconds (keys and
+# values cached when streaming); false: offline, full attention over the trial.
+name: long_transformer
+causal: true
+window_s: 30.0               # seconds of attention (online)
+N: 2                         # layers
+heads: 2
+d_model: 64                  # null: no input projection, the width is the number of input features (the paper)
+d_ff: 256
+dropout: 0.1

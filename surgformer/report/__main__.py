@@ -1,0 +1,41 @@
+"""`python -m surgformer.report MULTIRUN_DIR [--paper | --compare DIR ... [--folds BCD]]`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from surgformer.report import NoSweep, compare, paper_tables, write_report
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m surgformer.report", description="Combine the jobs of a sweep into "
+                                "report.md / report.csv (folds averaged per configuration).")
+    p.add_argument("sweep_dir", nargs="+", help="a multirun folder; with --paper, the folder holding the paper_* "
+                                                "sweeps; with --compare, several")
+    p.add_argument("--paper", action="store_true", help="write the paper's three tables (see make reproduce)")
+    p.add_argument("--compare", action="store_true", help="print the sweeps' configurations side by side")
+    p.add_argument("--folds", help="with --compare: only these folds (e.g. B or BCD)")
+    a = p.parse_args(argv)
+    try:
+        if a.compare:
+            print(compare(a.sweep_dir, a.folds))
+            return 0
+        if len(a.sweep_dir) > 1:
+            p.error("several folders need --compare")
+        if a.paper:
+            path = paper_tables(a.sweep_dir[0])
+            print(path.read_text())
+            print(f"written: {path}")
+            return 0
+        md, csv_path = write_report(a.sweep_dir[0])
+    except NoSweep as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(md.read_text())
+    print(f"written: {md}, {csv_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,34 @@
+"""The Hydra callback that writes a sweep's report when the multirun ends."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hydra.experimental.callback import Callback
+
+from surgformer.report.collect import expected_jobs
+
+EXIT_FAILED_JOBS = 1
+
+
+class ReportCallback(Callback):
+    """Note the jobs a multirun asks for when it starts (so missing ones can be listed); write report.md /
+    report.csv into the sweep folder when it ends, then exit 1 if a job failed, so a script or CI notices."""
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        (sweep_dir / "expected_jobs.json").write_text(json.dumps(expected_jobs(config), indent=1))
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        from surgformer.report import write_report
+        from surgformer.report.collect import collect
+
+        sweep_dir = Path(config.hydra.sweep.dir)
+        md, _ = write_report(sweep_dir)
+        print(f"surgformer: sweep report written to {md}")
+        failed = [j.name for j in collect(sweep_dir) if j.status == "failed"]
+        if failed:
+            print(f"surgformer: {len(failed)} job(s) failed (listed in the report): {', '.join(failed[:5])}")
+            raise SystemExit(EXIT_FAILED_JOBS)

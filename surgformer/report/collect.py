@@ -1,0 +1,96 @@
+"""Finding the jobs of a sweep folder: done (metrics.json), failed, skipped, or missing (asked for, no result)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+STATUS_FILES = {"metrics.json": "done", "failed.json": "failed", "skipped.json": "skipped"}
+
+
+class NoSweep(ValueError):
+    """A folder that holds no sweep (no job folder with a result or a Hydra record)."""
+
+
+@dataclass
+class Job:
+    name: str
+    status: str  # done | failed | skipped | missing
+    overrides: dict[str, str] = field(default_factory=dict)
+    record: dict = field(default_factory=dict)
+
+    @property
+    def config(self) -> str:
+        """The configuration a fold belongs to: every override but the fold (and Hydra's own)."""
+        keep = [f"{k}={v}" for k, v in sorted(self.overrides.items()) if k != "cv.fold" and not k.startswith("hydra")]
+        return ",".join(keep) or "(defaults)"
+
+
+def _overrides(job_dir: Path) -> dict[str, str]:
+    path = job_dir / ".hydra" / "overrides.yaml"
+    try:
+        items = yaml.safe_load(path.read_text()) if path.is_file() else []
+    except (OSError, yaml.YAMLError):
+        items = []
+    return dict(item.lstrip("+~").split("=", 1) for item in items or [] if isinstance(item, str) and "=" in item)
+
+
+def expected_jobs(config) -> list[dict[str, str]]:
+    """The jobs a multirun asks for (its command-line sweeps times hydra.sweeper.params), as override dicts."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    args = list(config.hydra.overrides.task)
+    params = config.hydra.sweeper.get("params")
+    params = OmegaConf.to_container(params, resolve=True) if params is not None else {}
+    given = {a.split("=", 1)[0].lstrip("+~") for a in args}
+    args += [f"{k}={v}" for k, v in params.items() if k not in given]
+    parsed = OverridesParser.create().parse_overrides(args)
+    jobs = []
+    for batch in BasicSweeper.split_arguments(parsed, None):
+        jobs += [dict(o.lstrip("+~").split("=", 1) for o in job) for job in batch]
+    return jobs
+
+
+def _read(path: Path, status: str) -> tuple[str, dict]:
+    """A status file's record; an unreadable one makes the job failed, naming the file."""
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        return "failed", {"error": f"unreadable {path}: {type(e).__name__}: {e}"}
+    if not isinstance(record, dict) or (status == "done" and not isinstance(record.get("metrics"), dict)):
+        return "failed", {"error": f"{path} holds no 'metrics' record (damaged or not a surgformer result)"}
+    return status, record
+
+
+def collect(sweep_dir: str | Path) -> list[Job]:
+    """Every job of a sweep folder. Raises NoSweep for a missing folder or one that holds no sweep."""
+    sweep_dir = Path(sweep_dir)
+    if not sweep_dir.is_dir():
+        raise NoSweep(f"{sweep_dir}: no such folder")
+    jobs = []
+    for d in sorted(p for p in sweep_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        status = next((s for f, s in STATUS_FILES.items() if (d / f).is_file()), None)
+        if status is None and not (d / ".hydra").is_dir():
+            continue
+        record = {}
+        if status:
+            status, record = _read(d / next(f for f, s in STATUS_FILES.items() if s == status), status)
+        jobs.append(Job(d.name, status or "missing", _overrides(d), record))
+    present = [j.overrides for j in jobs]
+    expected = sweep_dir / "expected_jobs.json"
+    try:
+        wanted = json.loads(expected.read_text()) if expected.is_file() else []
+    except (OSError, ValueError):
+        wanted = []
+    for exp in wanted:
+        if not any(all(o.get(k) == v for k, v in exp.items()) for o in present):
+            jobs.append(Job(",".join(f"{k}={v}" for k, v in sorted(exp.items())), "missing", exp))
+    if not jobs:
+        raise NoSweep(f"{sweep_dir} holds no sweep: no job folder with metrics.json, failed.json, skipped.json "
+                      "or .hydra/ (point the report at a multirun folder)")
+    return jobs

@@ -1,0 +1,239 @@
+"""`train(cfg)`: one run from a composed Hydra config (build, fit, test, record); returns the metric that
+sweeps optimise. Sweep bookkeeping (re-runs, failed jobs, DDP) is surgformer/sweep.py."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import sys
+import time
+from pathlib import Path
+
+import lightning as L
+from hydra.utils import instantiate
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import TensorBoardLogger
+from lightning.pytorch.utilities.exceptions import SIGTERMException
+from omegaconf import DictConfig, OmegaConf
+
+from surgformer.data.windows import rate_step, samples
+from surgformer.models import ConfigError
+from surgformer.tasks import TASKS
+
+log = logging.getLogger("surgformer")
+EXIT_INTERRUPTED = 143  # 128 + SIGTERM, what a shell reports for a process stopped by SIGTERM
+
+
+class Interrupted(SystemExit):
+    """The run was stopped (SIGTERM: a scheduler's preemption or `kill`) before it finished."""
+
+    def __init__(self, message: str):
+        super().__init__(EXIT_INTERRUPTED)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def is_rank_zero() -> bool:
+    """The one process of a job that writes files (DDP ranks share the job folder)."""
+    from lightning.fabric.utilities.rank_zero import rank_zero_only
+
+    return getattr(rank_zero_only, "rank", 0) == 0
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Values that would otherwise fail deep inside torch after the data has loaded, each named by its key."""
+    d, t = cfg.data, cfg.trainer
+
+    def positive_int(key, value):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"{key} must be a positive whole number, got {value!r}")
+
+    positive_int("data.batch_size", d.batch_size)
+    positive_int("trainer.max_epochs", t.max_epochs)  # a run that trains no step records no result
+    if d.get("trials_per_batch") is not None:
+        positive_int("data.trials_per_batch", d.trials_per_batch)
+    for key in ("hz",):
+        if isinstance(d[key], bool) or not isinstance(d[key], int):
+            raise ConfigError(f"data.{key} must be a whole number of Hz dividing 30, got {d[key]!r}")
+        rate_step(d[key])
+    for key in ("t_obs", "t_pred"):
+        value = d[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise ConfigError(f"data.{key} must be a positive number of seconds, got {value!r}")
+        samples(float(value), d.hz)
+    if not 0 <= cfg.cv.get("val_frac", 0) < 1:
+        raise ConfigError(f"cv.val_frac must be in [0, 1), got {cfg.cv.val_frac}")
+    if d.get("source") == "jigsaws" and not d.get("root"):
+        raise ConfigError("data=jigsaws needs data.root=/path/to/JIGSAWS (the folder that holds <Task>/kinematics "
+                          "and <Task>/transcriptions); without data=jigsaws the synthetic data is used")
+
+
+def build(cfg: DictConfig, seed: int):
+    """The task's LightningModule (checked first: a bad head count fails before any data is read) and its
+    data module, set up, with what the module takes from the training split copied in."""
+    if cfg.task.name not in TASKS:
+        raise ConfigError(f"task.name must be one of {sorted(TASKS)}, got {cfg.task.name!r}")
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    from surgformer.data.jigsaws import feature_columns
+
+    n_feat = len(feature_columns(data["arm"], data.get("features", "group")))
+    module = TASKS[cfg.task.name](model=OmegaConf.to_container(cfg.model, resolve=True),
+                                  optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"],
+                                  t_obs=data["t_obs"], t_pred=data["t_pred"], seed=seed, arm=data["arm"],
+                                  features=data.get("features", "group"), n_feat=n_feat,
+                                  **OmegaConf.to_container(cfg.task.options, resolve=True))
+    check_config(cfg)  # the model's own checks came first (its head counts); none of these reads data
+    if not module.whole_trial:
+        widths = module.dims()[:2]
+        if widths != (cfg.task.d_enc, cfg.task.d_dec):
+            raise ConfigError(f"task.d_enc/d_dec = {cfg.task.d_enc}/{cfg.task.d_dec} but {cfg.task.name} builds "
+                              f"{widths}")
+    dm = module.make_datamodule(OmegaConf.to_container(cfg.cv, resolve=True), seed, **data)
+    dm.setup()
+    module.fit_to(dm)
+    return module, dm
+
+
+def _resume_path(ckpt_path: str | None, ckpt_dir: Path) -> str | None:
+    if ckpt_path is None:
+        return None
+    path = ckpt_dir / "last.ckpt" if ckpt_path == "last" else Path(ckpt_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"ckpt_path={ckpt_path}: no checkpoint at {path} (to resume a run, pass its "
+                                "folder as hydra.run.dir=<run dir> together with ckpt_path=last)")
+    from surgformer.checkpoints import check_checkpoint_file
+
+    check_checkpoint_file(path)
+    return str(path)
+
+
+def _callbacks_and_loggers(cfg: DictConfig, has_val: bool):
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
+    for c in callbacks:
+        if isinstance(c, ModelCheckpoint) and not has_val:
+            c.monitor = None  # no validation trials (cv.val_frac=0): "best" is the last epoch
+    loggers = [instantiate(lg) for lg in (cfg.get("logger") or {}).values() if lg is not None]
+    return callbacks, loggers
+
+
+def train(cfg: DictConfig) -> float:
+    t0 = time.time()
+    metric_name = cfg.get("optimized_metric")
+    if not metric_name:
+        raise ConfigError("optimized_metric is not set: name the test metric that train() returns")
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seed = cfg.seed if cfg.seed is not None else random.randrange(2**31)  # None = random, 0 is a seed
+    L.seed_everything(seed, workers=True, verbose=False)
+    if is_rank_zero():
+        OmegaConf.save(cfg, out / "config.yaml", resolve=True)
+
+    module, dm = build(cfg, seed)
+    log.info("%s on %s/%s (%s, %d Hz): %s; %s", cfg.task.name, dm.root or "synthetic", dm.task, dm.arm, dm.hz,
+             dm.description, ", ".join(f"{k} {v}" for k, v in dm.sizes.items()))
+    ckpt_dir = out / "checkpoints"
+    has_val = dm.sizes["val"] > 0
+    callbacks, loggers = _callbacks_and_loggers(cfg, has_val)
+    checkpoint = next((c for c in callbacks if isinstance(c, ModelCheckpoint)), None)
+    trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
+    if trainer_cfg.get("enable_progress_bar") is None:  # auto: a bar on a terminal, one line an epoch in a file
+        trainer_cfg["enable_progress_bar"] = sys.stderr.isatty()
+    trainer = instantiate(trainer_cfg, logger=loggers or False, callbacks=callbacks, default_root_dir=str(out))
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=_resume_path(cfg.get("ckpt_path"), ckpt_dir))
+    except SIGTERMException:
+        raise Interrupted(f"stopped by SIGTERM in epoch {trainer.current_epoch}: no result recorded; resume with "
+                          f"the same overrides plus hydra.run.dir={out} ckpt_path=last") from None
+    if trainer.global_step == 0:
+        raise ConfigError("the run trained no step (trainer.max_epochs / limit_train_batches / an empty "
+                          "training split): nothing to record")
+    use_best = cfg.test_ckpt == "best" and has_val and checkpoint is not None and checkpoint.best_model_path
+    val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+    if use_best:
+        val[cfg.task.monitor] = float(checkpoint.best_model_score)
+    trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
+
+    metrics = {**module.final_test_metrics, **module.baselines(dm)}
+    if metric_name not in metrics:
+        raise ConfigError(f"optimized_metric={metric_name!r} is not a test metric of {cfg.task.name}; "
+                          f"available: {sorted(k for k in metrics if k.startswith('test/'))}")
+    if not trainer.is_global_zero:
+        return metrics[metric_name]
+    extra, figures = analyse(module, dm, out)
+    metrics.update(extra)
+    for lg in loggers:
+        if isinstance(lg, TensorBoardLogger):
+            for tag, fig in figures.items():
+                lg.experiment.add_figure(tag, fig)
+            lg.log_hyperparams(_flat(OmegaConf.to_container(cfg, resolve=True)),
+                               {k: v for k, v in metrics.items() if k.startswith("test/")})
+            lg.experiment.flush()  # on disk when train() returns, not when the writer's thread gets to it
+        else:
+            lg.log_hyperparams(_flat(OmegaConf.to_container(cfg, resolve=True)))
+            lg.log_metrics({k: v for k, v in metrics.items() if k.startswith("test/")})
+            lg.save()
+    from surgformer.sweep import config_hash
+
+    record = {
+        "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
+        "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name,
+        "fold": str(cfg.cv.fold) if cfg.cv.name in ("louo", "loso") else None,
+        "split": dm.description, "seed": seed, "metrics": metrics,
+        "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
+        "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
+        "config_hash": config_hash(cfg), "model": cfg.model.get("name", "transformer"),
+        "whole_trial": module.whole_trial, "headline": module.headline(), "direction": cfg.task.direction,
+        "monitor": cfg.task.monitor, "validation": val,
+    }
+    bad = sorted(k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)
+                 and k.startswith("test/") and k in record["headline"])
+    if bad:
+        raise FloatingPointError(f"test metrics {bad} are not finite: the model's outputs are NaN/inf")
+    (out / "metrics.json").write_text(json.dumps(record, indent=2))
+    log.info("test metrics: %s", json.dumps({k: round(v, 4) for k, v in metrics.items()
+                                             if "by_gesture" not in k}))
+    print(summary(record, out))
+    return metrics[metric_name]
+
+
+def analyse(module, dm, out: Path) -> tuple[dict, dict]:
+    """The task's test analysis; its figures are written as PNG files into out/plots (and returned)."""
+    import matplotlib.pyplot as plt
+
+    folder = out / "plots"
+    folder.mkdir(parents=True, exist_ok=True)
+    metrics, figures = module.analyse(dm, out)
+    for tag, fig in figures.items():
+        fig.savefig(folder / f"{tag.removeprefix('test/')}.png", dpi=100)
+    plt.close("all")
+    return metrics, figures
+
+
+def summary(record: dict, out: Path) -> str:
+    """The end of a run on the console: headline test metrics beside the trivial baselines, and where it is."""
+    m = record["metrics"]
+    rows = [(k, m[k]) for k in record["headline"] if k in m]
+    width = max(len(k) for k, _ in rows) if rows else 0
+    lines = [f"surgformer: {record['task']} on {record['data_task']} ({record['arm']}, {record['hz']} Hz), "
+             f"{record['split']}"]
+    lines += [f"  {k:<{width}}  {v:.4f}" for k, v in rows]
+    lines.append(f"  run folder: {out}")
+    return "\n".join(lines)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v if isinstance(v, (int, float, str, bool)) else str(v)
+    return out
+
+
+__all__ = ["EXIT_INTERRUPTED", "Interrupted", "build", "check_config", "is_rank_zero", "train"]

@@ -1,0 +1,79 @@
+"""What the two gesture tasks share: accuracy, whole-trial labels and their plots, the majority baseline."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+from torchmetrics import MeanMetric
+from torchmetrics.classification import MulticlassAccuracy
+
+from surgformer import plots, segmental
+from surgformer.tasks.base import TaskModule
+
+SEGMENTAL = ("frame_acc", "edit", "f1@10", "f1@25", "f1@50")
+
+
+def hold(labels: np.ndarray, step: int, n: int) -> np.ndarray:
+    """Labels at the model's rate -> n frames at the release's 30 Hz: each output held until the next kept
+    frame (sample k is frame k*step)."""
+    return np.repeat(labels, step)[:n]
+
+
+def window_accuracy(correct: np.ndarray, past: int, obs: int) -> tuple[float, int]:
+    """Mean over every window (`past` + `obs` frames, stride 1) of the fraction of its `obs` frames that are
+    right, and the number of windows: the paper's window accuracy from per-frame labels."""
+    n = len(correct) - past - obs + 1
+    if n <= 0:
+        return float("nan"), 0
+    c = np.concatenate([[0], np.cumsum(correct)])
+    starts = np.arange(n) + past
+    return float(((c[starts + obs] - c[starts]) / obs).mean()), n
+
+
+class GestureTask(TaskModule):
+    FIRST_OUTPUT = 0  # window models: output step 0 lies this many samples after the window's first observed one
+
+    def make_metrics(self):
+        if self.whole_trial:  # window accuracy and frame accuracy at 30 Hz, computed per trial
+            return {"acc": MeanMetric(), "frame_acc": MeanMetric()}
+        # equal-length windows: micro accuracy over all steps == mean over windows of per-window accuracy
+        return {"acc": MulticlassAccuracy(self.n_classes, average="micro")}
+
+    def segmental_headline(self) -> list[str]:
+        return [f"test/trial/{mode}/{k}" for mode in ("online", "offline") for k in SEGMENTAL]
+
+    def majority(self, dm) -> int:
+        return int(np.bincount(dm.seqs.labels[dm.split_frames("train")], minlength=self.n_classes).argmax())
+
+    def trial_labels(self, dm) -> dict[str, dict]:
+        """{trial name: {labelling: labels [frames], ..., "true": labels, "metrics": {...}}} of the test trials."""
+        raise NotImplementedError
+
+    def analyse(self, dm, out):
+        trials = self.trial_labels(dm)
+        rows = [tr["metrics"] for tr in trials.values()]
+        metrics = {f"test/trial/{k}": float(np.nanmean([r[k] for r in rows])) for k in rows[0]} if rows else {}
+        what = self.timeline_title()
+        figures = {}
+        for name, tr in trials.items():
+            shown = {k: v for k, v in tr.items() if k not in ("metrics", "hz")}
+            figures[f"test/{self.NAME}_{name}"] = plots.gesture_timeline(shown, tr["hz"], f"{name}: {what}")
+        (out / "trials.json").write_text(json.dumps({n: tr["metrics"] for n, tr in trials.items()}, indent=2))
+        return metrics, figures
+
+    def timeline_title(self) -> str:
+        raise NotImplementedError
+
+    def window_trial_labels(self, dm) -> dict[str, dict]:
+        """Window models: online (window ending at each frame) and offline (windows averaged) labels per trial,
+        at the model's rate."""
+        trials, _ = segmental.whole_trials(self.test_outputs(), dm.seqs, self.FIRST_OUTPUT)
+        return {name: {"online": tr["online"], "offline": tr["offline"], "ground truth": tr["true"],
+                       "metrics": tr["metrics"], "hz": dm.hz} for name, tr in trials.items()}
+
+
+def class_probabilities(y: torch.Tensor) -> torch.Tensor:
+    """MS-TCN's refinement input: the previous stage's class probabilities."""
+    return y.softmax(-1)

@@ -1,0 +1,254 @@
+"""Whole-trial (long-context) models: causality, padding, streaming, augmentation, rates, training end to end."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import surgformer.run as training
+from surgformer.data.jigsaws import feature_columns, load_task
+from surgformer.data.trials import Augment, Columns, augment
+from surgformer.data.windows import Sequences
+from surgformer.models import build_trial_model
+from surgformer.tasks import GesturePrediction, GestureRecognition, TrajectoryPrediction
+from surgformer.tasks.gestures import hold
+from tests.conftest import TINY, compose_cfg
+
+MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
+          "long_transformer": {"N": 2, "heads": 2, "d_model": 16, "d_ff": 32, "dropout": 0.0, "window_s": 1.0},
+          "trial_lstm": {"hidden": 16, "dropout": 0.0}}
+
+
+def _model(name, causal, d_in=7, d_out=5):
+    torch.manual_seed(0)
+    return build_trial_model({"name": name, "causal": causal, **MODELS[name]}, d_in, d_out, hz=10,
+                             refine=lambda y: y.softmax(-1)).eval()
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_online_outputs_never_depend_on_later_frames(name):
+    net = _model(name, causal=True)
+    x = torch.randn(1, 60, 7)
+    mask = torch.ones(1, 60, dtype=torch.bool)
+    t = 33
+    changed = x.clone()
+    changed[:, t + 1:] = torch.randn(1, 60 - t - 1, 7) * 5
+    a, b = net(x, mask)[-1], net(changed, mask)[-1]
+    torch.testing.assert_close(a[:, : t + 1], b[:, : t + 1], atol=1e-6, rtol=0)
+    assert not torch.allclose(a[:, t + 1:], b[:, t + 1:])
+    offline = _model(name, causal=False)  # the offline form does read later frames
+    assert not torch.allclose(offline(x, mask)[-1][:, :t + 1], offline(changed, mask)[-1][:, :t + 1])
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.parametrize("causal", [True, False])
+def test_a_padded_batch_gives_each_trial_its_own_outputs(name, causal):
+    net = _model(name, causal)
+    lengths = [50, 23, 37]
+    trials = [torch.randn(n, 7) for n in lengths]
+    batch = torch.zeros(3, 50, 7)
+    mask = torch.zeros(3, 50, dtype=torch.bool)
+    for j, (x, n) in enumerate(zip(trials, lengths)):
+        batch[j, :n], mask[j, :n] = x, True
+    together = net(batch, mask)[-1]
+    for j, (x, n) in enumerate(zip(trials, lengths)):
+        alone = net(x[None], torch.ones(1, n, dtype=torch.bool))[-1]
+        torch.testing.assert_close(together[j, :n], alone[0], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_streaming_equals_the_offline_causal_outputs(name):
+    net = _model(name, causal=True)
+    x = torch.randn(1, 80, 7)  # longer than the transformer's 10-frame window and the TCN's short history
+    offline = net(x, torch.ones(1, 80, dtype=torch.bool))[-1][0]
+    state = net.stream_state()
+    with torch.no_grad():
+        online = torch.cat([net.stream_step(x[:, t], state) for t in range(80)])
+    torch.testing.assert_close(online, offline, atol=1e-5, rtol=0)
+
+
+def test_offline_models_do_not_stream():
+    from surgformer.models import ConfigError
+
+    for name in MODELS:
+        net = _model(name, causal=False)
+        with pytest.raises(ConfigError, match="causal"):
+            net.stream_step(torch.randn(1, 7), net.stream_state())
+
+
+def test_trials_longer_than_any_in_training_need_nothing_new():
+    net = _model("long_transformer", causal=False)
+    y = net(torch.randn(1, 5000, 7), torch.ones(1, 5000, dtype=torch.bool))[-1]
+    assert y.shape == (1, 5000, 5) and torch.isfinite(y).all()
+
+
+def _trial(synthetic_root):
+    return load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+
+
+def test_augmentation_keeps_labels_with_their_frames(synthetic_root):
+    trial = _trial(synthetic_root)
+    seqs = Sequences.from_trials([trial], "psm", 10)
+    cols = Columns(feature_columns("psm", "group"))
+    rng = np.random.default_rng(0)
+    feats, pos, labels = augment(Augment(rotate_deg=20, scale=0.2), cols, seqs.feats, seqs.pos, seqs.labels, rng)
+    assert np.array_equal(labels, seqs.labels) and not np.allclose(feats, seqs.feats)
+    # a rotation about the camera's z axis keeps z, distances in the xy plane and each rotation matrix orthonormal
+    R = feats[:, cols.groups["rot"][0]].reshape(-1, 3, 3).astype(np.float64)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-4)
+    # time warping: the trial plays faster or slower, each label stays with its frames (same segment order)
+    from surgformer.segmental import segments
+
+    f2, p2, l2 = augment(Augment(time_warp=0.3), cols, seqs.feats, seqs.pos, seqs.labels, np.random.default_rng(1))
+    assert len(l2) != len(seqs.labels) and len(f2) == len(l2) == len(p2)
+    assert [g for g, _, _ in segments(l2)] == [g for g, _, _ in segments(seqs.labels)]
+
+
+def test_augmentation_is_off_at_validation_and_test(tmp_path):
+    cfg = compose_cfg(*TINY, "task=gesture_recog", "model=mstcn", "data.hz=10", "cv.val_frac=0.2",
+                      "data.augment.rotate_deg=30", "data.augment.scale=0.2", "data.augment.time_warp=0.2",
+                      output_dir=tmp_path)
+    module, dm = training.build(cfg, 0)
+    seqs = dm.seqs
+    for part in ("val", "test"):
+        ds = dm.sets[part]
+        for j, t in enumerate(ds.trials):
+            item = ds.item(j)
+            raw = seqs.feats[seqs.offsets[t]: seqs.offsets[t + 1]]
+            np.testing.assert_allclose(item["k"], dm.feat_norm(raw), atol=1e-6)
+    train = dm.sets["train"]
+    t = train.trials[0]
+    raw = dm.feat_norm(seqs.feats[seqs.offsets[t]: seqs.offsets[t + 1]])
+    item = train.item(0)
+    assert item["k"].shape != raw.shape or not np.allclose(item["k"], raw)
+    train.set_epoch(1)
+    assert not np.array_equal(train.item(0)["k"][:5], item["k"][:5])  # drawn anew each epoch
+
+
+def test_rate_conversion_keeps_labels_with_their_frames(synthetic_root):
+    trial = _trial(synthetic_root)
+    for hz in (30, 15, 10, 5):
+        step = 30 // hz
+        seqs = Sequences.from_trials([trial], "mtm", hz)
+        assert np.array_equal(seqs.labels, trial.labels[::step])  # sample k is frame k*step
+        np.testing.assert_allclose(seqs.feats, trial.kinematics[::step, :38])
+        back = hold(seqs.labels, step, len(trial.labels))  # each output held until the next kept frame
+        assert len(back) == len(trial.labels) and np.array_equal(back[::step], seqs.labels)
+        assert np.array_equal(back, trial.labels[(np.arange(len(trial.labels)) // step) * step])
+
+
+def test_synthetic_trials_have_realistic_length_and_a_phase(synthetic_root):
+    from surgformer.segmental import segments
+
+    trials = load_task(synthetic_root, "Suturing", use_cache=False).trials
+    seconds = [len(t) / 30 for t in trials]
+    assert 60 <= min(seconds) and max(seconds) <= 180
+    for t in trials:  # what follows G6 depends on how many stitches came before: G4 three times, then G11
+        seq = [g for g, _, _ in segments(t.labels) if g]
+        after6 = [seq[i + 1] if seq[i + 1] in (4, 11) else seq[i + 2] for i, g in enumerate(seq) if g == 6]
+        assert after6 == [4, 4, 4, 11]
+
+
+@pytest.mark.parametrize("task, model, extra", [
+    ("gesture_recog", "mstcn", []),
+    ("gesture_recog", "long_transformer", ["model.causal=false"]),
+    ("gesture_recog", "trial_lstm", ["data.hz=5"]),
+    ("gesture_pred", "mstcn", ["task.options.head=duration"]),
+    ("gesture_pred", "long_transformer", []),
+    ("traj_pred", "mstcn", ["task.options.relative=true", "task.options.damped=true"]),
+])
+def test_whole_trial_models_train_through_the_same_tasks(tmp_path, task, model, extra):
+    small = [f"model.{k}={v}" for k, v in MODELS[model].items()]
+    hz = [] if any(e.startswith("data.hz") for e in extra) else ["data.hz=10"]
+    value = training.train(compose_cfg(*TINY, f"task={task}", f"model={model}", *small, *hz, *extra,
+                                       "trainer.max_epochs=2", "trainer.enable_progress_bar=false",
+                                       output_dir=tmp_path))
+    rec = json.loads((tmp_path / "metrics.json").read_text())
+    assert rec["whole_trial"] and rec["model"] == model and np.isfinite(value)
+    m = rec["metrics"]
+    if task == "traj_pred":
+        assert value == m["test/fde"] and {"test/ade", "test/mae_d", "baseline/damped_velocity/fde"} <= set(m)
+    else:
+        assert value == m["test/acc"] and 0 <= m["test/acc"] <= 1
+        mode = "offline" if "model.causal=false" in extra else "online"
+        assert f"test/trial/{mode}/edit" in m and (tmp_path / "trials.json").is_file()
+    assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_whole_trial_recogniser_scores_at_30_hz_on_the_window_models_windows(tmp_path):
+    """test/acc of a 10 Hz whole-trial recogniser: its labels held to 30 Hz, averaged over the 30 Hz windows
+    the window models are scored on; recomputed here from its kept outputs."""
+    from surgformer.tasks.gestures import window_accuracy
+
+    cfg = compose_cfg(*TINY, "model=mstcn", "data.hz=10", *[f"model.{k}={v}" for k, v in MODELS["mstcn"].items()],
+                      "trainer.max_epochs=1", "trainer.enable_progress_bar=false", output_dir=tmp_path)
+    training.train(cfg)
+    from surgformer.checkpoints import load_run
+    from surgformer.evaluate import run_test
+
+    module, rec, dm = load_run(tmp_path)
+    metrics = run_test(module, dm)
+    total, count = 0.0, 0
+    for t, v in module.test_outputs().items():
+        true = dm.data.trials[t].labels
+        acc, n = window_accuracy(hold(v["probs"].argmax(-1), 3, len(true)) == true, 1, 30)
+        total, count = total + acc * n, count + n
+    assert metrics["test/acc"] == pytest.approx(total / count, abs=1e-6)
+    assert metrics["test/acc"] == pytest.approx(rec["metrics"]["test/acc"], abs=1e-6)
+
+
+def _stream_equals_offline(module, trial, task_inputs):
+    """Stream a whole-trial online module over a trial; compare with its offline outputs on the whole trial."""
+    from surgformer.stream import Streamer
+
+    s = Streamer(module)
+    seqs = Sequences.from_trials([trial], module.hparams.arm, module.hz)
+    n = len(seqs.labels)
+    outs = []
+    for i, frame in enumerate(trial.kinematics[: 3 * n]):
+        kw = task_inputs(i // 3, seqs) if i % 3 == 0 else {}
+        out = s.step(frame, **kw)
+        if i % 3 == 0:
+            outs.append(out)
+    return outs, seqs
+
+
+def _offline_batch(module, seqs):
+    k = ((torch.from_numpy(seqs.feats) - module.feat_mean) / module.feat_std)[None]
+    p = ((torch.from_numpy(seqs.pos) - module.pos_mean) / module.pos_std)[None]
+    n = k.shape[1]
+    return {"k": k, "p": p, "g": torch.from_numpy(seqs.labels)[None], "mask": torch.ones(1, n, dtype=torch.bool),
+            "start": torch.zeros(1, dtype=torch.long), "length": torch.tensor([n])}
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, name):
+    trial = _trial(synthetic_root)
+    cfg = {"name": name, "causal": True, **MODELS[name]}
+    torch.manual_seed(0)
+    recog = GestureRecognition(model=cfg, hz=10, arm="psm").eval()
+    outs, seqs = _stream_equals_offline(recog, trial, lambda j, s: {})
+    b = _offline_batch(recog, seqs)
+    offline = recog.net(b["k"], b["mask"])[-1][0].softmax(-1)
+    torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
+
+    pred = GesturePrediction(model=cfg, hz=10, arm="psm", head="duration").eval()
+    outs, seqs = _stream_equals_offline(pred, trial, lambda j, s: {"gesture": int(s.labels[j])})
+    with torch.no_grad():
+        offline = pred.trial_logprobs(_offline_batch(pred, seqs))[-1][0].exp()
+    torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
+
+    traj = TrajectoryPrediction(model=cfg, hz=10, arm="psm", relative=True, damped=True).eval()
+    traj.damping.fill_(0.8)
+
+    def fut(j, s):
+        idx = np.minimum(j + 1 + np.arange(10), len(s.labels) - 1)
+        return {"gesture": int(s.labels[j]), "future": np.where(j + 1 + np.arange(10) < len(s.labels),
+                                                                 s.labels[idx], 0)}
+
+    outs, seqs = _stream_equals_offline(traj, trial, fut)
+    with torch.no_grad():
+        offline = traj.to_mm(traj.trial_paths(_offline_batch(traj, seqs))[-1][0])
+    torch.testing.assert_close(torch.from_numpy(np.stack([o["future_positions_mm"] for o in outs])), offline,
+                               atol=1e-4, rtol=1e-5)
