@@ -143,19 +143,20 @@ def train(cfg: DictConfig) -> float:
     if trainer_cfg.get("enable_progress_bar") is None:  # auto: a bar on a terminal, one line an epoch in a file
         trainer_cfg["enable_progress_bar"] = sys.stderr.isatty()
     trainer = instantiate(trainer_cfg, logger=loggers or False, callbacks=callbacks, default_root_dir=str(out))
-    try:
-        trainer.fit(module, datamodule=dm, ckpt_path=_resume_path(cfg.get("ckpt_path"), ckpt_dir))
+    resume = _resume_path(cfg.get("ckpt_path"), ckpt_dir)
+    try:  # Lightning turns SIGTERM (a scheduler's preemption, `kill`) into an exit that reads as success
+        trainer.fit(module, datamodule=dm, ckpt_path=resume)
+        if trainer.global_step == 0:
+            raise ConfigError("the run trained no step (trainer.max_epochs / limit_train_batches / an empty "
+                              "training split): nothing to record")
+        use_best = cfg.test_ckpt == "best" and has_val and checkpoint is not None and checkpoint.best_model_path
+        val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+        if use_best:
+            val[cfg.task.monitor] = float(checkpoint.best_model_score)
+        trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
     except SIGTERMException:
         raise Interrupted(f"stopped by SIGTERM in epoch {trainer.current_epoch}: no result recorded; resume with "
                           f"the same overrides plus hydra.run.dir={out} ckpt_path=last") from None
-    if trainer.global_step == 0:
-        raise ConfigError("the run trained no step (trainer.max_epochs / limit_train_batches / an empty "
-                          "training split): nothing to record")
-    use_best = cfg.test_ckpt == "best" and has_val and checkpoint is not None and checkpoint.best_model_path
-    val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
-    if use_best:
-        val[cfg.task.monitor] = float(checkpoint.best_model_score)
-    trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
 
     metrics = {**module.final_test_metrics, **module.baselines(dm)}
     if metric_name not in metrics:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 N_COLS = 76
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 N_CLASSES = 16  # 0 = frame in no transcription segment, 1..15 = G1..G15
 N_FEATURES = 38  # one arm group: two manipulators x 19
 ARMS = {"mtm": slice(0, 38), "psm": slice(38, 76)}
@@ -153,14 +154,18 @@ def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> 
     issues: list[Issue] = []
     if arr is None:
         arr, issues = _parse_slow(path, lines)
-    bad = ~np.isfinite(arr).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        huge = np.isfinite(arr) & (np.abs(arr) > FLOAT32_MAX)  # finite here, but inf once stored as float32
+    bad = ~np.isfinite(arr).all(axis=1) | huge.any(axis=1)
     for start, end in _runs(np.flatnonzero(bad)):
         if not any(i.line is not None and start + 1 <= i.line <= end + 1 for i in issues):
-            issues.append(Issue(path, start + 1, _rows(start, end) + "non-finite value (NaN/inf)", "repaired"))
+            what = "value beyond float32's range (|x| > 3.4e38)" if huge[start].any() else "non-finite value (NaN/inf)"
+            issues.append(Issue(path, start + 1, _rows(start, end) + what, "repaired"))
     if bad.any():
         if bad.mean() > max_bad_fraction:
-            raise DataError(f"{path}: {bad.sum()} of {len(arr)} rows are unusable (more than "
-                            f"{max_bad_fraction:.0%}); first: {issues[0]}")
+            first = issues[0]
+            raise DataError(f"{path}: {int(bad.sum())} of {len(arr)} rows are unusable (more than "
+                            f"{max_bad_fraction:.0%}); first at line {first.line}: {first.message}")
         good = np.flatnonzero(~bad)
         rows = np.flatnonzero(bad)
         for c in range(N_COLS):
@@ -215,12 +220,12 @@ def _is_float(token: str) -> bool:
         return False
 
 
-def _runs(idx: np.ndarray):
-    """Consecutive runs in sorted indices, as (first, last)."""
+def _runs(idx: np.ndarray) -> list[tuple[int, int]]:
+    """Consecutive runs in sorted indices, as (first, last) Python ints (they end up in JSON)."""
     if idx.size == 0:
         return []
     cuts = np.flatnonzero(np.diff(idx) > 1)
-    return list(zip(idx[np.r_[0, cuts + 1]], idx[np.r_[cuts, idx.size - 1]]))
+    return [(int(a), int(b)) for a, b in zip(idx[np.r_[0, cuts + 1]], idx[np.r_[cuts, idx.size - 1]])]
 
 
 def _rows(start: int, end: int) -> str:
@@ -234,14 +239,14 @@ def parse_transcription(path: str, text: str, n_frames: int) -> tuple[np.ndarray
     overlapping frames keep the earlier segment, reversed or malformed lines and unknown ids are skipped."""
     labels = np.zeros(n_frames, dtype=np.int64)
     owner = np.zeros(n_frames, dtype=np.int64)  # line that assigned each frame, 0 = none
-    issues = []
+    issues, unreadable = [], []
     for no, line in enumerate(text.splitlines(), start=1):
         fields = line.split()
         if not fields:
             continue
         m = re.fullmatch(r"G(\d+)", fields[2]) if len(fields) == 3 else None
         if m is None or not (fields[0].isdigit() and fields[1].isdigit()):
-            issues.append(Issue(path, no, f"expected 'start end G<k>', got {line.strip()[:40]!r}", "skipped"))
+            unreadable.append((no, line))
             continue
         start, end, g = int(fields[0]), int(fields[1]), int(m.group(1))
         if not 1 <= g < N_CLASSES:
@@ -262,13 +267,21 @@ def parse_transcription(path: str, text: str, n_frames: int) -> tuple[np.ndarray
         seg = slice(start - 1, end)
         taken = owner[seg] > 0
         if taken.any():
-            other = int(owner[seg][taken][0])
-            issues.append(Issue(path, no, f"segment {start}-{end} overlaps line {other} on {int(taken.sum())} "
+            others = [int(o) for o in np.unique(owner[seg][taken])]
+            what = f"line {others[0]}" if len(others) == 1 else "lines " + ", ".join(map(str, others))
+            issues.append(Issue(path, no, f"segment {start}-{end} overlaps {what} on {int(taken.sum())} "
                                           "frames; they keep the earlier label", "repaired"))
         free = np.flatnonzero(~taken) + start - 1
         labels[free] = g
         owner[free] = no
-    return labels, issues
+    if len(unreadable) > 3:  # a binary or foreign file: one summary, not a message a line
+        no, line = unreadable[0]
+        issues.insert(0, Issue(path, no, f"{len(unreadable)} lines unreadable (expected 'start end G<k>'), first "
+                                         f"at line {no}: {line.strip()[:40]!r}", "skipped"))
+    else:
+        issues[:0] = [Issue(path, no, f"expected 'start end G<k>', got {line.strip()[:40]!r}", "skipped")
+                      for no, line in unreadable]
+    return labels, sorted(issues, key=lambda i: i.line or 0)
 
 
 def parse_meta(path: str, text: str) -> tuple[dict[str, tuple[str, int]], list[Issue]]:
@@ -364,7 +377,7 @@ def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike |
     for name, path in kin_files.items():
         try:
             kin, kin_issues = _load_kinematics_cached(path, cache, max_bad_fraction)
-        except DataError as e:
+        except DataError as e:  # the message names the file; the issue names it again, without nested tags
             issues.append(Issue(str(path), None, str(e).removeprefix(f"{path}: "), "skipped"))
             continue
         issues += kin_issues

@@ -32,7 +32,8 @@ class WindowSpec:
 def samples(seconds: float, hz: int) -> int:
     n = round(seconds * hz)
     if n < 1 or abs(n - seconds * hz) > 1e-6:
-        raise DataError(f"{seconds} s at {hz} Hz is not a whole, positive number of samples")
+        raise DataError(f"data.t_obs / data.t_pred: {seconds} s at data.hz={hz} Hz is not a whole, positive number "
+                        "of samples")
     return n
 
 

@@ -1,0 +1,295 @@
+"""Bad input and faults as a new user meets them (issue 14): each gives a clear error naming what is wrong, and
+nothing already loaded or written is lost. Copies live in tmp_path, never in ../shared."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+import surgformer.run as training
+from surgformer.checkpoints import CheckpointError, load_module
+from surgformer.data.jigsaws import load_task, parse_transcription
+from surgformer.models import ConfigError
+from tests.conftest import REPO, TINY, compose_cfg
+
+FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
+ONE = [*TINY, *FAST, "task=gesture_pred", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=3",
+       "trainer.limit_test_batches=2"]
+
+
+def _py(args, cwd=REPO, env=None, timeout=600):
+    return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, **(env or {})})
+
+
+def _kin(root, task, name):
+    return root / task / "kinematics" / "AllGestures" / f"{name}.txt"
+
+
+# 1 ------------------------------------------------------------------------------------------------------------
+def test_a_nan_row_is_repaired_with_the_parse_cache_on_and_on_every_rerun(task_copy, tmp_path):
+    root, task, names = task_copy
+    path = _kin(root, task, names[0])
+    lines = path.read_text().splitlines()
+    lines[7] = " ".join(["nan"] * 76)
+    path.write_text("\n".join(lines) + "\n")
+    env = {"SURGFORMER_CACHE": str(tmp_path / "cache")}
+    for _ in range(2):  # parsed into the cache, then served from it
+        r = _py(["-m", "surgformer.data", str(root), "--task", task], env=env)
+        assert r.returncode == 0, r.stderr
+        assert f"{names[0]}.txt:8: non-finite value (NaN/inf); filled by interpolation" in r.stdout
+        assert f"labelled trials used: {len(names)}" in r.stdout
+
+
+# 2 ------------------------------------------------------------------------------------------------------------
+def test_data_jigsaws_without_a_root_stops_naming_data_root(tmp_path):
+    with pytest.raises(ConfigError, match="data=jigsaws needs data.root"):
+        training.train(compose_cfg("data=jigsaws", "data.task=Knot_Tying", output_dir=tmp_path))
+    r = _py(["train.py", "data=jigsaws", "data.task=Knot_Tying", f"hydra.run.dir={tmp_path / 'run'}"])
+    assert r.returncode == 2 and "data.root" in r.stderr and r.stderr.strip().count("\n") < 3
+    assert not (tmp_path / "run" / "metrics.json").exists()
+
+
+# 3 ------------------------------------------------------------------------------------------------------------
+def test_a_value_beyond_float32_is_a_bad_row_and_a_bad_frame(task_copy):
+    from surgformer.stream import FrameError, check_frame
+
+    root, task, names = task_copy
+    path = _kin(root, task, names[1])
+    lines = path.read_text().splitlines()
+    row = lines[12].split()
+    row[3] = "1e39"
+    lines[12] = " ".join(row)
+    path.write_text("\n".join(lines) + "\n")
+    data = load_task(root, task, use_cache=False)
+    (issue,) = [i for i in data.issues if i.path.endswith(f"{names[1]}.txt")]
+    assert issue.line == 13 and "beyond float32's range" in issue.message and issue.action == "repaired"
+    trial = next(t for t in data.trials if t.name == names[1])
+    assert np.isfinite(trial.kinematics).all()
+    with pytest.raises(FrameError, match="float32 range in column 4"):
+        check_frame([float(v) for v in row])
+
+
+def test_a_training_loss_that_becomes_nan_stops_the_run(tmp_path, monkeypatch):
+    build = training.build
+
+    def poisoned(cfg, seed):
+        module, dm = build(cfg, seed)
+        dm.sets["train"].feats[:] = float("inf")  # every training window sees an inf feature
+        return module, dm
+
+    monkeypatch.setattr(training, "build", poisoned)
+    with pytest.raises(FloatingPointError, match="training loss became nan"):
+        training.train(compose_cfg(*ONE, output_dir=tmp_path))
+    assert not (tmp_path / "metrics.json").exists()
+
+
+# 4 ------------------------------------------------------------------------------------------------------------
+def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path):
+    args = [str(REPO / "train.py"), "-m", *ONE, "model.d_ff=16,32", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    for _ in range(3):
+        r = _py(args, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr[-3000:]
+    jobs = [p for p in (tmp_path / "sweep").iterdir() if (p / "metrics.json").is_file()]
+    assert len(jobs) == 2
+    for job in jobs:  # one training each: TensorBoard files of one process only, and the original record kept
+        pids = {p.name.split(".")[5] for p in (job / "tb").glob("events.out.tfevents.*")}
+        assert len(pids) == 1
+        assert "reused_from" not in json.loads((job / "metrics.json").read_text())
+
+
+# 5 ------------------------------------------------------------------------------------------------------------
+def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
+    # about 130 batches an epoch, so the signal lands inside one
+    args = [*TINY, *FAST, "data.synthetic.max_seconds=60", "task=gesture_pred", "model.N=1", "trainer.max_epochs=4",
+            "trainer.limit_test_batches=3", "seed=5"]
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "train.py", *args, f"hydra.run.dir={run}"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while not (run / "checkpoints" / "last.ckpt").is_file() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    time.sleep(0.5)  # into the second epoch
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 143, err[-2000:]
+    assert "stopped by SIGTERM" in err and "ckpt_path=last" in err
+    assert not (run / "metrics.json").exists() and (run / "checkpoints" / "last.ckpt").is_file()
+    r = _py(["train.py", *args, f"hydra.run.dir={run}", "ckpt_path=last"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    resumed = json.loads((run / "metrics.json").read_text())
+    straight = tmp_path / "straight"
+    r = _py(["train.py", *args, f"hydra.run.dir={straight}"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    expected = json.loads((straight / "metrics.json").read_text())
+    assert resumed["epochs"] == expected["epochs"] == 4
+    assert resumed["metrics"] == pytest.approx(expected["metrics"], abs=1e-6)
+
+
+# 6 ------------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def pred_ckpt(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pred")
+    training.train(compose_cfg(*ONE, "data.arm=psm", output_dir=d))
+    return d / "checkpoints" / "last.ckpt"
+
+
+def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_path):
+    src = synthetic_root / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
+    tr = synthetic_root / "Suturing" / "transcriptions" / "Suturing_B001.txt"
+    lines = src.read_text().splitlines()[:150]
+    bad, held = list(lines), list(lines)
+    bad[61] = "not a row"  # frame 61: a 10 Hz sample (61 is not; 60 is) and the one after
+    bad[60] = " ".join(bad[60].split()[:40])
+    held[60] = held[61] = held[59]  # what a gap means: the last good frame stands in
+    outs = {}
+    for name, rows in (("bad", bad), ("held", held)):
+        f = tmp_path / f"{name}.txt"
+        f.write_text("\n".join(rows) + "\n")
+        r = _py(["-m", "surgformer.stream", "--ckpt", str(pred_ckpt), "--replay", str(f), "--transcription", str(tr),
+                 "--out", str(tmp_path / f"{name}.csv")])
+        assert r.returncode == 0, r.stderr
+        outs[name] = (tmp_path / f"{name}.csv").read_text().splitlines()[1:]
+    assert "150 frames" in r.stdout
+    frames = [int(row.split(",")[1]) for row in outs["bad"]]
+    assert frames == [int(row.split(",")[0]) - 1 for row in outs["bad"]] and frames[0] % 3 == 0
+    # the same outputs at the same file frames as the stream that was given the held frames (60 gives none)
+    strip = [row.rsplit(",", 1)[0] for row in outs["bad"]]
+    assert strip == [row.rsplit(",", 1)[0] for row in outs["held"] if row.split(",")[1] != "60"]
+    assert len(frames) > 5 and all(f % 3 == 0 for f in frames)  # the 10 Hz samples stay on the file's clock
+
+
+def test_a_replay_with_no_usable_frame_exits_non_zero(pred_ckpt, tmp_path):
+    f = tmp_path / "junk.txt"
+    f.write_text("a b c\n\x00\x01\nnan\n")
+    tr = tmp_path / "t.txt"
+    tr.write_text("1 3 G1\n")
+    r = _py(["-m", "surgformer.stream", "--ckpt", str(pred_ckpt), "--replay", str(f), "--transcription", str(tr)])
+    assert r.returncode == 1 and "no usable frame" in r.stderr
+
+
+# 7, 10 ---------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("override, key", [
+    ("trainer.max_epochs=0", "trainer.max_epochs"), ("data.batch_size=0", "data.batch_size"),
+    ("data.batch_size=-4", "data.batch_size"), ("data.hz=0", "data.hz"), ("data.hz=7", "data.hz"),
+    ("data.t_obs=0", "data.t_obs"), ("data.t_pred=-1", "data.t_pred"), ("data.trials_per_batch=0",
+                                                                        "data.trials_per_batch"),
+    ("cv.val_frac=1.5", "cv.val_frac"),
+])
+def test_bad_config_values_fail_before_any_data_is_read(tmp_path, monkeypatch, override, key):
+    monkeypatch.setattr("surgformer.data.datamodule.load_data", lambda *a, **k: pytest.fail("data was read"))
+    with pytest.raises(ValueError, match=key.split(".")[-1]):
+        training.train(compose_cfg(*ONE, override, output_dir=tmp_path))
+
+
+def test_a_run_that_trained_no_step_records_nothing(tmp_path):
+    with pytest.raises(ConfigError, match="trained no step"):
+        training.train(compose_cfg(*ONE, "trainer.limit_train_batches=0", output_dir=tmp_path))
+    assert not (tmp_path / "metrics.json").exists()
+
+
+# 8 ------------------------------------------------------------------------------------------------------------
+def _job(sweep, name, text):
+    d = sweep / name
+    (d / ".hydra").mkdir(parents=True)
+    (d / ".hydra" / "overrides.yaml").write_text(f"- cv.fold={name[-1]}\n")
+    (d / "metrics.json").write_text(text)
+    return d
+
+
+def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path):
+    sweep = tmp_path / "sweep"
+    good = {"task": "gesture_pred", "arm": "mtm", "data_task": "Suturing", "data_root": "synthetic", "fold": "B",
+            "metrics": {"test/acc": 0.5}}
+    _job(sweep, "cv.fold=B", json.dumps(good))
+    for name, text in (("cv.fold=C", '{"task": "gesture_pred", "metr'), ("cv.fold=D", ""),
+                       ("cv.fold=E", json.dumps({"task": "gesture_pred"}))):
+        _job(sweep, name, text)
+    r = _py(["-m", "surgformer.report", str(sweep)])
+    assert r.returncode == 0, r.stderr
+    report = (sweep / "report.md").read_text()
+    assert "1 done, 3 failed" in report
+    for name in ("cv.fold=C", "cv.fold=D", "cv.fold=E"):
+        assert f"{sweep / name / 'metrics.json'}" in report
+
+
+def test_the_report_refuses_a_folder_that_holds_no_sweep(tmp_path, pred_ckpt, synthetic_root):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    run = pred_ckpt.parent.parent  # a plain run folder
+    for folder in (empty, run, synthetic_root):  # an empty folder, a plain run, a data folder
+        before = sorted(p.name for p in folder.iterdir())
+        r = _py(["-m", "surgformer.report", str(folder)])
+        assert r.returncode == 2 and "holds no sweep" in r.stderr and "Traceback" not in r.stderr
+        assert sorted(p.name for p in folder.iterdir()) == before  # nothing written
+    r = _py(["-m", "surgformer.report", str(tmp_path / "missing")])
+    assert r.returncode == 2 and r.stderr.strip() == f"error: {tmp_path / 'missing'}: no such folder"
+
+
+# 9 ------------------------------------------------------------------------------------------------------------
+def _corrupt(kind, good, path):
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "random":
+        path.write_bytes(np.random.default_rng(0).bytes(4000))
+    elif kind == "truncated":
+        path.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    else:  # a payload that would run code if unpickled without weights_only
+        ckpt = torch.load(good, weights_only=True)
+        ckpt["extra"] = zipfile.ZipInfo("x")  # any object that is not a tensor or plain data
+        torch.save(ckpt, path)
+
+
+MESSAGES = {"empty": "empty file", "random": "not a checkpoint", "truncated": "truncated or damaged",
+            "object": "holds objects other than tensors"}
+
+
+@pytest.mark.parametrize("kind", list(MESSAGES))
+def test_corrupt_checkpoints_get_one_clear_message(kind, pred_ckpt, tmp_path):
+    bad = tmp_path / "last.ckpt"
+    _corrupt(kind, pred_ckpt, bad)
+    with pytest.raises(CheckpointError, match=MESSAGES[kind]) as e:
+        load_module(bad)
+    assert "weights_only=False" not in str(e.value)
+    # resuming a run from it: the same message, before Lightning touches it
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    bad.rename(run / "checkpoints" / "last.ckpt")
+    with pytest.raises(CheckpointError, match=MESSAGES[kind]):
+        training.train(compose_cfg(*ONE, "ckpt_path=last", output_dir=run))
+    r = _py(["-m", "surgformer.stream", "--ckpt", str(run / "checkpoints" / "last.ckpt"), "--replay", str(bad)])
+    assert r.returncode == 2 and MESSAGES[kind] in r.stderr and "weights_only=False" not in r.stderr
+
+
+# 11 -----------------------------------------------------------------------------------------------------------
+def test_a_skipped_trial_names_its_reason_with_one_tag(task_copy):
+    root, task, names = task_copy
+    path = _kin(root, task, names[0])
+    lines = path.read_text().splitlines()
+    for i in range(0, len(lines), 10):  # 10% of rows bad: more than max_bad_fraction
+        lines[i] = "x"
+    path.write_text("\n".join(lines) + "\n")
+    data = load_task(root, task, use_cache=False)
+    (msg,) = [str(i) for i in data.issues if i.path.endswith(f"{names[0]}.txt")]
+    assert msg.count("[") == 1 and msg.endswith("[skipped]") and "first at line 1" in msg
+
+
+def test_an_overlap_names_every_line_it_overlaps():
+    labels, issues = parse_transcription("t.txt", "1 10 G1\n11 20 G2\n5 15 G3\n", 30)
+    (issue,) = issues
+    assert issue.line == 3 and "overlaps lines 1, 2 on 11 frames" in issue.message
+
+
+def test_a_binary_transcription_is_summarised():
+    text = bytes(range(256)).decode("latin-1") * 4 + "\n" + "\n".join("\x00\x01\x02 junk" for _ in range(30))
+    labels, issues = parse_transcription("t.txt", text, 50)
+    (issue,) = issues
+    assert "lines unreadable" in issue.message and "first at line 1" in issue.message and not labels.any()
