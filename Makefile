@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ARGS ?=
 
-.PHONY: install train test lint bench clean reproduce
+.PHONY: install train test test-fast lint bench clean reproduce
 
 # torch==2.13.0 first: a looser pin would make pip pull a multi-GB CUDA build on CPU machines.
 # The stamp is newer than pyproject.toml once installed, so a second run installs nothing.
@@ -22,6 +22,10 @@ train: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(ARGS)
+
+# the edit loop: everything but the subprocess sweeps and end-to-end trainings (under a minute)
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow" $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check surgformer tests train.py

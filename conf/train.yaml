@@ -8,7 +8,7 @@ defaults:
   - logger: tensorboard      # conf/logger/: tensorboard | csv | wandb | many (tensorboard + csv) | none
   - task: gesture_recog      # after data/model/trainer: a task sets its paper defaults (hz, N, heads, epochs)
   - _self_
-  - optional debug: null     # +debug=tiny: one short epoch on a small synthetic set (tests and quick looks)
+# +debug=tiny (conf/debug/): one short epoch on a small synthetic set, for tests and quick looks
 
 seed: 42                     # null = random (recorded in metrics.json); 0 is a valid seed
 ckpt_path: null              # resume: ckpt_path=last hydra.run.dir=<the run's folder>, or a .ckpt path

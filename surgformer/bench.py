@@ -135,19 +135,32 @@ def peak_mm_flops(n: int = 2048) -> float:
     return 2 * n**3 / t
 
 
+def _online_modules(cache: str) -> dict:
+    """The whole-trial online models at their config defaults (conf/model/*.yaml), as 10 Hz recognisers."""
+    import yaml
+
+    out = {}
+    for name in ("mstcn", "long_transformer", "trial_lstm"):
+        cfg = yaml.safe_load((REPO / "conf" / "model" / f"{name}.yaml").read_text())
+        torch.manual_seed(0)
+        out[f"gesture_recog, {name} (online, 10 Hz)"] = TASKS["gesture_recog"](model=cfg, hz=10, arm="psm").eval()
+    return out
+
+
 def bench_streaming(cache: str, frames: int = 900) -> dict:
-    """Per-frame latency of Streamer.step at batch 1 on one thread, on a synthetic trial (frames that give an
-    output; a 10 Hz model gives one every third frame)."""
+    """Per-frame latency of Streamer.step at batch 1 on one thread, on the longest synthetic trial (frames that
+    give an output; a 10 Hz model gives one every third frame): each task's window model (paper settings) and the
+    whole-trial online recognisers (their work per frame is bounded: it does not grow with the trial)."""
     from surgformer.stream import Streamer
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     trial = max(load_task(ensure_synthetic(cache), "Suturing", cache_dir=cache).trials,
                 key=lambda t: len(t.kinematics))  # the longest: the most frames to take percentiles over
+    modules = {task: _module_and_data(task, cache)[0] for task in TASKS} | _online_modules(cache)
     out = {}
     try:
-        for task in TASKS:
-            module, _ = _module_and_data(task, cache)
+        for label, module in modules.items():
             s = Streamer(module)
 
             def inputs(i, s=s):  # frame i's true gesture and (trajectory) the next second's gestures
@@ -161,15 +174,19 @@ def bench_streaming(cache: str, frames: int = 900) -> dict:
             lat = []
             gc.collect()
             gc.disable()  # as a real-time loop would: no cyclic-GC pause inside a frame (refcounting still frees)
-            for i, frame in enumerate(trial.kinematics[:frames]):
+            n = len(trial.kinematics) if module.whole_trial else frames  # whole-trial: all of it (bounded work)
+            for i, frame in enumerate(trial.kinematics[:n]):
                 kw = inputs(i)
                 t = time.perf_counter()
                 r = s.step(frame, **kw)
                 if r is not None:
                     lat.append((time.perf_counter() - t) * 1000)
+            gc.enable()
             lat = np.array(lat)
-            out[task] = {"outputs": len(lat), "p50_ms": round(float(np.percentile(lat, 50)), 3),
-                         "p99_ms": round(float(np.percentile(lat, 99)), 3)}
+            half = len(lat) // 2  # the trial's second half against its first: flat if the work is bounded
+            out[label] = {"outputs": len(lat), "p50_ms": round(float(np.percentile(lat, 50)), 3),
+                          "p99_ms": round(float(np.percentile(lat, 99)), 3),
+                          "p50_late_over_early": round(float(np.median(lat[half:]) / np.median(lat[:half])), 2)}
     finally:
         gc.enable()
         torch.set_num_threads(threads)
@@ -277,9 +294,11 @@ def render(r: dict) -> str:
               for t in r["training"]]
     lines += ["", f"Machine limit: a 2048x2048 float32 torch.mm runs at {peak} GFLOP/s in the same run.", "",
               "Streaming, batch 1, one thread (Streamer.step per frame that gives an output; 30 Hz frame period "
-              "33 ms; target p99 < 2 ms for recognition):", "", "| task | outputs | p50 ms | p99 ms |",
-              "|---|---|---|---|"]
-    lines += [f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} |" for t, v in r["streaming"].items()]
+              "33 ms; target p99 < 2 ms for recognition); the last column is the median latency of the trial's "
+              "second half over its first (about 1: the work per frame does not grow with the trial):", "",
+              "| model | outputs | p50 ms | p99 ms | late / early |", "|---|---|---|---|---|"]
+    lines += [f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} | {v.get('p50_late_over_early', '')} |"
+              for t, v in r["streaming"].items()]
     lines += ["", "Recognition inference, greedy autoregressive decoding of T_obs steps, cached keys/values versus "
               "recomputing every prefix (target >= 3x, identical labels):", "",
               "| T_obs | batch | windows | cached windows/s | recompute windows/s | speedup | identical labels |",

@@ -9,6 +9,7 @@ import math
 import random
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import lightning as L
@@ -23,7 +24,25 @@ from surgformer.models import ConfigError
 from surgformer.tasks import TASKS
 
 log = logging.getLogger("surgformer")
-EXIT_INTERRUPTED = 143  # 128 + SIGTERM, what a shell reports for a process stopped by SIGTERM
+EXIT_INTERRUPTED = 143
+
+
+def _quiet_lightning() -> None:
+    """Drop the three console messages that say nothing about the run, each by its own text: Lightning's litlogger
+    advertisement, torch's deprecation of the LeafSpec that Lightning's _pytree builds, and the notice that an
+    epoch of few batches (whole trials) is shorter than the logging interval. Every other warning stays."""
+
+    class NoTip(logging.Filter):
+        def filter(self, record):
+            return not str(record.msg).startswith("💡 Tip")
+
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(NoTip())
+    warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
+    warnings.filterwarnings("ignore", message=r"The number of training batches \(\d+\) is smaller than the logging "
+                                              r"interval")
+
+
+_quiet_lightning()  # 128 + SIGTERM, what a shell reports for a process stopped by SIGTERM
 
 
 class Interrupted(SystemExit):
@@ -195,9 +214,9 @@ def train(cfg: DictConfig) -> float:
     if bad:
         raise FloatingPointError(f"test metrics {bad} are not finite: the model's outputs are NaN/inf")
     (out / "metrics.json").write_text(json.dumps(record, indent=2))
-    log.info("test metrics: %s", json.dumps({k: round(v, 4) for k, v in metrics.items()
-                                             if "by_gesture" not in k}))
-    print(summary(record, out))
+    log.debug("test metrics: %s", json.dumps({k: round(v, 4) for k, v in metrics.items()
+                                              if "by_gesture" not in k}))
+    print(summary(record, out))  # the console's last lines
     return metrics[metric_name]
 
 

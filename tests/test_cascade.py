@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from surgformer.cascade import cascade_fold
@@ -31,6 +32,7 @@ def _set_test_labels(dm, new_labels):
     ds.labels[frames] = new_labels(ds.labels[frames])
 
 
+@pytest.mark.slow
 def test_cascade_outputs_do_not_depend_on_test_ground_truth():
     recog, dm_r = _stage(GestureRecognition, 30, h_enc=1, h_dec=1)
     pred, dm_p = _stage(GesturePrediction, 10, h_dec=4)
@@ -49,6 +51,7 @@ def test_cascade_outputs_do_not_depend_on_test_ground_truth():
     assert metrics2["traj/gt_fed/mae_d"] != metrics["traj/gt_fed/mae_d"]  # the ground-truth-fed row did change
 
 
+@pytest.mark.slow
 def test_cascade_cli_from_louo_sweeps(tmp_path):
     base = [sys.executable, str(REPO / "train.py"), "-m", "+experiment=louo", "data.synthetic.users=BC",
             "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=8", "data.arm=psm", "model.N=1",
@@ -70,3 +73,33 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
     report = (tmp_path / "cascade" / "report.md").read_text()
     mean = sum(f["metrics"]["pred/estimate_fed/acc"] for f in folds.values()) / 2
     assert f"| pred/estimate_fed/acc | {mean:.4f} |" in report
+
+
+@pytest.mark.slow
+def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth():
+    from surgformer.data.datamodule import TrialDataModule
+
+    small = {"name": "mstcn", "stages": 2, "layers": 4, "width": 16, "dropout": 0.0}
+
+    def stage(cls, **options):
+        torch.manual_seed(0)
+        m = cls(model=small, hz=10, arm="psm", **options).eval()
+        dm = TrialDataModule(m.spec, task="Suturing", arm="psm", hz=10, synthetic=SYN,
+                             cv={"name": "louo", "fold": "B", "val_frac": 0.0})
+        dm.setup()
+        m.fit_to(dm)
+        return m, dm
+
+    (recog, dm_r), (pred, dm_p) = stage(GestureRecognition), stage(GesturePrediction, head="duration")
+    traj, dm_t = stage(TrajectoryPrediction, relative=True, damped=True)
+    metrics, out = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
+    # an online whole-trial recogniser labels every frame: every test window has estimates
+    assert metrics["pred/windows"] == len(dm_p.split.test) == metrics["traj/windows"]
+    assert {"pred/baseline/hold_estimate/acc", "traj/estimate_fed/fde", "traj/gt_fed/ade"} <= set(metrics)
+    for dm in (dm_r, dm_p, dm_t):
+        dm.seqs.labels[:] = (dm.seqs.labels + 5) % 16  # every trial's ground truth changed
+        for tr in dm.data.trials:
+            tr.labels[:] = (tr.labels + 5) % 16
+    metrics2, out2 = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
+    assert torch.equal(out2["pred"], out["pred"]) and torch.equal(out2["traj"], out["traj"])
+    assert metrics2["traj/gt_fed/fde"] != metrics["traj/gt_fed/fde"]  # the ground-truth-fed row did change

@@ -10,6 +10,8 @@ from surgformer.models import ConfigError
 from surgformer.report import aggregate, collect
 from tests.conftest import TINY, compose_cfg
 
+pytestmark = pytest.mark.slow  # every test here trains models first
+
 ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.enable_progress_bar=false"]
 
 

@@ -34,6 +34,7 @@ def _kin(root, task, name):
 
 
 # 1 ------------------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_nan_row_is_repaired_with_the_parse_cache_on_and_on_every_rerun(task_copy, tmp_path):
     root, task, names = task_copy
     path = _kin(root, task, names[0])
@@ -49,6 +50,7 @@ def test_a_nan_row_is_repaired_with_the_parse_cache_on_and_on_every_rerun(task_c
 
 
 # 2 ------------------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_data_jigsaws_without_a_root_stops_naming_data_root(tmp_path):
     with pytest.raises(ConfigError, match="data=jigsaws needs data.root"):
         training.train(compose_cfg("data=jigsaws", "data.task=Knot_Tying", output_dir=tmp_path))
@@ -77,6 +79,7 @@ def test_a_value_beyond_float32_is_a_bad_row_and_a_bad_frame(task_copy):
         check_frame([float(v) for v in row])
 
 
+@pytest.mark.slow
 def test_a_training_loss_that_becomes_nan_stops_the_run(tmp_path, monkeypatch):
     build = training.build
 
@@ -92,6 +95,7 @@ def test_a_training_loss_that_becomes_nan_stops_the_run(tmp_path, monkeypatch):
 
 
 # 4 ------------------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path):
     args = [str(REPO / "train.py"), "-m", *ONE, "model.d_ff=16,32", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
     for _ in range(3):
@@ -106,6 +110,7 @@ def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path
 
 
 # 5 ------------------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
     # about 130 batches an epoch, so the signal lands inside one
     args = [*TINY, *FAST, "data.synthetic.max_seconds=60", "task=gesture_pred", "model.N=1", "trainer.max_epochs=4",
@@ -142,6 +147,7 @@ def pred_ckpt(tmp_path_factory):
     return d / "checkpoints" / "last.ckpt"
 
 
+@pytest.mark.slow
 def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_path):
     src = synthetic_root / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
     tr = synthetic_root / "Suturing" / "transcriptions" / "Suturing_B001.txt"
@@ -167,6 +173,7 @@ def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_
     assert len(frames) > 5 and all(f % 3 == 0 for f in frames)  # the 10 Hz samples stay on the file's clock
 
 
+@pytest.mark.slow
 def test_a_replay_with_no_usable_frame_exits_non_zero(pred_ckpt, tmp_path):
     f = tmp_path / "junk.txt"
     f.write_text("a b c\n\x00\x01\nnan\n")
@@ -190,6 +197,7 @@ def test_bad_config_values_fail_before_any_data_is_read(tmp_path, monkeypatch, o
         training.train(compose_cfg(*ONE, override, output_dir=tmp_path))
 
 
+@pytest.mark.slow
 def test_a_run_that_trained_no_step_records_nothing(tmp_path):
     with pytest.raises(ConfigError, match="trained no step"):
         training.train(compose_cfg(*ONE, "trainer.limit_train_batches=0", output_dir=tmp_path))
@@ -205,6 +213,7 @@ def _job(sweep, name, text):
     return d
 
 
+@pytest.mark.slow
 def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path):
     sweep = tmp_path / "sweep"
     good = {"task": "gesture_pred", "arm": "mtm", "data_task": "Suturing", "data_root": "synthetic", "fold": "B",
@@ -221,6 +230,7 @@ def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path):
         assert f"{sweep / name / 'metrics.json'}" in report
 
 
+@pytest.mark.slow
 def test_the_report_refuses_a_folder_that_holds_no_sweep(tmp_path, pred_ckpt, synthetic_root):
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -252,6 +262,7 @@ MESSAGES = {"empty": "empty file", "random": "not a checkpoint", "truncated": "t
             "object": "holds objects other than tensors"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", list(MESSAGES))
 def test_corrupt_checkpoints_get_one_clear_message(kind, pred_ckpt, tmp_path):
     bad = tmp_path / "last.ckpt"

@@ -158,6 +158,7 @@ def test_synthetic_trials_have_realistic_length_and_a_phase(synthetic_root):
     ("gesture_pred", "long_transformer", []),
     ("traj_pred", "mstcn", ["task.options.relative=true", "task.options.damped=true"]),
 ])
+@pytest.mark.slow
 def test_whole_trial_models_train_through_the_same_tasks(tmp_path, task, model, extra):
     small = [f"model.{k}={v}" for k, v in MODELS[model].items()]
     hz = [] if any(e.startswith("data.hz") for e in extra) else ["data.hz=10"]
@@ -176,6 +177,7 @@ def test_whole_trial_models_train_through_the_same_tasks(tmp_path, task, model, 
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
 
 
+@pytest.mark.slow
 def test_whole_trial_recogniser_scores_at_30_hz_on_the_window_models_windows(tmp_path):
     """test/acc of a 10 Hz whole-trial recogniser: its labels held to 30 Hz, averaged over the 30 Hz windows
     the window models are scored on; recomputed here from its kept outputs."""
@@ -222,6 +224,7 @@ def _offline_batch(module, seqs):
             "start": torch.zeros(1, dtype=torch.long), "length": torch.tensor([n])}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(MODELS))
 def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, name):
     trial = _trial(synthetic_root)

@@ -15,6 +15,8 @@ from surgformer.export import example_inputs, export_torchscript
 from surgformer.stream import FrameError, Pipeline, Streamer
 from tests.conftest import REPO, TINY, compose_cfg
 
+pytestmark = pytest.mark.slow  # every test here trains models first
+
 ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.limit_test_batches=2",
        "trainer.enable_progress_bar=false"]
 

@@ -31,6 +31,7 @@ def _records(sweep: Path) -> dict[str, dict]:
     return {p.parent.name: json.loads(p.read_text()) for p in sweep.glob("*/metrics.json")}
 
 
+@pytest.mark.slow
 def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tmp_path):
     sweep = _sweep(tmp_path, "+experiment=louo", "model.d_ff=16,32")
     records = _records(sweep)
@@ -70,6 +71,7 @@ def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tm
     assert {n: r["metrics"] for n, r in reused.items()} == {n: r["metrics"] for n, r in records.items()}
 
 
+@pytest.mark.slow
 def test_failing_and_invalid_jobs_are_listed_not_averaged(tmp_path):
     # a failed job makes the multirun exit 1 once the report is written (issue 14.11)
     sweep = _sweep(tmp_path, "cv.fold=B", "data.hz=10,7", "model.h_enc=1,5", rc=1)
@@ -130,6 +132,7 @@ def test_grid_search_space_is_the_divisors_of_each_tasks_widths():
     assert compose_cfg("+hparams_search=optuna").cv.name == "holdout"
 
 
+@pytest.mark.slow
 def test_grid_search_skips_invalid_heads_and_names_the_best(tmp_path):
     # a command-line list replaces the grid's own for that key
     sweep = _sweep(tmp_path, "+hparams_search=grid", "model.N=1", "model.h_enc=1,5", "model.h_dec=2,4")
@@ -138,17 +141,20 @@ def test_grid_search_skips_invalid_heads_and_names_the_best(tmp_path):
     assert "optimistic" in report
 
 
+@pytest.mark.slow
 def test_submitit_local_runs_a_two_job_sweep(tmp_path):
     sweep = _sweep(tmp_path, "hydra/launcher=local", "cv.fold=B", "model.d_ff=16,32")
     assert len(_records(sweep)) == 2
     assert (sweep / ".submitit").is_dir() and "2 done" in (sweep / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_optuna_sweeper_runs(tmp_path):
     sweep = _sweep(tmp_path, "+hparams_search=optuna", "hydra.sweeper.n_trials=2")
     assert len(_records(sweep)) == 2 and (sweep / "optimization_results.yaml").is_file()
 
 
+@pytest.mark.slow
 def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
     """Each job runs 2 DDP ranks; rank 1 must run that job in its folder, not the sweep again elsewhere."""
     r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "cv.fold=B,C", "trainer.accelerator=cpu",
@@ -163,6 +169,7 @@ def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
     assert not (tmp_path / "outputs").exists()
 
 
+@pytest.mark.slow
 def test_loso_multirun_sweeps_the_trial_numbers_present(tmp_path):
     sweep = _sweep(tmp_path, "+experiment=loso")  # 3 users x 2 trials: trial numbers 1 and 2
     recs = _records(sweep)
@@ -172,7 +179,7 @@ def test_loso_multirun_sweeps_the_trial_numbers_present(tmp_path):
     assert "| 2 |" in (sweep / "report.md").read_text()  # one configuration, 2 folds
 
 
-PAPER_SETTINGS = {  # SPEC.md's table: task, arm, rate, N, h_enc, h_dec, epochs
+PAPER_SETTINGS = {  # docs/design.md's table: task, arm, rate, N, h_enc, h_dec, epochs
     "recog_mtm": ("gesture_recog", "mtm", 30, 1, 1, 1, 15), "recog_psm": ("gesture_recog", "psm", 30, 1, 1, 1, 15),
     "pred_mtm": ("gesture_pred", "mtm", 10, 4, 1, 4, 40), "pred_psm": ("gesture_pred", "psm", 10, 4, 1, 4, 40),
     "traj_psm": ("traj_pred", "psm", 10, 1, 6, 11, 50),
@@ -251,3 +258,30 @@ def test_report_breaks_trajectory_error_down_by_gesture_with_a_plot(tmp_path):
     assert "| G1 | 10 | 3.000 | 9.000 | 1.500 |\n| G11 | 20 | 6.000 | nan | nan |" in text
     assert "![MAE d by gesture](by_gesture_0.png)" in text
     assert (tmp_path / "paper_traj_psm" / "by_gesture_0.png").stat().st_size > 1000
+
+
+def test_metrics_against_one_override_as_a_table_and_a_plot(tmp_path):
+    from surgformer.report.versus import write_versus
+
+    sweep = tmp_path / "ctx"
+    values = {}
+    for causal in ("true", "false"):
+        for w in ("1.0", "10.0", "null"):
+            for fold, acc in (("B", 0.5), ("C", 0.7)):
+                acc += (0.1 if w == "null" else 0.0) + (0.05 if causal == "false" else 0.0)
+                job = sweep / f"cv.fold={fold},model.causal={causal},model.window_s={w}"
+                (job / ".hydra").mkdir(parents=True)
+                (job / ".hydra" / "overrides.yaml").write_text(
+                    f"- cv.fold={fold}\n- model.causal={causal}\n- model.window_s={w}\n")
+                (job / "metrics.json").write_text(json.dumps({
+                    "task": "gesture_recog", "arm": "psm", "data_task": "Knot_Tying", "data_root": "/d", "fold": fold,
+                    "headline": ["test/acc"], "metrics": {"test/acc": acc}}))
+                values.setdefault((causal, w), []).append(acc)
+    text = write_versus(sweep, "model.window_s").read_text()
+    header = "| configuration | model.window_s=1.0 | model.window_s=10.0 | model.window_s=null |"
+    assert header in text  # ordered by length, the whole trial last
+    for causal in ("true", "false"):
+        row = next(ln for ln in text.splitlines() if ln.startswith(f"| model.causal={causal}: test/acc |"))
+        for w in ("1.0", "10.0", "null"):
+            assert f"{sum(values[(causal, w)]) / 2:.4f} ±" in row
+    assert (sweep / "versus_model_window_s.png").stat().st_size > 1000

@@ -33,6 +33,7 @@ def _metrics(path):
     ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20", "model=tcn"]),
     ("gesture_pred", ["trainer.max_epochs=2", "model=bilstm"]),
 ])
+@pytest.mark.slow
 def test_run_directory(tmp_path, task, extra):
     value = training.train(_cfg(tmp_path, f"task={task}", *extra))
     rec = _metrics(tmp_path)
@@ -93,6 +94,7 @@ def test_batches_and_outputs_have_spec_shapes(tmp_path):
         assert module.loss(batch).ndim == 0
 
 
+@pytest.mark.slow
 def test_shuffled_labels_score_at_chance_while_real_ones_learn(tmp_path, monkeypatch):
     # the full-size synthetic data: enough test windows that chance is a narrow band
     args = ["task=gesture_pred", "model.N=1", "trainer.max_epochs=3", "cv.val_frac=0",
@@ -121,6 +123,7 @@ def _run(path, args):
     return path
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
     args = ["task=gesture_recog", "trainer.max_epochs=3", "trainer.limit_train_batches=15",
             "trainer.limit_val_batches=3", "trainer.limit_test_batches=5", "seed=0"]
@@ -149,6 +152,7 @@ def test_resume_without_checkpoint_is_clear(tmp_path):
         training.train(_cfg(tmp_path, "ckpt_path=last", "trainer.max_epochs=1"))
 
 
+@pytest.mark.slow
 def test_optimized_metric_must_exist(tmp_path):
     with pytest.raises(ConfigError, match="optimized_metric is not set"):
         training.train(_cfg(tmp_path, "optimized_metric=null"))
@@ -163,6 +167,7 @@ def test_invalid_heads_fail_before_any_data_is_read(tmp_path, monkeypatch):
         training.train(_cfg(tmp_path, "task=gesture_pred", "model.h_enc=5"))
 
 
+@pytest.mark.slow
 def test_seed_none_is_random_and_recorded(tmp_path):
     one = ["task=gesture_pred", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
            "trainer.limit_test_batches=2", "seed=null"]
@@ -171,6 +176,7 @@ def test_seed_none_is_random_and_recorded(tmp_path):
     assert isinstance(a, int) and a != b
 
 
+@pytest.mark.slow
 def test_cli_run_and_multirun(tmp_path):
     common = [*TINY, *FAST, "task=gesture_pred", "trainer.max_epochs=1", "trainer.limit_train_batches=3",
               "trainer.limit_test_batches=2", "data.synthetic.max_seconds=6"]

@@ -1,4 +1,4 @@
-"""Windows, splits and normalisation: exactly SPEC.md's windows, and no leak from test users into training."""
+"""Windows, splits and normalisation: exactly the windows of docs/design.md, and no leak from test users into training."""
 
 import numpy as np
 import pytest

@@ -1,5 +1,5 @@
 # @package _global_
-# Gesture prediction (SPEC.md): K and current G over t+1..t+T_obs -> G[t+T_obs+1..t+T_obs+T_pred] at 10 Hz,
+# Gesture prediction (docs/design.md): K and current G over t+1..t+T_obs -> G[t+T_obs+1..t+T_obs+T_pred] at 10 Hz,
 # one pass. The decoder is fed ground-truth current gestures, as in the paper. Paper: N=4, h_enc=1, h_dec=4, 40 epochs.
 task:
   name: gesture_pred

@@ -1,5 +1,5 @@
 # @package _global_
-# Gesture recognition (SPEC.md): K[t+1..t+T_obs] -> G[t+1..t+T_obs] at 30 Hz; teacher forcing in training,
+# Gesture recognition (docs/design.md): K[t+1..t+T_obs] -> G[t+1..t+T_obs] at 30 Hz; teacher forcing in training,
 # autoregressive decoding from a start vector at test (the paper; default here: the parallel decoder).
 # Paper: N=1, h_enc=1, h_dec=1, 15 epochs.
 task:

@@ -1,5 +1,5 @@
 # @package _global_
-# Trajectory prediction (SPEC.md): [K, onehot G] over t+1..t+T_obs and [P current, onehot G future] ->
+# Trajectory prediction (docs/design.md): [K, onehot G] over t+1..t+T_obs and [P current, onehot G future] ->
 # P[t+T_obs+1..t+T_obs+T_pred] at 10 Hz, L2 loss summed over T_pred; errors in mm at the last step.
 # The decoder is fed ground-truth future gestures, as in the paper. Paper: PSM, N=1, h_enc=6, h_dec=11, 50 epochs.
 task:

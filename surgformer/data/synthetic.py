@@ -89,6 +89,17 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
 
 
+def _rodrigues_many(w: np.ndarray) -> np.ndarray:
+    """_rodrigues of every row of w [n,3] at once -> [n,3,3]."""
+    theta = np.linalg.norm(w, axis=1)
+    k = w / np.where(theta > 1e-12, theta, 1.0)[:, None]
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], (1 - np.cos(theta))[:, None, None]
+    return np.eye(3) + s * K + c * K @ K
+
+
 def _trial(rng: np.random.Generator, params: dict, style: dict, max_frames: int):
     seq = _gesture_sequence(rng, style, max_frames)
     n = sum(k for _, k in seq)
@@ -141,8 +152,9 @@ def _mtm_psm_columns(rng, pos, omega, grip) -> np.ndarray:
             p = (pos[:, arm] - pos[0, arm]) * scale @ rot.T + pos[0, arm] * scale + shift
             R = np.empty((n, 3, 3))
             R[0] = rot @ _rodrigues(rng.normal(0, 0.5, 3))
-            for t in range(1, n):  # body-frame angular velocity integrated exactly over one frame
-                R[t] = R[t - 1] @ _rodrigues(omega[t, arm] / HZ)
+            step = _rodrigues_many(omega[:, arm] / HZ)  # body-frame angular velocity integrated over one frame
+            for t in range(1, n):
+                R[t] = R[t - 1] @ step[t]
             c = 38 * group + 19 * arm
             out[:, c:c + 3] = p
             out[:, c + 3:c + 12] = R.reshape(n, 9)

@@ -45,8 +45,9 @@ def build_trial_model(cfg: dict, d_in: int, d_out: int, hz: int, refine=None):
     cfg = dict(cfg)
     cls = TRIAL_MODELS[_name(cfg)]
     cfg.pop("name", None)
-    if "window_s" in cfg:
-        cfg["window"] = max(1, round(float(cfg.pop("window_s")) * hz))
+    if "window_s" in cfg:  # null: no window (the whole trial)
+        w = cfg.pop("window_s")
+        cfg["window"] = None if w is None else max(1, round(float(w) * hz))
     return cls(d_in, d_out, refine, **cfg)
 
 

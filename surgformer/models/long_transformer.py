@@ -1,5 +1,6 @@
 """The paper's Transformer encoder layers over a whole trial: online (causal, each frame attends to the last
-`window` frames, keys/values cached when streaming) or offline (full attention over the trial).
+`window` frames, keys/values cached when streaming) or offline (attention over the trial; with a window, over
+the `window` frames centred on each frame). window None: the whole trial so far (online) or all of it.
 
 Positions are ALiBi (Press et al. 2022): no positional vectors are added; each head penalises attention by its
 slope times the distance between frames, so a trial longer than any seen in training needs nothing new.
@@ -59,12 +60,12 @@ class LongTransformer(nn.Module):
     whole_trial = True
 
     def __init__(self, d_in: int, d_out: int, refine=None, N: int = 2, heads: int = 2, d_model: int | None = 64,
-                 d_ff: int = 256, dropout: float = 0.1, causal: bool = True, window: int = 300, **_ignored):
+                 d_ff: int = 256, dropout: float = 0.1, causal: bool = True, window: int | None = 300, **_ignored):
         super().__init__()
         d = d_model or d_in
         if N < 1 or heads < 1 or d % heads:
             raise ConfigError(f"model.heads={heads} must divide the model width {d} and model.N={N} be >= 1")
-        if causal and window < 1:
+        if window is not None and window < 1:
             raise ConfigError(f"model.window_s must give at least one frame of attention, got {window} frames")
         self.causal, self.window = causal, window
         self.inp = nn.Linear(d_in, d) if d_model else nn.Identity()
@@ -78,7 +79,8 @@ class LongTransformer(nn.Module):
         T = mask.shape[1]
         i, j = torch.arange(T)[:, None], torch.arange(T)[None, :]
         dist = (i - j).abs().float()
-        ok = (j <= i) & (i - j < self.window) if self.causal else torch.ones(T, T, dtype=torch.bool)
+        w = self.window if self.window is not None else T + 1
+        ok = (j <= i) & (i - j < w) if self.causal else (dist <= w // 2)
         ok = (ok[None] & mask[:, None, :]) | torch.eye(T, dtype=torch.bool)[None]
         bias = -self.slopes[:, None, None] * dist.to(self.slopes.device)
         return bias[None].masked_fill(~ok[:, None].to(bias.device), float("-inf"))
@@ -93,6 +95,8 @@ class LongTransformer(nn.Module):
     def stream_state(self) -> list:
         if not self.causal:
             raise ConfigError("streaming needs a causal (online) model: model.causal=true")
+        if self.window is None:
+            raise ConfigError("streaming needs a bounded attention window: set model.window_s")
         dist = torch.arange(self.window - 1, -1, -1, dtype=torch.float32)  # oldest key first
         return [{"bias": -self.slopes[:, None] * dist}] + [{} for _ in self.layers]
 

@@ -16,6 +16,8 @@ def main(argv=None) -> int:
     p.add_argument("--paper", action="store_true", help="write the paper's three tables (see make reproduce)")
     p.add_argument("--compare", action="store_true", help="print the sweeps' configurations side by side")
     p.add_argument("--folds", help="with --compare: only these folds (e.g. B or BCD)")
+    p.add_argument("--vs", metavar="KEY", help="also tabulate and plot the headline metrics against this override "
+                                               "(e.g. model.window_s), into versus_<KEY>.md/.png")
     a = p.parse_args(argv)
     try:
         if a.compare:
@@ -29,7 +31,11 @@ def main(argv=None) -> int:
             print(f"written: {path}")
             return 0
         md, csv_path = write_report(a.sweep_dir[0])
-    except NoSweep as e:
+        if a.vs:
+            from surgformer.report.versus import write_versus
+
+            print(write_versus(a.sweep_dir[0], a.vs).read_text())
+    except (NoSweep, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(md.read_text())

@@ -86,8 +86,9 @@ class GestureRecognition(GestureTask):
         return {**super().make_metrics(), **extra}
 
     def headline(self):
-        tf = ["test/acc_teacher_forced", "baseline/previous_frame_teacher_forced/acc"] if self.autoregressive else []
-        return ["test/acc", *tf, "baseline/majority/acc", *self.segmental_headline()]
+        tf = ["test/acc_teacher_forced"] if self.autoregressive else []
+        return ["test/acc", *tf, "baseline/previous_frame_teacher_forced/acc", "baseline/majority/acc",
+                *self.segmental_headline()]
 
     # -- window models
     def teacher_input(self, batch):

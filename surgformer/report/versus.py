@@ -1,0 +1,65 @@
+"""Headline metrics against one override of a sweep (e.g. the context length `model.window_s`), as a table and
+a plot: `python -m surgformer.report SWEEP --vs model.window_s`. Rows that differ in other overrides (e.g.
+`model.causal`) are separate lines."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from surgformer.report.render import short_names
+
+
+def _x(value: str) -> float:
+    """An override's value as a number for the x axis; null/None (no limit: the whole trial) as infinity."""
+    try:
+        return float(value)
+    except ValueError:
+        return math.inf
+
+
+def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tuple[list[str], object]:
+    """(markdown lines, figure): each metric's fold mean against `key`, one line per other configuration."""
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in rows if key in r["overrides"]]
+    if not rows:
+        raise ValueError(f"no configuration of this sweep sets {key}")
+    metrics = metrics or [m for m in rows[0]["headline"] if m.startswith("test/")]
+    metrics = [m for m in metrics if all(m in r["mean"] for r in rows)]
+    others = [{k: v for k, v in r["overrides"].items() if k != key} for r in rows]
+    names, _ = short_names([dict(r, overrides=o) for r, o in zip(rows, others)])
+    lines_of = {}
+    for name, r in zip(names, rows):
+        lines_of.setdefault(name if name != r["config"] else "all", []).append(r)
+    xs = sorted({r["overrides"][key] for r in rows}, key=_x)
+    out = [f"## {', '.join(metrics)} against {key} (mean over folds)", "",
+           "| configuration | " + " | ".join(f"{key}={x}" for x in xs) + " |", "|---|" + "---|" * len(xs)]
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.0), squeeze=False)
+    for m, ax in zip(metrics, axes[0]):
+        for name, members in lines_of.items():
+            by_x = {r["overrides"][key]: r for r in members}
+            cells = [f"{by_x[x]['mean'][m]:.4f} ± {by_x[x]['std'][m]:.4f} ({by_x[x]['n_folds']})" if x in by_x
+                     else "" for x in xs]
+            out.append(f"| {name}: {m} | " + " | ".join(cells) + " |")
+            pos = [i for i, x in enumerate(xs) if x in by_x]
+            ax.plot(pos, [by_x[xs[i]]["mean"][m] for i in pos], marker="o", label=name)
+        ax.set_xticks(range(len(xs)), [x if _x(x) != math.inf else "whole" for x in xs], fontsize=8)
+        ax.set_xlabel(key, fontsize=8)
+        ax.set_title(m.removeprefix("test/"), fontsize=9)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    return out + [""], fig
+
+
+def write_versus(sweep_dir: str | Path, key: str) -> Path:
+    from surgformer.report.aggregate import aggregate
+    from surgformer.report.collect import collect
+
+    sweep_dir = Path(sweep_dir)
+    lines, fig = versus(aggregate(collect(sweep_dir)), key)
+    stem = f"versus_{key.replace('.', '_')}"
+    fig.savefig(sweep_dir / f"{stem}.png", dpi=120)
+    md = sweep_dir / f"{stem}.md"
+    md.write_text("\n".join(lines + [f"![against {key}]({stem}.png)", ""]))
+    return md

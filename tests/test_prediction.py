@@ -1,0 +1,157 @@
+"""Prediction and trajectory beyond the paper (issue 13): translation invariance, inputs that use no later frame,
+FDE/ADE and every trivial baseline against its definition on small cases."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from surgformer.data.windows import Sequences, Split, WindowSpec
+from surgformer.metrics import trajectory_errors
+from surgformer.tasks import GesturePrediction, TrajectoryPrediction
+from surgformer.tasks.prediction import ContextState, elapsed, gesture_context, mixture_logprobs
+from surgformer.tasks.trajectory import baseline_paths, damped_sum, fit_damping
+
+
+def test_fde_and_ade_equal_hand_computed_values():
+    true = torch.zeros(1, 2, 6)
+    pred = torch.zeros(1, 2, 6)
+    pred[0, 0, :3] = torch.tensor([3.0, 4.0, 0.0])  # left tooltip 5 mm off at step 1
+    pred[0, 1, :3] = torch.tensor([0.0, 0.0, 2.0])  # 2 mm off at the last step
+    pred[0, 1, 3:] = torch.tensor([1.0, 2.0, 2.0])  # right tooltip 3 mm off at the last step
+    m = trajectory_errors(pred, true, "test/")
+    assert m["test/fde1"] == pytest.approx(2.0) and m["test/fde2"] == pytest.approx(3.0)
+    assert m["test/fde"] == pytest.approx(2.5)
+    assert m["test/ade1"] == pytest.approx(3.5) and m["test/ade2"] == pytest.approx(1.5)
+    assert m["test/ade"] == pytest.approx(2.5)
+    # the paper's d is the distance from the camera: |d_pred - d_true| at the last step
+    assert m["test/mae_d1"] == pytest.approx(2.0) and m["test/mae_d2"] == pytest.approx(3.0)
+    assert m["test/mae_z1"] == pytest.approx(2.0) and m["test/rmse_y2"] == pytest.approx(2.0)
+
+
+def _dm(pos, labels, obs=2, pred=3, train=None):
+    """A minimal data module of one trial: every window of obs + pred samples is a test (and training) window."""
+    seqs = Sequences(feats=np.zeros((len(labels), 1), np.float32), pos=np.asarray(pos, np.float32),
+                     labels=np.asarray(labels), offsets=np.array([0, len(labels)]), names=["T_B001"], users=["B"],
+                     numbers=[1])
+    spec = WindowSpec(0, obs, pred)
+    starts = seqs.starts(spec.span)
+    split = Split(starts if train is None else train, starts[:0], starts, "one trial")
+    trial_split = SimpleNamespace(train=[0], val=[], test=[0])
+    return SimpleNamespace(seqs=seqs, spec=spec, split=split, trial_split=trial_split,
+                           split_frames=lambda part: seqs.covered(getattr(split, part), spec.span))
+
+
+def test_trajectory_baselines_equal_their_definitions():
+    t = np.arange(8, dtype=np.float64)
+    pos = np.stack([t ** 2, 2 * t, np.ones(8), -t, np.zeros(8), t], 1)  # mm
+    dm = _dm(pos, np.zeros(8, int))
+    true, guesses = baseline_paths(dm, "test", damping=0.5)
+    # window 0: observed samples 0, 1 (last 1), predicted 2, 3, 4
+    np.testing.assert_allclose(true[0].numpy(), pos[2:5])
+    np.testing.assert_allclose(guesses["constant_position"][0].numpy(), np.repeat(pos[1:2], 3, 0))
+    v = pos[1] - pos[0]
+    np.testing.assert_allclose(guesses["constant_velocity"][0].numpy(), pos[1] + np.arange(1, 4)[:, None] * v)
+    np.testing.assert_allclose(guesses["damped_velocity"][0].numpy(),
+                               pos[1] + np.array([0.5, 0.75, 0.875])[:, None] * v)
+    np.testing.assert_allclose(damped_sum(1.0, 3).numpy(), [1, 2, 3])
+    np.testing.assert_allclose(damped_sum(0.0, 3).numpy(), [0, 0, 0])
+    # on constant-velocity motion the fitted damping is 1 (constant velocity is exact)
+    line = np.stack([t, t, t, -t, -t, -t], 1) * 0.7
+    assert fit_damping(_dm(line, np.zeros(8, int))) == 1.0
+    assert fit_damping(_dm(np.ones((8, 6)), np.zeros(8, int))) == 0.0  # nothing moves: constant position
+
+
+def test_gesture_baselines_equal_their_definitions():
+    # training transcription: 1 1 1 2 2 | 1 1 1 2 2 ... : G1 lasts 3 samples then G2 follows
+    labels = np.array([1, 1, 1, 2, 2] * 4)
+    dm = _dm(np.zeros((20, 6)), labels, obs=3, pred=3)
+    m = GesturePrediction(model={}, hz=10, t_obs=0.3, t_pred=0.3)
+    nxt, mean_dur = m.grammar(dm)
+    assert nxt[1] == 2 and nxt[2] == 1 and mean_dur[1] == 3 and mean_dur[2] == 2
+    b = m.baselines(dm)
+    starts = dm.split.test
+    last = labels[starts + 2]
+    fut = labels[starts[:, None] + 3 + np.arange(3)]
+    assert b["baseline/previous_gesture/acc"] == pytest.approx((fut == last[:, None]).mean())
+    since = elapsed(labels, dm.seqs.offsets)[starts + 2]
+    want = np.where(since[:, None] + 1 + np.arange(1, 4) > mean_dur[last][:, None], nxt[last][:, None],
+                    last[:, None])
+    assert b["baseline/grammar/acc"] == pytest.approx((want == fut).mean())
+    # the grammar knows this task's durations: better than holding (it misses only two changes within a horizon)
+    assert b["baseline/grammar/acc"] > b["baseline/previous_gesture/acc"] + 0.2
+    assert b["baseline/majority/acc"] == pytest.approx((fut == 1).mean())  # G1 is the commonest training label
+
+
+def test_duration_and_history_inputs_use_no_later_frame():
+    g = torch.tensor([[3, 3, 3, 5, 5, 1, 1, 1, 1, 4]])
+    x = gesture_context(g, torch.tensor([7]), hz=10, n_classes=16)
+    for t in range(g.shape[1]):
+        later = g.clone()
+        later[:, t + 1:] = (later[:, t + 1:] + 6) % 16
+        torch.testing.assert_close(gesture_context(later, torch.tensor([7]), 10, 16)[:, : t + 1], x[:, : t + 1])
+    # frame 6: gesture 1 began at frame 5 (lasted 1 sample = 0.1 s), the one before was 5, 13 samples into the trial
+    assert x[0, 6, 1].item() == 1 and x[0, 6, 16 + 5].item() == 1
+    assert x[0, 6, 32].item() == pytest.approx(0.1 / 10) and x[0, 6, 33].item() == pytest.approx(1.3 / 100)
+    assert x[0, 1, 16:32].sum() == 0  # no gesture before the first one
+    state = ContextState(10, 16)  # the streaming form gives the same features frame by frame
+    state.t = 7
+    torch.testing.assert_close(torch.stack([state.step(int(v)) for v in g[0]]), x[0])
+
+
+def test_the_duration_head_is_a_distribution_that_keeps_or_ends_the_current_gesture():
+    torch.manual_seed(0)
+    out = torch.randn(4, 6, 5 + 16)
+    cur = torch.randint(0, 16, (4, 6))
+    p = mixture_logprobs(out, cur, 5).exp()  # [4, 6, 5 steps, 16]
+    torch.testing.assert_close(p.sum(-1), torch.ones(4, 6, 5))
+    keep = p.gather(-1, cur[..., None, None].expand(-1, -1, 5, 1))[..., 0]
+    assert (keep[..., 1:] <= keep[..., :-1] + 1e-6).all()  # the chance it goes on never grows with the horizon
+
+
+def _trial_batch(module, k, p, g):
+    n = k.shape[0]
+    return {"k": ((torch.as_tensor(k) - module.feat_mean) / module.feat_std)[None],
+            "p": ((torch.as_tensor(p) - module.pos_mean) / module.pos_std)[None], "g": torch.as_tensor(g)[None],
+            "mask": torch.ones(1, n, dtype=torch.bool), "start": torch.zeros(1, dtype=torch.long),
+            "length": torch.tensor([n])}
+
+
+@pytest.mark.parametrize("model", [{"N": 1, "h_enc": 6, "h_dec": 11, "d_ff": 32},
+                                   {"name": "mstcn", "stages": 2, "layers": 4, "width": 16, "dropout": 0.0}])
+def test_translating_a_trial_changes_no_relative_trajectory_prediction(synthetic_root, model):
+    from surgformer.data.jigsaws import load_task
+
+    trial = load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+    torch.manual_seed(0)
+    m = TrajectoryPrediction(model=model, hz=10, arm="psm", relative=True, damped=True).eval()
+    m.damping.fill_(0.7)
+    seqs = Sequences.from_trials([trial], "psm", 10)
+    m.set_normalization(SimpleNamespace(mean=seqs.feats.mean(0), std=seqs.feats.std(0) + 1e-3),
+                        SimpleNamespace(mean=seqs.pos.mean(0), std=seqs.pos.std(0) + 1e-3))
+    shift_m = np.array([0.031, -0.017, 0.052])  # metres, every tooltip position column of the trial
+    moved = trial.kinematics.copy()
+    for c in (0, 19, 38, 57):
+        moved[:, c:c + 3] += shift_m
+    seqs2 = Sequences.from_trials([type(trial)(trial.task, trial.user, trial.number, moved, trial.labels)], "psm", 10)
+    shift = np.tile(shift_m * 1000, 2)  # mm, both tooltips
+    g = torch.from_numpy(seqs.labels)
+    with torch.no_grad():
+        if m.whole_trial:
+            a = m.to_mm(m.trial_paths(_trial_batch(m, seqs.feats, seqs.pos, g))[-1])
+            b = m.to_mm(m.trial_paths(_trial_batch(m, seqs2.feats, seqs2.pos, g))[-1])
+        else:
+            idx = torch.arange(50)[:, None] + torch.arange(10)
+            fut = idx[:, -1:] + 1 + torch.arange(10)
+
+            def window(s):
+                k = (torch.from_numpy(s.feats) - m.feat_mean) / m.feat_std
+                p = (torch.from_numpy(s.pos) - m.pos_mean) / m.pos_std
+                return m.to_mm(m.forward_batch({"k": k[idx], "g_obs": g[idx], "p_obs": p[idx], "g_fut": g[fut]}))
+
+            a, b = window(seqs), window(seqs2)
+    assert not torch.allclose(a, a[..., :1, :])  # the prediction is not trivial
+    torch.testing.assert_close(b - torch.from_numpy(shift).float(), a, atol=2e-3, rtol=0)  # float32 of mm values
+    assert math.isfinite(float(a.abs().max()))
