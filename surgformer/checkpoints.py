@@ -72,7 +72,11 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
             raise CheckpointError(f"{path} is a {meta['task']} checkpoint for the {meta['arm']} arm; "
                                   f"expected {what} {want}")
     module = TASKS[meta["task"]](**ckpt["hyper_parameters"])
-    module.load_state_dict(ckpt["state_dict"])
+    missing, unexpected = module.load_state_dict(ckpt["state_dict"], strict=False)
+    # a checkpoint from before a buffer was added (e.g. the recogniser's transitions) loads; load_run refits it
+    if unexpected or set(missing) - set(module.REFIT_STATE):
+        raise CheckpointError(f"{path}: its weights do not fit a {meta['task']} model of its own settings "
+                              f"(missing {sorted(missing)}, unexpected {sorted(unexpected)})")
     return module.eval()
 
 
@@ -92,4 +96,5 @@ def load_run(run: str | Path):
         if not torch.allclose(getattr(module, f"{name}_mean"), torch.as_tensor(norm.mean), atol=1e-4):
             raise CheckpointError(f"{run}: its data ({cfg['data'].get('root') or 'synthetic'}) no longer gives the "
                                   f"normalisation the checkpoint was trained with (data changed?)")
+    module.fit_to(dm)  # the same training split: what the module takes from it, refitted (older checkpoints lack some)
     return module, rec, dm

@@ -1,10 +1,12 @@
 """Test finished runs again, with other test-time settings and the current metrics, without training:
 
-    python -m surgformer.evaluate SWEEP_OR_RUN --out DIR [beam=4] [start=zeros]
+    python -m surgformer.evaluate SWEEP_OR_RUN --out DIR [beam=4] [start=zeros] [filter=hmm] [--split val]
 
 Every run under SWEEP_OR_RUN (a folder with metrics.json and checkpoints/) is loaded from the checkpoint it was
-tested with and tested on its own test split; the options (the task's TEST_TIME options: for recognition `beam`
-and `start` = random | zeros) change only decoding. Each run writes DIR/<run name>[,options]/metrics.json (plus
+tested with and tested on its own test split (`--split val`: on its validation trials, to choose an option
+without looking at the test user); the options (the task's TEST_TIME options: for the autoregressive recogniser
+`beam` and `start` = random | zeros, for whole-trial recognisers `filter` = none | hmm and `filter_weight`)
+change only decoding. Each run writes DIR/<run name>[,options]/metrics.json (plus
 trials.json and plots), so `DIR/report.md` aggregates the folds like any sweep and sits beside the original
 sweep's report.
 """
@@ -29,25 +31,39 @@ def apply_options(module, options: dict[str, str]) -> None:
         module.set_test_option(key, value)
 
 
-def run_test(module, dm) -> dict[str, float]:
-    """The module's own test loop on dm's test split (its outputs stay in module.test_outputs())."""
+def run_test(module, dm, split: str = "test") -> dict[str, float]:
+    """The module's own test loop on dm's test split (its outputs stay in module.test_outputs()); split="val":
+    on the run's validation trials instead (choosing test-time options without looking at the test user)."""
     trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, accelerator="cpu")
-    trainer.test(module, datamodule=dm, verbose=False)
+    if split == "val":
+        if not len(dm.sets["val"]):
+            raise ConfigError("this run has no validation trials (cv.val_frac=0)")
+        trainer.test(module, dataloaders=dm.val_dataloader(), verbose=False)
+    else:
+        trainer.test(module, datamodule=dm, verbose=False)
     return module.final_test_metrics
 
 
-def evaluate_run(run: Path, out: Path, options: dict[str, str]) -> dict:
+def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "test") -> dict:
     from surgformer.run import analyse
 
     module, rec, dm = load_run(run)
     apply_options(module, options)
-    metrics = {**run_test(module, dm), **module.baselines(dm)}
     out.mkdir(parents=True, exist_ok=True)
-    extra, _ = analyse(module, dm, out)
-    metrics.update(extra)
+    if split == "val":  # the validation trials' metrics and whole-trial scores, named val/
+        metrics = {**run_test(module, dm, "val"), **analyse(module, dm, out)[0]}
+        metrics = {k.replace("test/", "val/", 1): v for k, v in metrics.items()}
+    else:
+        metrics = {**run_test(module, dm), **module.baselines(dm)}
+        metrics.update(analyse(module, dm, out)[0])
     record = {**{k: v for k, v in rec.items() if k not in ("metrics", "reused_from", "wall_time_s")},
-              "metrics": metrics, "evaluated_from": str(run), "test_options": options}
+              "metrics": metrics, "evaluated_from": str(run), "test_options": options, "evaluated_on": split}
+    if split == "val":
+        record["headline"] = [m.replace("test/", "val/", 1) for m in rec.get("headline", []) if m.startswith("test/")]
+        record["headline"].append("val/trial/segmental_mean")
+        keys = [k for k in metrics if k.startswith("val/trial/")]  # one number to choose by: the whole-trial scores
+        metrics["val/trial/segmental_mean"] = sum(metrics[k] for k in keys) / max(1, len(keys))
     (out / "metrics.json").write_text(json.dumps(record, indent=2))
     # the report groups folds by their overrides: the original ones, plus the test-time options
     hydra = out / ".hydra"
@@ -65,6 +81,9 @@ def main(argv=None) -> None:
     p.add_argument("runs", help="a run folder or a sweep of them")
     p.add_argument("--out", required=True)
     p.add_argument("options", nargs="*", help="key=value test-time options")
+    p.add_argument("--split", choices=("test", "val"), default="test",
+                   help="val: score the runs' validation trials (training users), to choose options without the "
+                        "test user")
     a = p.parse_intermixed_args(argv)
     options = dict(o.split("=", 1) for o in a.options)
     runs = sorted(m.parent for m in Path(a.runs).glob("**/metrics.json")
@@ -73,8 +92,8 @@ def main(argv=None) -> None:
         raise SystemExit(f"{a.runs}: no finished run (metrics.json beside checkpoints/)")
     suffix = "".join(f",test.{k}={v}" for k, v in options.items())
     for run in runs:
-        rec = evaluate_run(run, Path(a.out) / f"{run.name}{suffix}", options)
-        print(run.name, {k: round(v, 4) for k, v in rec["metrics"].items() if k.startswith("test/")
+        rec = evaluate_run(run, Path(a.out) / f"{run.name}{suffix}", options, a.split)
+        print(run.name, {k: round(v, 4) for k, v in rec["metrics"].items() if k.startswith(("test/", "val/"))
                          and "by_gesture" not in k})
     from surgformer.report import write_report
 

@@ -46,3 +46,12 @@ def test_options_that_need_training_are_refused(recog_run, tmp_path):
         evaluate_run(recog_run, tmp_path / "x", {"start": "learned"})
     with pytest.raises(ConfigError, match="only"):
         evaluate_run(recog_run, tmp_path / "y", {"decoder": "parallel"})
+
+
+def test_options_are_chosen_on_the_validation_trials_not_the_test_user(recog_run, tmp_path):
+    rec = evaluate_run(recog_run, tmp_path / "val", {}, split="val")
+    original = json.loads((recog_run / "metrics.json").read_text())
+    assert rec["evaluated_on"] == "val" and not any(k.startswith("test/") for k in rec["metrics"])
+    # the same number the run's last validation epoch recorded: the validation trials, not the test user's
+    assert rec["metrics"]["val/acc"] == pytest.approx(original["validation"]["val/acc"], abs=1e-6)
+    assert "val/trial/segmental_mean" in rec["metrics"] and "val/trial/online/edit" in rec["metrics"]

@@ -1,6 +1,7 @@
 """Whole-trial (long-context) models: causality, padding, streaming, augmentation, rates, training end to end."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -255,3 +256,46 @@ def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, 
         offline = traj.to_mm(traj.trial_paths(_offline_batch(traj, seqs))[-1][0])
     torch.testing.assert_close(torch.from_numpy(np.stack([o["future_positions_mm"] for o in outs])), offline,
                                atol=1e-4, rtol=1e-5)
+
+
+def test_the_hmm_filter_is_causal_online_streams_and_smooths(synthetic_root):
+    from surgformer.stream import Streamer
+
+    trial = _trial(synthetic_root)
+    torch.manual_seed(0)
+    m = GestureRecognition(model={"name": "mstcn", "causal": True, **MODELS["mstcn"]}, hz=10, arm="psm",
+                           filter="hmm").eval()
+    stay = torch.full((16, 16), math.log(0.01 / 15))
+    stay.fill_diagonal_(math.log(0.99))
+    m.log_trans.copy_(stay)
+    m.log_prior.fill_(-math.log(16))
+    logp = torch.randn(40, 16).log_softmax(-1)
+    out = m.hmm(logp)
+    changed = logp.clone()
+    changed[21:] = torch.randn(19, 16).log_softmax(-1)
+    torch.testing.assert_close(m.hmm(changed)[:21], out[:21])  # frame t from frames up to t
+    torch.testing.assert_close(out.exp().sum(-1), torch.ones(40))
+    segs = lambda lp: int((lp.argmax(-1)[1:] != lp.argmax(-1)[:-1]).sum())  # noqa: E731
+    assert segs(out) < segs(logp)  # sticky transitions: fewer label changes than the raw posteriors
+    outs, seqs = _stream_equals_offline(m, trial, lambda j, s: {})
+    b = _offline_batch(m, seqs)
+    with torch.no_grad():
+        offline = m.hmm(m.net(b["k"], b["mask"])[-1][0].log_softmax(-1)).exp()
+    torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
+    off = GestureRecognition(model={"name": "mstcn", "causal": False, **MODELS["mstcn"]}, hz=10, filter="hmm")
+    off.log_trans.copy_(stay)
+    off.filter_weight = 1.0
+    path = off.hmm(logp).argmax(-1)  # offline: the Viterbi path, never worse in joint score than the raw labels
+    score = lambda y: float(logp[torch.arange(40), y].sum() + stay[y[:-1], y[1:]].sum())  # noqa: E731
+    assert score(path) >= score(logp.argmax(-1)) - 1e-4
+
+
+def test_the_recogniser_learns_the_training_users_transitions(tmp_path):
+    cfg = compose_cfg(*TINY, "model=mstcn", "data.hz=10", "task.options.filter=hmm", output_dir=tmp_path)
+    module, dm = training.build(cfg, 0)
+    counts = np.ones((16, 16))
+    for i in dm.trial_split.train:
+        y = dm.seqs.labels[dm.seqs.offsets[i]: dm.seqs.offsets[i + 1]]
+        for a, b in zip(y[:-1], y[1:]):
+            counts[a, b] += 1
+    np.testing.assert_allclose(module.log_trans.exp().numpy(), counts / counts.sum(1, keepdims=True), rtol=1e-5)

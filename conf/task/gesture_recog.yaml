@@ -20,6 +20,9 @@ task:
     scheduled_sampling: 0.0  # max chance a training decoder input is the model's own label (0: teacher forcing)
     beam: 4                  # test-time beam width (4: best autoregressive decoding on Knot_Tying LOUO; 1: greedy)
     smoothing: 0.15          # whole-trial models: weight of MS-TCN's truncated smoothing loss (0: cross-entropy only)
+    filter: none             # whole-trial models: none | hmm (the training users' gesture transitions as an HMM over
+                             # the frame posteriors: online forward filtering, offline the Viterbi path)
+    filter_weight: 0.5       # weight of the transitions in filter=hmm (0: no memory, only unseen gestures removed)
 data:
   hz: 30
 model:

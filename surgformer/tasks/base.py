@@ -40,6 +40,7 @@ class TaskModule(L.LightningModule):
     ONLINE_ONLY = True  # a whole-trial model of this task must be causal (it forecasts what it has not seen)
     REFINE = None  # what an MS-TCN refinement stage reads of the previous stage's output (None: the output)
     TEST_TIME: dict = {}  # options that change only how a trained model decodes (surgformer.evaluate)
+    REFIT_STATE: tuple[str, ...] = ()  # buffers fitted on the training split that an older checkpoint may lack
     STREAM_INPUTS: tuple[str, ...] = ()  # what a stream must give each frame besides kinematics (gesture, future)
     STAGES = ("val", "test")
 

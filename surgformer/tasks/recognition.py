@@ -13,6 +13,9 @@ from surgformer.models import ConfigError, Transformer
 from surgformer.tasks.base import ce_sum
 from surgformer.tasks.gestures import GestureTask, class_probabilities, hold, window_accuracy
 
+FILTERS = ("none", "hmm")
+UNSEEN = -30.0  # log-prior below which a gesture counts as never seen in training
+
 
 class GestureRecognition(GestureTask):
     """Window models: K[t+1..t+T] -> G[t+1..t+T]. The paper's decoder: teacher forcing in training (decoder
@@ -31,11 +34,21 @@ class GestureRecognition(GestureTask):
     ONLINE_ONLY = False
     PAST = 1
     REFINE = staticmethod(class_probabilities)
+    REFIT_STATE = ("log_trans", "log_prior")
 
     def __init__(self, start: str = "random", decoder: str = "autoregressive", scheduled_sampling: float = 0.0,
-                 beam: int = 1, smoothing: float = 0.15, **kw):
+                 beam: int = 1, smoothing: float = 0.15, filter: str = "none", filter_weight: float = 0.5, **kw):
         super().__init__(start=start, decoder=decoder, scheduled_sampling=scheduled_sampling, beam=beam,
-                         smoothing=smoothing, **kw)
+                         smoothing=smoothing, filter=filter, filter_weight=filter_weight, **kw)
+        self.filter_weight = float(filter_weight)
+        if filter not in FILTERS:
+            raise ConfigError(f"task.options.filter must be one of {FILTERS}, got {filter!r}")
+        if filter != "none" and not self.whole_trial:
+            raise ConfigError("task.options.filter=hmm acts on whole-trial recognisers (model=mstcn, ...)")
+        self.filter = filter
+        # the training users' gesture transitions at the model's rate (log), for filter=hmm
+        self.register_buffer("log_trans", torch.zeros(self.n_classes, self.n_classes))
+        self.register_buffer("log_prior", torch.zeros(self.n_classes))
         if decoder not in ("autoregressive", "parallel"):
             raise ConfigError(f"task.options.decoder must be autoregressive or parallel, got {decoder!r}")
         if start not in ("random", "zeros", "learned"):
@@ -53,10 +66,14 @@ class GestureRecognition(GestureTask):
         self.beam = int(beam) if self.autoregressive else 1
         self.start_vec = nn.Parameter(torch.zeros(self.n_classes), requires_grad=start == "learned")
 
-    TEST_TIME = {"beam": int, "start": str}  # options that act only when decoding (surgformer.evaluate)
+    @property
+    def TEST_TIME(self) -> dict:  # noqa: N802 - the options that act only when decoding (surgformer.evaluate)
+        return {"filter": str, "filter_weight": float} if self.whole_trial else {"beam": int, "start": str}
 
     def set_test_option(self, key: str, value: str) -> None:
         value = self.TEST_TIME[key](value)
+        if key == "filter" and value not in FILTERS:
+            raise ConfigError(f"filter must be one of {FILTERS}, got {value!r}")
         if key == "start" and value not in ("random", "zeros"):
             raise ConfigError("start=learned needs training (the start vector is a trained parameter)")
         if key == "beam" and (value < 1 or not self.autoregressive):
@@ -84,6 +101,50 @@ class GestureRecognition(GestureTask):
         extra = {"acc_teacher_forced": MulticlassAccuracy(self.n_classes, average="micro")} if self.autoregressive \
             else {}
         return {**super().make_metrics(), **extra}
+
+    def fit_to(self, dm):
+        super().fit_to(dm)
+        if not self.whole_trial:
+            return
+        C, counts = self.n_classes, np.ones((self.n_classes, self.n_classes))  # add-one: no transition impossible
+        prior = np.zeros(C)
+        for i in dm.trial_split.train:
+            y = dm.seqs.labels[dm.seqs.offsets[i]: dm.seqs.offsets[i + 1]]
+            np.add.at(counts, (y[:-1], y[1:]), 1)
+            prior += np.bincount(y, minlength=C)
+        self.log_trans.copy_(torch.from_numpy(np.log(counts / counts.sum(1, keepdims=True))))
+        with np.errstate(divide="ignore"):  # log 0: a gesture no training user performed
+            self.log_prior.copy_(torch.from_numpy(np.log(prior / prior.sum())))
+
+    def hmm(self, logp: torch.Tensor, state: dict | None = None) -> torch.Tensor:
+        """filter=hmm on frame log-posteriors [T,C] of one trial: a hidden Markov model whose emissions are the
+        network's posteriors over the gestures the training users performed (a gesture never seen in training
+        is never output) and whose transitions are the training users' at the model's rate, weighted by
+        task.options.filter_weight (0: no memory; 1: the full transition model). Online (causal): forward
+        filtering, each frame from frames up to it (`state` carries the last frame's belief when streaming);
+        offline: the Viterbi path, as one-hot log-probabilities."""
+        emit = logp.masked_fill(self.log_prior < UNSEEN, float("-inf"))
+        trans = self.filter_weight * self.log_trans
+        if not self.net.causal:
+            back, score = [], emit[0] - torch.logsumexp(emit[0], -1)
+            for t in range(1, len(emit)):
+                cand = score[:, None] + trans  # [from, to]
+                score, arg = cand.max(0)
+                score = score + emit[t]
+                back.append(arg)
+            path = [int(score.argmax())]
+            for arg in reversed(back):
+                path.append(int(arg[path[-1]]))
+            idx = torch.tensor(path[::-1])
+            return torch.full_like(logp, float("-inf")).scatter_(-1, idx[:, None], 0.0)
+        out, alpha = [], None if state is None else state.get("alpha")
+        for t in range(len(emit)):
+            a = emit[t] if alpha is None else torch.logsumexp(alpha[:, None] + trans, 0) + emit[t]
+            alpha = a - torch.logsumexp(a, -1)
+            out.append(alpha)
+        if state is not None:
+            state["alpha"] = alpha
+        return torch.stack(out)
 
     def headline(self):
         tf = ["test/acc_teacher_forced"] if self.autoregressive else []
@@ -207,6 +268,10 @@ class GestureRecognition(GestureTask):
     def trial_evaluate(self, batch, stage):
         outputs = self.net(batch["k"], batch["mask"])
         probs = outputs[-1].softmax(-1)
+        if self.filter == "hmm":
+            probs = probs.clone()
+            for j, n in enumerate(batch["length"].tolist()):
+                probs[j, :n] = self.hmm(outputs[-1][j, :n].log_softmax(-1)).exp()
         m, step = self.metrics[stage], self.rate_step
         for j, (n, true30) in enumerate(zip(batch["length"].tolist(), batch["g30"])):
             labels = hold(probs[j, :n].argmax(-1).cpu().numpy(), step, len(true30))
@@ -296,6 +361,8 @@ class GestureRecognition(GestureTask):
 
     def stream_output(self, y, state):
         probs = y[0].softmax(-1)
+        if self.filter == "hmm":
+            probs = self.hmm(y[:1].log_softmax(-1), state)[0].exp()
         return {"gesture": int(probs.argmax()), "probs": probs.numpy()}
 
     def describe(self, out: dict) -> str:
