@@ -135,15 +135,28 @@ def stage_table(records: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _runs(folder: Path, task: str) -> dict[str, Path]:
-    """fold -> run folder of the given task under a sweep (or the folder itself)."""
+def _runs(folder: Path, task: str, where: str | None = None) -> dict[str, Path]:
+    """fold -> run folder of the given task under a sweep (or the folder itself); `where` ("key=value,...")
+    keeps the runs whose overrides include every one of them, for a sweep of several configurations."""
+    from surgformer.report.collect import _overrides
+
+    want = dict(w.split("=", 1) for w in where.split(",")) if where else {}
     runs = {}
     for m in sorted(Path(folder).glob("**/metrics.json")):
         rec = json.loads(m.read_text())
-        if rec.get("task") == task and rec.get("fold") is not None and "reused_from" not in rec:
-            runs[str(rec["fold"])] = m.parent
+        if rec.get("task") != task or rec.get("fold") is None or "reused_from" in rec:
+            continue
+        if any(_overrides(m.parent).get(k) != v for k, v in want.items()):
+            continue
+        fold = str(rec["fold"])
+        if fold in runs:
+            raise SystemExit(f"{folder} holds several {task} runs for fold {fold} ({runs[fold].name}, "
+                             f"{m.parent.name}): choose one configuration with --recog-where / --pred-where / "
+                             "--traj-where key=value")
+        runs[fold] = m.parent
     if not runs:
-        raise FileNotFoundError(f"{folder}: no finished LOUO {task} run (metrics.json with a fold)")
+        raise FileNotFoundError(f"{folder}: no finished LOUO {task} run (metrics.json with a fold)"
+                                + (f" with {where}" if where else ""))
     return runs
 
 
@@ -154,12 +167,17 @@ def main(argv=None) -> None:
     p.add_argument("--pred", required=True)
     p.add_argument("--traj")
     p.add_argument("--out", required=True)
+    p.add_argument("--recog-where", help="key=value[,...]: the recognition runs to use, in a sweep of several "
+                                         "configurations (e.g. model.causal=True)")
+    p.add_argument("--pred-where", help="the same for the prediction sweep")
+    p.add_argument("--traj-where", help="the same for the trajectory sweep")
     p.add_argument("options", nargs="*", help="the recogniser's test-time decoding, e.g. beam=4 start=zeros")
     a = p.parse_intermixed_args(argv)
     options = dict(o.split("=", 1) for o in a.options)
-    stages = {"recog": _runs(a.recog, "gesture_recog"), "pred": _runs(a.pred, "gesture_pred")}
+    stages = {"recog": _runs(a.recog, "gesture_recog", a.recog_where),
+              "pred": _runs(a.pred, "gesture_pred", a.pred_where)}
     if a.traj:
-        stages["traj"] = _runs(a.traj, "traj_pred")
+        stages["traj"] = _runs(a.traj, "traj_pred", a.traj_where)
     folds = sorted(set.intersection(*(set(r) for r in stages.values())))
     if not folds:
         raise SystemExit("no fold is present in every stage's runs")

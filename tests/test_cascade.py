@@ -58,7 +58,7 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
             "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false"]
     for task in ("gesture_recog", "gesture_pred", "traj_pred"):
         # an autoregressive recogniser, so the cascade's test-time decoding options below apply
-        extra = ["task.options.decoder=autoregressive"] if task == "gesture_recog" else []
+        extra = ["+experiment=window_recog", "task.options.decoder=autoregressive"] if task == "gesture_recog" else []
         r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}", *extra], cwd=tmp_path,
                            capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr[-3000:]

@@ -2,7 +2,6 @@
 module outside the task definitions branches on a task's name."""
 
 import re
-from pathlib import Path
 
 from tests.conftest import REPO
 

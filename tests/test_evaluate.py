@@ -19,7 +19,8 @@ ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.enable_
 def recog_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("recog")
     # autoregressive: the decoder whose test-time options (beam, start) evaluate can change
-    training.train(compose_cfg(*TINY, *ONE, "task=gesture_recog", "task.options.decoder=autoregressive",
+    training.train(compose_cfg(*TINY, *ONE, "task=gesture_recog", "+experiment=window_recog",
+                               "task.options.decoder=autoregressive",
                                "model.d_ff=32", output_dir=d))
     return d
 

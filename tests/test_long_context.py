@@ -259,7 +259,6 @@ def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, 
 
 
 def test_the_hmm_filter_is_causal_online_streams_and_smooths(synthetic_root):
-    from surgformer.stream import Streamer
 
     trial = _trial(synthetic_root)
     torch.manual_seed(0)

@@ -53,7 +53,7 @@ def test_frame_labels_online_and_offline():
 
 
 def test_online_labels_of_frame_t_use_no_later_kinematics():
-    cfg = compose_cfg(*TINY, "task=gesture_recog", "task.options.start=zeros")
+    cfg = compose_cfg(*TINY, "task=gesture_recog", "+experiment=window_recog", "task.options.start=zeros")
     from surgformer.run import build
 
     module, dm = build(cfg, seed=0)

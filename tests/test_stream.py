@@ -25,8 +25,10 @@ ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.limit_t
 def ckpts(tmp_path_factory):
     out = {}
     # recognition twice: the default parallel decoder and the paper's autoregressive one (cached decoding)
-    for key, task, extra in (("gesture_recog", "gesture_recog", []),
-                             ("gesture_recog_ar", "gesture_recog", ["task.options.decoder=autoregressive"]),
+    # the window recognisers (whole-trial streaming: tests/test_long_context.py)
+    for key, task, extra in (("gesture_recog", "gesture_recog", ["+experiment=window_recog"]),
+                             ("gesture_recog_ar", "gesture_recog", ["+experiment=window_recog",
+                                                                    "task.options.decoder=autoregressive"]),
                              ("gesture_pred", "gesture_pred", []), ("traj_pred", "traj_pred", [])):
         d = tmp_path_factory.mktemp(key)
         training.train(compose_cfg(*TINY, *ONE, f"task={task}", "data.arm=psm", "model.N=1", *extra,

@@ -26,11 +26,12 @@ def _metrics(path):
 
 
 @pytest.mark.parametrize("task, extra", [
-    ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20",
+    ("gesture_recog", ["trainer.max_epochs=1", "+experiment=window_recog", "trainer.limit_train_batches=20",
                        "task.options.decoder=autoregressive"]),
     ("gesture_pred", ["trainer.max_epochs=2", "model.N=1"]),
     ("traj_pred", ["trainer.max_epochs=2"]),
-    ("gesture_recog", ["trainer.max_epochs=1", "trainer.limit_train_batches=20", "model=tcn"]),
+    ("gesture_recog", ["trainer.max_epochs=1", "+experiment=window_recog", "trainer.limit_train_batches=20",
+                       "model=tcn"]),
     ("gesture_pred", ["trainer.max_epochs=2", "model=bilstm"]),
 ])
 @pytest.mark.slow
@@ -80,7 +81,8 @@ def test_run_directory(tmp_path, task, extra):
 def test_batches_and_outputs_have_spec_shapes(tmp_path):
     for task, d_enc, d_dec, d_out, t in (("gesture_recog", 38, 16, 16, 30), ("gesture_pred", 38, 16, 16, 10),
                                          ("traj_pred", 54, 22, 6, 10)):
-        module, dm = training.build(_cfg(tmp_path, f"task={task}"), 0)
+        window = ["+experiment=window_recog"] if task == "gesture_recog" else []  # the one-second-window models
+        module, dm = training.build(_cfg(tmp_path, f"task={task}", *window), 0)
         batch = next(iter(dm.train_dataloader()))
         assert batch["k"].shape == (64, t, 38)
         assert module.net.d_enc == d_enc and module.net.d_dec == d_dec and module.net.d_out == d_out
@@ -125,7 +127,7 @@ def _run(path, args):
 
 @pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
-    args = ["task=gesture_recog", "trainer.max_epochs=3", "trainer.limit_train_batches=15",
+    args = ["task=gesture_recog", "+experiment=window_recog", "trainer.max_epochs=3", "trainer.limit_train_batches=15",
             "trainer.limit_val_batches=3", "trainer.limit_test_batches=5", "seed=0"]
     straight = _metrics(_run(tmp_path / "straight", args))["metrics"]
 

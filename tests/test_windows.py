@@ -1,4 +1,5 @@
-"""Windows, splits and normalisation: exactly the windows of docs/design.md, and no leak from test users into training."""
+"""Windows, splits and normalisation: exactly the windows of docs/design.md, and no leak from test users into
+training."""
 
 import numpy as np
 import pytest

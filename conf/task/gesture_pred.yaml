@@ -10,7 +10,8 @@ task:
   d_enc: ${feature_width:${data.arm},${data.features}}   # encoder width (38 features of one arm group), for grids
   d_dec: 16
   options:
-    hold_prior: false        # true: add a learned bonus to the last observed gesture's logit (not in the paper)
+    hold_prior: false        # true: start from "the current gesture goes on": a learned bonus on its logit
+                             # (classifier) or a learned offset against the chance it ends (duration head)
     head: classifier         # whole-trial models: classifier (each future step's gesture) | duration (per step the
                              # chance the current gesture has ended, and which gesture comes next)
 data:

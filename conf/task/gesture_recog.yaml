@@ -1,18 +1,23 @@
 # @package _global_
-# Gesture recognition (docs/design.md): K[t+1..t+T_obs] -> G[t+1..t+T_obs] at 30 Hz; teacher forcing in training,
-# autoregressive decoding from a start vector at test (the paper; default here: the parallel decoder).
-# Paper: N=1, h_enc=1, h_dec=1, 15 epochs.
+# Gesture recognition (docs/design.md). The default for new users is the best online recogniser measured on
+# Knot_Tying LOUO, chosen on the training users' validation trials (docs/results.md): MS-TCN over the trial so
+# far, 5 Hz, the 14 DiPietro features, 100 epochs. One switch away:
+#   model.causal=false                    the offline form (the whole trial)
+#   +experiment=paper_recog_psm (or _mtm) the paper's window Transformer, its settings and decoding
+#   +experiment=window_recog              the best one-second-window recogniser (the parallel decoder)
+defaults:
+  - override /model: mstcn
 task:
   name: gesture_recog
-  metric: test/acc           # end-to-end accuracy (autoregressive: test/acc_teacher_forced is logged beside it)
+  metric: test/acc           # the paper's window accuracy (window models: end to end; acc_teacher_forced beside it)
   monitor: val/acc
   monitor_mode: max
   direction: maximize
   d_enc: ${feature_width:${data.arm},${data.features}}   # encoder width (38 features of one arm group), for grids
   d_dec: 16
   options:
-    decoder: parallel        # parallel (default: no label input, one pass, no exposure bias; the best end-to-end
-                             # recogniser on Knot_Tying LOUO, docs/knot_tying_louo.md) | autoregressive (the paper)
+    decoder: parallel        # window Transformer: parallel (no label input, one pass, no exposure bias; the best
+                             # window recogniser on Knot_Tying LOUO, docs/knot_tying_louo.md) | autoregressive (paper)
     # the three below act only with decoder=autoregressive (where labels are fed back)
     start: zeros             # first decoder input at test: zeros (with beam 4 the best autoregressive decoding on
                              # Knot_Tying LOUO, and online labels stop flickering) | random (the paper's R, drawn
@@ -24,10 +29,11 @@ task:
                              # the frame posteriors: online forward filtering, offline the Viterbi path)
     filter_weight: 0.5       # weight of the transitions in filter=hmm (0: no memory, only unseen gestures removed)
 data:
-  hz: 30
-model:
+  hz: 5
+  features: dipietro
+model:                       # the window Transformer's sizes (the paper's), for model=transformer
   N: 1
   h_enc: 1
   h_dec: 1
 trainer:
-  max_epochs: 15
+  max_epochs: 100

@@ -136,8 +136,9 @@ class GesturePrediction(GestureTask):
 
     def logprobs(self, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         P = self.spec.pred
-        if self.head == "duration":
-            return mixture_logprobs(y, g, P)
+        if self.head == "duration":  # hold_prior: a learned offset that makes "the gesture goes on" the start
+            return mixture_logprobs(y if self.hold is None else torch.cat([y[..., :P] - self.hold, y[..., P:]], -1),
+                                    g, P)
         logits = y.unflatten(-1, (P, self.n_classes))
         if self.hold is not None:
             logits = logits + self.hold * self.onehot(g)[..., None, :]
