@@ -132,9 +132,8 @@ def _resume_path(ckpt_path: str | None, ckpt_dir: Path) -> str | None:
 
 def _callbacks_and_loggers(cfg: DictConfig, has_val: bool):
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
-    for c in callbacks:
-        if isinstance(c, ModelCheckpoint) and not has_val:
-            c.monitor = None  # no validation trials (cv.val_frac=0): "best" is the last epoch
+    if not has_val:  # no validation trials (cv.val_frac=0): nothing to be best by
+        callbacks = [c for c in callbacks if not (isinstance(c, ModelCheckpoint) and c.monitor)]
     loggers = [instantiate(lg) for lg in (cfg.get("logger") or {}).values() if lg is not None]
     return callbacks, loggers
 
@@ -157,7 +156,7 @@ def train(cfg: DictConfig) -> float:
     ckpt_dir = out / "checkpoints"
     has_val = dm.sizes["val"] > 0
     callbacks, loggers = _callbacks_and_loggers(cfg, has_val)
-    checkpoint = next((c for c in callbacks if isinstance(c, ModelCheckpoint)), None)
+    checkpoint = next((c for c in callbacks if isinstance(c, ModelCheckpoint) and c.monitor), None)  # best.ckpt
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     if trainer_cfg.get("enable_progress_bar") is None:  # auto: a bar on a terminal, one line an epoch in a file
         trainer_cfg["enable_progress_bar"] = sys.stderr.isatty()

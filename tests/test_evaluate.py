@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 
 import surgformer.run as training
 from surgformer.evaluate import evaluate_run, main
@@ -56,3 +57,15 @@ def test_options_are_chosen_on_the_validation_trials_not_the_test_user(recog_run
     # the same number the run's last validation epoch recorded: the validation trials, not the test user's
     assert rec["metrics"]["val/acc"] == pytest.approx(original["validation"]["val/acc"], abs=1e-6)
     assert "val/trial/segmental_mean" in rec["metrics"] and "val/trial/online/edit" in rec["metrics"]
+
+
+def test_last_ckpt_is_the_final_epoch_so_re_testing_reproduces_a_run_with_validation(tmp_path):
+    d = tmp_path / "pred"
+    training.train(compose_cfg(*TINY, "task=gesture_pred", "model.N=1", "trainer.max_epochs=3",
+                               "trainer.limit_train_batches=5", "trainer.enable_progress_bar=false", "cv.val_frac=0.2",
+                               # "best" = the lowest validation accuracy: an early epoch, so best and last differ
+                               "task.monitor_mode=min", output_dir=d))
+    last = torch.load(d / "checkpoints" / "last.ckpt", weights_only=True)
+    assert last["epoch"] == 2 and (d / "checkpoints" / "best.ckpt").is_file()  # not the best epoch's copy
+    rec = evaluate_run(d, tmp_path / "again", {})
+    assert rec["metrics"] == pytest.approx(json.loads((d / "metrics.json").read_text())["metrics"])

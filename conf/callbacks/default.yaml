@@ -1,13 +1,17 @@
 # Lightning callbacks of every run, instantiated from config (name: {_target_: ..., args}). Add one from the
 # command line (+callbacks.early_stopping._target_=... or the ready ones: +callbacks=early_stopping), drop one
 # with ~callbacks.epoch_log.
-model_checkpoint:            # checkpoints/best.ckpt (by task.monitor on the validation trials) and last.ckpt
+model_checkpoint:            # checkpoints/best.ckpt: the epoch with the best task.monitor on the validation trials
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
   filename: best
-  save_last: true
-  monitor: ${task.monitor}   # dropped when the run has no validation trials (cv.val_frac=0)
+  monitor: ${task.monitor}   # left out when the run has no validation trials (cv.val_frac=0)
   mode: ${task.monitor_mode}
+last_checkpoint:             # checkpoints/last.ckpt, every epoch: what ckpt_path=last resumes and test_ckpt=last tests
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: last
+  enable_version_counter: false
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
