@@ -248,7 +248,7 @@ def bench_sweep(cache: str, epochs: int) -> dict:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m surgformer.bench", description=__doc__)
     p.add_argument("--out", default=str(REPO / "bench"))
-    p.add_argument("--batches", type=int, default=0, help="training batches per timed epoch (0: a whole epoch)")
+    p.add_argument("--batches", type=int, default=200, help="training batches per timed epoch (0: a whole epoch)")
     p.add_argument("--sweep-epochs", type=int, default=2, help="epochs per job in the LOUO sweep timing (0: skip)")
     a = p.parse_args(argv)
     out = Path(a.out)

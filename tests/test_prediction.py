@@ -155,3 +155,21 @@ def test_translating_a_trial_changes_no_relative_trajectory_prediction(synthetic
     assert not torch.allclose(a, a[..., :1, :])  # the prediction is not trivial
     torch.testing.assert_close(b - torch.from_numpy(shift).float(), a, atol=2e-3, rtol=0)  # float32 of mm values
     assert math.isfinite(float(a.abs().max()))
+
+
+def test_a_switch_margin_predicts_a_change_only_where_the_model_is_that_much_surer():
+    m = GesturePrediction(model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, hz=10, head="duration")
+    torch.manual_seed(0)
+    logp = mixture_logprobs(torch.randn(3, 7, 10 + 16), torch.randint(0, 16, (3, 7)), 10)
+    g = torch.randint(0, 16, (3, 7))
+    held = []
+    for margin in (0.0, 0.2, 0.5, 0.99):
+        m.switch_margin = margin
+        lab = m.decide(logp, g).argmax(-1)
+        held.append(float((lab == g[..., None]).float().mean()))
+        p = logp.exp()
+        change = lab != g[..., None]
+        best = p.gather(-1, lab[..., None])[..., 0]
+        cur = p.gather(-1, g[..., None, None].expand(-1, -1, 10, 1))[..., 0]
+        assert (best[change] > cur[change] + margin - 1e-6).all()  # a change beats going on by the margin
+    assert held == sorted(held) and held[0] < held[-1]

@@ -14,6 +14,8 @@ task:
                              # (classifier) or a learned offset against the chance it ends (duration head)
     head: classifier         # whole-trial models: classifier (each future step's gesture) | duration (per step the
                              # chance the current gesture has ended, and which gesture comes next)
+    switch_margin: 0.0       # whole-trial models: predict a change only where its probability beats the current
+                             # gesture's by this much (a test-time option: surgformer.evaluate switch_margin=...)
 data:
   hz: 10
 model:

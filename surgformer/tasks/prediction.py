@@ -79,11 +79,13 @@ class GesturePrediction(GestureTask):
     NAME = "gesture_pred"
     STREAM_INPUTS = ("gesture",)
 
-    def __init__(self, hold_prior: bool = False, head: str = "classifier", **kw):
+    def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0, **kw):
         if head not in HEADS:
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
-        self.head = head
-        super().__init__(hold_prior=hold_prior, head=head, **kw)
+        if not 0.0 <= switch_margin < 1.0:
+            raise ConfigError(f"task.options.switch_margin must be in [0, 1), got {switch_margin}")
+        self.head, self.switch_margin = head, float(switch_margin)
+        super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, **kw)
         if head == "duration" and not self.whole_trial:
             raise ConfigError("task.options.head=duration needs a whole-trial model (model=mstcn, ...)")
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
@@ -154,14 +156,32 @@ class GesturePrediction(GestureTask):
         target, ok = futures(batch["g"], self.spec.pred), self.scored(batch)
         return sum(-lp.gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for lp in logps)
 
+    @property
+    def TEST_TIME(self) -> dict:  # noqa: N802 - options that act only when deciding (surgformer.evaluate)
+        return {"switch_margin": float} if self.whole_trial else {}
+
+    def set_test_option(self, key: str, value: str) -> None:
+        self.switch_margin = self.TEST_TIME[key](value)
+        self.hparams[key] = self.switch_margin
+
+    def decide(self, logp: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """The forecast distribution [..., T_pred, C] that labels are read from: with task.options.switch_margin
+        m, the current gesture's probability is raised by m (then renormalised), so a change is predicted only
+        where the model is that much surer of it than of the gesture going on (chosen on validation trials)."""
+        if not self.switch_margin:
+            return logp
+        p = logp.exp() + self.switch_margin * self.onehot(g)[..., None, :]
+        return (p / p.sum(-1, keepdim=True)).log()
+
     def trial_evaluate(self, batch, stage):
         logps = self.trial_logprobs(batch)
-        labels, target = logps[-1].argmax(-1), futures(batch["g"], self.spec.pred)
+        decided = self.decide(logps[-1], batch["g"])
+        labels, target = decided.argmax(-1), futures(batch["g"], self.spec.pred)
         for j, n in enumerate(batch["length"].tolist()):
             t = self.trial_windows(n)
             if len(t):
                 self.metrics[stage]["acc"].update((labels[j, t] == target[j, t]).float().mean(), len(t))
-        self.keep_trials(stage, batch, probs=logps[-1].exp())
+        self.keep_trials(stage, batch, probs=decided.exp())
         return self.trial_loss(batch, logps)
 
     def trial_labels(self, dm):
@@ -203,7 +223,7 @@ class GesturePrediction(GestureTask):
                         out[tr][t + obs - 1] = labels[j]
                 continue
             g = batch["g"] if current is None else pad([current[int(tr)] for tr in batch["trial"]], none)
-            labels = self.trial_logprobs(batch, g.clamp(min=0))[-1].argmax(-1).numpy()
+            labels = self.decide(self.trial_logprobs(batch, g.clamp(min=0))[-1], g.clamp(min=0)).argmax(-1).numpy()
             for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
                 known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs  # window all estimated
                 t = self.trial_windows(n)
@@ -275,7 +295,8 @@ class GesturePrediction(GestureTask):
         return torch.cat([k, state["context"].step(int(gesture))])[None]
 
     def stream_output(self, y, state):
-        lp = self.logprobs(y, torch.tensor(state["g"]))[0]
+        g = torch.tensor(state["g"])
+        lp = self.decide(self.logprobs(y, g), g)[0]
         return {"future_gestures": lp.argmax(-1).numpy(), "probs": lp.exp().numpy()}
 
     def describe(self, out: dict) -> str:
