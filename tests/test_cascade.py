@@ -53,12 +53,14 @@ def test_cascade_outputs_do_not_depend_on_test_ground_truth():
 
 @pytest.mark.slow
 def test_cascade_cli_from_louo_sweeps(tmp_path):
-    base = [sys.executable, str(REPO / "train.py"), "-m", "+experiment=louo", "data.synthetic.users=BC",
+    base = [sys.executable, str(REPO / "train.py"), "-m", "data.synthetic.users=BC",
             "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=8", "data.arm=psm", "model.N=1",
             "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false"]
     for task in ("gesture_recog", "gesture_pred", "traj_pred"):
         # an autoregressive recogniser, so the cascade's test-time decoding options below apply
-        extra = ["+experiment=window_recog", "task.options.decoder=autoregressive"] if task == "gesture_recog" else []
+        # (two experiments at once: Hydra's list form)
+        extra = (["+experiment=[louo,window_recog]", "task.options.decoder=autoregressive"] if task == "gesture_recog"
+                 else ["+experiment=louo"])
         r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}", *extra], cwd=tmp_path,
                            capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr[-3000:]
