@@ -223,7 +223,7 @@ def bench_sweep(cache: str, epochs: int) -> dict:
     import subprocess
     import sys
 
-    args = ["+experiment=louo", "task=gesture_pred", "model.N=1", f"trainer.max_epochs={epochs}",
+    args = ["+experiment=louo", "task=gesture_pred", f"trainer.max_epochs={epochs}",
             "trainer.enable_progress_bar=false", "hydra/hydra_logging=disabled", "hydra/job_logging=disabled"]
     env = {**__import__("os").environ, "SURGFORMER_CACHE": cache}
     wall, train_wall = {}, []
@@ -236,10 +236,10 @@ def bench_sweep(cache: str, epochs: int) -> dict:
             wall[name] = time.perf_counter() - t
             if name == "basic":
                 train_wall = [_json.loads(p.read_text())["wall_time_s"] for p in sweep.glob("*/metrics.json")]
-    t_start, _ = _timed(lambda: subprocess.run([sys.executable, "-c", "import surgformer.training"], check=True), 3)
+    t_start, _ = _timed(lambda: subprocess.run([sys.executable, "-c", "import surgformer.run"], check=True), 3)
     t_data, _ = _timed(lambda: load_task(ensure_synthetic(cache), "Suturing", cache_dir=cache), 3)
     t_model, _ = _timed(lambda: TASKS["gesture_pred"](model={"N": 1}, hz=10), 3)
-    return {"command": "python train.py -m " + " ".join(args[:4]), "jobs": len(train_wall), "wall_s": wall,
+    return {"command": "python train.py -m " + " ".join(args[:3]), "jobs": len(train_wall), "wall_s": wall,
             "overhead": {"process_start_s": round(t_start, 2), "data_load_s": round(t_data, 3),
                          "model_build_s": round(t_model, 4),
                          "train_wall_s": round(sum(train_wall) / max(len(train_wall), 1), 1)}}

@@ -5,7 +5,8 @@ test ground truth, beside the same stages fed ground truth on the same windows.
 
 SWEEP folders are LOUO multiruns (or single runs) of gesture_recog, gesture_pred and traj_pred on the same data
 and arm, window or whole-trial models alike; folds are matched by cv.fold. Options after the folders set the
-recogniser's test-time decoding (surgformer.evaluate). Per fold, on that fold's test trials:
+recogniser's test-time decoding (surgformer.evaluate); --pred-options switch_margin=M the
+predictor's. Per fold, on that fold's test trials:
   recognition  end-to-end accuracy (and teacher-forced, for the paper's autoregressive decoder);
   prediction   the current gestures are the recogniser's online labels (each frame from frames up to it:
                usable live), held to the predictor's rate, instead of the ground truth;
@@ -171,9 +172,12 @@ def main(argv=None) -> None:
                                          "configurations (e.g. model.causal=True)")
     p.add_argument("--pred-where", help="the same for the prediction sweep")
     p.add_argument("--traj-where", help="the same for the trajectory sweep")
+    p.add_argument("--pred-options", default="", help="key=value[,...]: the predictor's test-time options, e.g. "
+                                                      "switch_margin=0.5 (chosen on validation trials)")
     p.add_argument("options", nargs="*", help="the recogniser's test-time decoding, e.g. beam=4 start=zeros")
     a = p.parse_intermixed_args(argv)
     options = dict(o.split("=", 1) for o in a.options)
+    pred_options = dict(o.split("=", 1) for o in a.pred_options.split(",") if o)
     stages = {"recog": _runs(a.recog, "gesture_recog", a.recog_where),
               "pred": _runs(a.pred, "gesture_pred", a.pred_where)}
     if a.traj:
@@ -187,6 +191,7 @@ def main(argv=None) -> None:
     for fold in folds:
         loaded = {k: load_run(v[fold]) for k, v in stages.items()}
         apply_options(loaded["recog"][0], options)
+        apply_options(loaded["pred"][0], pred_options)
         traj = loaded.get("traj", (None, None, None))
         metrics, _ = cascade_fold(loaded["recog"][0], loaded["pred"][0], traj[0],
                                   loaded["recog"][2], loaded["pred"][2], traj[2])
@@ -195,6 +200,7 @@ def main(argv=None) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         record = {"task": "cascade", "data_task": rec["data_task"], "data_root": rec["data_root"],
                   "arm": rec["arm"], "fold": fold, "metrics": metrics, "recognizer_options": options,
+                  "predictor_options": pred_options,
                   "headline": [k for k in HEADLINE if k in metrics], "direction": "maximize",
                   "runs": {k: str(v[fold]) for k, v in stages.items()}}
         (folder / "metrics.json").write_text(json.dumps(record, indent=2))

@@ -17,6 +17,8 @@ SHARED = REPO.parent / "shared" / "data" / "jigsaws"
 CONF = REPO / "conf"
 # a small synthetic dataset for training tests: 8 users x 2 trials of about 12 s
 TINY = ["data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=12"]
+# each task's one-second-window Transformer (the tasks' defaults are whole-trial models)
+WINDOW = {"gesture_recog": "window_recog", "gesture_pred": "window_pred", "traj_pred": "window_traj"}
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -10,7 +10,7 @@ import torch
 from surgformer.cascade import cascade_fold
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.tasks import GesturePrediction, GestureRecognition, TrajectoryPrediction
-from tests.conftest import REPO
+from tests.conftest import REPO, WINDOW
 
 SYN = {"users": "BCD", "trials_per_user": 2, "max_seconds": 8.0}
 
@@ -60,7 +60,7 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
         # an autoregressive recogniser, so the cascade's test-time decoding options below apply
         # (two experiments at once: Hydra's list form)
         extra = (["+experiment=[louo,window_recog]", "task.options.decoder=autoregressive"] if task == "gesture_recog"
-                 else ["+experiment=louo"])
+                 else [f"+experiment=[louo,{WINDOW[task]}]"])
         r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}", *extra], cwd=tmp_path,
                            capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr[-3000:]
@@ -75,6 +75,11 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
     report = (tmp_path / "cascade" / "report.md").read_text()
     mean = sum(f["metrics"]["pred/estimate_fed/acc"] for f in folds.values()) / 2
     assert f"| pred/estimate_fed/acc | {mean:.4f} |" in report
+    # a window predictor has no test-time options: asking for one is an error that names it
+    r = subprocess.run([sys.executable, "-m", "surgformer.cascade", "--recog", str(tmp_path / "gesture_recog"),
+                        "--pred", str(tmp_path / "gesture_pred"), "--out", str(tmp_path / "cascade2"),
+                        "--pred-options", "switch_margin=0.5"], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert r.returncode != 0 and "switch_margin=0.5: only no options change at test time for gesture_pred" in r.stderr
 
 
 @pytest.mark.slow

@@ -61,7 +61,7 @@ def test_options_are_chosen_on_the_validation_trials_not_the_test_user(recog_run
 
 def test_last_ckpt_is_the_final_epoch_so_re_testing_reproduces_a_run_with_validation(tmp_path):
     d = tmp_path / "pred"
-    training.train(compose_cfg(*TINY, "task=gesture_pred", "model.N=1", "trainer.max_epochs=3",
+    training.train(compose_cfg(*TINY, "+experiment=window_pred", "model.N=1", "trainer.max_epochs=3",
                                "trainer.limit_train_batches=5", "trainer.enable_progress_bar=false", "cv.val_frac=0.2",
                                # "best" = the lowest validation accuracy: an early epoch, so best and last differ
                                "task.monitor_mode=min", output_dir=d))

@@ -20,8 +20,8 @@ from surgformer.models import ConfigError
 from tests.conftest import REPO, TINY, compose_cfg
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
-ONE = [*TINY, *FAST, "task=gesture_pred", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=3",
-       "trainer.limit_test_batches=2"]
+ONE = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
+       "trainer.limit_train_batches=3", "trainer.limit_test_batches=2"]
 
 
 def _py(args, cwd=REPO, env=None, timeout=600):
@@ -113,8 +113,8 @@ def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path
 @pytest.mark.slow
 def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
     # about 130 batches an epoch, so the signal lands inside one
-    args = [*TINY, *FAST, "data.synthetic.max_seconds=60", "task=gesture_pred", "model.N=1", "trainer.max_epochs=4",
-            "trainer.limit_test_batches=3", "seed=5"]
+    args = [*TINY, *FAST, "data.synthetic.max_seconds=60", "task=gesture_pred", "+experiment=window_pred", "model.N=1",
+            "trainer.max_epochs=4", "trainer.limit_test_batches=3", "seed=5"]
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "train.py", *args, f"hydra.run.dir={run}"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -173,3 +173,12 @@ def test_a_switch_margin_predicts_a_change_only_where_the_model_is_that_much_sur
         cur = p.gather(-1, g[..., None, None].expand(-1, -1, 10, 1))[..., 0]
         assert (best[change] > cur[change] + margin - 1e-6).all()  # a change beats going on by the margin
     assert held == sorted(held) and held[0] < held[-1]
+
+
+def test_auto_head_is_the_duration_head_for_whole_trial_models_and_the_classifier_for_window_models():
+    whole = GesturePrediction(model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, head="auto")
+    window = GesturePrediction(model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="auto")
+    assert (whole.head, window.head) == ("duration", "classifier")
+    assert whole.hparams.head == "duration"  # the checkpoint records what was built, not "auto"
+    with pytest.raises(Exception, match="needs a whole-trial model"):
+        GesturePrediction(model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="duration")

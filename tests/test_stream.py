@@ -29,7 +29,8 @@ def ckpts(tmp_path_factory):
     for key, task, extra in (("gesture_recog", "gesture_recog", ["+experiment=window_recog"]),
                              ("gesture_recog_ar", "gesture_recog", ["+experiment=window_recog",
                                                                     "task.options.decoder=autoregressive"]),
-                             ("gesture_pred", "gesture_pred", []), ("traj_pred", "traj_pred", [])):
+                             ("gesture_pred", "gesture_pred", ["+experiment=window_pred"]),
+                             ("traj_pred", "traj_pred", ["+experiment=window_traj"])):
         d = tmp_path_factory.mktemp(key)
         training.train(compose_cfg(*TINY, *ONE, f"task={task}", "data.arm=psm", "model.N=1", *extra,
                                    output_dir=d))

@@ -15,7 +15,8 @@ from surgformer.sweep import job_dir, unique_dir
 from tests.conftest import REPO, compose_cfg
 
 TINY = ["data.synthetic.users=BCD", "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=6",
-        "task=gesture_pred", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=3",
+        "task=gesture_pred", "model=transformer", "data.features=group", "model.N=1", "trainer.max_epochs=1",
+        "trainer.limit_train_batches=3",
         "trainer.enable_progress_bar=false", "optim.warmup=10"]
 
 
@@ -196,6 +197,11 @@ def test_paper_experiments_have_the_papers_settings(row):
     if task == "gesture_recog":  # the paper's decoding, whatever the default for new users is
         assert cfg.task.options.start == "random" and cfg.task.options.decoder == "autoregressive"
         assert cfg.task.options.beam == 1 and cfg.task.options.scheduled_sampling == 0
+    assert cfg.data.features == "group"  # the 38 columns of the arm group
+    if task == "gesture_pred":  # the paper's classifier, not the whole-trial defaults
+        assert cfg.task.options.head == "classifier" and cfg.task.options.hold_prior is False
+    if task == "traj_pred":  # the paper's absolute positions
+        assert not (cfg.task.options.relative or cfg.task.options.damped or cfg.task.options.residual)
 
 
 def _fake_job(sweep: Path, row: str, fold: str, metrics: dict):

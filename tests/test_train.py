@@ -12,7 +12,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import surgformer.run as training
 from surgformer.models.transformer import ConfigError
 from surgformer.tasks import TaskModule
-from tests.conftest import REPO, TINY, compose_cfg
+from tests.conftest import REPO, TINY, WINDOW, compose_cfg
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=100"]
 
@@ -28,11 +28,11 @@ def _metrics(path):
 @pytest.mark.parametrize("task, extra", [
     ("gesture_recog", ["trainer.max_epochs=1", "+experiment=window_recog", "trainer.limit_train_batches=20",
                        "task.options.decoder=autoregressive"]),
-    ("gesture_pred", ["trainer.max_epochs=2", "model.N=1"]),
-    ("traj_pred", ["trainer.max_epochs=2"]),
+    ("gesture_pred", ["trainer.max_epochs=2", "+experiment=window_pred", "model.N=1"]),
+    ("traj_pred", ["trainer.max_epochs=2", "+experiment=window_traj"]),
     ("gesture_recog", ["trainer.max_epochs=1", "+experiment=window_recog", "trainer.limit_train_batches=20",
                        "model=tcn"]),
-    ("gesture_pred", ["trainer.max_epochs=2", "model=bilstm"]),
+    ("gesture_pred", ["trainer.max_epochs=2", "+experiment=window_pred", "model=bilstm"]),
 ])
 @pytest.mark.slow
 def test_run_directory(tmp_path, task, extra):
@@ -81,7 +81,7 @@ def test_run_directory(tmp_path, task, extra):
 def test_batches_and_outputs_have_spec_shapes(tmp_path):
     for task, d_enc, d_dec, d_out, t in (("gesture_recog", 38, 16, 16, 30), ("gesture_pred", 38, 16, 16, 10),
                                          ("traj_pred", 54, 22, 6, 10)):
-        window = ["+experiment=window_recog"] if task == "gesture_recog" else []  # the one-second-window models
+        window = [f"+experiment={WINDOW[task]}"]  # the one-second-window models
         module, dm = training.build(_cfg(tmp_path, f"task={task}", *window), 0)
         batch = next(iter(dm.train_dataloader()))
         assert batch["k"].shape == (64, t, 38)
@@ -99,7 +99,7 @@ def test_batches_and_outputs_have_spec_shapes(tmp_path):
 @pytest.mark.slow
 def test_shuffled_labels_score_at_chance_while_real_ones_learn(tmp_path, monkeypatch):
     # the full-size synthetic data: enough test windows that chance is a narrow band
-    args = ["task=gesture_pred", "model.N=1", "trainer.max_epochs=3", "cv.val_frac=0",
+    args = ["task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=3", "cv.val_frac=0",
             "data.synthetic.trials_per_user=5", "data.synthetic.max_seconds=30"]
     real = _metrics(_run(tmp_path / "real", args))["metrics"]
     build = training.build
@@ -159,19 +159,19 @@ def test_optimized_metric_must_exist(tmp_path):
     with pytest.raises(ConfigError, match="optimized_metric is not set"):
         training.train(_cfg(tmp_path, "optimized_metric=null"))
     with pytest.raises(ConfigError, match="not a test metric.*test/acc"):
-        training.train(_cfg(tmp_path, "task=gesture_pred", "optimized_metric=test/nope", "trainer.max_epochs=1",
+        training.train(_cfg(tmp_path, "+experiment=window_pred", "optimized_metric=test/nope", "trainer.max_epochs=1",
                             "trainer.limit_train_batches=1", "trainer.limit_test_batches=1"))
 
 
 def test_invalid_heads_fail_before_any_data_is_read(tmp_path, monkeypatch):
     monkeypatch.setattr("surgformer.data.datamodule.load_data", lambda *a, **k: pytest.fail("data was read"))
     with pytest.raises(ConfigError, match="h_enc=5 must divide its model width 38"):
-        training.train(_cfg(tmp_path, "task=gesture_pred", "model.h_enc=5"))
+        training.train(_cfg(tmp_path, "task=gesture_pred", "+experiment=window_pred", "model.h_enc=5"))
 
 
 @pytest.mark.slow
 def test_seed_none_is_random_and_recorded(tmp_path):
-    one = ["task=gesture_pred", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+    one = ["+experiment=window_pred", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
            "trainer.limit_test_batches=2", "seed=null"]
     a = _metrics(_run(tmp_path / "a", one))["seed"]
     b = _metrics(_run(tmp_path / "b", one))["seed"]
@@ -180,8 +180,8 @@ def test_seed_none_is_random_and_recorded(tmp_path):
 
 @pytest.mark.slow
 def test_cli_run_and_multirun(tmp_path):
-    common = [*TINY, *FAST, "task=gesture_pred", "trainer.max_epochs=1", "trainer.limit_train_batches=3",
-              "trainer.limit_test_batches=2", "data.synthetic.max_seconds=6"]
+    common = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "trainer.max_epochs=1",
+              "trainer.limit_train_batches=3", "trainer.limit_test_batches=2", "data.synthetic.max_seconds=6"]
     r = subprocess.run([sys.executable, "train.py", "-m", "model.N=1,2", f"hydra.sweep.dir={tmp_path}/sweep",
                         *common], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

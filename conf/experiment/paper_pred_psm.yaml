@@ -22,6 +22,7 @@ trainer:
 task:
   options:
     hold_prior: false
+    head: classifier
 hydra:
   mode: MULTIRUN
   sweeper:

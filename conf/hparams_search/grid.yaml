@@ -6,6 +6,9 @@
 # own on the command line (model.h_enc=1,2,4) replaces the grid's and may hold invalid ones: those jobs are skipped and listed in report.md.
 defaults:
   - override /cv: holdout
+  - override /model: transformer   # the paper's grid is over its window Transformer
+data:
+  features: group            # the 38 columns of the arm group, as the paper
 hydra:
   mode: MULTIRUN
   sweeper:

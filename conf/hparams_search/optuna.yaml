@@ -3,7 +3,10 @@
 #   python train.py +hparams_search=optuna task=gesture_pred hydra.sweeper.n_trials=20
 defaults:
   - override /cv: holdout
+  - override /model: transformer   # the paper's grid is over its window Transformer
   - override /hydra/sweeper: optuna
+data:
+  features: group
 hydra:
   mode: MULTIRUN
   sweeper:

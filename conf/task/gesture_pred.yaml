@@ -1,6 +1,12 @@
 # @package _global_
-# Gesture prediction (docs/design.md): K and current G over t+1..t+T_obs -> G[t+T_obs+1..t+T_obs+T_pred] at 10 Hz,
-# one pass. The decoder is fed ground-truth current gestures, as in the paper. Paper: N=4, h_enc=1, h_dec=4, 40 epochs.
+# Gesture prediction (docs/design.md): the next second of gestures at 10 Hz, fed ground-truth current gestures as
+# in the paper (the cascade feeds the recogniser's estimates). The default for new users is the best predictor
+# measured on Knot_Tying LOUO, chosen on the training users' validation trials (docs/results.md): MS-TCN over the
+# trial so far with the duration head and the hold prior, the 14 DiPietro features, 60 epochs. One switch away:
+#   +experiment=window_pred       the paper's one-second-window Transformer (N=4, h_enc=1, h_dec=4, 40 epochs)
+#   +experiment=paper_pred_psm    the same with every setting of the paper's row, as a LOUO multirun
+defaults:
+  - override /model: mstcn
 task:
   name: gesture_pred
   metric: test/acc
@@ -10,17 +16,19 @@ task:
   d_enc: ${feature_width:${data.arm},${data.features}}   # encoder width (38 features of one arm group), for grids
   d_dec: 16
   options:
-    hold_prior: false        # true: start from "the current gesture goes on": a learned bonus on its logit
+    hold_prior: true         # true: start from "the current gesture goes on": a learned bonus on its logit
                              # (classifier) or a learned offset against the chance it ends (duration head)
-    head: classifier         # whole-trial models: classifier (each future step's gesture) | duration (per step the
-                             # chance the current gesture has ended, and which gesture comes next)
+    head: auto               # whole-trial models: duration (per step the chance the current gesture has ended, and
+                             # which gesture comes next) | classifier (each future step's gesture); auto: duration
+                             # for whole-trial models, classifier for window models (which have only that)
     switch_margin: 0.0       # whole-trial models: predict a change only where its probability beats the current
                              # gesture's by this much (a test-time option: surgformer.evaluate switch_margin=...)
 data:
   hz: 10
-model:
+  features: dipietro
+model:                       # the window Transformer's sizes (the paper's), for model=transformer
   N: 4
   h_enc: 1
   h_dec: 4
 trainer:
-  max_epochs: 40
+  max_epochs: 60

@@ -1,7 +1,13 @@
 # @package _global_
 # Trajectory prediction (docs/design.md): [K, onehot G] over t+1..t+T_obs and [P current, onehot G future] ->
-# P[t+T_obs+1..t+T_obs+T_pred] at 10 Hz, L2 loss summed over T_pred; errors in mm at the last step.
-# The decoder is fed ground-truth future gestures, as in the paper. Paper: PSM, N=1, h_enc=6, h_dec=11, 50 epochs.
+# P[t+T_obs+1..t+T_obs+T_pred] at 10 Hz, L2 loss summed over T_pred; errors in mm. Fed ground-truth future
+# gestures, as in the paper. The default for new users is the best predictor measured on Knot_Tying LOUO, chosen on
+# the training users' validation trials (docs/results.md): MS-TCN over the trial so far, per-frame displacements,
+# a correction to damped constant velocity, the 38 columns of the arm group, 60 epochs. One switch away:
+#   +experiment=window_traj       the paper's one-second-window Transformer (N=1, h_enc=6, h_dec=11, 50 epochs)
+#   +experiment=paper_traj_psm    the same with every setting of the paper's row, as a LOUO multirun
+defaults:
+  - override /model: mstcn
 task:
   name: traj_pred
   metric: test/fde           # Euclidean error of both tooltips at the last step (mm); the paper's per-axis and d
@@ -13,16 +19,16 @@ task:
   d_dec: 22                  # 6 positions + 16 one-hot gestures
   options:
     residual: false          # true: predict the displacement from the last observed position (not in the paper)
-    relative: false          # true: every position input relative to the last observed one (window models) or as
+    relative: true           # true: every position input relative to the last observed one (window models) or as
                              # per-frame displacements (whole-trial models): where a surgeon works does not matter
-    damped: false            # true: predict the correction to a damped constant-velocity guess (damping fitted
+    damped: true             # true: predict the correction to a damped constant-velocity guess (damping fitted
                              # on the training users)
 data:
   hz: 10
   arm: psm
-model:
+model:                       # the window Transformer's sizes (the paper's), for model=transformer
   N: 1
   h_enc: 6
   h_dec: 11
 trainer:
-  max_epochs: 50
+  max_epochs: 60

@@ -9,11 +9,11 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from surgformer import segmental
-from surgformer.models import ConfigError
+from surgformer.models import ConfigError, is_whole_trial
 from surgformer.tasks.base import ce_sum
 from surgformer.tasks.gestures import GestureTask
 
-HEADS = ("classifier", "duration")
+HEADS = ("auto", "classifier", "duration")  # auto: duration for whole-trial models, else classifier
 
 
 def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: int) -> torch.Tensor:
@@ -84,6 +84,8 @@ class GesturePrediction(GestureTask):
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
         if not 0.0 <= switch_margin < 1.0:
             raise ConfigError(f"task.options.switch_margin must be in [0, 1), got {switch_margin}")
+        if head == "auto":  # the duration head needs the trial so far: window models have the classifier only
+            head = "duration" if is_whole_trial(kw.get("model") or {}) else "classifier"
         self.head, self.switch_margin = head, float(switch_margin)
         super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, **kw)
         if head == "duration" and not self.whole_trial:
