@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from surgformer.checkpoints import load_run
+from surgformer.checkpoints import finished_runs, load_run
 from surgformer.evaluate import apply_options, run_test
 from surgformer.metrics import trajectory_errors
 from surgformer.tasks.gestures import hold
@@ -143,18 +143,18 @@ def _runs(folder: Path, task: str, where: str | None = None) -> dict[str, Path]:
 
     want = dict(w.split("=", 1) for w in where.split(",")) if where else {}
     runs = {}
-    for m in sorted(Path(folder).glob("**/metrics.json")):
-        rec = json.loads(m.read_text())
-        if rec.get("task") != task or rec.get("fold") is None or "reused_from" in rec:
+    for run in finished_runs(folder):  # a reused job is loaded from the job it reused
+        rec = json.loads((run / "metrics.json").read_text())
+        if rec.get("task") != task or rec.get("fold") is None:
             continue
-        if any(_overrides(m.parent).get(k) != v for k, v in want.items()):
+        if any(_overrides(run).get(k) != v for k, v in want.items()):
             continue
         fold = str(rec["fold"])
         if fold in runs:
             raise SystemExit(f"{folder} holds several {task} runs for fold {fold} ({runs[fold].name}, "
-                             f"{m.parent.name}): choose one configuration with --recog-where / --pred-where / "
+                             f"{run.name}): choose one configuration with --recog-where / --pred-where / "
                              "--traj-where key=value")
-        runs[fold] = m.parent
+        runs[fold] = run
     if not runs:
         raise FileNotFoundError(f"{folder}: no finished LOUO {task} run (metrics.json with a fold)"
                                 + (f" with {where}" if where else ""))

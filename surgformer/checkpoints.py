@@ -80,12 +80,41 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
     return module.eval()
 
 
+def trained_folder(run: str | Path) -> Path:
+    """The folder holding a finished run's checkpoints: the run itself or, for a sweep job that reused an earlier
+    identical job's result (metrics.json `reused_from`, no checkpoints of its own), that job's folder."""
+    run = Path(run)
+    src = Path(json.loads((run / "metrics.json").read_text()).get("reused_from", run))
+    if not (src / "checkpoints").is_dir():
+        raise CheckpointError(f"{run}: no checkpoints/ in {src}" + ("" if src == run else " (the run it reused)"))
+    return src
+
+
+def finished_runs(folder: str | Path) -> list[Path]:
+    """Every finished run under a folder (a run, a sweep, a tree of sweeps): a trained one, or a reused copy
+    of one whose original is elsewhere (a copy whose original is under the folder too is the same run: once)."""
+    runs, originals = [], set()
+    for m in sorted(Path(folder).glob("**/metrics.json")):
+        try:
+            rec = json.loads(m.read_text())
+        except (OSError, ValueError):
+            continue  # the sweep report lists a damaged record as a failed job
+        if not isinstance(rec, dict) or "fold" not in rec or "evaluated_from" in rec:
+            continue
+        if "reused_from" in rec:
+            runs.append(m.parent)
+        elif (m.parent / "checkpoints").is_dir():
+            runs.append(m.parent)
+            originals.add(m.parent.resolve())
+    return [r for r in runs if r.resolve() in originals or trained_folder(r).resolve() not in originals]
+
+
 def load_run(run: str | Path):
     """A finished run folder: its trained module (the checkpoint it was tested with), its metrics.json record
-    and its test data (the run's own data config, its fold)."""
+    and its test data (the run's own data config, its fold). A reused job is loaded from the job it reused."""
     from omegaconf import OmegaConf
 
-    run = Path(run)
+    run = trained_folder(run)
     rec = json.loads((run / "metrics.json").read_text())
     module = load_module(run / "checkpoints" / f"{rec.get('tested_checkpoint', 'last')}.ckpt", rec["task"])
     cfg = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"), resolve=True)

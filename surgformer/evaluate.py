@@ -19,7 +19,7 @@ from pathlib import Path
 
 import lightning as L
 
-from surgformer.checkpoints import load_run
+from surgformer.checkpoints import finished_runs, load_run
 from surgformer.models import ConfigError
 
 
@@ -86,10 +86,9 @@ def main(argv=None) -> None:
                         "test user")
     a = p.parse_intermixed_args(argv)
     options = dict(o.split("=", 1) for o in a.options)
-    runs = sorted(m.parent for m in Path(a.runs).glob("**/metrics.json")
-                  if (m.parent / "checkpoints").is_dir() and "reused_from" not in json.loads(m.read_text()))
+    runs = finished_runs(a.runs)
     if not runs:
-        raise SystemExit(f"{a.runs}: no finished run (metrics.json beside checkpoints/)")
+        raise SystemExit(f"{a.runs}: no finished run (metrics.json beside checkpoints/, or reused from one)")
     suffix = "".join(f",test.{k}={v}" for k, v in options.items())
     for run in runs:
         rec = evaluate_run(run, Path(a.out) / f"{run.name}{suffix}", options, a.split)

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
+from surgformer.checkpoints import finished_runs, load_run
 from surgformer.report import Job, aggregate, collect, write_report
 from surgformer.sweep import job_dir, unique_dir
 from tests.conftest import REPO, compose_cfg
@@ -70,6 +71,11 @@ def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tm
     assert len(reused) == 6 and all("reused_from" in r for r in reused.values())
     assert not list(again.glob("*/checkpoints"))  # nothing trained
     assert {n: r["metrics"] for n, r in reused.items()} == {n: r["metrics"] for n, r in records.items()}
+    # evaluate and the cascade find a reused job's model in the job it reused, and count each run once
+    assert sorted(p.name for p in finished_runs(again)) == sorted(reused)
+    assert sorted(p.name for p in finished_runs(tmp_path)) == sorted(records)  # both sweeps: the originals
+    module, rec, _ = load_run(again / next(iter(reused)))
+    assert "reused_from" not in rec and module.NAME == "gesture_pred"  # loaded from the original
 
 
 @pytest.mark.slow

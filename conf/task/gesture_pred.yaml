@@ -21,8 +21,10 @@ task:
     head: auto               # whole-trial models: duration (per step the chance the current gesture has ended, and
                              # which gesture comes next) | classifier (each future step's gesture); auto: duration
                              # for whole-trial models, classifier for window models (which have only that)
-    switch_margin: 0.0       # whole-trial models: predict a change only where its probability beats the current
-                             # gesture's by this much (a test-time option: surgformer.evaluate switch_margin=...)
+    switch_margin: 0.95      # whole-trial models: predict a change only where its probability beats the current
+                             # gesture's by this much (0: argmax; 1 would hold always). A test-time option
+                             # (surgformer.evaluate switch_margin=...); 0.95 was the best on the validation trials
+                             # of Knot_Tying LOUO (docs/results.md)
 data:
   hz: 10
   features: dipietro
