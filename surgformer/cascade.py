@@ -30,6 +30,7 @@ from surgformer.checkpoints import finished_runs, load_run
 from surgformer.evaluate import apply_options, run_test
 from surgformer.metrics import trajectory_errors
 from surgformer.tasks.gestures import hold
+from surgformer.tasks.trajectory import damped_sum
 
 TRAJ = ("fde", "ade", "mae_d")
 
@@ -84,30 +85,34 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
                              "t_pred) for the forecasts to feed the trajectory model")
         est_paths = traj.paths(dm_traj, at_rate(online, traj), est)
         gt_paths = traj.paths(dm_traj)
-        paths = {"gt_fed": [], "estimate_fed": [], "true": [], "last": []}
+        paths = {"gt_fed": [], "estimate_fed": [], "true": [], "constant_position": [], "damped_velocity": []}
+        mult = damped_sum(float(traj.damping), traj.spec.pred).numpy()[None, :, None]  # [1, T_pred, 1]
         for t, path in est_paths.items():
             ends = np.flatnonzero(~np.isnan(path).any((1, 2)))
             pos = dm_traj.seqs.pos[dm_traj.seqs.offsets[t]: dm_traj.seqs.offsets[t + 1]]
             paths["estimate_fed"].append(path[ends])
             paths["gt_fed"].append(gt_paths[t][ends])
             paths["true"].append(pos[ends[:, None] + 1 + np.arange(traj.spec.pred)])
-            paths["last"].append(np.repeat(pos[ends][:, None], traj.spec.pred, 1))
+            paths["constant_position"].append(np.repeat(pos[ends][:, None], traj.spec.pred, 1))
+            paths["damped_velocity"].append(pos[ends][:, None] + mult * (pos[ends] - pos[ends - 1])[:, None])
         p = {k: torch.from_numpy(np.concatenate(v)) if v else torch.zeros(0, traj.spec.pred, 6)
              for k, v in paths.items()}
         for name in ("gt_fed", "estimate_fed"):
             errs = trajectory_errors(p[name], p["true"], "") if len(p["true"]) else {}
             metrics.update({f"traj/{name}/{k}": errs.get(k, float("nan")) for k in (*TRAJ, "rmse_d")})
-        base = trajectory_errors(p["last"], p["true"], "") if len(p["true"]) else {}
-        metrics.update({f"traj/baseline/constant_position/{k}": base.get(k, float("nan")) for k in TRAJ})
+        for name in BASELINES:  # kinematics only: the same whatever the earlier stages fed
+            base = trajectory_errors(p[name], p["true"], "") if len(p["true"]) else {}
+            metrics.update({f"traj/baseline/{name}/{k}": base.get(k, float("nan")) for k in TRAJ})
         metrics["traj/windows"] = len(p["true"])
         out["traj"] = p["estimate_fed"].float()
     return metrics, out
 
 
+BASELINES = ("constant_position", "damped_velocity")  # damping: the trajectory run's, fitted on its training users
 HEADLINE = ["recog/end_to_end/acc", "recog/teacher_forced/acc", "pred/gt_fed/acc", "pred/baseline/hold_true/acc",
             "pred/estimate_fed/acc", "pred/baseline/hold_estimate/acc", "traj/gt_fed/fde", "traj/estimate_fed/fde",
-            "traj/baseline/constant_position/fde", "traj/gt_fed/mae_d", "traj/estimate_fed/mae_d",
-            "traj/baseline/constant_position/mae_d", "traj/gt_fed/ade", "traj/estimate_fed/ade", "pred/windows",
+            "traj/baseline/constant_position/fde", "traj/baseline/damped_velocity/fde", "traj/gt_fed/mae_d",
+            "traj/estimate_fed/mae_d", "traj/baseline/constant_position/mae_d", "traj/baseline/damped_velocity/mae_d", "traj/gt_fed/ade", "traj/estimate_fed/ade", "pred/windows",
             "traj/windows"]
 
 
@@ -132,7 +137,8 @@ def stage_table(records: list[dict]) -> str:
     for k in TRAJ:
         lines.append(f"| trajectory 1 s ahead, {k.upper().replace('_', ' ')} | {cell(f'traj/gt_fed/{k}')} | "
                      f"{cell(f'traj/estimate_fed/{k}')} | constant position: "
-                     f"{cell(f'traj/baseline/constant_position/{k}')} |")
+                     f"{cell(f'traj/baseline/constant_position/{k}')}; damped constant velocity: "
+                     f"{cell(f'traj/baseline/damped_velocity/{k}')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -103,6 +103,10 @@ def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth():
     # an online whole-trial recogniser labels every frame: every test window has estimates
     assert metrics["pred/windows"] == len(dm_p.split.test) == metrics["traj/windows"]
     assert {"pred/baseline/hold_estimate/acc", "traj/estimate_fed/fde", "traj/gt_fed/ade"} <= set(metrics)
+    base = traj.baselines(dm_t)  # on the same (all) test windows: the trajectory run's own trivial baselines
+    for name in ("constant_position", "damped_velocity"):
+        for k in ("fde", "mae_d"):
+            assert metrics[f"traj/baseline/{name}/{k}"] == pytest.approx(base[f"baseline/{name}/{k}"], rel=1e-5)
     for dm in (dm_r, dm_p, dm_t):
         dm.seqs.labels[:] = (dm.seqs.labels + 5) % 16  # every trial's ground truth changed
         for tr in dm.data.trials:
