@@ -112,8 +112,8 @@ BASELINES = ("constant_position", "damped_velocity")  # damping: the trajectory 
 HEADLINE = ["recog/end_to_end/acc", "recog/teacher_forced/acc", "pred/gt_fed/acc", "pred/baseline/hold_true/acc",
             "pred/estimate_fed/acc", "pred/baseline/hold_estimate/acc", "traj/gt_fed/fde", "traj/estimate_fed/fde",
             "traj/baseline/constant_position/fde", "traj/baseline/damped_velocity/fde", "traj/gt_fed/mae_d",
-            "traj/estimate_fed/mae_d", "traj/baseline/constant_position/mae_d", "traj/baseline/damped_velocity/mae_d", "traj/gt_fed/ade", "traj/estimate_fed/ade", "pred/windows",
-            "traj/windows"]
+            "traj/estimate_fed/mae_d", "traj/baseline/constant_position/mae_d", "traj/baseline/damped_velocity/mae_d",
+            "traj/gt_fed/ade", "traj/estimate_fed/ade", "pred/windows", "traj/windows"]
 
 
 def stage_table(records: list[dict]) -> str:
