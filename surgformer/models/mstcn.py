@@ -5,7 +5,7 @@ forward(x [B,T,d_in], mask [B,T]) -> [stage outputs [B,T,d_out]], the last one t
 refinement stage reads `refine(previous output)` (class probabilities for the gesture tasks). Features are
 multiplied by the mask after every layer, so a padded trial gets exactly the outputs it gets alone.
 
-Streaming (`stream_state` / `stream_step`): each dilated layer keeps a ring of its last 2*dilation+1 inputs,
+Streaming (`stream_state` / `stream_step`): each dilated layer keeps a circular buffer of its last 2*dilation+1 inputs,
 so one frame costs the same whatever the trial's length, and equals the causal offline output.
 """
 
@@ -36,15 +36,24 @@ class DilatedResidual(nn.Module):
         h = self.mix(F.relu(self.conv(F.pad(x, pad))))
         return (x + self.drop(h)) * mask
 
-    def step(self, x, ring: list):  # x [1,W]; ring: this layer's last `reach + 1` inputs, oldest first
-        ring.append(x)
-        if len(ring) > self.reach + 1:
-            del ring[0]
-        taps = [ring[i] if i >= 0 else torch.zeros_like(x) for i in
-                range(len(ring) - 1 - self.reach, len(ring), self.dilation)]
-        w = self.conv.weight  # [out, in, k]: tap j multiplies the input (k-1-j)*dilation frames ago
-        h = self.conv.bias + sum(t @ w[:, :, j].T for j, t in enumerate(taps))
-        return x + self.mix(F.relu(h)[..., None])[..., 0]
+    def step(self, x, ring: list):  # x [1,W]; ring: a circular buffer of this layer's last reach+1 inputs
+        if not ring:  # [buffer [reach+1, W] of zeros (the left padding), frames seen]
+            ring += [x.new_zeros(self.reach + 1, x.shape[-1]), 0]
+        buf, n = ring
+        buf[n % len(buf)] = x[0]
+        ring[1] = n + 1
+        # the inputs k-1-j dilations ago, j = 0..k-1, oldest first, as the convolution's taps
+        idx = [(n - (self.kernel - 1 - j) * self.dilation) % len(buf) for j in range(self.kernel)]
+        h = F.linear(buf[idx].reshape(1, -1), self.flat_weight(), self.conv.bias)
+        return x + F.linear(F.relu(h), self.mix.weight[..., 0], self.mix.bias)
+
+    def flat_weight(self) -> torch.Tensor:
+        """The convolution's weight as one matrix [out, k*in] over the concatenated taps (cached for streaming)."""
+        w = getattr(self, "_flat", None)
+        if w is None or w[0] != self.conv.weight._version:
+            w = (self.conv.weight._version, self.conv.weight.permute(0, 2, 1).reshape(self.conv.out_channels, -1))
+            self._flat = w
+        return w[1]
 
 
 class Stage(nn.Module):
@@ -99,8 +108,8 @@ class MSTCN(nn.Module):
             raise ConfigError("streaming needs a causal (online) model: model.causal=true")
         y = x
         for s, (stage, rings) in enumerate(zip(self.stages, state)):
-            h = stage.inp(y[..., None])[..., 0] if s == 0 else stage.inp(self.refine(y)[..., None])[..., 0]
+            h = F.linear(y if s == 0 else self.refine(y), stage.inp.weight[..., 0], stage.inp.bias)
             for layer, ring in zip(stage.layers, rings):
                 h = layer.step(h, ring)
-            y = stage.out(h[..., None])[..., 0]
+            y = F.linear(h, stage.out.weight[..., 0], stage.out.bias)
         return y
