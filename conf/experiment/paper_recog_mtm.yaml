@@ -10,6 +10,7 @@ defaults:
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
 data:
+  augment: {rotate_deg: 0.0, scale: 0.0, time_warp: 0.0}   # whole-trial models only
   arm: mtm
   hz: 30
   features: group            # the 38 columns of the arm group

@@ -6,6 +6,7 @@ defaults:
   - override /task: gesture_recog
   - override /model: transformer
 data:
+  augment: {rotate_deg: 0.0, scale: 0.0, time_warp: 0.0}   # whole-trial models only
   hz: 30
   features: group
 model:

@@ -1,7 +1,7 @@
 # @package _global_
 # Gesture recognition (docs/design.md). The default for new users is the best online recogniser measured on
 # Knot_Tying LOUO, chosen on the training users' validation trials (docs/results.md): MS-TCN over the trial so
-# far, 5 Hz, the 14 DiPietro features, 100 epochs. One switch away:
+# far, 5 Hz, the 14 DiPietro features, rotation/scaling/time-warp augmentation, 100 epochs. One switch away:
 #   model.causal=false                    the offline form (the whole trial)
 #   +experiment=paper_recog_psm (or _mtm) the paper's window Transformer, its settings and decoding
 #   +experiment=window_recog              the best one-second-window recogniser (the parallel decoder)
@@ -31,6 +31,10 @@ task:
 data:
   hz: 5
   features: dipietro
+  augment:                   # a new surgeon's style (training only): val/acc 0.790 against 0.773 without
+    rotate_deg: 15.0
+    scale: 0.1
+    time_warp: 0.1
 model:                       # the window Transformer's sizes (the paper's), for model=transformer
   N: 1
   h_enc: 1
