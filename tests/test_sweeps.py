@@ -285,9 +285,10 @@ def test_metrics_against_one_override_as_a_table_and_a_plot(tmp_path):
                 (job / ".hydra").mkdir(parents=True)
                 (job / ".hydra" / "overrides.yaml").write_text(
                     f"- cv.fold={fold}\n- model.causal={causal}\n- model.window_s={w}\n")
+                edit = f"test/trial/{'online' if causal == 'true' else 'offline'}/edit"  # each mode its own scores
                 (job / "metrics.json").write_text(json.dumps({
                     "task": "gesture_recog", "arm": "psm", "data_task": "Knot_Tying", "data_root": "/d", "fold": fold,
-                    "headline": ["test/acc"], "metrics": {"test/acc": acc}}))
+                    "headline": ["test/acc", edit], "metrics": {"test/acc": acc, edit: acc / 2}}))
                 values.setdefault((causal, w), []).append(acc)
     text = write_versus(sweep, "model.window_s").read_text()
     header = "| configuration | model.window_s=1.0 | model.window_s=10.0 | model.window_s=null |"
@@ -296,4 +297,7 @@ def test_metrics_against_one_override_as_a_table_and_a_plot(tmp_path):
         row = next(ln for ln in text.splitlines() if ln.startswith(f"| model.causal={causal}: test/acc |"))
         for w in ("1.0", "10.0", "null"):
             assert f"{sum(values[(causal, w)]) / 2:.4f} ±" in row
+    assert "| model.causal=true: test/trial/online/edit |" in text  # online scores for online rows only
+    assert "| model.causal=false: test/trial/offline/edit |" in text
+    assert "model.causal=false: test/trial/online/edit" not in text
     assert (sweep / "versus_model_window_s.png").stat().st_size > 1000

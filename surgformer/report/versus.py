@@ -25,8 +25,9 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     rows = [r for r in rows if key in r["overrides"]]
     if not rows:
         raise ValueError(f"no configuration of this sweep sets {key}")
-    metrics = metrics or [m for m in rows[0]["headline"] if m.startswith("test/")]
-    metrics = [m for m in metrics if all(m in r["mean"] for r in rows)]
+    if metrics is None:  # every configuration's headline (online rows have online scores, offline rows offline)
+        metrics = list(dict.fromkeys(m for r in rows for m in r["headline"] if m.startswith("test/")))
+    metrics = [m for m in metrics if any(m in r["mean"] for r in rows)]
     others = [{k: v for k, v in r["overrides"].items() if k != key} for r in rows]
     names, _ = short_names([dict(r, overrides=o) for r, o in zip(rows, others)])
     lines_of = {}
@@ -38,7 +39,9 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     fig, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.0), squeeze=False)
     for m, ax in zip(metrics, axes[0]):
         for name, members in lines_of.items():
-            by_x = {r["overrides"][key]: r for r in members}
+            by_x = {r["overrides"][key]: r for r in members if m in r["mean"]}
+            if not by_x:
+                continue
             cells = [f"{by_x[x]['mean'][m]:.4f} ± {by_x[x]['std'][m]:.4f} ({by_x[x]['n_folds']})" if x in by_x
                      else "" for x in xs]
             out.append(f"| {name}: {m} | " + " | ".join(cells) + " |")
