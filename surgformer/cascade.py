@@ -30,7 +30,7 @@ from surgformer.checkpoints import finished_runs, load_run
 from surgformer.evaluate import apply_options, run_test
 from surgformer.metrics import trajectory_errors
 from surgformer.tasks.gestures import hold
-from surgformer.tasks.trajectory import damped_sum
+from surgformer.tasks.trajectory import trivial_guesses
 
 TRAJ = ("fde", "ade", "mae_d")
 
@@ -85,16 +85,17 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
                              "t_pred) for the forecasts to feed the trajectory model")
         est_paths = traj.paths(dm_traj, at_rate(online, traj), est)
         gt_paths = traj.paths(dm_traj)
-        paths = {"gt_fed": [], "estimate_fed": [], "true": [], "constant_position": [], "damped_velocity": []}
-        mult = damped_sum(float(traj.damping), traj.spec.pred).numpy()[None, :, None]  # [1, T_pred, 1]
+        paths = {"gt_fed": [], "estimate_fed": [], "true": [], **{name: [] for name in BASELINES}}
         for t, path in est_paths.items():
             ends = np.flatnonzero(~np.isnan(path).any((1, 2)))
             pos = dm_traj.seqs.pos[dm_traj.seqs.offsets[t]: dm_traj.seqs.offsets[t + 1]]
             paths["estimate_fed"].append(path[ends])
             paths["gt_fed"].append(gt_paths[t][ends])
             paths["true"].append(pos[ends[:, None] + 1 + np.arange(traj.spec.pred)])
-            paths["constant_position"].append(np.repeat(pos[ends][:, None], traj.spec.pred, 1))
-            paths["damped_velocity"].append(pos[ends][:, None] + mult * (pos[ends] - pos[ends - 1])[:, None])
+            guesses = trivial_guesses(torch.from_numpy(pos[ends]).double(), torch.from_numpy(pos[ends - 1]).double(),
+                                      float(traj.damping), traj.spec.pred)
+            for name in BASELINES:
+                paths[name].append(guesses[name].numpy().astype(pos.dtype))
         p = {k: torch.from_numpy(np.concatenate(v)) if v else torch.zeros(0, traj.spec.pred, 6)
              for k, v in paths.items()}
         for name in ("gt_fed", "estimate_fed"):

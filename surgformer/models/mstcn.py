@@ -37,23 +37,16 @@ class DilatedResidual(nn.Module):
         return (x + self.drop(h)) * mask
 
     def step(self, x, ring: list):  # x [1,W]; ring: a circular buffer of this layer's last reach+1 inputs
-        if not ring:  # [buffer [reach+1, W] of zeros (the left padding), frames seen]
-            ring += [x.new_zeros(self.reach + 1, x.shape[-1]), 0]
-        buf, n = ring
+        if not ring:  # [buffer [reach+1, W] of zeros (the left padding), frames seen, the weight over all taps]
+            w = self.conv.weight.permute(0, 2, 1).reshape(self.conv.out_channels, -1)  # [out, k*in]
+            ring += [x.new_zeros(self.reach + 1, x.shape[-1]), 0, w]
+        buf, n, w = ring
         buf[n % len(buf)] = x[0]
         ring[1] = n + 1
         # the inputs k-1-j dilations ago, j = 0..k-1, oldest first, as the convolution's taps
         idx = [(n - (self.kernel - 1 - j) * self.dilation) % len(buf) for j in range(self.kernel)]
-        h = F.linear(buf[idx].reshape(1, -1), self.flat_weight(), self.conv.bias)
+        h = F.linear(buf[idx].reshape(1, -1), w, self.conv.bias)
         return x + F.linear(F.relu(h), self.mix.weight[..., 0], self.mix.bias)
-
-    def flat_weight(self) -> torch.Tensor:
-        """The convolution's weight as one matrix [out, k*in] over the concatenated taps (cached for streaming)."""
-        w = getattr(self, "_flat", None)
-        if w is None or w[0] != self.conv.weight._version:
-            w = (self.conv.weight._version, self.conv.weight.permute(0, 2, 1).reshape(self.conv.out_channels, -1))
-            self._flat = w
-        return w[1]
 
 
 class Stage(nn.Module):

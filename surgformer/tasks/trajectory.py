@@ -314,12 +314,17 @@ def baseline_paths(dm, part: str, damping: float) -> tuple[torch.Tensor, dict[st
     s, starts = dm.spec, getattr(dm.split, part)
     last_i = starts + s.past + s.obs - 1
     fut = torch.from_numpy(last_i[:, None] + 1 + np.arange(s.pred))
-    last, before = pos[last_i], pos[last_i - 1]
-    steps = torch.arange(1, s.pred + 1, dtype=torch.float64)[:, None]
+    return pos[fut], trivial_guesses(pos[last_i], pos[last_i - 1], damping, s.pred)
+
+
+def trivial_guesses(last: torch.Tensor, before: torch.Tensor, damping: float, steps: int) -> dict[str, torch.Tensor]:
+    """The trivial paths [N,steps,6] from the last two observed positions [N,6]: staying put, constant
+    velocity and damped constant velocity."""
     v = (last - before)[:, None]
-    return pos[fut], {"constant_position": last[:, None].expand(-1, s.pred, -1),
-                      "constant_velocity": last[:, None] + steps * v,
-                      "damped_velocity": last[:, None] + damped_sum(damping, s.pred)[:, None] * v}
+    ahead = torch.arange(1, steps + 1, dtype=last.dtype)[:, None]
+    return {"constant_position": last[:, None].expand(-1, steps, -1),
+            "constant_velocity": last[:, None] + ahead * v,
+            "damped_velocity": last[:, None] + damped_sum(damping, steps).to(last.dtype)[:, None] * v}
 
 
 def fit_damping(dm) -> float:
