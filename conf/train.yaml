@@ -6,9 +6,12 @@ defaults:
   - cv: louo
   - callbacks: default       # conf/callbacks/: add one from the command line, e.g. +callbacks=early_stopping
   - logger: tensorboard      # conf/logger/: tensorboard | csv | wandb | many (tensorboard + csv) | none
-  - task: gesture_recog      # after data/model/trainer: a task sets its paper defaults (hz, N, heads, epochs)
+  - task: gesture_recog      # after data/model/trainer: a task sets its data (rate, features), epochs and model;
+                             # a model's own keys are in conf/model/<name>.yaml only
+  - sweep: null              # conf/sweep/: louo | loso | grid | optuna (python train.py -m sweep=louo ...)
   - _self_
-# +debug=tiny (conf/debug/): one short epoch on a small synthetic set, for tests and quick looks
+# +debug=tiny (conf/debug/): one short epoch on a small synthetic set, for quick looks (tests use conftest's)
+# +experiment=... (conf/experiment/): settings (window_*: a task's window Transformer; paper_*: the paper's rows)
 
 seed: 42                     # null = random (recorded in metrics.json); 0 is a valid seed
 ckpt_path: null              # resume: ckpt_path=last hydra.run.dir=<the run's folder>, or a .ckpt path

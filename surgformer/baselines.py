@@ -9,14 +9,13 @@ import argparse
 import numpy as np
 
 from surgformer.data.datamodule import load_data
-from surgformer.tasks import TASKS
-
-RATES = {"gesture_recog": 30}  # the paper's rates; the prediction tasks run at 10 Hz
+from surgformer.paper import paper_hz
+from surgformer.regimes import TASKS, make_module
 
 
 def fold_baselines(task: str, root: str | None, data_task: str, arm: str, fold: str) -> dict[str, float]:
-    hz = RATES.get(task, 10)
-    module = TASKS[task](model={}, hz=hz, arm=arm)
+    hz = paper_hz(task)
+    module = make_module(task, model={}, hz=hz, arm=arm)
     dm = module.make_datamodule({"name": "louo", "fold": fold, "val_frac": 0.0}, 0, root=root, task=data_task,
                                 arm=arm, hz=hz)
     dm.setup()
@@ -34,7 +33,7 @@ def main(argv=None) -> None:
     for name in TASKS:
         per_fold = [fold_baselines(name, a.root, a.task, a.arm, u) for u in users]
         keys = [k for k in per_fold[0] if k.endswith(("/acc", "/mae_d", "/fde"))]
-        print(f"{name} ({RATES.get(name, 10)} Hz, {len(users)} LOUO folds): " + ", ".join(
+        print(f"{name} ({paper_hz(name)} Hz, {len(users)} LOUO folds): " + ", ".join(
             f"{k.removeprefix('baseline/')} {np.mean([f[k] for f in per_fold]):.4f}" for k in keys))
 
 

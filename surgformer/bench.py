@@ -26,13 +26,11 @@ from surgformer.data.datamodule import WindowDataModule
 from surgformer.data.jigsaws import load_task
 from surgformer.data.synthetic import ensure_synthetic
 from surgformer.data.windows import Sequences
-from surgformer.tasks import TASKS
+from surgformer.paper import paper_setting
+from surgformer.regimes import TASKS, make_module
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data" / "jigsaws"
-PAPER = {"gesture_recog": dict(hz=30, model=dict(N=1, h_enc=1, h_dec=1)),
-         "gesture_pred": dict(hz=10, model=dict(N=4, h_enc=1, h_dec=4)),
-         "traj_pred": dict(hz=10, model=dict(N=1, h_enc=6, h_dec=11))}
 
 
 def _timed(fn, repeat: int = 1):
@@ -53,7 +51,7 @@ def bench_data(root: Path, task: str) -> dict:
     out = {"root": str(root), "task": task, "kinematics_MB": round(mb, 1), "trials": len(data.trials),
            "cold_parse_s": round(cold, 3), "cold_parse_MB_per_s": round(mb / cold, 1), "warm_load_s": round(warm, 3)}
     for name, cls in TASKS.items():
-        hz = PAPER[name]["hz"]
+        hz = paper_setting(name)["hz"]
         span = cls.window(hz, 1.0, 1.0).span
         t, n = _timed(lambda hz=hz, span=span: len(Sequences.from_trials(data.trials, "psm", hz).starts(span)), 3)
         out[f"windows_{name}"] = n
@@ -62,10 +60,10 @@ def bench_data(root: Path, task: str) -> dict:
 
 
 def _module_and_data(task: str, cache: str, batch_size: int = 64):
-    cls = TASKS[task]
+    paper = paper_setting(task)
     L.seed_everything(0)
-    module = cls(model=PAPER[task]["model"], hz=PAPER[task]["hz"])
-    dm = WindowDataModule(module.spec, task="Suturing", arm="psm", hz=PAPER[task]["hz"], batch_size=batch_size,
+    module = make_module(task, model=paper["model"], hz=paper["hz"])
+    dm = WindowDataModule(module.spec, task="Suturing", arm="psm", hz=paper["hz"], batch_size=batch_size,
                           cache_dir=cache, cv={"name": "louo", "fold": "B", "val_frac": 0.0})
     dm.setup()
     module.set_normalization(dm.feat_norm, dm.pos_norm)
@@ -143,7 +141,7 @@ def _online_modules(cache: str) -> dict:
     for name in ("mstcn", "long_transformer", "trial_lstm"):
         cfg = yaml.safe_load((REPO / "conf" / "model" / f"{name}.yaml").read_text())
         torch.manual_seed(0)
-        out[f"gesture_recog, {name} (online, 10 Hz)"] = TASKS["gesture_recog"](model=cfg, hz=10, arm="psm").eval()
+        out[f"gesture_recog, {name} (online, 10 Hz)"] = make_module("gesture_recog", model=cfg, hz=10, arm="psm").eval()
     return out
 
 
@@ -174,7 +172,7 @@ def bench_streaming(cache: str, frames: int = 900) -> dict:
             lat = []
             gc.collect()
             gc.disable()  # as a real-time loop would: no cyclic-GC pause inside a frame (refcounting still frees)
-            n = len(trial.kinematics) if module.whole_trial else frames  # whole-trial: all of it (bounded work)
+            n = module.stream_frames(len(trial.kinematics), frames)
             for i, frame in enumerate(trial.kinematics[:n]):
                 kw = inputs(i)
                 t = time.perf_counter()
@@ -238,7 +236,7 @@ def bench_sweep(cache: str, epochs: int) -> dict:
                 train_wall = [_json.loads(p.read_text())["wall_time_s"] for p in sweep.glob("*/metrics.json")]
     t_start, _ = _timed(lambda: subprocess.run([sys.executable, "-c", "import surgformer.run"], check=True), 3)
     t_data, _ = _timed(lambda: load_task(ensure_synthetic(cache), "Suturing", cache_dir=cache), 3)
-    t_model, _ = _timed(lambda: TASKS["gesture_pred"](model={"N": 1}, hz=10), 3)
+    t_model, _ = _timed(lambda: make_module("gesture_pred", model={"N": 1}, hz=10), 3)
     return {"command": "python train.py -m " + " ".join(args[:3]), "jobs": len(train_wall), "wall_s": wall,
             "overhead": {"process_start_s": round(t_start, 2), "data_load_s": round(t_data, 3),
                          "model_build_s": round(t_model, 4),

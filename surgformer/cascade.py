@@ -146,7 +146,7 @@ def stage_table(records: list[dict]) -> str:
 def _runs(folder: Path, task: str, where: str | None = None) -> dict[str, Path]:
     """fold -> run folder of the given task under a sweep (or the folder itself); `where` ("key=value,...")
     keeps the runs whose overrides include every one of them, for a sweep of several configurations."""
-    from surgformer.report.collect import _overrides
+    from surgformer.report.collect import overrides
 
     want = dict(w.split("=", 1) for w in where.split(",")) if where else {}
     runs = {}
@@ -154,7 +154,7 @@ def _runs(folder: Path, task: str, where: str | None = None) -> dict[str, Path]:
         rec = json.loads((run / "metrics.json").read_text())
         if rec.get("task") != task or rec.get("fold") is None:
             continue
-        if any(_overrides(run).get(k) != v for k, v in want.items()):
+        if any(overrides(run).get(k) != v for k, v in want.items()):
             continue
         fold = str(rec["fold"])
         if fold in runs:

@@ -11,7 +11,9 @@ from pathlib import Path
 
 import torch
 
-from surgformer.tasks import TASKS, TaskModule
+from surgformer.models import model_class
+from surgformer.regimes import TASKS, make_module
+from surgformer.tasks import TaskModule
 
 
 class CheckpointError(ValueError):
@@ -71,7 +73,11 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
         if want is not None and meta[what] != want:
             raise CheckpointError(f"{path} is a {meta['task']} checkpoint for the {meta['arm']} arm; "
                                   f"expected {what} {want}")
-    module = TASKS[meta["task"]](**ckpt["hyper_parameters"])
+    hparams = dict(ckpt["hyper_parameters"])
+    # checkpoints from before models owned their keys carry the task's Transformer sizes for any model: drop them
+    model = dict(hparams.get("model") or {})
+    hparams["model"] = {k: v for k, v in model.items() if k == "name" or k in model_class(model).KEYS}
+    module = make_module(meta["task"], **hparams)
     missing, unexpected = module.load_state_dict(ckpt["state_dict"], strict=False)
     # a checkpoint from before a buffer was added (e.g. the recogniser's transitions) loads; load_run refits it
     if unexpected or set(missing) - set(module.REFIT_STATE):

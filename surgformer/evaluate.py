@@ -20,7 +20,7 @@ from pathlib import Path
 import lightning as L
 
 from surgformer.checkpoints import finished_runs, load_run
-from surgformer.models import ConfigError
+from surgformer.errors import ConfigError
 
 
 def apply_options(module, options: dict[str, str]) -> None:

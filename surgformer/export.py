@@ -10,40 +10,13 @@ import argparse
 from pathlib import Path
 
 import torch
-from torch import nn
 
 from surgformer.checkpoints import load_module
-from surgformer.tasks import TaskModule
-
-
-class Exportable(nn.Module):
-    def __init__(self, module: TaskModule):
-        super().__init__()
-        self.m = module.eval()
-
-    def forward(self, *inputs):
-        return self.m.export_forward(*inputs)
+from surgformer.tasks.base import Exportable, TaskModule, trace
 
 
 def example_inputs(module: TaskModule, batch: int = 2) -> tuple:
     return module.export_inputs(batch)
-
-
-def trace(module: TaskModule, batch: int = 2, optimize: bool = False) -> torch.jit.ScriptModule:
-    """TorchScript of the task's forward (recognition: its autoregressive decoding, unrolled over T_obs).
-    optimize: freeze the weights in and let TorchScript fold them (inference only; ~10% faster at batch 1)."""
-    import warnings
-
-    module._jit_is_scripting = True  # Lightning's switch that keeps trace from touching `.trainer`
-    try:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*optimize_for_inference.*is deprecated.*")
-            traced = torch.jit.trace(Exportable(module), example_inputs(module, batch), check_trace=False)
-            if optimize:
-                traced = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
-    finally:
-        module._jit_is_scripting = False
-    return traced
 
 
 def export_torchscript(module: TaskModule, path: str | Path) -> torch.jit.ScriptModule:
@@ -60,6 +33,9 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     export_torchscript(load_module(a.ckpt), a.out)
     print(f"written {a.out}")
+
+
+__all__ = ["Exportable", "example_inputs", "export_torchscript", "trace"]
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 Suturing, LOUO, and the peers that paper and the kinematics-only literature report. Every figure is a Suturing
 LOUO mean: beside results on another task it is labelled as such."""
 
+from pathlib import Path
+
 from surgformer.metrics import AXES
 
 # the paper's Transformer, (task, arm) -> {metric: value}
@@ -25,3 +27,21 @@ DAVINCINET_TRAJECTORY = {"rmse": [2.81, 2.42, 3.28, 4.16, 3.80, 4.26, 4.75, 5.92
 
 def paper_figures(task: str, arm: str) -> dict[str, float]:
     return TRANSFORMER.get((task, arm), {})
+
+
+# each task's paper row (conf/experiment/paper_<row>.yaml holds its settings: read them, never restate them)
+PAPER_ROWS = {"gesture_recog": "recog_psm", "gesture_pred": "pred_psm", "traj_pred": "traj_psm"}
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def paper_setting(task: str) -> dict:
+    """The paper's rate and window-Transformer sizes for a task: {"hz": ..., "model": {N, h_enc, h_dec}}, from its
+    experiment config."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(CONF / "experiment" / f"paper_{PAPER_ROWS[task]}.yaml")
+    return {"hz": int(cfg.data.hz), "model": {k: int(cfg.model[k]) for k in ("N", "h_enc", "h_dec")}}
+
+
+def paper_hz(task: str) -> int:
+    return paper_setting(task)["hz"]

@@ -19,9 +19,10 @@ from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from surgformer.data.windows import rate_step, samples
-from surgformer.models import ConfigError
-from surgformer.tasks import TASKS
+from surgformer.config import check_config, config_hash
+from surgformer.data.jigsaws import feature_width
+from surgformer.errors import ConfigError
+from surgformer.regimes import make_module
 
 log = logging.getLogger("surgformer")
 EXIT_INTERRUPTED = 143
@@ -63,54 +64,18 @@ def is_rank_zero() -> bool:
     return getattr(rank_zero_only, "rank", 0) == 0
 
 
-def check_config(cfg: DictConfig) -> None:
-    """Values that would otherwise fail deep inside torch after the data has loaded, each named by its key."""
-    d, t = cfg.data, cfg.trainer
-
-    def positive_int(key, value):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ConfigError(f"{key} must be a positive whole number, got {value!r}")
-
-    positive_int("data.batch_size", d.batch_size)
-    positive_int("trainer.max_epochs", t.max_epochs)  # a run that trains no step records no result
-    if d.get("trials_per_batch") is not None:
-        positive_int("data.trials_per_batch", d.trials_per_batch)
-    for key in ("hz",):
-        if isinstance(d[key], bool) or not isinstance(d[key], int):
-            raise ConfigError(f"data.{key} must be a whole number of Hz dividing 30, got {d[key]!r}")
-        rate_step(d[key])
-    for key in ("t_obs", "t_pred"):
-        value = d[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-            raise ConfigError(f"data.{key} must be a positive number of seconds, got {value!r}")
-        samples(float(value), d.hz)
-    if not 0 <= cfg.cv.get("val_frac", 0) < 1:
-        raise ConfigError(f"cv.val_frac must be in [0, 1), got {cfg.cv.val_frac}")
-    if d.get("source") == "jigsaws" and not d.get("root"):
-        raise ConfigError("data=jigsaws needs data.root=/path/to/JIGSAWS (the folder that holds <Task>/kinematics "
-                          "and <Task>/transcriptions); without data=jigsaws the synthetic data is used")
-
-
 def build(cfg: DictConfig, seed: int):
-    """The task's LightningModule (checked first: a bad head count fails before any data is read) and its
-    data module, set up, with what the module takes from the training split copied in."""
-    if cfg.task.name not in TASKS:
-        raise ConfigError(f"task.name must be one of {sorted(TASKS)}, got {cfg.task.name!r}")
+    """The task's LightningModule for the configured model's regime (checked first: an unknown model key or a
+    bad head count fails before any data is read) and its data module, set up, with what the module takes
+    from the training split copied in."""
     data = OmegaConf.to_container(cfg.data, resolve=True)
-    from surgformer.data.jigsaws import feature_columns
-
-    n_feat = len(feature_columns(data["arm"], data.get("features", "group")))
-    module = TASKS[cfg.task.name](model=OmegaConf.to_container(cfg.model, resolve=True),
-                                  optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"],
-                                  t_obs=data["t_obs"], t_pred=data["t_pred"], seed=seed, arm=data["arm"],
-                                  features=data.get("features", "group"), n_feat=n_feat,
-                                  **OmegaConf.to_container(cfg.task.options, resolve=True))
-    check_config(cfg)  # the model's own checks came first (its head counts); none of these reads data
-    if not module.whole_trial:
-        widths = module.dims()[:2]
-        if widths != (cfg.task.d_enc, cfg.task.d_dec):
-            raise ConfigError(f"task.d_enc/d_dec = {cfg.task.d_enc}/{cfg.task.d_dec} but {cfg.task.name} builds "
-                              f"{widths}")
+    module = make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True),
+                         optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"], t_obs=data["t_obs"],
+                         t_pred=data["t_pred"], seed=seed, arm=data["arm"], features=data.get("features", "group"),
+                         n_feat=feature_width(data["arm"], data.get("features", "group")),
+                         **OmegaConf.to_container(cfg.task.options, resolve=True))
+    check_config(cfg)  # the model's own checks came first (its keys, head counts); none of these reads data
+    module.check_widths(cfg.task.d_enc, cfg.task.d_dec)
     dm = module.make_datamodule(OmegaConf.to_container(cfg.cv, resolve=True), seed, **data)
     dm.setup()
     module.fit_to(dm)
@@ -195,8 +160,6 @@ def train(cfg: DictConfig) -> float:
             lg.log_hyperparams(_flat(OmegaConf.to_container(cfg, resolve=True)))
             lg.log_metrics({k: v for k, v in metrics.items() if k.startswith("test/")})
             lg.save()
-    from surgformer.sweep import config_hash
-
     record = {
         "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
         "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name,
@@ -205,7 +168,7 @@ def train(cfg: DictConfig) -> float:
         "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
         "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
         "config_hash": config_hash(cfg), "model": cfg.model.get("name", "transformer"),
-        "whole_trial": module.whole_trial, "headline": module.headline(), "direction": cfg.task.direction,
+        "regime": module.REGIME, "headline": module.headline(), "direction": cfg.task.direction,
         "monitor": cfg.task.monitor, "validation": val,
     }
     bad = sorted(k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)
@@ -255,4 +218,4 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-__all__ = ["EXIT_INTERRUPTED", "Interrupted", "build", "check_config", "is_rank_zero", "train"]
+__all__ = ["EXIT_INTERRUPTED", "Interrupted", "build", "is_rank_zero", "train"]

@@ -4,12 +4,13 @@
     for frame in frames:               # 76 floats each, as in a JIGSAWS kinematics row
         out = s.step(frame)            # None while a window fills (and between two samples of a 10 Hz model)
 
-The streamer keeps the file's clock, the decimation to the model's rate and the training normalisation (all
-carried by the checkpoint). A window model keeps the rolling window and runs a TorchScript trace of itself at
-batch 1 (recognition: the parallel decoder in one pass, or the paper's autoregressive one greedily with cached
-keys/values); a whole-trial online model keeps its state (convolution rings, attention keys/values, LSTM state),
-so every frame costs the same however long the trial. `Pipeline` chains recognition -> prediction ->
-trajectory so each stage is fed the previous stage's estimates (the paper's future work).
+The streamer keeps the file's clock, the decimation to the model's rate and the training normalisation (all carried
+by the checkpoint). Each regime (surgformer/regimes/) gives the adapter: a window model keeps the rolling window
+and runs a TorchScript trace of itself at batch 1 (recognition: the parallel decoder in one pass, or the paper's
+autoregressive one greedily with cached keys/values); a whole-trial online model keeps its state (convolution
+rings, attention keys/values, LSTM state), so every frame costs the same however long the trial. `Pipeline` chains
+recognition -> prediction -> trajectory so each stage is fed the previous stage's estimates (the paper's future
+work).
 Checkpoints load with `torch.load(weights_only=True)`.
 
 Replay a recorded trial: `python -m surgformer.stream --ckpt PATH --replay KINEMATICS_FILE [--realtime]`.
@@ -22,23 +23,19 @@ import csv
 import math
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from surgformer.checkpoints import CheckpointError, load_module
-from surgformer.data.jigsaws import ARMS, N_COLS, parse_transcription
-from surgformer.export import Exportable, trace
-from surgformer.tasks import TASKS, TaskModule
+from surgformer.data.jigsaws import ARMS, FLOAT32_MAX, N_COLS, parse_transcription
+from surgformer.regimes import TASKS
+from surgformer.tasks import TaskModule
 
 
 class FrameError(ValueError):
     """A frame that is not 76 finite numbers within float32's range."""
-
-
-FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def check_frame(frame) -> np.ndarray:
@@ -53,49 +50,6 @@ def check_frame(frame) -> np.ndarray:
     if (np.abs(x) > FLOAT32_MAX).any():
         raise FrameError(f"value out of float32 range in column {int(np.flatnonzero(np.abs(x) > FLOAT32_MAX)[0]) + 1}")
     return x
-
-
-class WindowAdapter:
-    """A window model: the last T_obs samples (normalised), the task's traced forward at batch 1."""
-
-    def __init__(self, module: TaskModule, jit: bool = True, start_seed: int = 0):
-        self.m = module
-        # TorchScript at batch 1: the same arithmetic without Python's per-op cost (recognition's 30 decoder steps)
-        self.net = trace(module, batch=1, optimize=True) if jit else Exportable(module)
-        n = module.spec.obs
-        self.k, self.p, self.g = deque(maxlen=n), deque(maxlen=n), deque(maxlen=n)
-        self.context = {}
-        if hasattr(module, "start_vector"):  # a fixed start vector, so a replay is reproducible
-            self.context["start"] = module.start_vector(1, torch.Generator().manual_seed(start_seed))
-
-    def reset(self) -> None:
-        self.k.clear(), self.p.clear(), self.g.clear()
-
-    def step(self, k, p, gesture, future):
-        self.k.append(k)
-        self.p.append(p)
-        if gesture is not None:
-            self.g.append(int(gesture))
-        if len(self.k) < self.m.spec.obs:
-            return None
-        ctx = dict(self.context, g=torch.tensor([list(self.g)]) if self.g else None,
-                   p=torch.stack(tuple(self.p))[None], future=future)
-        return self.m.stream_window(self.net, torch.stack(tuple(self.k))[None], ctx)
-
-
-class TrialAdapter:
-    """A whole-trial online model: its streaming state; one step per sample, from the trial's first sample."""
-
-    def __init__(self, module: TaskModule):
-        self.m = module
-        self.reset()
-
-    def reset(self) -> None:
-        self.state, self.task_state = self.m.net.stream_state(), {}
-
-    def step(self, k, p, gesture, future):
-        x = self.m.stream_frame_input(self.task_state, k, p, gesture, future)
-        return self.m.stream_output(self.m.net.stream_step(x, self.state), self.task_state)
 
 
 class Streamer:

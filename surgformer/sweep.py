@@ -1,13 +1,11 @@
 """Sweep bookkeeping around `surgformer.run.train`: the Hydra entry (`run_job`), re-run sweeps that train each
-job once, failed and skipped jobs recorded instead of ending the sweep, DDP ranks inside a multirun, and the
-config resolvers (registered by `register_resolvers()`, which the entry point calls).
+job once, failed and skipped jobs recorded instead of ending the sweep, and DDP ranks inside a multirun.
 
 Exit codes of `python train.py`: 0 done; 1 a run failed (or, in a multirun, a job failed: the report is written
 first); 2 a configuration or data error (one line names the key or file); 143 stopped by SIGTERM."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -18,25 +16,15 @@ from pathlib import Path
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
+from surgformer.config import config_hash
 from surgformer.data.jigsaws import DataError
-from surgformer.models import ConfigError
+from surgformer.errors import ConfigError
 from surgformer.run import Interrupted, train
 
 log = logging.getLogger("surgformer")
 EXIT_USAGE = 2
-
-
-def config_hash(cfg: DictConfig) -> str:
-    """Identity of a job's resolved config, less where it writes (so a re-run sweep can find it again)."""
-    cfg = cfg.copy()
-    OmegaConf.set_struct(cfg, False)
-    cfg.paths = {"output_dir": "<job folder>"}  # what callbacks and loggers derive from it resolves the same
-    c = OmegaConf.to_container(cfg, resolve=True)
-    c.pop("paths", None)
-    c.pop("ckpt_path", None)
-    return hashlib.sha1(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def run_job(cfg: DictConfig) -> float:
@@ -117,71 +105,4 @@ def find_done(root: Path, key: str) -> Path | None:
     return None
 
 
-# ---------------------------------------------------------------- resolvers
-
-def _configured_data(data: DictConfig):
-    from surgformer.data.datamodule import load_data
-
-    d = OmegaConf.to_container(data, resolve=True)
-    if d.get("source") == "jigsaws" and not d.get("root"):
-        raise ConfigError("data=jigsaws needs data.root=/path/to/JIGSAWS")
-    return load_data(d["root"], d["task"], d.get("cache_dir"), d.get("use_cache", True), d.get("synthetic"),
-                     d.get("max_bad_fraction", 0.05))
-
-
-def louo_users(data: DictConfig) -> str:
-    """Resolver for LOUO sweeps: the users present in the configured data, as a Hydra choice list."""
-    return ",".join(_configured_data(data).users)
-
-
-def loso_trials(data: DictConfig) -> str:
-    """Resolver for LOSO sweeps: the trial numbers (JIGSAWS' super trials) present in the configured data."""
-    return ",".join(str(n) for n in sorted({t.number for t in _configured_data(data).trials}))
-
-
-def unique_dir(base: str) -> str:
-    """Resolver: `base`, or `base-2`, `base-3`..., created atomically so two sweeps never share a folder."""
-    for i in range(1, 10_000):
-        path = Path(base if i == 1 else f"{base}-{i}")
-        try:
-            path.mkdir(parents=True, exist_ok=False)
-            return str(path)
-        except FileExistsError:
-            continue
-    raise RuntimeError(f"no free sweep folder next to {base}")
-
-
-def job_dir(name: str) -> str:
-    """Resolver for sweep job folders: the job's overrides (`task=..,model.N=..,cv.fold=..`), shortened with a
-    hash where they would pass the file-name limit (the full list is in the job's .hydra/overrides.yaml).
-    A path in an override (data.root=/a/b) keeps one folder level: its slashes become '_'."""
-    name = name.replace("/", "_")
-    if len(name) <= 200:
-        return name or "defaults"
-    return f"{name[:180]}..{hashlib.sha1(name.encode()).hexdigest()[:8]}"
-
-
-def divisors(d: int) -> str:
-    """Resolver for head-count grids: the head counts that divide a model width."""
-    return ",".join(str(k) for k in range(1, int(d) + 1) if int(d) % k == 0)
-
-
-def feature_width(arm: str, features: str) -> int:
-    """Resolver: how many kinematics columns a feature set reads (38 for one arm group)."""
-    from surgformer.data.jigsaws import feature_columns
-
-    return len(feature_columns(arm, features))
-
-
-RESOLVERS = {"louo_users": louo_users, "loso_trials": loso_trials, "unique_dir": unique_dir, "divisors": divisors,
-             "job_dir": job_dir, "feature_width": feature_width, "sum": lambda *xs: sum(int(x) for x in xs)}
-
-
-def register_resolvers() -> None:
-    """The resolvers conf/ uses; called by the entry point (and by anything composing configs itself)."""
-    for name, fn in RESOLVERS.items():
-        if not OmegaConf.has_resolver(name):
-            OmegaConf.register_new_resolver(name, fn, use_cache=True)
-
-
-__all__ = ["config_hash", "find_done", "register_resolvers", "run_job"]
+__all__ = ["find_done", "run_job"]

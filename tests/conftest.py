@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from surgformer.sweep import register_resolvers
+from surgformer.config import register_resolvers
 
 register_resolvers()  # what train.py does before composing: the tests compose configs themselves
 

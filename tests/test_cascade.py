@@ -9,7 +9,7 @@ import torch
 
 from surgformer.cascade import cascade_fold
 from surgformer.data.datamodule import WindowDataModule
-from surgformer.tasks import GesturePrediction, GestureRecognition, TrajectoryPrediction
+from surgformer.regimes import make_module
 from tests.conftest import REPO, WINDOW
 
 SYN = {"users": "BCD", "trials_per_user": 2, "max_seconds": 8.0}
@@ -17,7 +17,7 @@ SYN = {"users": "BCD", "trials_per_user": 2, "max_seconds": 8.0}
 
 def _stage(cls, hz, **model):
     torch.manual_seed(0)
-    m = cls(model={"N": 1, "d_ff": 16, **model}, hz=hz, arm="psm").eval()
+    m = make_module(cls, model={"N": 1, "d_ff": 16, **model}, hz=hz, arm="psm").eval()
     dm = WindowDataModule(m.spec, task="Suturing", arm="psm", hz=hz, synthetic=SYN,
                           cv={"name": "louo", "fold": "B", "val_frac": 0.0})
     dm.setup()
@@ -34,9 +34,9 @@ def _set_test_labels(dm, new_labels):
 
 @pytest.mark.slow
 def test_cascade_outputs_do_not_depend_on_test_ground_truth():
-    recog, dm_r = _stage(GestureRecognition, 30, h_enc=1, h_dec=1)
-    pred, dm_p = _stage(GesturePrediction, 10, h_dec=4)
-    traj, dm_t = _stage(TrajectoryPrediction, 10, h_enc=6, h_dec=11)
+    recog, dm_r = _stage("gesture_recog", 30, h_enc=1, h_dec=1)
+    pred, dm_p = _stage("gesture_pred", 10, h_dec=4)
+    traj, dm_t = _stage("traj_pred", 10, h_enc=6, h_dec=11)
     metrics, out = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
     assert {"recog/end_to_end/acc", "recog/teacher_forced/acc", "pred/gt_fed/acc", "pred/estimate_fed/acc",
             "traj/gt_fed/mae_d", "traj/estimate_fed/mae_d"} <= set(metrics)
@@ -58,9 +58,10 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
             "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false"]
     for task in ("gesture_recog", "gesture_pred", "traj_pred"):
         # an autoregressive recogniser, so the cascade's test-time decoding options below apply
-        # (two experiments at once: Hydra's list form)
-        extra = (["+experiment=[louo,window_recog]", "task.options.decoder=autoregressive"] if task == "gesture_recog"
-                 else [f"+experiment=[louo,{WINDOW[task]}]"])
+        # (a sweep and a setting, each from its own group)
+        extra = ["sweep=louo", f"+experiment={WINDOW[task]}"]
+        if task == "gesture_recog":
+            extra.append("task.options.decoder=autoregressive")
         r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}", *extra], cwd=tmp_path,
                            capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr[-3000:]
@@ -90,15 +91,15 @@ def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth():
 
     def stage(cls, **options):
         torch.manual_seed(0)
-        m = cls(model=small, hz=10, arm="psm", **options).eval()
+        m = make_module(cls, model=small, hz=10, arm="psm", **options).eval()
         dm = TrialDataModule(m.spec, task="Suturing", arm="psm", hz=10, synthetic=SYN,
                              cv={"name": "louo", "fold": "B", "val_frac": 0.0})
         dm.setup()
         m.fit_to(dm)
         return m, dm
 
-    (recog, dm_r), (pred, dm_p) = stage(GestureRecognition), stage(GesturePrediction, head="duration")
-    traj, dm_t = stage(TrajectoryPrediction, relative=True, damped=True)
+    (recog, dm_r), (pred, dm_p) = stage("gesture_recog"), stage("gesture_pred", head="duration")
+    traj, dm_t = stage("traj_pred", relative=True, damped=True)
     metrics, out = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
     # an online whole-trial recogniser labels every frame: every test window has estimates
     assert metrics["pred/windows"] == len(dm_p.split.test) == metrics["traj/windows"]

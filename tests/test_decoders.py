@@ -6,7 +6,7 @@ import torch
 
 from surgformer.models import ConfigError
 from surgformer.models import build_window_model as build_model
-from surgformer.tasks import GesturePrediction, GestureRecognition
+from surgformer.regimes import make_module
 
 SMALL = {"N": 1, "h_enc": 2, "h_dec": 2, "d_ff": 32}
 
@@ -14,7 +14,7 @@ SMALL = {"N": 1, "h_enc": 2, "h_dec": 2, "d_ff": 32}
 def _recog(**options):
     torch.manual_seed(0)
     model = options.pop("model", SMALL)
-    return GestureRecognition(model=model, hz=30, **options).eval()
+    return make_module("gesture_recog", model=model, hz=30, **options).eval()
 
 
 def _batch(b=4, t=30, seed=1):
@@ -35,11 +35,11 @@ def test_beam_width_one_is_greedy_and_wider_beams_score_at_least_as_well():
     m = _recog()
     b = _batch()
     start = m.start_vector(4, torch.Generator().manual_seed(0))
-    greedy = m.decode(b["k"], start)
-    labels1, probs1 = m.beam_decode(b["k"], start, 1)
+    greedy = m.net.generate(b["k"], start)
+    labels1, probs1 = m.net.beam_search(b["k"], start, 1)
     assert torch.equal(labels1, greedy.argmax(-1))
     torch.testing.assert_close(probs1, greedy.softmax(-1))
-    labels4, probs4 = m.beam_decode(b["k"], start, 4)
+    labels4, probs4 = m.net.beam_search(b["k"], start, 4)
     with torch.no_grad():
         lp_greedy, lp_beam = _sequence_logp(m, b["k"], start, labels1), _sequence_logp(m, b["k"], start, labels4)
     assert (lp_beam >= lp_greedy - 1e-4).all()
@@ -88,7 +88,7 @@ def test_invalid_decoder_options_are_refused(options, match):
 
 @pytest.mark.parametrize("name", ["lstm", "bilstm", "tcn"])
 def test_baselines_tag_recognition_windows_from_kinematics_alone(name):
-    m = _recog(model={"name": name, "hidden": 16, "channels": 16})
+    m = _recog(model={"name": name, "channels" if name == "tcn" else "hidden": 16})
     b = _batch()
     logits = m.parallel_logits(b["k"])
     assert logits.shape == (4, 30, 16)
@@ -104,7 +104,7 @@ def test_baselines_tag_recognition_windows_from_kinematics_alone(name):
 @pytest.mark.parametrize("name", ["lstm", "bilstm", "tcn"])
 def test_baselines_forecast_from_kinematics_and_current_gestures(name):
     torch.manual_seed(0)
-    m = GesturePrediction(model={"name": name, "hidden": 16, "channels": 16}, hz=10).eval()
+    m = make_module("gesture_pred", model={"name": name, "channels" if name == "tcn" else "hidden": 16}, hz=10).eval()
     b = _batch(t=10)
     out = m.forward_batch(b)
     assert out.shape == (4, 10, 16)

@@ -12,7 +12,7 @@ from surgformer.data.jigsaws import feature_columns, load_task
 from surgformer.data.trials import Augment, Columns, augment
 from surgformer.data.windows import Sequences
 from surgformer.models import build_trial_model
-from surgformer.tasks import GesturePrediction, GestureRecognition, TrajectoryPrediction
+from surgformer.regimes import make_module
 from surgformer.tasks.gestures import hold
 from tests.conftest import TINY, compose_cfg
 
@@ -167,7 +167,7 @@ def test_whole_trial_models_train_through_the_same_tasks(tmp_path, task, model, 
                                        "trainer.max_epochs=2", "trainer.enable_progress_bar=false",
                                        output_dir=tmp_path))
     rec = json.loads((tmp_path / "metrics.json").read_text())
-    assert rec["whole_trial"] and rec["model"] == model and np.isfinite(value)
+    assert rec["regime"] == "trial" and rec["model"] == model and np.isfinite(value)
     m = rec["metrics"]
     if task == "traj_pred":
         assert value == m["test/fde"] and {"test/ade", "test/mae_d", "baseline/damped_velocity/fde"} <= set(m)
@@ -231,19 +231,19 @@ def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, 
     trial = _trial(synthetic_root)
     cfg = {"name": name, "causal": True, **MODELS[name]}
     torch.manual_seed(0)
-    recog = GestureRecognition(model=cfg, hz=10, arm="psm").eval()
+    recog = make_module("gesture_recog", model=cfg, hz=10, arm="psm").eval()
     outs, seqs = _stream_equals_offline(recog, trial, lambda j, s: {})
     b = _offline_batch(recog, seqs)
     offline = recog.net(b["k"], b["mask"])[-1][0].softmax(-1)
     torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
 
-    pred = GesturePrediction(model=cfg, hz=10, arm="psm", head="duration").eval()
+    pred = make_module("gesture_pred", model=cfg, hz=10, arm="psm", head="duration").eval()
     outs, seqs = _stream_equals_offline(pred, trial, lambda j, s: {"gesture": int(s.labels[j])})
     with torch.no_grad():
         offline = pred.trial_logprobs(_offline_batch(pred, seqs))[-1][0].exp()
     torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
 
-    traj = TrajectoryPrediction(model=cfg, hz=10, arm="psm", relative=True, damped=True).eval()
+    traj = make_module("traj_pred", model=cfg, hz=10, arm="psm", relative=True, damped=True).eval()
     traj.damping.fill_(0.8)
 
     def fut(j, s):
@@ -262,7 +262,7 @@ def test_the_hmm_filter_is_causal_online_streams_and_smooths(synthetic_root):
 
     trial = _trial(synthetic_root)
     torch.manual_seed(0)
-    m = GestureRecognition(model={"name": "mstcn", "causal": True, **MODELS["mstcn"]}, hz=10, arm="psm",
+    m = make_module("gesture_recog", model={"name": "mstcn", "causal": True, **MODELS["mstcn"]}, hz=10, arm="psm",
                            filter="hmm").eval()
     stay = torch.full((16, 16), math.log(0.01 / 15))
     stay.fill_diagonal_(math.log(0.99))
@@ -281,7 +281,7 @@ def test_the_hmm_filter_is_causal_online_streams_and_smooths(synthetic_root):
     with torch.no_grad():
         offline = m.hmm(m.net(b["k"], b["mask"])[-1][0].log_softmax(-1)).exp()
     torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
-    off = GestureRecognition(model={"name": "mstcn", "causal": False, **MODELS["mstcn"]}, hz=10, filter="hmm")
+    off = make_module("gesture_recog", model={"name": "mstcn", "causal": False, **MODELS["mstcn"]}, hz=10, filter="hmm")
     off.log_trans.copy_(stay)
     off.filter_weight = 1.0
     path = off.hmm(logp).argmax(-1)  # offline: the Viterbi path, never worse in joint score than the raw labels

@@ -5,8 +5,10 @@ import math
 import pytest
 import torch
 
-from surgformer.models.transformer import ConfigError, Transformer, sinusoidal
-from surgformer.tasks import GesturePrediction, GestureRecognition, TrajectoryPrediction, noam
+from surgformer.errors import ConfigError
+from surgformer.models.transformer import Transformer, sinusoidal
+from surgformer.regimes import make_module
+from surgformer.regimes.window import noam
 
 
 def _net(**kw):
@@ -49,10 +51,10 @@ def test_cached_step_decoding_equals_full_prefix():
 
 def test_autoregressive_decoding_equals_step_by_step_reference():
     torch.manual_seed(0)
-    m = GestureRecognition(model={"N": 2, "h_enc": 2, "h_dec": 2, "d_ff": 32}, hz=30).eval()
+    m = make_module("gesture_recog", model={"N": 2, "h_enc": 2, "h_dec": 2, "d_ff": 32}, hz=30).eval()
     k, start = torch.randn(5, 30, 38), torch.rand(5, 16)
-    cached = m.decode(k, start)
-    recomputed = m.decode(k, start, use_cache=False)
+    cached = m.net.generate(k, start)
+    recomputed = m.net.generate(k, start, use_cache=False)
     torch.testing.assert_close(cached, recomputed, atol=1e-5, rtol=1e-5)
     # reference: grow the decoder input one argmax at a time through the plain forward pass
     x = start[:, None]
@@ -69,15 +71,15 @@ def test_invalid_head_counts_are_refused(kw, name):
 
 
 def test_task_dimensions_follow_spec():
-    assert GestureRecognition(hz=30).dims() == (38, 16, 16)
-    assert GesturePrediction(hz=10).dims() == (38, 16, 16)
-    assert TrajectoryPrediction(hz=10, model={"h_enc": 6, "h_dec": 11}).dims() == (54, 22, 6)
+    assert make_module("gesture_recog", hz=30).dims() == (38, 16, 16)
+    assert make_module("gesture_pred", hz=10).dims() == (38, 16, 16)
+    assert make_module("traj_pred", hz=10, model={"h_enc": 6, "h_dec": 11}).dims() == (54, 22, 6)
     with pytest.raises(ConfigError, match="h_dec=4 must divide its model width 22"):
-        TrajectoryPrediction(hz=10, model={"h_enc": 6, "h_dec": 4})
+        make_module("traj_pred", hz=10, model={"h_enc": 6, "h_dec": 4})
     with pytest.raises(ConfigError, match="same number of samples"):
-        GesturePrediction(hz=10, t_obs=1.0, t_pred=2.0)
+        make_module("gesture_pred", hz=10, t_obs=1.0, t_pred=2.0)
     with pytest.raises(ConfigError, match="causal"):
-        GestureRecognition(hz=30, model={"causal": False})
+        make_module("gesture_recog", hz=30, model={"causal": False})
 
 
 def test_noam_schedule():
@@ -86,7 +88,7 @@ def test_noam_schedule():
     assert noam(w, d, w) == pytest.approx(d**-0.5 * w**-0.5)  # the peak
     assert noam(4 * w, d, w) == pytest.approx(d**-0.5 * (4 * w) ** -0.5)
     assert noam(w - 1, d, w) < noam(w, d, w) > noam(w + 1, d, w)
-    m = GesturePrediction(hz=10)
+    m = make_module("gesture_pred", hz=10)
     opt = m.configure_optimizers()
     sched = opt["lr_scheduler"]["scheduler"]
     assert opt["lr_scheduler"]["interval"] == "step"
@@ -105,10 +107,10 @@ def test_positional_encoding_odd_width():
 
 
 def test_hold_prior_starts_from_the_last_observed_gesture():
-    m = GesturePrediction(hz=10, hold_prior=True).eval()
+    m = make_module("gesture_pred", hz=10, hold_prior=True).eval()
     g = torch.randint(0, 16, (4, 10))
     m.net.out.weight.data.zero_()
     m.net.out.bias.data.zero_()  # the network itself says nothing: the prior alone decides
     pred = m.forward_batch({"k": torch.randn(4, 10, 38), "g_obs": g}).argmax(-1)
     assert torch.equal(pred, g[:, -1:].expand(-1, 10))
-    assert GesturePrediction(hz=10).hold is None  # the paper's model by default
+    assert make_module("gesture_pred", hz=10).hold is None  # the paper's model by default

@@ -10,7 +10,7 @@ import torch
 
 from surgformer.data.windows import Sequences, Split, WindowSpec
 from surgformer.metrics import trajectory_errors
-from surgformer.tasks import GesturePrediction, TrajectoryPrediction
+from surgformer.regimes import make_module
 from surgformer.tasks.prediction import ContextState, elapsed, gesture_context, mixture_logprobs
 from surgformer.tasks.trajectory import baseline_paths, damped_sum, fit_damping
 
@@ -68,7 +68,7 @@ def test_gesture_baselines_equal_their_definitions():
     # training transcription: 1 1 1 2 2 | 1 1 1 2 2 ... : G1 lasts 3 samples then G2 follows
     labels = np.array([1, 1, 1, 2, 2] * 4)
     dm = _dm(np.zeros((20, 6)), labels, obs=3, pred=3)
-    m = GesturePrediction(model={}, hz=10, t_obs=0.3, t_pred=0.3)
+    m = make_module("gesture_pred", model={}, hz=10, t_obs=0.3, t_pred=0.3)
     nxt, mean_dur = m.grammar(dm)
     assert nxt[1] == 2 and nxt[2] == 1 and mean_dur[1] == 3 and mean_dur[2] == 2
     b = m.baselines(dm)
@@ -126,7 +126,7 @@ def test_translating_a_trial_changes_no_relative_trajectory_prediction(synthetic
 
     trial = load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
     torch.manual_seed(0)
-    m = TrajectoryPrediction(model=model, hz=10, arm="psm", relative=True, damped=True).eval()
+    m = make_module("traj_pred", model=model, hz=10, arm="psm", relative=True, damped=True).eval()
     m.damping.fill_(0.7)
     seqs = Sequences.from_trials([trial], "psm", 10)
     m.set_normalization(SimpleNamespace(mean=seqs.feats.mean(0), std=seqs.feats.std(0) + 1e-3),
@@ -139,7 +139,7 @@ def test_translating_a_trial_changes_no_relative_trajectory_prediction(synthetic
     shift = np.tile(shift_m * 1000, 2)  # mm, both tooltips
     g = torch.from_numpy(seqs.labels)
     with torch.no_grad():
-        if m.whole_trial:
+        if m.REGIME == "trial":
             a = m.to_mm(m.trial_paths(_trial_batch(m, seqs.feats, seqs.pos, g))[-1])
             b = m.to_mm(m.trial_paths(_trial_batch(m, seqs2.feats, seqs2.pos, g))[-1])
         else:
@@ -158,7 +158,8 @@ def test_translating_a_trial_changes_no_relative_trajectory_prediction(synthetic
 
 
 def test_a_switch_margin_predicts_a_change_only_where_the_model_is_that_much_surer():
-    m = GesturePrediction(model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, hz=10, head="duration")
+    m = make_module("gesture_pred", model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, hz=10,
+                    head="duration")
     torch.manual_seed(0)
     logp = mixture_logprobs(torch.randn(3, 7, 10 + 16), torch.randint(0, 16, (3, 7)), 10)
     g = torch.randint(0, 16, (3, 7))
@@ -176,9 +177,9 @@ def test_a_switch_margin_predicts_a_change_only_where_the_model_is_that_much_sur
 
 
 def test_auto_head_is_the_duration_head_for_whole_trial_models_and_the_classifier_for_window_models():
-    whole = GesturePrediction(model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, head="auto")
-    window = GesturePrediction(model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="auto")
+    whole = make_module("gesture_pred", model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, head="auto")
+    window = make_module("gesture_pred", model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="auto")
     assert (whole.head, window.head) == ("duration", "classifier")
     assert whole.hparams.head == "duration"  # the checkpoint records what was built, not "auto"
     with pytest.raises(Exception, match="needs a whole-trial model"):
-        GesturePrediction(model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="duration")
+        make_module("gesture_pred", model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="duration")

@@ -58,7 +58,7 @@ def _stream_recognition(ckpt, trial, frames=150):
     k, _, _ = _offline(s.m, trial, 30)
     k = k[:frames]
     windows = k.unfold(0, T, 1).permute(0, 2, 1)  # window ending at frame i = row i - T + 1
-    logits = s.m.decode(windows, s.start.expand(len(windows), -1)) if s.m.autoregressive else \
+    logits = s.m.net.generate(windows, s.start.expand(len(windows), -1)) if s.m.autoregressive else \
         s.m.parallel_logits(windows)
     offline = logits[:, -1].softmax(-1)
     online = torch.from_numpy(np.stack([o["probs"] for o in outs[T - 1:]]))

@@ -11,8 +11,8 @@ import pytest
 from omegaconf import OmegaConf
 
 from surgformer.checkpoints import finished_runs, load_run
+from surgformer.config import job_dir, unique_dir
 from surgformer.report import Job, aggregate, collect, write_report
-from surgformer.sweep import job_dir, unique_dir
 from tests.conftest import REPO, compose_cfg
 
 TINY = ["data.synthetic.users=BCD", "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=6",
@@ -35,7 +35,7 @@ def _records(sweep: Path) -> dict[str, dict]:
 
 @pytest.mark.slow
 def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tmp_path):
-    sweep = _sweep(tmp_path, "+experiment=louo", "model.d_ff=16,32")
+    sweep = _sweep(tmp_path, "sweep=louo", "model.d_ff=16,32")
     records = _records(sweep)
     assert len(records) == 6  # users B, C, D (what the data holds) x 2 configurations
     assert all("cv.fold=" in name and "model.d_ff=" in name for name in records)
@@ -55,7 +55,7 @@ def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tm
     side = report.split("## Side by side: gesture_pred")[1].split("\n## ")[0]
     # one line per configuration, named by the overrides that differ (issue 15.3), the shared ones stated once
     shared = side.split("Shared by every row: `")[1].split("`")[0]
-    assert "experiment=louo" in shared and "model.d_ff" not in shared
+    assert "sweep=louo" in shared and "model.d_ff" not in shared
     for config, row in rows.items():  # means over folds
         ff = config.split("model.d_ff=")[1].split(",")[0]
         line = next(ln for ln in side.splitlines() if ln.startswith(f"| model.d_ff={ff} |"))
@@ -66,7 +66,7 @@ def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tm
     # TensorBoard run names say what they are
     assert all((sweep / n / "tb").is_dir() for n in records)
 
-    again = _sweep(tmp_path, "+experiment=louo", "model.d_ff=16,32", name="again")
+    again = _sweep(tmp_path, "sweep=louo", "model.d_ff=16,32", name="again")
     reused = _records(again)
     assert len(reused) == 6 and all("reused_from" in r for r in reused.values())
     assert not list(again.glob("*/checkpoints"))  # nothing trained
@@ -132,17 +132,17 @@ def test_grid_search_space_is_the_divisors_of_each_tasks_widths():
         from hydra import compose, initialize_config_dir
 
         with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-            cfg = compose("train", overrides=["+hparams_search=grid", f"task={task}"], return_hydra_config=True)
+            cfg = compose("train", overrides=["sweep=grid", f"task={task}"], return_hydra_config=True)
         params = OmegaConf.to_container(cfg.hydra.sweeper.params, resolve=True)
         assert params == {"model.N": "1,2,4", "model.h_enc": h_enc, "model.h_dec": h_dec}
         assert cfg.cv.name == "holdout"
-    assert compose_cfg("+hparams_search=optuna").cv.name == "holdout"
+    assert compose_cfg("sweep=optuna").cv.name == "holdout"
 
 
 @pytest.mark.slow
 def test_grid_search_skips_invalid_heads_and_names_the_best(tmp_path):
     # a command-line list replaces the grid's own for that key
-    sweep = _sweep(tmp_path, "+hparams_search=grid", "model.N=1", "model.h_enc=1,5", "model.h_dec=2,4")
+    sweep = _sweep(tmp_path, "sweep=grid", "model.N=1", "model.h_enc=1,5", "model.h_dec=2,4")
     report = (sweep / "report.md").read_text()
     assert "2 done, 0 failed, 2 skipped" in report and "Best configuration by test/acc" in report
     assert "optimistic" in report
@@ -157,7 +157,7 @@ def test_submitit_local_runs_a_two_job_sweep(tmp_path):
 
 @pytest.mark.slow
 def test_optuna_sweeper_runs(tmp_path):
-    sweep = _sweep(tmp_path, "+hparams_search=optuna", "hydra.sweeper.n_trials=2")
+    sweep = _sweep(tmp_path, "sweep=optuna", "hydra.sweeper.n_trials=2")
     assert len(_records(sweep)) == 2 and (sweep / "optimization_results.yaml").is_file()
 
 
@@ -178,7 +178,7 @@ def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
 
 @pytest.mark.slow
 def test_loso_multirun_sweeps_the_trial_numbers_present(tmp_path):
-    sweep = _sweep(tmp_path, "+experiment=loso")  # 3 users x 2 trials: trial numbers 1 and 2
+    sweep = _sweep(tmp_path, "sweep=loso")  # 3 users x 2 trials: trial numbers 1 and 2
     recs = _records(sweep)
     assert sorted(r["fold"] for r in recs.values()) == ["1", "2"]
     for r in recs.values():

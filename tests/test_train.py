@@ -10,7 +10,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import surgformer.run as training
-from surgformer.models.transformer import ConfigError
+from surgformer.errors import ConfigError
 from surgformer.tasks import TaskModule
 from tests.conftest import REPO, TINY, WINDOW, compose_cfg
 
@@ -30,9 +30,8 @@ def _metrics(path):
                        "task.options.decoder=autoregressive"]),
     ("gesture_pred", ["trainer.max_epochs=2", "+experiment=window_pred", "model.N=1"]),
     ("traj_pred", ["trainer.max_epochs=2", "+experiment=window_traj"]),
-    ("gesture_recog", ["trainer.max_epochs=1", "+experiment=window_recog", "trainer.limit_train_batches=20",
-                       "model=tcn"]),
-    ("gesture_pred", ["trainer.max_epochs=2", "+experiment=window_pred", "model=bilstm"]),
+    ("gesture_recog", ["trainer.max_epochs=1", "data.hz=30", "trainer.limit_train_batches=20", "model=tcn"]),
+    ("gesture_pred", ["trainer.max_epochs=2", "model=bilstm"]),  # choosing a model is enough (no augment error)
 ])
 @pytest.mark.slow
 def test_run_directory(tmp_path, task, extra):
@@ -88,7 +87,7 @@ def test_batches_and_outputs_have_spec_shapes(tmp_path):
         assert module.net.d_enc == d_enc and module.net.d_dec == d_dec and module.net.d_out == d_out
         if task == "gesture_recog":
             out = module.net(batch["k"], module.teacher_input(batch))
-            assert module.decode(batch["k"], module.start_vector(64)).shape == (64, t, 16)
+            assert module.net.generate(batch["k"], module.start_vector(64)).shape == (64, t, 16)
         else:
             out = module.forward_batch(batch)
             assert batch["g_fut"].shape == (64, t)

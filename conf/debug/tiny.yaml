@@ -1,5 +1,5 @@
 # @package _global_
-# A tiny run for tests and quick looks (python train.py +debug=tiny): 8 users x 2 synthetic trials of 12 s, one
+# A tiny run for quick looks (python train.py +debug=tiny): 8 users x 2 synthetic trials of 12 s, one
 # short epoch, short warm-up, a few test batches.
 data:
   synthetic:

@@ -6,7 +6,7 @@
 defaults:
   - override /task: gesture_pred
   - override /model: transformer
-  - override /cv: louo
+  - override /sweep: louo
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
 data:
@@ -23,8 +23,3 @@ task:
   options:
     hold_prior: false
     head: classifier
-hydra:
-  mode: MULTIRUN
-  sweeper:
-    params:
-      cv.fold: ${louo_users:${data}}

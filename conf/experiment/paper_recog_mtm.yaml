@@ -6,7 +6,7 @@
 defaults:
   - override /task: gesture_recog
   - override /model: transformer
-  - override /cv: louo
+  - override /sweep: louo
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
 data:
@@ -25,8 +25,3 @@ task:
     decoder: autoregressive  # the paper's decoder, fed its own previous labels at test
     start: random            # the paper's random start vector R
     beam: 1                  # and greedy decoding
-hydra:
-  mode: MULTIRUN
-  sweeper:
-    params:
-      cv.fold: ${louo_users:${data}}

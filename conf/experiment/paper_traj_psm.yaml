@@ -6,7 +6,7 @@
 defaults:
   - override /task: traj_pred
   - override /model: transformer
-  - override /cv: louo
+  - override /sweep: louo
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
 data:
@@ -24,8 +24,3 @@ task:
     residual: false
     relative: false
     damped: false
-hydra:
-  mode: MULTIRUN
-  sweeper:
-    params:
-      cv.fold: ${louo_users:${data}}

@@ -28,9 +28,5 @@ task:
 data:
   hz: 10
   features: dipietro
-model:                       # the window Transformer's sizes (the paper's), for model=transformer
-  N: 4
-  h_enc: 1
-  h_dec: 4
 trainer:
   max_epochs: 60

@@ -35,9 +35,5 @@ data:
     rotate_deg: 15.0
     scale: 0.1
     time_warp: 0.1
-model:                       # the window Transformer's sizes (the paper's), for model=transformer
-  N: 1
-  h_enc: 1
-  h_dec: 1
 trainer:
   max_epochs: 100

@@ -26,9 +26,5 @@ task:
 data:
   hz: 10
   arm: psm
-model:                       # the window Transformer's sizes (the paper's), for model=transformer
-  N: 1
-  h_enc: 6
-  h_dec: 11
 trainer:
   max_epochs: 60

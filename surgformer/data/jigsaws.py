@@ -93,6 +93,11 @@ class Trial:
         return self.kinematics[:, POSITION_COLS[_arm(arm)]] * M_TO_MM
 
 
+def feature_width(arm: str, features: str = "group") -> int:
+    """How many kinematics columns a feature set reads (38 for one arm group): the encoder width."""
+    return len(feature_columns(arm, features))
+
+
 def _arm(arm: str) -> str:
     if arm not in ARMS:
         raise DataError(f"data.arm must be one of {sorted(ARMS)}, got {arm!r}")

@@ -15,7 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from surgformer.models.transformer import Attention, ConfigError, FeedForward
+from surgformer.errors import ConfigError
+from surgformer.models.transformer import Attention, FeedForward
 
 
 def alibi_slopes(heads: int) -> torch.Tensor:
@@ -57,10 +58,10 @@ class Layer(nn.Module):
 
 
 class LongTransformer(nn.Module):
-    whole_trial = True
+    REGIME, KEYS = "trial", ("causal", "window_s", "N", "heads", "d_model", "d_ff", "dropout")
 
     def __init__(self, d_in: int, d_out: int, refine=None, N: int = 2, heads: int = 2, d_model: int | None = 64,
-                 d_ff: int = 256, dropout: float = 0.1, causal: bool = True, window: int | None = 300, **_ignored):
+                 d_ff: int = 256, dropout: float = 0.1, causal: bool = True, window: int | None = 300):
         super().__init__()
         d = d_model or d_in
         if N < 1 or heads < 1 or d % heads:

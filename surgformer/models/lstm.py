@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from surgformer.models.transformer import ConfigError
+from surgformer.errors import ConfigError
 
 
 class SequenceHead(nn.Module):
@@ -33,8 +33,10 @@ class SequenceHead(nn.Module):
 
 
 class LSTMNet(SequenceHead):
+    REGIME, KEYS = "window", ("hidden", "layers", "dropout")
+
     def __init__(self, d_enc: int, d_dec: int, d_out: int, steps: int, aligned: bool, hidden: int = 64,
-                 layers: int = 1, dropout: float = 0.1, bidirectional: bool = False, **_ignored):
+                 layers: int = 1, dropout: float = 0.1, bidirectional: bool = False):
         if hidden < 1 or layers < 1:
             raise ConfigError(f"model.hidden and model.layers must be >= 1, got {hidden}, {layers}")
         super().__init__(d_enc, d_dec, d_out, steps, aligned, hidden * (2 if bidirectional else 1))
@@ -54,10 +56,10 @@ class TrialLSTM(nn.Module):
     t; streams with its recurrent state) or bidirectional (causal=false: offline). Padded batches are packed, so
     each trial's outputs are its own. forward(x [B,T,d_in], mask [B,T]) -> [out [B,T,d_out]]."""
 
-    whole_trial = True
+    REGIME, KEYS = "trial", ("causal", "hidden", "layers", "dropout")
 
     def __init__(self, d_in: int, d_out: int, refine=None, hidden: int = 128, layers: int = 1, dropout: float = 0.3,
-                 causal: bool = True, **_ignored):
+                 causal: bool = True):
         super().__init__()
         if hidden < 1 or layers < 1:
             raise ConfigError(f"model.hidden and model.layers must be >= 1, got {hidden}, {layers}")

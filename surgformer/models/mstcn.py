@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from surgformer.models.transformer import ConfigError
+from surgformer.errors import ConfigError
 
 
 class DilatedResidual(nn.Module):
@@ -66,10 +66,10 @@ class Stage(nn.Module):
 class MSTCN(nn.Module):
     """stages: 1 prediction stage + (stages - 1) refinement stages; layers per stage, width feature maps."""
 
-    whole_trial = True
+    REGIME, KEYS = "trial", ("causal", "stages", "layers", "width", "dropout")
 
     def __init__(self, d_in: int, d_out: int, refine=None, stages: int = 4, layers: int = 10, width: int = 64,
-                 dropout: float = 0.5, causal: bool = True, **_ignored):
+                 dropout: float = 0.5, causal: bool = True):
         super().__init__()
         if stages < 1 or layers < 1 or width < 1:
             raise ConfigError(f"model.stages, model.layers and model.width must be >= 1, got {stages}, {layers}, "

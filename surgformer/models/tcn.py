@@ -9,13 +9,15 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import nn
 
+from surgformer.errors import ConfigError
 from surgformer.models.lstm import SequenceHead
-from surgformer.models.transformer import ConfigError
 
 
 class TCN(SequenceHead):
+    REGIME, KEYS = "window", ("channels", "levels", "kernel", "dropout")
+
     def __init__(self, d_enc: int, d_dec: int, d_out: int, steps: int, aligned: bool, channels: int = 64,
-                 levels: int = 2, kernel: int = 9, dropout: float = 0.1, **_ignored):
+                 levels: int = 2, kernel: int = 9, dropout: float = 0.1):
         if kernel % 2 == 0 or levels < 1:
             raise ConfigError(f"model.kernel must be odd and model.levels >= 1, got {kernel}, {levels}")
         super().__init__(d_enc, d_dec, d_out, steps, aligned, channels)

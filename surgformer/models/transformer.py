@@ -14,9 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-class ConfigError(ValueError):
-    """A model configuration that cannot be built; raised before anything trains."""
+from surgformer.errors import ConfigError
 
 
 def check_heads(d_enc: int, h_enc: int, d_dec: int, h_dec: int) -> None:
@@ -127,8 +125,10 @@ class DecoderLayer(nn.Module):
 
 
 class Transformer(nn.Module):
+    REGIME, KEYS = "window", ("N", "h_enc", "h_dec", "d_ff", "dropout", "causal")
+
     def __init__(self, d_enc: int, d_dec: int, d_out: int, N: int = 1, h_enc: int = 1, h_dec: int = 1,
-                 d_ff: int = 512, dropout: float = 0.1, causal: bool = True, max_len: int = 512, **_ignored):
+                 d_ff: int = 512, dropout: float = 0.1, causal: bool = True, max_len: int = 512):
         super().__init__()
         check_heads(d_enc, h_enc, d_dec, h_dec)
         if N < 1:
@@ -174,3 +174,47 @@ class Transformer(nn.Module):
         for layer, c in zip(self.decoder, cache):
             x = layer.step(x, memory, c)
         return self.out(x)
+
+    # -- decoding: each output fed back as the next input, one-hot (recognition's labels)
+    def label_input(self, labels: torch.Tensor) -> torch.Tensor:
+        return F.one_hot(labels, self.d_dec).to(self.out.weight.dtype)
+
+    @torch.inference_mode()  # cheaper per op than no_grad: ~20% of the cached decoding time at batch 64
+    def generate(self, src: torch.Tensor, start: torch.Tensor, use_cache: bool = True) -> torch.Tensor:
+        """Greedy autoregressive decoding of src [B,T,d_enc] from the first input start [B,d_dec]: logits
+        [B,T,d_out]. use_cache=False recomputes every prefix (the reference the cache is tested against)."""
+        memory = self.encode(src)
+        logits, x = [], start[:, None]
+        if not use_cache:
+            for _ in range(src.shape[1]):
+                logits.append(self.decode(x, memory)[:, -1])
+                x = torch.cat([x, self.label_input(logits[-1].argmax(-1))[:, None]], 1)
+        else:
+            cache, x = self.new_cache(), start
+            for j in range(src.shape[1]):
+                logits.append(self.decode_step(x, memory, j, cache))
+                x = self.label_input(logits[-1].argmax(-1))
+        return torch.stack(logits, 1)
+
+    @torch.inference_mode()
+    def beam_search(self, src: torch.Tensor, start: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The label sequence of highest total log-probability: labels [B,T] and the distributions [B,T,d_out]
+        the model gave at each step of the chosen sequence."""
+        B, T, C = src.shape[0], src.shape[1], self.d_out
+        memory = self.encode(src).repeat_interleave(width, 0)
+        cache, x = self.new_cache(), start.repeat_interleave(width, 0)
+        score = torch.full((B, width), float("-inf"), device=src.device)
+        score[:, 0] = 0.0  # one live hypothesis at the start
+        labels = torch.zeros(B, width, 0, dtype=torch.long, device=src.device)
+        dists = torch.zeros(B, width, 0, C, device=src.device)
+        rows = torch.arange(B, device=src.device)[:, None] * width
+        for j in range(T):
+            logp = self.decode_step(x, memory, j, cache).log_softmax(-1).view(B, width, C)
+            score, idx = (score[..., None] + logp).view(B, -1).topk(width, -1)
+            parent, token = idx // C, idx % C
+            self.reorder_cache(cache, (rows + parent).view(-1))
+            labels = torch.cat([labels.gather(1, parent[..., None].expand_as(labels)), token[..., None]], 2)
+            step = logp.gather(1, parent[..., None].expand(-1, -1, C)).exp()
+            dists = torch.cat([dists.gather(1, parent[..., None, None].expand_as(dists)), step[:, :, None]], 2)
+            x = self.label_input(token.view(-1))
+        return labels[:, 0], dists[:, 0]  # topk is sorted: hypothesis 0 is the best

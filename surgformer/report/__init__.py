@@ -6,38 +6,9 @@ Hydra callback, __main__.py the command line. Failed, skipped and missing jobs a
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from surgformer.report.aggregate import aggregate
 from surgformer.report.collect import Job, NoSweep, collect
 from surgformer.report.paper_tables import paper_tables
-from surgformer.report.render import markdown, plot_by_gesture, side_by_side, write_csv
-
-
-def write_report(sweep_dir: str | Path) -> tuple[Path, Path]:
-    """report.md, report.csv (and per-gesture plots) in the sweep folder; NoSweep if it holds no sweep
-    (then nothing is written)."""
-    sweep_dir = Path(sweep_dir)
-    jobs = collect(sweep_dir)
-    rows = aggregate(jobs)
-    md, csv_path = sweep_dir / "report.md", sweep_dir / "report.csv"
-    md.write_text(markdown(sweep_dir, jobs, rows))
-    plot_by_gesture(sweep_dir, rows)
-    write_csv(csv_path, jobs, rows)
-    return md, csv_path
-
-
-def compare(sweep_dirs: list[str | Path], folds: str | None = None) -> str:
-    """Side-by-side tables of several sweeps (e.g. decoders and baselines run separately): one line per
-    configuration, named by its sweep folder (and its overrides when the folder holds several); `folds`
-    (e.g. "B" or "BCD") keeps only those folds, so sweeps of different extent compare on the same users."""
-    rows = []
-    for d in sweep_dirs:
-        jobs = [j for j in collect(d) if folds is None or str(j.record.get("fold")) in folds]
-        agg = aggregate(jobs)
-        name = Path(d).name
-        rows += [dict(r, label=name if len(agg) == 1 else f"{name}: {r['config']}") for r in agg]
-    return "\n".join(side_by_side(rows))
-
+from surgformer.report.write import compare, write_report
 
 __all__ = ["Job", "NoSweep", "aggregate", "collect", "compare", "paper_tables", "write_report"]

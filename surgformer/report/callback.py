@@ -22,8 +22,8 @@ class ReportCallback(Callback):
         (sweep_dir / "expected_jobs.json").write_text(json.dumps(expected_jobs(config), indent=1))
 
     def on_multirun_end(self, config, **kwargs) -> None:
-        from surgformer.report import write_report
         from surgformer.report.collect import collect
+        from surgformer.report.write import write_report
 
         sweep_dir = Path(config.hydra.sweep.dir)
         md, _ = write_report(sweep_dir)

@@ -29,7 +29,7 @@ class Job:
         return ",".join(keep) or "(defaults)"
 
 
-def _overrides(job_dir: Path) -> dict[str, str]:
+def overrides(job_dir: Path) -> dict[str, str]:
     path = job_dir / ".hydra" / "overrides.yaml"
     try:
         items = yaml.safe_load(path.read_text()) if path.is_file() else []
@@ -80,7 +80,7 @@ def collect(sweep_dir: str | Path) -> list[Job]:
         record = {}
         if status:
             status, record = _read(d / next(f for f, s in STATUS_FILES.items() if s == status), status)
-        jobs.append(Job(d.name, status or "missing", _overrides(d), record))
+        jobs.append(Job(d.name, status or "missing", overrides(d), record))
     present = [j.overrides for j in jobs]
     expected = sweep_dir / "expected_jobs.json"
     try:

@@ -1,11 +1,12 @@
 """The three tasks, as thin LightningModules around one model each (surgformer/tasks/base.py says what a task
-owns). TASKS is the registry the config's `task.name` picks from."""
+owns). TASKS maps the config's `task.name` to its task; `surgformer.regimes.make_module` combines it with the
+regime of the configured model."""
 
-from surgformer.tasks.base import TaskModule, noam
+from surgformer.tasks.base import TaskModule
 from surgformer.tasks.prediction import GesturePrediction
 from surgformer.tasks.recognition import GestureRecognition
 from surgformer.tasks.trajectory import TrajectoryPrediction
 
-TASKS = {"gesture_recog": GestureRecognition, "gesture_pred": GesturePrediction, "traj_pred": TrajectoryPrediction}
+TASKS = {c.NAME: c for c in (GestureRecognition, GesturePrediction, TrajectoryPrediction)}
 
-__all__ = ["TASKS", "GesturePrediction", "GestureRecognition", "TaskModule", "TrajectoryPrediction", "noam"]
+__all__ = ["TASKS", "GesturePrediction", "GestureRecognition", "TaskModule", "TrajectoryPrediction"]

@@ -1,13 +1,13 @@
-"""What every task shares: the model it drives (a window model or a whole-trial one), Adam and its schedule,
-metric logging, the test outputs kept for analysis, and the normalisation buffers that checkpoints carry.
+"""What every task shares, whatever model it drives: metric logging, the training step, the test outputs kept
+for analysis and the normalisation buffers that checkpoints carry.
 
-A task owns everything specific to it; the rest of the package asks the task (never its name):
-  make_datamodule   the data it reads (windows, or whole trials for a whole-trial model)
-  loss / evaluate   training loss; validation and test metrics
-  baselines         trivial baselines on exactly its test windows
-  analyse           what its test outputs say about whole trials (metrics, figures, files)
-  headline          the metrics a report or the console shows first, beside the baselines
-  export_inputs / export_forward / stream_adapter   what it takes and gives when exported or streamed
+A task owns what is its own (targets, losses, metrics, baselines, test analysis, headline); what differs
+between a window model and a whole-trial model lives in surgformer/regimes/ (window.py, trial.py), whose
+classes combine a regime with each task (`surgformer.regimes.make_module`). The rest of the package asks the
+module, never a task's name or a regime:
+  make_datamodule   the data it reads (regime)            loss / evaluate   training loss; metrics (task x regime)
+  baselines         trivial baselines on its test windows  analyse           test outputs -> metrics, figures
+  headline          the metrics shown first                export_* / stream_adapter   export and streaming
 """
 
 from __future__ import annotations
@@ -15,30 +15,22 @@ from __future__ import annotations
 import warnings
 
 import lightning as L
-import numpy as np
 import torch
 from torch import nn
 
-from surgformer.data.jigsaws import N_CLASSES, N_FEATURES, feature_columns
+from surgformer.data.jigsaws import M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS, feature_columns
 from surgformer.data.windows import WindowSpec, rate_step, samples
-from surgformer.models import ConfigError, build_trial_model, build_window_model, is_whole_trial
+from surgformer.errors import ConfigError
 
 # TaskModule overrides transfer_batch_to_device on purpose; Lightning warns whenever a DataModule comes with it
 warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
 
 
-def noam(step: int, d: int, warmup: int) -> float:
-    """lr = d^-0.5 * min(step^-0.5, step * warmup^-1.5), step counted from 1."""
-    step = max(step, 1)
-    return d**-0.5 * min(step**-0.5, step * warmup**-1.5)
-
-
 class TaskModule(L.LightningModule):
     NAME = ""  # the task's config name
+    REGIME = ""  # "window" | "trial": set by the regime class (surgformer/regimes/)
     PAST = 0  # samples before the observation the window needs (recognition: 1, for G[t])
-    ALIGNED = False  # window baselines (LSTM/TCN) tag each input step (recognition) rather than forecast
     ONLINE_ONLY = True  # a whole-trial model of this task must be causal (it forecasts what it has not seen)
-    REFINE = None  # what an MS-TCN refinement stage reads of the previous stage's output (None: the output)
     TEST_TIME: dict = {}  # options that change only how a trained model decodes (surgformer.evaluate)
     REFIT_STATE: tuple[str, ...] = ()  # buffers fitted on the training split that an older checkpoint may lack
     STREAM_INPUTS: tuple[str, ...] = ()  # what a stream must give each frame besides kinematics (gesture, future)
@@ -54,25 +46,15 @@ class TaskModule(L.LightningModule):
                       "weight_decay": 0.0, **(optim or {})}
         self.n_feat, self.n_classes, self.hz = n_feat, n_classes, hz
         self.spec = self.window(hz, t_obs, t_pred)
-        self.whole_trial = is_whole_trial(self.model_cfg)
-        if self.whole_trial:
-            if self.ONLINE_ONLY and not self.model_cfg.get("causal", True):
-                raise ConfigError(f"{self.NAME} forecasts frames it has not seen: its whole-trial model must be "
-                                  "causal (model.causal=true)")
-            d_in, d_out = self.trial_dims()
-            self.net = build_trial_model(self.model_cfg, d_in, d_out, hz, self.REFINE)
-        else:
-            d_enc, d_dec, d_out = self.dims()
-            self.net = build_window_model(self.model_cfg, d_enc, d_dec, d_out, max(self.spec.obs, self.spec.pred, 1),
-                                          aligned=self.ALIGNED)
+        self.net = self.build_net()
         self.metrics = nn.ModuleDict({s: nn.ModuleDict(self.make_metrics()) for s in self.STAGES})
         # normalisation of the training split, set by train() and saved in every checkpoint
         for name, dim in (("feat_mean", n_feat), ("feat_std", n_feat), ("pos_mean", 6), ("pos_std", 6)):
             self.register_buffer(name, torch.zeros(dim) if "mean" in name else torch.ones(dim))
         self.register_buffer("eye", torch.eye(n_classes), persistent=False)  # onehot by row lookup: one op
-        self.outputs: dict[str, list] = {}
+        self.outputs: dict = {}
 
-    # -- what each task defines
+    # -- what each task (or its regime class) defines
     @classmethod
     def window(cls, hz: int, t_obs: float, t_pred: float) -> WindowSpec:
         spec = WindowSpec(cls.PAST, samples(t_obs, hz), samples(t_pred, hz))
@@ -81,12 +63,7 @@ class TaskModule(L.LightningModule):
                               f"must give the same number of samples ({spec.obs} vs {spec.pred})")
         return spec
 
-    def dims(self) -> tuple[int, int, int]:
-        """Window models: encoder, decoder and output widths."""
-        raise NotImplementedError
-
-    def trial_dims(self) -> tuple[int, int]:
-        """Whole-trial models: input and output width per frame."""
+    def build_net(self) -> nn.Module:
         raise NotImplementedError
 
     def loss(self, batch) -> torch.Tensor:
@@ -123,16 +100,6 @@ class TaskModule(L.LightningModule):
     def rate_step(self) -> int:
         return rate_step(self.hz)
 
-    def make_datamodule(self, cv: dict, seed: int, **data):
-        from surgformer.data.datamodule import TrialDataModule, WindowDataModule
-
-        if self.whole_trial:
-            return TrialDataModule(self.spec, cv=cv, seed=seed, **data)
-        if any(v for v in (data.get("augment") or {}).values()):
-            raise ConfigError("data.augment acts on whole-trial models (model=mstcn, long_transformer, trial_lstm); "
-                              "window models read fixed windows")
-        return WindowDataModule(self.spec, cv=cv, seed=seed, **data)
-
     def set_normalization(self, feat_norm, pos_norm) -> None:
         for name, value in (("feat_mean", feat_norm.mean), ("feat_std", feat_norm.std),
                             ("pos_mean", pos_norm.mean), ("pos_std", pos_norm.std)):
@@ -144,8 +111,6 @@ class TaskModule(L.LightningModule):
 
     def normalise_frame(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A raw 76-column frame -> (normalised model features, normalised tooltip positions)."""
-        from surgformer.data.jigsaws import M_TO_MM, POSITION_COLS
-
         if not hasattr(self, "_frame_cols"):  # built once: this runs on every streamed frame
             self._frame_cols = (torch.tensor(self.columns), torch.tensor(POSITION_COLS[self.hparams.arm]))
         k = (frame[self._frame_cols[0]] - self.feat_mean) / self.feat_std
@@ -194,61 +159,6 @@ class TaskModule(L.LightningModule):
         self.final_test_metrics = self.compute_metrics("test")
         self._epoch_end("test")
 
-    def keep(self, stage: str, batch, **arrays) -> None:
-        """Window models: per-window test outputs, concatenated by test_outputs()."""
-        if stage != "test":
-            return
-        for k, v in {"trial": batch["trial"], "t": batch["t"], **arrays}.items():
-            self.outputs.setdefault(k, []).append(v.detach().cpu())
-
-    def keep_trials(self, stage: str, batch, **arrays) -> None:
-        """Whole-trial models: each test trial's outputs [length, ...] (unpadded), kept as numpy per trial."""
-        if stage != "test":
-            return
-        for j, (trial, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
-            self.outputs[trial] = {k: v[j, :n].detach().cpu().numpy() for k, v in arrays.items()}
-
-    def test_outputs(self) -> dict:
-        if self.whole_trial:
-            return self.outputs
-        return {k: torch.cat(v).numpy() for k, v in self.outputs.items()}
-
-    def configure_optimizers(self):
-        o = self.optim
-        if self.whole_trial:  # few steps an epoch (a batch is a few trials): a constant rate, as MS-TCN
-            opt = torch.optim.Adam(self.parameters(), lr=o["lr"], betas=tuple(o["betas"]), eps=o["eps"],
-                                   weight_decay=o["weight_decay"], foreach=True)
-            return opt
-        opt = torch.optim.Adam(self.parameters(), lr=1.0, betas=tuple(o["betas"]), eps=o["eps"],
-                               weight_decay=o["weight_decay"],
-                               foreach=True)  # one fused update per step also on CPU (the default is per tensor)
-        d_dec = self.dims()[1]
-        sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda s: o["lr_factor"] * noam(s + 1, d_dec, o["warmup"]))
-        # the lr is logged by LearningRateMonitor at Lightning's logging interval under this name (a self.log
-        # every step costs ~0.7 ms of Lightning bookkeeping, 3% of a recognition step)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "name": "train/lr"}}
-
-    # -- whole-trial helpers
-    def trial_windows(self, n: int) -> np.ndarray:
-        """Index (at the model's rate) of the last observed sample of every window of one trial of n samples:
-        whole-trial outputs are scored on exactly the windows the window models see."""
-        s = self.spec
-        return np.arange(n - s.span + 1) + s.past + s.obs - 1
-
-    # -- export and streaming
-    def export_inputs(self, batch: int = 2) -> tuple:
-        """Example inputs of export_forward (normalised, as the module takes them)."""
-        raise NotImplementedError
-
-    def export_forward(self, *inputs):
-        raise NotImplementedError
-
-    def stream_adapter(self, jit: bool = True, start_seed: int = 0):
-        from surgformer.stream import TrialAdapter, WindowAdapter
-
-        return TrialAdapter(self) if self.whole_trial else WindowAdapter(self, jit=jit, start_seed=start_seed)
-
     # exact resume: dropout and the random start vector draw from the global RNG
     def on_save_checkpoint(self, checkpoint):
         checkpoint["rng_torch"] = torch.get_rng_state()
@@ -262,3 +172,29 @@ class TaskModule(L.LightningModule):
 def ce_sum(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Cross-entropy summed over the decoded steps, averaged over the batch."""
     return torch.nn.functional.cross_entropy(logits.transpose(1, 2), target, reduction="sum") / len(target)
+
+
+class Exportable(nn.Module):
+    """A task module's export_forward as a plain module (what TorchScript traces)."""
+
+    def __init__(self, module: TaskModule):
+        super().__init__()
+        self.m = module.eval()
+
+    def forward(self, *inputs):
+        return self.m.export_forward(*inputs)
+
+
+def trace(module: TaskModule, batch: int = 2, optimize: bool = False) -> torch.jit.ScriptModule:
+    """TorchScript of the task's forward (recognition: its autoregressive decoding, unrolled over T_obs).
+    optimize: freeze the weights in and let TorchScript fold them (inference only; ~10% faster at batch 1)."""
+    module._jit_is_scripting = True  # Lightning's switch that keeps trace from touching `.trainer`
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*optimize_for_inference.*is deprecated.*")
+            traced = torch.jit.trace(Exportable(module), module.export_inputs(batch), check_trace=False)
+            if optimize:
+                traced = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
+    finally:
+        module._jit_is_scripting = False
+    return traced

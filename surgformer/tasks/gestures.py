@@ -1,4 +1,5 @@
-"""What the two gesture tasks share: accuracy, whole-trial labels and their plots, the majority baseline."""
+"""What the two gesture tasks share: whole-trial labels and their plots, the majority baseline, segmental
+metrics' names, and how labels at the model's rate become 30 Hz frames and window accuracies."""
 
 from __future__ import annotations
 
@@ -6,10 +7,8 @@ import json
 
 import numpy as np
 import torch
-from torchmetrics import MeanMetric
-from torchmetrics.classification import MulticlassAccuracy
 
-from surgformer import plots, segmental
+from surgformer import plots
 from surgformer.tasks.base import TaskModule
 
 SEGMENTAL = ("frame_acc", "edit", "f1@10", "f1@25", "f1@50")
@@ -33,14 +32,6 @@ def window_accuracy(correct: np.ndarray, past: int, obs: int) -> tuple[float, in
 
 
 class GestureTask(TaskModule):
-    FIRST_OUTPUT = 0  # window models: output step 0 lies this many samples after the window's first observed one
-
-    def make_metrics(self):
-        if self.whole_trial:  # window accuracy and frame accuracy at 30 Hz, computed per trial
-            return {"acc": MeanMetric(), "frame_acc": MeanMetric()}
-        # equal-length windows: micro accuracy over all steps == mean over windows of per-window accuracy
-        return {"acc": MulticlassAccuracy(self.n_classes, average="micro")}
-
     def segmental_headline(self) -> list[str]:
         return [f"test/trial/{mode}/{k}" for mode in ("online", "offline") for k in SEGMENTAL]
 
@@ -48,7 +39,11 @@ class GestureTask(TaskModule):
         return int(np.bincount(dm.seqs.labels[dm.split_frames("train")], minlength=self.n_classes).argmax())
 
     def trial_labels(self, dm) -> dict[str, dict]:
-        """{trial name: {labelling: labels [frames], ..., "true": labels, "metrics": {...}}} of the test trials."""
+        """{trial name: {labelling: labels [frames], ..., "ground truth": labels, "metrics": {...}, "hz"}} of the
+        test trials (the regime knows how its outputs become per-trial labels)."""
+        raise NotImplementedError
+
+    def timeline_title(self) -> str:
         raise NotImplementedError
 
     def analyse(self, dm, out):
@@ -62,16 +57,6 @@ class GestureTask(TaskModule):
             figures[f"test/{self.NAME}_{name}"] = plots.gesture_timeline(shown, tr["hz"], f"{name}: {what}")
         (out / "trials.json").write_text(json.dumps({n: tr["metrics"] for n, tr in trials.items()}, indent=2))
         return metrics, figures
-
-    def timeline_title(self) -> str:
-        raise NotImplementedError
-
-    def window_trial_labels(self, dm) -> dict[str, dict]:
-        """Window models: online (window ending at each frame) and offline (windows averaged) labels per trial,
-        at the model's rate."""
-        trials, _ = segmental.whole_trials(self.test_outputs(), dm.seqs, self.FIRST_OUTPUT)
-        return {name: {"online": tr["online"], "offline": tr["offline"], "ground truth": tr["true"],
-                       "metrics": tr["metrics"], "hz": dm.hz} for name, tr in trials.items()}
 
 
 def class_probabilities(y: torch.Tensor) -> torch.Tensor:

@@ -1,6 +1,6 @@
 # @package _global_
 # Optuna (TPE) over the same space as the grid, on the shuffled holdout split; direction from task.monitor_mode.
-#   python train.py +hparams_search=optuna task=gesture_pred hydra.sweeper.n_trials=20
+#   python train.py sweep=optuna task=gesture_pred hydra.sweeper.n_trials=20
 defaults:
   - override /cv: holdout
   - override /model: transformer   # the paper's grid is over its window Transformer

@@ -1,7 +1,7 @@
 # @package _global_
 # Leave-one-supertrial-out as a multirun: one job per trial number present in the configured data (1..5 for
-# JIGSAWS). Beside +experiment=louo it separates "new trials of known surgeons" from "a new surgeon".
-#   python train.py -m +experiment=loso task=traj_pred
+# JIGSAWS). Beside sweep=louo it separates "new trials of known surgeons" from "a new surgeon".
+#   python train.py -m sweep=loso task=traj_pred
 defaults:
   - override /cv: loso
 hydra:

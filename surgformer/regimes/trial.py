@@ -1,0 +1,448 @@
+"""The whole-trial regime: a model that reads the trial so far (online, causal) or the whole trial (offline) and
+gives an output per frame (MS-TCN, the long-context Transformer, the trial LSTM).
+
+What differs from a window model lives here, in one place: padded and masked batches of whole trials
+(TrialDataModule), a constant learning rate, per-trial test outputs scored on the window models' windows,
+30 Hz labels, the cascade's per-frame forecasts and the streaming adapter (the model's own state, one step a
+sample). `TrialRegime` is the generic part; each task's trial class below holds how that task's inputs and
+outputs meet a per-frame model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torchmetrics import MeanMetric
+
+from surgformer import segmental
+from surgformer.data.datamodule import TrialDataModule
+from surgformer.errors import ConfigError
+from surgformer.metrics import trajectory_errors
+from surgformer.models import build_trial_model
+from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
+from surgformer.tasks.prediction import ContextState, GesturePrediction, futures, gesture_context, mixture_logprobs, pad
+from surgformer.tasks.recognition import GestureRecognition
+from surgformer.tasks.trajectory import TrajectoryPrediction, diff
+
+
+class TrialRegime:
+    """Mixed in before a task: the whole-trial model, its data, optimiser, kept outputs and streaming."""
+
+    REGIME = "trial"
+    REFINE = None  # what an MS-TCN refinement stage reads of the previous stage's output (None: the output)
+
+    def trial_dims(self) -> tuple[int, int]:
+        """Input and output width per frame."""
+        raise NotImplementedError
+
+    def build_net(self):
+        if self.ONLINE_ONLY and not self.model_cfg.get("causal", True):
+            raise ConfigError(f"{self.NAME} forecasts frames it has not seen: its whole-trial model must be "
+                              "causal (model.causal=true)")
+        d_in, d_out = self.trial_dims()
+        return build_trial_model(self.model_cfg, d_in, d_out, self.hz, self.REFINE)
+
+    def check_widths(self, d_enc: int, d_dec: int) -> None:
+        """task.d_enc / d_dec size the window Transformer's head-count grids; a whole-trial model has none."""
+
+    def make_datamodule(self, cv: dict, seed: int, **data):
+        return TrialDataModule(self.spec, cv=cv, seed=seed, **data)
+
+    def configure_optimizers(self):
+        o = self.optim  # few steps an epoch (a batch is a few trials): a constant rate, as MS-TCN
+        return torch.optim.Adam(self.parameters(), lr=o["lr"], betas=tuple(o["betas"]), eps=o["eps"],
+                                weight_decay=o["weight_decay"], foreach=True)
+
+    def keep_trials(self, stage: str, batch, **arrays) -> None:
+        """Each test trial's outputs [length, ...] (unpadded), kept as numpy per trial."""
+        if stage != "test":
+            return
+        for j, (trial, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
+            self.outputs[trial] = {k: v[j, :n].detach().cpu().numpy() for k, v in arrays.items()}
+
+    def test_outputs(self) -> dict:
+        return self.outputs
+
+    def trial_windows(self, n: int) -> np.ndarray:
+        """Index (at the model's rate) of the last observed sample of every window of one trial of n samples:
+        whole-trial outputs are scored on exactly the windows the window models see."""
+        s = self.spec
+        return np.arange(n - s.span + 1) + s.past + s.obs - 1
+
+    def stream_adapter(self, jit: bool = True, start_seed: int = 0):
+        return TrialAdapter(self)
+
+    def stream_frames(self, n: int, window_frames: int) -> int:
+        """Frames of an n-frame trial a latency benchmark streams: all (the work per frame must stay bounded)."""
+        return n
+
+
+class TrialAdapter:
+    """Streaming a whole-trial online model: its streaming state; one step per sample, from the trial's first."""
+
+    def __init__(self, module):
+        self.m = module
+        self.reset()
+
+    def reset(self) -> None:
+        self.state, self.task_state = self.m.net.stream_state(), {}
+
+    def step(self, k, p, gesture, future):
+        x = self.m.stream_frame_input(self.task_state, k, p, gesture, future)
+        return self.m.stream_output(self.m.net.stream_step(x, self.state), self.task_state)
+
+
+class TrialRecognition(TrialRegime, GestureRecognition):
+    """One label per frame from the trial so far (online) or the whole trial (offline); cross-entropy plus
+    MS-TCN's truncated smoothing loss (task.options.smoothing). Outputs are held to 30 Hz and scored on the
+    window models' windows."""
+
+    REFINE = staticmethod(class_probabilities)
+    TEST_TIME = {"filter": str, "filter_weight": float}
+
+    def trial_dims(self):
+        return self.n_feat, self.n_classes
+
+    def make_metrics(self):  # window accuracy and frame accuracy at 30 Hz, computed per trial
+        return {"acc": MeanMetric(), "frame_acc": MeanMetric()}
+
+    def loss(self, batch, outputs=None):
+        """Cross-entropy over real frames plus MS-TCN's truncated smoothing loss (tau 4), every stage."""
+        g, mask = batch["g"], batch["mask"]
+        outputs = outputs if outputs is not None else self.net(batch["k"], mask)
+        total = 0.0
+        pairs = mask[:, 1:] & mask[:, :-1]
+        for y in outputs:
+            total = total + F.cross_entropy(y[mask], g[mask])
+            if self.smoothing:
+                lp = y.log_softmax(-1)
+                d = (lp[:, 1:] - lp[:, :-1].detach()).pow(2).clamp(max=16.0).mean(-1)
+                total = total + self.smoothing * d[pairs].mean()
+        return total
+
+    def evaluate(self, batch, stage, batch_idx):
+        outputs = self.net(batch["k"], batch["mask"])
+        probs = outputs[-1].softmax(-1)
+        if self.filter == "hmm":
+            probs = probs.clone()
+            for j, n in enumerate(batch["length"].tolist()):
+                probs[j, :n] = self.hmm(outputs[-1][j, :n].log_softmax(-1)).exp()
+        m, step = self.metrics[stage], self.rate_step
+        for j, (n, true30) in enumerate(zip(batch["length"].tolist(), batch["g30"])):
+            labels = hold(probs[j, :n].argmax(-1).cpu().numpy(), step, len(true30))
+            correct = labels == true30
+            acc, windows = window_accuracy(correct, self.PAST, self.spec.obs * step)  # the 30 Hz windows
+            if windows:
+                m["acc"].update(torch.tensor(acc), windows)
+            m["frame_acc"].update(torch.tensor(correct.mean()), len(correct))
+        self.keep_trials(stage, batch, probs=probs)
+        return self.loss(batch, outputs)
+
+    def baselines(self, dm):
+        """Majority class of the training frames and the previous frame's true label (an oracle: it bounds a
+        teacher-forced decoder, not a model), on the 30 Hz windows the outputs are scored on."""
+        majority = np.bincount(np.concatenate([dm.data.trials[i].labels for i in dm.trial_split.train]),
+                               minlength=self.n_classes).argmax()
+        hits = {"majority": [], "previous_frame_teacher_forced": []}
+        for i in dm.trial_split.test:
+            y = dm.data.trials[i].labels
+            for name, guess in (("majority", np.full_like(y, majority)),
+                                ("previous_frame_teacher_forced", np.r_[y[:1], y[:-1]])):
+                hits[name].append(window_accuracy(guess == y, self.PAST, self.spec.obs * self.rate_step))
+        return {f"baseline/{k}/acc": float(sum(a * n for a, n in v) / max(1, sum(n for _, n in v)))
+                for k, v in hits.items()}
+
+    def online_labels(self, dm) -> dict[int, np.ndarray]:
+        """Each test trial's labels as known live (frame f from frames up to f), at the model's rate: what the
+        cascade feeds the next stage."""
+        if not self.net.causal:
+            raise ConfigError("the cascade needs an online recogniser (model.causal=true)")
+        return {t: v["probs"].argmax(-1) for t, v in self.test_outputs().items()}
+
+    def trial_labels(self, dm):
+        mode = "online" if self.net.causal else "offline"
+        out = {}
+        for t, v in sorted(self.test_outputs().items()):
+            true = dm.data.trials[t].labels
+            labels = hold(v["probs"].argmax(-1), self.rate_step, len(true))
+            metrics = {f"{mode}/{k}": val for k, val in segmental.trial_metrics(labels, true).items()}
+            out[dm.seqs.names[t]] = {mode: labels, "ground truth": true, "metrics": metrics, "hz": 30}
+        return out
+
+    def timeline_title(self) -> str:
+        return "recognition, " + ("online (frames up to each one)" if self.net.causal else "offline (whole trial)")
+
+    def export_inputs(self, batch=2):
+        return torch.randn(batch, self.spec.obs, self.n_feat), torch.ones(batch, self.spec.obs, dtype=torch.bool)
+
+    def export_forward(self, k, mask):
+        """(k [B,T,F], mask [B,T]) -> logits [B,T,16]."""
+        return self.net(k, mask)[-1]
+
+    def stream_frame_input(self, state, k, p, gesture=None, future=None):
+        return k[None]
+
+    def stream_output(self, y, state):
+        probs = y[0].softmax(-1)
+        if self.filter == "hmm":
+            probs = self.hmm(y[:1].log_softmax(-1), state)[0].exp()
+        return {"gesture": int(probs.argmax()), "probs": probs.numpy()}
+
+
+class TrialPrediction(TrialRegime, GesturePrediction):
+    """At every frame t, from the kinematics and the gestures of the trial so far (with how long the current
+    one has lasted, the one before it and the trial's progress), G[t+1..t+T_pred]; `head=auto` is the duration
+    head: for each future step, the chance that the current gesture has ended and which gesture comes next."""
+
+    TEST_TIME = {"switch_margin": float}
+
+    def __init__(self, head: str = "duration", **kw):
+        super().__init__(head="duration" if head == "auto" else head, **kw)
+
+    def trial_dims(self):
+        P, C = self.spec.pred, self.n_classes
+        return self.n_feat + 2 * C + 2, (P + C if self.head == "duration" else P * C)
+
+    def make_metrics(self):
+        return {"acc": MeanMetric()}
+
+    def trial_logprobs(self, batch, g: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """log-probabilities [B,T,T_pred,C] of every stage, from current gestures g (default: the batch's)."""
+        g = batch["g"] if g is None else g
+        x = torch.cat([batch["k"], gesture_context(g, batch["start"], self.hz, self.n_classes)], -1)
+        return [self.logprobs(y, g) for y in self.net(x, batch["mask"])]
+
+    def logprobs(self, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        P = self.spec.pred
+        if self.head == "duration":  # hold_prior: a learned offset that makes "the gesture goes on" the start
+            return mixture_logprobs(y if self.hold is None else torch.cat([y[..., :P] - self.hold, y[..., P:]], -1),
+                                    g, P)
+        logits = y.unflatten(-1, (P, self.n_classes))
+        if self.hold is not None:
+            logits = logits + self.hold * self.onehot(g)[..., None, :]
+        return logits.log_softmax(-1)
+
+    def scored(self, batch) -> torch.Tensor:
+        """[B,T]: the frames whose whole future lies in the trial (trained on; scored where a window ends)."""
+        T = batch["g"].shape[1]
+        return torch.arange(T, device=batch["g"].device)[None] + self.spec.pred < batch["length"][:, None]
+
+    def loss(self, batch, logps=None):
+        logps = logps if logps is not None else self.trial_logprobs(batch)
+        target, ok = futures(batch["g"], self.spec.pred), self.scored(batch)
+        return sum(-lp.gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for lp in logps)
+
+    def set_test_option(self, key: str, value: str) -> None:
+        value = self.TEST_TIME[key](value)
+        if not 0.0 <= value < 1.0:
+            raise ConfigError(f"switch_margin must be in [0, 1), got {value}")
+        self.switch_margin = value
+        self.hparams[key] = value
+
+    def decide(self, logp: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """The forecast distribution [..., T_pred, C] that labels are read from: with task.options.switch_margin
+        m, the current gesture's probability is raised by m (then renormalised), so a change is predicted only
+        where the model is that much surer of it than of the gesture going on (chosen on validation trials)."""
+        if not self.switch_margin:
+            return logp
+        p = logp.exp() + self.switch_margin * self.onehot(g)[..., None, :]
+        return (p / p.sum(-1, keepdim=True)).log()
+
+    def evaluate(self, batch, stage, batch_idx):
+        logps = self.trial_logprobs(batch)
+        decided = self.decide(logps[-1], batch["g"])
+        labels, target = decided.argmax(-1), futures(batch["g"], self.spec.pred)
+        for j, n in enumerate(batch["length"].tolist()):
+            t = self.trial_windows(n)
+            if len(t):
+                self.metrics[stage]["acc"].update((labels[j, t] == target[j, t]).float().mean(), len(t))
+        self.keep_trials(stage, batch, probs=decided.exp())
+        return self.loss(batch, logps)
+
+    def trial_labels(self, dm):
+        out = {}
+        for i, v in sorted(self.test_outputs().items()):
+            n = len(v["probs"])
+            t = self.trial_windows(n)
+            frames = t[:, None] + 1 + np.arange(self.spec.pred)
+            online, offline = segmental.frame_labels(frames, v["probs"][t], n)
+            true = dm.seqs.labels[dm.seqs.offsets[i]: dm.seqs.offsets[i + 1]]
+            m = {f"{mode}/{k}": val for mode, lab in (("online", online), ("offline", offline))
+                 for k, val in segmental.trial_metrics(lab, true).items()}
+            out[dm.seqs.names[i]] = {"online": online, "offline": offline, "ground truth": true, "metrics": m,
+                                     "hz": dm.hz}
+        return out
+
+    @torch.no_grad()
+    def forecast(self, dm, current: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """Each test trial's forecast [n, T_pred] at every sample that ends a window (its last observed one;
+        NONE elsewhere), fed the ground-truth current gestures (current=None) or `current` (per trial, labels at
+        this model's rate): a window whose observed samples lack an estimate (NONE) gets none."""
+        P, obs, none = self.spec.pred, self.spec.obs, segmental.NONE
+        out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), none) for i in dm.trial_split.test}
+        for batch in dm.test_dataloader():
+            g = batch["g"] if current is None else pad([current[int(tr)] for tr in batch["trial"]], none)
+            labels = self.decide(self.trial_logprobs(batch, g.clamp(min=0))[-1], g.clamp(min=0)).argmax(-1).numpy()
+            for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
+                known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs  # window all estimated
+                t = self.trial_windows(n)
+                t = t[known[t]]
+                out[tr][t] = labels[j, t]
+        return out
+
+    def export_inputs(self, batch=2):
+        return (torch.randn(batch, self.spec.obs, self.n_feat),
+                torch.randint(0, self.n_classes, (batch, self.spec.obs)),
+                torch.ones(batch, self.spec.obs, dtype=torch.bool))
+
+    def export_forward(self, k, g, mask):
+        """(k [B,T,F], g [B,T], mask [B,T]) -> log-probabilities [B,T,T_pred,16] of the frames each row's
+        forecast covers."""
+        batch = {"k": k, "mask": mask, "start": torch.zeros(len(k), dtype=torch.long)}
+        return self.trial_logprobs(batch, g)[-1]
+
+    def stream_frame_input(self, state, k, p, gesture=None, future=None):
+        if "context" not in state:
+            state["context"] = ContextState(self.hz, self.n_classes)
+        state["g"] = [int(gesture)]
+        return torch.cat([k, state["context"].step(int(gesture))])[None]
+
+    def stream_output(self, y, state):
+        g = torch.tensor(state["g"])
+        lp = self.decide(self.logprobs(y, g), g)[0]
+        return {"future_gestures": lp.argmax(-1).numpy(), "probs": lp.exp().numpy()}
+
+
+class TrialTrajectory(TrialRegime, TrajectoryPrediction):
+    """At every frame t, from the trial so far and the future gestures, the displacement over the next T_pred
+    samples. `relative`: positions (in the kinematics too) as per-frame displacements."""
+
+    def trial_dims(self):
+        P, C = self.spec.pred, self.n_classes
+        return self.n_feat + 6 + C + P * C, P * 6
+
+    def make_metrics(self):
+        return {}
+
+    def compute_metrics(self, stage):
+        kept = getattr(self, f"{stage}_paths", [])
+        if not kept:
+            return {}
+        pred, true = (torch.cat([k[i] for k in kept]) for i in (0, 1))
+        return trajectory_errors(pred, true, f"{stage}/")
+
+    def trial_inputs(self, batch, g_fut=None) -> torch.Tensor:
+        """[B,T,d_in]: kinematics (positions as per-frame displacements when relative), tooltip positions (the
+        same), the current gesture and the next T_pred gestures (ground truth unless g_fut [B,T,T_pred])."""
+        k, p, g = batch["k"], batch["p"], batch["g"]
+        if self.relative:
+            k = k.clone()
+            k[..., self.pos_feats] = diff(k[..., self.pos_feats]) * self.hz
+            p = diff(p) * self.hz
+        g_fut = futures(g, self.spec.pred) if g_fut is None else g_fut
+        return torch.cat([k, p, self.onehot(g), self.onehot(g_fut).flatten(2)], -1)
+
+    def trial_paths(self, batch, g_fut=None) -> list[torch.Tensor]:
+        """Predicted positions [B,T,T_pred,6] (normalised) of every stage."""
+        p = batch["p"]
+        before = torch.cat([p[:, :1], p[:, :-1]], 1)
+        base = p[:, :, None] + self.guess(p, before)
+        return [base + y.unflatten(-1, (self.spec.pred, 6)) for y in self.net(self.trial_inputs(batch, g_fut),
+                                                                              batch["mask"])]
+
+    def loss(self, batch, paths=None):
+        paths = paths if paths is not None else self.trial_paths(batch)
+        target = futures(batch["p"], self.spec.pred)
+        T = batch["p"].shape[1]
+        ok = torch.arange(T, device=target.device)[None] + self.spec.pred < batch["length"][:, None]
+        return sum(((y - target) ** 2).sum((2, 3))[ok].mean() for y in paths)
+
+    def on_validation_epoch_start(self):
+        self.val_paths = []
+
+    def on_test_epoch_start(self):
+        super().on_test_epoch_start()
+        self.test_paths = []
+
+    def evaluate(self, batch, stage, batch_idx):
+        paths = self.trial_paths(batch)
+        target = futures(batch["p"], self.spec.pred)
+        kept = self.val_paths if stage == "val" else self.test_paths
+        for j, n in enumerate(batch["length"].tolist()):
+            t = self.trial_windows(n)
+            kept.append((self.to_mm(paths[-1][j, t]).detach().cpu(), self.to_mm(target[j, t]).cpu()))
+        if stage == "test":
+            g_last = futures(batch["g"], self.spec.pred)[..., -1]
+            self.keep_trials(stage, batch, path=self.to_mm(paths[-1]), true=self.to_mm(target), gesture=g_last,
+                             held=self.to_mm(batch["p"]))
+        return self.loss(batch, paths)
+
+    def window_outputs(self) -> dict[str, np.ndarray]:
+        rows = {"trial": [], "t": [], "pred": [], "true": [], "gesture": [], "held": []}
+        for i, v in sorted(self.test_outputs().items()):
+            t = self.trial_windows(len(v["path"]))
+            rows["trial"].append(np.full(len(t), i))
+            rows["t"].append(t - self.spec.obs + 1)  # the window's first observed sample
+            rows["pred"].append(v["path"][t, -1])
+            rows["true"].append(v["true"][t, -1])
+            rows["gesture"].append(v["gesture"][t])
+            rows["held"].append(v["held"][t])
+        return {k: np.concatenate(v) for k, v in rows.items()}
+
+    @torch.no_grad()
+    def paths(self, dm, current: dict[int, np.ndarray] | None = None,
+              future: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """Each test trial's predicted path [n, T_pred, 6] in mm at every sample that ends a window (NaN
+        elsewhere), fed the ground truth (None) or the estimates: `current` labels per trial and `future`, the
+        forecast [n, T_pred] made at each sample (GesturePrediction.forecast); windows lacking one get none."""
+        P, obs = self.spec.pred, self.spec.obs
+        out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P, 6), np.nan)
+               for i in dm.trial_split.test}
+        for batch in dm.test_dataloader():
+            g, g_fut = batch["g"], None
+            if current is not None:
+                g = pad([current[int(tr)] for tr in batch["trial"]], segmental.NONE)
+                g_fut = torch.nn.utils.rnn.pad_sequence([torch.from_numpy(future[int(tr)]) for tr in batch["trial"]],
+                                                        batch_first=True, padding_value=segmental.NONE)
+            mm = self.to_mm(self.trial_paths(dict(batch, g=g.clamp(min=0)), None if g_fut is None else
+                                             g_fut.clamp(min=0))[-1]).numpy()
+            for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
+                t = self.trial_windows(n)
+                if g_fut is not None:
+                    known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs
+                    t = t[known[t] & (g_fut[j, t] >= 0).all(-1).numpy()]
+                out[tr][t] = mm[j, t]
+        return out
+
+    def export_inputs(self, batch=2):
+        s, c = self.spec, self.n_classes
+        return (torch.randn(batch, s.obs, self.n_feat), torch.randint(0, c, (batch, s.obs)),
+                torch.randn(batch, s.obs, 6), torch.ones(batch, s.obs, dtype=torch.bool))
+
+    def export_forward(self, k, g, p, mask):
+        """(k, g [B,T], p [B,T,6], mask [B,T]) -> [B,T,T_pred,6] mm, each frame's forecast (the future gestures
+        taken from g)."""
+        return self.to_mm(self.trial_paths({"k": k, "g": g, "p": p, "mask": mask})[-1])
+
+    def stream_frame_input(self, state, k, p, gesture=None, future=None):
+        fut = torch.as_tensor(np.asarray(future, dtype=np.int64))
+        if fut.shape != (self.spec.pred,):
+            raise ValueError(f"traj_pred needs {self.spec.pred} future gestures, got {tuple(fut.shape)}")
+        prev_k, prev_p = state.get("k", k), state.get("p", p)
+        state["k"], state["p"], state["before"] = k, p, prev_p
+        if self.relative:
+            k = k.clone()
+            k[self.pos_feats] = (k[self.pos_feats] - prev_k[self.pos_feats]) * self.hz
+            dp = (p - prev_p) * self.hz
+        else:
+            dp = p
+        return torch.cat([k, dp, self.eye[int(gesture)], self.eye[fut].flatten()])[None]
+
+    def stream_output(self, y, state):
+        p = state["p"]
+        path = p + self.guess(p, state["before"]) + y[0].unflatten(-1, (self.spec.pred, 6))
+        return {"future_positions_mm": self.to_mm(path).numpy()}
+
+
+MODULES = {c.NAME: c for c in (TrialRecognition, TrialPrediction, TrialTrajectory)}
