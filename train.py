@@ -1,16 +1,16 @@
 """Hydra entry point: `python train.py [overrides]`, `python train.py -m <sweeps>`."""
 
 import sys
-from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
 
+from surgformer import sweep
 from surgformer.config import implied_model, register_resolvers
+from surgformer.files import CONF
 from surgformer.sweep import run_job
 
 register_resolvers()
-CONF = Path(__file__).resolve().parent / "conf"
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
@@ -20,4 +20,9 @@ def main(cfg: DictConfig) -> float:
 
 if __name__ == "__main__":
     sys.argv[1:] = implied_model(sys.argv[1:], CONF)
-    main()
+    try:
+        main()
+    except SystemExit as e:  # Hydra exits 1 for its own config errors (an unknown key or option): those are 2
+        if e.code == 1 and not sweep.started:
+            raise SystemExit(sweep.EXIT_USAGE) from None
+        raise

@@ -15,6 +15,8 @@ defaults:
 
 seed: 42                     # null = random (recorded in metrics.json); 0 is a valid seed
 ckpt_path: null              # resume: ckpt_path=last hydra.run.dir=<the run's folder>, or a .ckpt path
+reuse: true                  # a re-run sweep reuses a job done on the same config, data and code; false: train
+                             # every job again (docs/sweeps.md)
 test_ckpt: last              # last (the paper: fixed epochs) | best (by task.monitor on the validation trials)
 optimized_metric: ${task.metric}   # what train() returns to sweepers
 

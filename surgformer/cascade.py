@@ -21,13 +21,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from surgformer.checkpoints import finished_runs, load_run
-from surgformer.evaluate import apply_options, run_test
+from surgformer.config import run_cli
+from surgformer.errors import ConfigError
+from surgformer.evaluate import apply_options, key_values, run_test
+from surgformer.files import atomic_write_text
 from surgformer.metrics import trajectory_errors
 from surgformer.tasks.gestures import hold
 from surgformer.tasks.trajectory import trivial_guesses
@@ -158,13 +162,15 @@ def _runs(folder: Path, task: str, where: str | None = None) -> dict[str, Path]:
             continue
         fold = str(rec["fold"])
         if fold in runs:
-            raise SystemExit(f"{folder} holds several {task} runs for fold {fold} ({runs[fold].name}, "
+            raise ConfigError(f"{folder} holds several {task} runs for fold {fold} ({runs[fold].name}, "
                              f"{run.name}): choose one configuration with --recog-where / --pred-where / "
                              "--traj-where key=value")
         runs[fold] = run
     if not runs:
-        raise FileNotFoundError(f"{folder}: no finished LOUO {task} run (metrics.json with a fold)"
-                                + (f" with {where}" if where else ""))
+        found = sorted({json.loads((r / "metrics.json").read_text()).get("task") for r in finished_runs(folder)})
+        raise ConfigError(f"{folder}: no finished LOUO {task} run (metrics.json with a fold)"
+                          + (f" with {where}" if where else "") + (f"; it holds {', '.join(map(str, found))} runs"
+                                                                   if found else ""))
     return runs
 
 
@@ -183,15 +189,14 @@ def main(argv=None) -> None:
                                                       "switch_margin=0.5 (chosen on validation trials)")
     p.add_argument("options", nargs="*", help="the recogniser's test-time decoding, e.g. beam=4 start=zeros")
     a = p.parse_intermixed_args(argv)
-    options = dict(o.split("=", 1) for o in a.options)
-    pred_options = dict(o.split("=", 1) for o in a.pred_options.split(",") if o)
+    options, pred_options = key_values(a.options), key_values(a.pred_options.split(","))
     stages = {"recog": _runs(a.recog, "gesture_recog", a.recog_where),
               "pred": _runs(a.pred, "gesture_pred", a.pred_where)}
     if a.traj:
         stages["traj"] = _runs(a.traj, "traj_pred", a.traj_where)
     folds = sorted(set.intersection(*(set(r) for r in stages.values())))
     if not folds:
-        raise SystemExit("no fold is present in every stage's runs")
+        raise ConfigError("no fold is present in every stage's runs")
     from surgformer.report import write_report
 
     records = []
@@ -210,14 +215,14 @@ def main(argv=None) -> None:
                   "predictor_options": pred_options,
                   "headline": [k for k in HEADLINE if k in metrics], "direction": "maximize",
                   "runs": {k: str(v[fold]) for k, v in stages.items()}}
-        (folder / "metrics.json").write_text(json.dumps(record, indent=2))
+        atomic_write_text(folder / "metrics.json", json.dumps(record, indent=2))
         records.append(record)
         print(fold, json.dumps({k: round(v, 4) for k, v in metrics.items()}))
     md, _ = write_report(a.out)
-    (Path(a.out) / "cascade.md").write_text(stage_table(records))
+    atomic_write_text(Path(a.out) / "cascade.md", stage_table(records))
     print(stage_table(records))
     print(f"written {md} and {Path(a.out) / 'cascade.md'}")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

@@ -10,14 +10,17 @@ import zipfile
 from pathlib import Path
 
 import torch
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 
+from surgformer.errors import ConfigError
+from surgformer.files import atomic_write
 from surgformer.models import model_class
 from surgformer.regimes import TASKS, make_module
 from surgformer.tasks import TaskModule
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot or must not be used here."""
+class CheckpointError(ConfigError):
+    """A checkpoint that cannot or must not be used here (exit 2, as any configuration error)."""
 
 
 def read_checkpoint(path: str | Path) -> dict:
@@ -56,11 +59,14 @@ def read_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
-def check_checkpoint_file(path: str | Path) -> None:
-    """Raise CheckpointError unless `path` is a readable Lightning checkpoint (before Lightning reads it)."""
+def check_checkpoint_file(path: str | Path) -> dict:
+    """The checkpoint's contents; CheckpointError unless `path` is a readable Lightning checkpoint (checked before
+    Lightning reads it: a plain torch file has no training state to resume)."""
     ckpt = read_checkpoint(path)
-    if "state_dict" not in ckpt:
-        raise CheckpointError(f"{path}: not a Lightning checkpoint (no state_dict)")
+    missing = [k for k in ("state_dict", "pytorch-lightning_version", "hyper_parameters") if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: not a Lightning checkpoint of a surgformer run (no {', '.join(missing)})")
+    return ckpt
 
 
 def load_module(path: str | Path, task: str | None = None, arm: str | None = None) -> TaskModule:
@@ -133,3 +139,13 @@ def load_run(run: str | Path):
                                   f"normalisation the checkpoint was trained with (data changed?)")
     module.fit_to(dm)  # the same training split: what the module takes from it, refitted (older checkpoints lack some)
     return module, rec, dm
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint writer, writing to a temporary file renamed over the checkpoint once complete: a
+    full disk or a kill mid-write leaves the previous last.ckpt whole and resumable."""
+
+    def save_checkpoint(self, checkpoint, path, storage_options=None):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(path, lambda tmp: super(AtomicCheckpointIO, self).save_checkpoint(checkpoint, tmp,
+                                                                                        storage_options))

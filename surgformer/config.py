@@ -12,15 +12,99 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from surgformer.data.datamodule import load_data
-from surgformer.data.jigsaws import feature_width
+from surgformer.data.jigsaws import DataError, feature_width
 from surgformer.data.windows import rate_step, samples
 from surgformer.errors import ConfigError
+from surgformer.files import CONF
+
+
+def user_error(e: BaseException) -> Exception | None:
+    """The configuration or data error behind `e`, if any: OmegaConf wraps what a resolver raises (`data.arm=both`
+    reaches the project's message as an InterpolationResolutionError)."""
+    while e is not None:
+        if isinstance(e, (ConfigError, DataError)):
+            return e
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def run_cli(main, argv=None) -> int:
+    """A command line's exit code: its own, or 2 with one line for a configuration, data, checkpoint or file
+    error (no traceback): the same contract as train.py."""
+    try:
+        return main(argv) or 0
+    except Exception as e:
+        err = user_error(e) or (e if isinstance(e, OSError) else None)
+        if err is None:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
 
 def check_root(data) -> None:
     if data.get("source") == "jigsaws" and not data.get("root"):
         raise ConfigError("data=jigsaws needs data.root=/path/to/JIGSAWS (the folder that holds <Task>/kinematics "
                           "and <Task>/transcriptions); without data=jigsaws the synthetic data is used")
+
+
+CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.features": ("group", "dipietro", "both"),
+           "data.source": ("synthetic", "jigsaws"), "cv.name": ("louo", "loso", "holdout")}
+RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "optim.lr": (1e-12, None),
+          "optim.lr_factor": (1e-12, None), "optim.weight_decay": (0.0, None), "optim.warmup": (1, None),
+          "cv.train_frac": (1e-9, 0.999)}
+
+
+def _reference(cfg: DictConfig) -> dict:
+    """The documented defaults of the configuration's chosen options, read from conf/: each key's type."""
+    def load(*parts):
+        path = CONF.joinpath(*parts)
+        return OmegaConf.to_container(OmegaConf.load(path)) if path.is_file() else {}
+
+    top = load("train.yaml")
+    task = load("task", f"{cfg.task.get('name')}.yaml")
+    return {**top, "data": load("data", "synthetic.yaml"), "model": load("model", f"{cfg.model.get('name')}.yaml"),
+            "cv": load("cv", f"{cfg.cv.get('name')}.yaml"), "trainer": load("trainer", "default.yaml"),
+            "task": task.get("task", {})}
+
+
+def check_types(cfg: DictConfig) -> None:
+    """Every value a user sets has its documented default's type (a boolean is true or false, a number is a
+    number), every enumerated key one of its values, every bounded number in range: else a ConfigError naming
+    the key, before anything is built or read. `model.causal=no` is an error, not a true string."""
+    ref = _reference(cfg)
+    given = {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k]) else cfg[k]
+             for k in ref if k in cfg and k not in ("paths", "hydra", "callbacks", "logger", "defaults")}
+
+    def walk(ref, val, key):
+        if isinstance(ref, dict) and isinstance(val, dict):
+            for k, r in ref.items():
+                if k in val and k not in ("defaults", "_target_"):
+                    walk(r, val[k], f"{key}.{k}" if key else k)
+            return
+        if ref is None or val is None or key == "cv.fold" or (isinstance(ref, str) and "${" in ref):  # free
+            return
+        if isinstance(ref, bool):
+            if not isinstance(val, bool):
+                raise ConfigError(f"{key} must be true or false, got {val!r}")
+        elif isinstance(ref, (int, float)):
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or (isinstance(ref, int) and
+                                                                                not isinstance(ref, bool)
+                                                                                and isinstance(val, float)
+                                                                                and key.startswith("data.")):
+                raise ConfigError(f"{key} must be a{' whole' if isinstance(ref, int) else ''} number, got {val!r}")
+        elif isinstance(ref, str) and not isinstance(val, str) and key not in ("trainer.accelerator",):
+            raise ConfigError(f"{key} must be a string (like {ref!r}), got {val!r}")
+
+    walk(ref, given, "")
+    for key, choices in CHOICES.items():
+        value = OmegaConf.select(cfg, key)
+        if value is not None and value not in choices:
+            raise ConfigError(f"{key} must be one of {', '.join(choices)}, got {value!r}")
+    for key, (lo, hi) in RANGES.items():
+        value = OmegaConf.select(cfg, key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and (
+                value < lo or (hi is not None and value > hi)):
+            raise ConfigError(f"{key} must be in [{lo:g}, {'inf' if hi is None else f'{hi:g}'}], got {value!r}")
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -55,9 +139,52 @@ def config_hash(cfg: DictConfig) -> str:
     OmegaConf.set_struct(cfg, False)
     cfg.paths = {"output_dir": "<job folder>"}  # what callbacks and loggers derive from it resolves the same
     c = OmegaConf.to_container(cfg, resolve=True)
-    c.pop("paths", None)
-    c.pop("ckpt_path", None)
+    for key in ("paths", "ckpt_path", "reuse"):
+        c.pop(key, None)
     return hashlib.sha1(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def data_fingerprint(data: DictConfig | dict) -> str:
+    """What the data is: the name, size and modification time of every file of the configured task folder (the
+    synthetic data's generated folder included). Removing a user's trials, or editing a file, changes it."""
+    d = OmegaConf.to_container(data, resolve=True) if isinstance(data, DictConfig) else dict(data)
+    check_root(d)
+    root = Path(d["root"]).expanduser() if d.get("root") else None
+    if root is None:
+        from surgformer.data.jigsaws import default_cache_dir
+        from surgformer.data.synthetic import ensure_synthetic
+
+        root = ensure_synthetic(d.get("cache_dir") or default_cache_dir(), task=d["task"], **(d.get("synthetic") or {}))
+    h = hashlib.sha1()
+    folder = root / d["task"]
+    for f in sorted(folder.rglob("*")) if folder.is_dir() else []:
+        try:
+            st = f.stat()
+        except OSError:  # a dangling link: the reader skips it, the fingerprint names it
+            h.update(f"{f.relative_to(folder)}:unreadable\n".encode())
+            continue
+        if f.is_file():
+            h.update(f"{f.relative_to(folder)}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def code_version() -> str:
+    """The package version and a hash of the source that trains and scores (surgformer/, less report/)."""
+    from surgformer import __version__
+
+    h = hashlib.sha1(__version__.encode())
+    pkg = Path(__file__).resolve().parent
+    for f in sorted(pkg.rglob("*.py")):
+        if "report" not in f.relative_to(pkg).parts:
+            h.update(f.read_bytes())
+    return f"{__version__}+{h.hexdigest()[:12]}"
+
+
+def reuse_key(cfg: DictConfig) -> dict[str, str]:
+    """What a re-run sweep compares before reusing an earlier job's result: the resolved config, the data it
+    reads and the code that trains it (all three in metrics.json)."""
+    return {"config_hash": config_hash(cfg), "data_fingerprint": data_fingerprint(cfg.data),
+            "code_version": code_version()}
 
 
 # ---------------------------------------------------------------- resolvers
@@ -117,7 +244,14 @@ def register_resolvers() -> None:
             OmegaConf.register_new_resolver(name, fn, use_cache=True)
 
 
-__all__ = ["check_config", "check_root", "config_hash", "register_resolvers"]
+__all__ = ["check_config", "check_root", "code_version", "config_hash", "data_fingerprint", "implied_model",
+           "register_resolvers", "reuse_key"]
+
+
+def _defaults(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    return [d for d in OmegaConf.to_container(OmegaConf.load(path)).get("defaults", []) if isinstance(d, dict)]
 
 
 def implied_model(args: list[str], conf: Path) -> list[str]:
@@ -132,10 +266,8 @@ def implied_model(args: list[str], conf: Path) -> list[str]:
                        for a in args):
         return args
     task = next((a.split("=", 1)[1] for a in args if a.startswith("task=")), None)
-    task = task or next(d["task"] for d in OmegaConf.load(conf / "train.yaml").defaults if isinstance(d, dict)
-                        and "task" in d)
-    path = conf / "task" / f"{task}.yaml"
-    defaults = OmegaConf.load(path).get("defaults", []) if path.is_file() else []
+    task = task or next(d["task"] for d in _defaults(conf / "train.yaml") if "task" in d)
+    defaults = _defaults(conf / "task" / f"{task}.yaml")
     default = next((d["override /model"] for d in defaults if "override /model" in d), "transformer")
     own = MODELS.get(default, Transformer).KEYS
     if all(k in own for k in keys) or not all(k in Transformer.KEYS for k in keys):

@@ -15,12 +15,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import lightning as L
 
 from surgformer.checkpoints import finished_runs, load_run
+from surgformer.config import run_cli
 from surgformer.errors import ConfigError
+from surgformer.files import atomic_write_text
+
+
+def key_values(items) -> dict[str, str]:
+    """key=value words -> {key: value}; a word without '=' is a ConfigError naming it."""
+    bad = [o for o in items if o and "=" not in o]
+    if bad:
+        raise ConfigError(f"{bad[0]!r}: test-time options are key=value (e.g. beam=4)")
+    return dict(o.split("=", 1) for o in items if o)
 
 
 def apply_options(module, options: dict[str, str]) -> None:
@@ -64,7 +75,7 @@ def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "te
         record["headline"].append("val/trial/segmental_mean")
         keys = [k for k in metrics if k.startswith("val/trial/")]  # one number to choose by: the whole-trial scores
         metrics["val/trial/segmental_mean"] = sum(metrics[k] for k in keys) / max(1, len(keys))
-    (out / "metrics.json").write_text(json.dumps(record, indent=2))
+    atomic_write_text(out / "metrics.json", json.dumps(record, indent=2))
     # the report groups folds by their overrides: the original ones, plus the test-time options
     hydra = out / ".hydra"
     hydra.mkdir(exist_ok=True)
@@ -85,10 +96,10 @@ def main(argv=None) -> None:
                    help="val: score the runs' validation trials (training users), to choose options without the "
                         "test user")
     a = p.parse_intermixed_args(argv)
-    options = dict(o.split("=", 1) for o in a.options)
+    options = key_values(a.options)
     runs = finished_runs(a.runs)
     if not runs:
-        raise SystemExit(f"{a.runs}: no finished run (metrics.json beside checkpoints/, or reused from one)")
+        raise ConfigError(f"{a.runs}: no finished run (metrics.json beside checkpoints/, or reused from one)")
     suffix = "".join(f",test.{k}={v}" for k, v in options.items())
     for run in runs:
         rec = evaluate_run(run, Path(a.out) / f"{run.name}{suffix}", options, a.split)
@@ -101,4 +112,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

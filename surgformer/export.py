@@ -7,11 +7,13 @@ The exported module takes normalised inputs, as the LightningModule does, and re
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import torch
 
 from surgformer.checkpoints import load_module
+from surgformer.config import run_cli
 from surgformer.tasks.base import Exportable, TaskModule, trace
 
 
@@ -39,4 +41,4 @@ __all__ = ["Exportable", "example_inputs", "export_torchscript", "trace"]
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

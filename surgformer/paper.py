@@ -2,8 +2,7 @@
 Suturing, LOUO, and the peers that paper and the kinematics-only literature report. Every figure is a Suturing
 LOUO mean: beside results on another task it is labelled as such."""
 
-from pathlib import Path
-
+from surgformer.files import CONF
 from surgformer.metrics import AXES
 
 # the paper's Transformer, (task, arm) -> {metric: value}
@@ -31,7 +30,6 @@ def paper_figures(task: str, arm: str) -> dict[str, float]:
 
 # each task's paper row (conf/experiment/paper_<row>.yaml holds its settings: read them, never restate them)
 PAPER_ROWS = {"gesture_recog": "recog_psm", "gesture_pred": "pred_psm", "traj_pred": "traj_psm"}
-CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
 def paper_setting(task: str) -> dict:

@@ -6,10 +6,12 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import random
 import sys
 import time
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import lightning as L
@@ -19,9 +21,11 @@ from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from surgformer.config import check_config, config_hash
+from surgformer.checkpoints import AtomicCheckpointIO, check_checkpoint_file
+from surgformer.config import check_config, check_types, reuse_key
 from surgformer.data.jigsaws import feature_width
 from surgformer.errors import ConfigError
+from surgformer.files import atomic_write_text
 from surgformer.regimes import make_module
 
 log = logging.getLogger("surgformer")
@@ -68,6 +72,7 @@ def build(cfg: DictConfig, seed: int):
     """The task's LightningModule for the configured model's regime (checked first: an unknown model key or a
     bad head count fails before any data is read) and its data module, set up, with what the module takes
     from the training split copied in."""
+    check_types(cfg)  # before anything is built: `model.causal=no` is an error, not a true string
     data = OmegaConf.to_container(cfg.data, resolve=True)
     module = make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True),
                          optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"], t_obs=data["t_obs"],
@@ -82,17 +87,83 @@ def build(cfg: DictConfig, seed: int):
     return module, dm
 
 
-def _resume_path(ckpt_path: str | None, ckpt_dir: Path) -> str | None:
+def _resume_path(ckpt_path: str | None, ckpt_dir: Path, module) -> str | None:
+    """The checkpoint to resume from, refused (one line, exit 2) unless it is a readable checkpoint of this very
+    configuration: another task, arm, rate, feature set or model would be recorded as a clean run of this one."""
     if ckpt_path is None:
         return None
     path = ckpt_dir / "last.ckpt" if ckpt_path == "last" else Path(ckpt_path)
     if not path.is_file():
-        raise FileNotFoundError(f"ckpt_path={ckpt_path}: no checkpoint at {path} (to resume a run, pass its "
-                                "folder as hydra.run.dir=<run dir> together with ckpt_path=last)")
-    from surgformer.checkpoints import check_checkpoint_file
+        raise ConfigError(f"ckpt_path={ckpt_path}: no checkpoint at {path} (to resume a run, pass its folder as "
+                          "hydra.run.dir=<run dir> together with ckpt_path=last)")
+    ckpt = check_checkpoint_file(path)
+    theirs = {"task": (ckpt.get("surgformer") or {}).get("task"), **ckpt.get("hyper_parameters", {})}
+    ours = {"task": module.NAME, **module.hparams}
+    def text(v):
+        return json.dumps(v, sort_keys=True, default=str)
 
-    check_checkpoint_file(path)
+    differ = [k for k in sorted(set(theirs) | set(ours))
+              if k not in RESUMABLE and text(theirs.get(k)) != text(ours.get(k))]
+    if differ:
+        shown = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in differ[:3])
+        raise ConfigError(f"ckpt_path={path} was trained with other settings ({shown}): resume with the run's own "
+                          "overrides, or train anew in another folder")
     return str(path)
+
+
+RESUMABLE = ("optim",)  # what may change on resume (a lower learning rate for the rest of the epochs)
+
+
+@contextmanager
+def run_folder(out: Path, resuming: bool):
+    """The run folder, held by a lock file while this run uses it: a folder in use by a live run is refused, and
+    so is a folder that holds a finished run unless resuming it (ckpt_path=last)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"hydra.run.dir={out}: cannot create the run folder ({e.strerror or e})") from None
+    if not is_rank_zero():  # DDP ranks 1.. share rank 0's folder and lock
+        yield out
+        return
+    lock = out / ".lock"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            break
+        except FileExistsError:
+            pid = _pid_in(lock)
+            if pid is not None and pid != os.getpid() and _alive(pid):
+                raise ConfigError(f"{out} is in use by a live run (process {pid}; {lock}): choose another "
+                                  "hydra.run.dir") from None
+            lock.unlink(missing_ok=True)  # a run that died without cleaning up
+    else:
+        raise ConfigError(f"{out}: cannot take the run folder's lock {lock}")
+    try:
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        if (out / "metrics.json").exists() and not resuming:
+            raise ConfigError(f"{out} holds a finished run (metrics.json): choose another hydra.run.dir, or add "
+                              "ckpt_path=last to resume it; nothing was written there")
+        yield out
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _pid_in(lock: Path) -> int | None:
+    try:
+        return int(lock.read_text().strip() or "x")
+    except (OSError, ValueError):
+        return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _callbacks_and_loggers(cfg: DictConfig, has_val: bool):
@@ -108,14 +179,24 @@ def train(cfg: DictConfig) -> float:
     metric_name = cfg.get("optimized_metric")
     if not metric_name:
         raise ConfigError("optimized_metric is not set: name the test metric that train() returns")
-    out = Path(cfg.paths.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_types(cfg)  # before any file is written
+    with run_folder(Path(cfg.paths.output_dir), cfg.get("ckpt_path") is not None) as out:
+        return _train(cfg, out, t0, metric_name)
+
+
+def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str) -> float:
     seed = cfg.seed if cfg.seed is not None else random.randrange(2**31)  # None = random, 0 is a seed
     L.seed_everything(seed, workers=True, verbose=False)
     if is_rank_zero():
         OmegaConf.save(cfg, out / "config.yaml", resolve=True)
 
     module, dm = build(cfg, seed)
+    data_issues = [str(i) for i in dm.data.issues if i.action != "note"]
+    fixed = {a: len({i.path for i in dm.data.issues if i.action == a}) for a in ("repaired", "skipped")}
+    if data_issues:
+        log.warning("data: %d files repaired, %d skipped: see metrics.json (data_issues) or python -m "
+                    "surgformer.data %s --task %s", fixed["repaired"], fixed["skipped"], dm.root or "(synthetic)",
+                    dm.task)
     log.info("%s on %s/%s (%s, %d Hz): %s; %s", cfg.task.name, dm.root or "synthetic", dm.task, dm.arm, dm.hz,
              dm.description, ", ".join(f"{k} {v}" for k, v in dm.sizes.items()))
     ckpt_dir = out / "checkpoints"
@@ -125,8 +206,12 @@ def train(cfg: DictConfig) -> float:
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     if trainer_cfg.get("enable_progress_bar") is None:  # auto: a bar on a terminal, one line an epoch in a file
         trainer_cfg["enable_progress_bar"] = sys.stderr.isatty()
-    trainer = instantiate(trainer_cfg, logger=loggers or False, callbacks=callbacks, default_root_dir=str(out))
-    resume = _resume_path(cfg.get("ckpt_path"), ckpt_dir)
+    trainer = instantiate(trainer_cfg, logger=loggers or False, callbacks=callbacks, default_root_dir=str(out),
+                          plugins=[AtomicCheckpointIO()])
+    resume = _resume_path(cfg.get("ckpt_path"), ckpt_dir, module)
+    if cfg.test_ckpt == "best" and not has_val:
+        log.warning("test_ckpt=best: this run has no validation trials (cv.val_frac=0), so nothing is best by "
+                    "them: the last epoch's weights are tested")
     try:  # Lightning turns SIGTERM (a scheduler's preemption, `kill`) into an exit that reads as success
         trainer.fit(module, datamodule=dm, ckpt_path=resume)
         if trainer.global_step == 0:
@@ -138,8 +223,9 @@ def train(cfg: DictConfig) -> float:
             val[cfg.task.monitor] = float(checkpoint.best_model_score)
         trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
     except SIGTERMException:
-        raise Interrupted(f"stopped by SIGTERM in epoch {trainer.current_epoch}: no result recorded; resume with "
-                          f"the same overrides plus hydra.run.dir={out} ckpt_path=last") from None
+        raise Interrupted(f"stopped by SIGTERM in epoch {trainer.current_epoch + 1} of {trainer.max_epochs}: no "
+                          f"result recorded; resume with the same overrides plus hydra.run.dir={out} "
+                          "ckpt_path=last") from None
 
     metrics = {**module.final_test_metrics, **module.baselines(dm)}
     if metric_name not in metrics:
@@ -167,15 +253,15 @@ def train(cfg: DictConfig) -> float:
         "split": dm.description, "seed": seed, "metrics": metrics,
         "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
         "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
-        "config_hash": config_hash(cfg), "model": cfg.model.get("name", "transformer"),
+        **reuse_key(cfg), "model": cfg.model.get("name", "transformer"),
         "regime": module.REGIME, "headline": module.headline(), "direction": cfg.task.direction,
-        "monitor": cfg.task.monitor, "validation": val,
+        "monitor": cfg.task.monitor, "validation": val, "data_issues": data_issues,
     }
     bad = sorted(k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)
                  and k.startswith("test/") and k in record["headline"])
     if bad:
         raise FloatingPointError(f"test metrics {bad} are not finite: the model's outputs are NaN/inf")
-    (out / "metrics.json").write_text(json.dumps(record, indent=2))
+    atomic_write_text(out / "metrics.json", json.dumps(record, indent=2))
     log.debug("test metrics: %s", json.dumps({k: round(v, 4) for k, v in metrics.items()
                                               if "by_gesture" not in k}))
     print(summary(record, out))  # the console's last lines

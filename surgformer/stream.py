@@ -29,7 +29,8 @@ import numpy as np
 import torch
 
 from surgformer.checkpoints import CheckpointError, load_module
-from surgformer.data.jigsaws import ARMS, FLOAT32_MAX, N_COLS, parse_transcription
+from surgformer.config import run_cli
+from surgformer.data.jigsaws import ARMS, FLOAT32_MAX, N_COLS, DataError, parse_transcription
 from surgformer.regimes import TASKS
 from surgformer.tasks import TaskModule
 
@@ -124,6 +125,8 @@ class Pipeline:
 
 # ---------------------------------------------------------------- replay CLI
 
+SHOWN = 5  # problems printed one by one before the rest are counted
+
 def _rows(lines: list[bytes]):
     """(line number, frame or FrameError) for every row: each line is a frame, as in the reader."""
     for no, raw in enumerate(lines, start=1):
@@ -139,10 +142,18 @@ def replay(args) -> int:
     while lines and not lines[-1].strip():
         lines.pop()  # trailing blank lines are not rows
     labels = None
+    for flag, need in (("recognizer", "gesture"), ("predictor", "future")):
+        if getattr(args, flag) and need not in s.needs:
+            raise CheckpointError(f"--{flag}: {s.task} reads kinematics only; it takes no {need} estimates")
     if args.transcription:
-        labels, issues = parse_transcription(args.transcription, Path(args.transcription).read_text(), len(lines))
-        for i in issues:
+        labels, issues = parse_transcription(args.transcription,
+                                             Path(args.transcription).read_text(errors="replace"), len(lines))
+        for i in issues[:SHOWN]:
             print(f"warning: {i}", file=sys.stderr)
+        if len(issues) > SHOWN:
+            print(f"warning: ... and {len(issues) - SHOWN} more problems in {args.transcription}", file=sys.stderr)
+        if not labels.any():
+            raise DataError(f"{args.transcription}: no usable transcription line (expected 'start end G<k>')")
     recog = Streamer.from_checkpoint(args.recognizer, "gesture_recog", s.arm) if args.recognizer else None
     pred = Streamer.from_checkpoint(args.predictor, "gesture_pred", s.arm) if args.predictor else None
     if "gesture" in s.needs and labels is None and recog is None:
@@ -182,7 +193,8 @@ def _replay(args, s, lines, labels, recog, pred, out_file) -> int:
                 future = labels[np.minimum(idx, len(labels) - 1)]
         if not ok:
             bad += 1
-            print(f"{args.replay}:{line}: bad frame skipped: {x}", file=sys.stderr)
+            if bad <= SHOWN:  # the first few, then one count (as the reader summarises)
+                print(f"{args.replay}:{line}: bad frame skipped: {x}", file=sys.stderr)
             s.gap(gesture=current, future=future)
             continue
         out = s.step(x, gesture=current, future=future)
@@ -196,6 +208,8 @@ def _replay(args, s, lines, labels, recog, pred, out_file) -> int:
         elif not args.quiet:
             print(f"frame {frame_no}: {text} ({ms:.2f} ms)")
     n = len(lines)
+    if bad > SHOWN:
+        print(f"{args.replay}: ... and {bad - SHOWN} more bad frames skipped", file=sys.stderr)
     lat = np.array(latencies) if latencies else np.array([math.nan])
     print(f"{n} frames, {len(latencies)} outputs, {bad} bad frames skipped; latency per output "
           f"p50 {np.percentile(lat, 50):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms")
@@ -220,12 +234,8 @@ def main(argv=None) -> int:
     p.add_argument("--quiet", action="store_true", help="print the summary only")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    try:
-        return replay(a)
-    except (CheckpointError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return replay(a)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_cli(main))

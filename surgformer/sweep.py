@@ -18,13 +18,13 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from surgformer.config import config_hash
-from surgformer.data.jigsaws import DataError
-from surgformer.errors import ConfigError
+from surgformer.config import reuse_key, user_error
+from surgformer.files import atomic_write_text
 from surgformer.run import Interrupted, train
 
 log = logging.getLogger("surgformer")
 EXIT_USAGE = 2
+started = False  # set once Hydra has composed a config and handed it over: an exit 1 before is Hydra's config error
 
 
 def run_job(cfg: DictConfig) -> float:
@@ -32,24 +32,28 @@ def run_job(cfg: DictConfig) -> float:
     multirun a job whose resolved config already has a result under the multirun root is not trained again, an
     invalid configuration is skipped and a crash is recorded (skipped.json / failed.json in the job folder), so
     the other jobs go on and the sweep report lists them; a SIGTERM ends the whole sweep (exit 143)."""
+    global started
+    started = True
     hc = HydraConfig.get()
     if hc.mode != RunMode.MULTIRUN:
         try:
             return train(cfg)
-        except (ConfigError, DataError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            raise SystemExit(EXIT_USAGE) from None
         except Interrupted as e:
             print(f"surgformer: {e}", file=sys.stderr)
             raise
+        except Exception as e:
+            if (err := user_error(e)) is None:
+                raise
+            print(f"error: {err}", file=sys.stderr)
+            raise SystemExit(EXIT_USAGE) from None
     _ddp_ranks_run_this_job()
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    done = find_done(out.parent.parent, config_hash(cfg))  # <multirun root>/<sweep>/<job>
+    done = find_done(out.parent.parent, reuse_key(cfg)) if cfg.get("reuse", True) else None  # <root>/<sweep>/<job>
     if done is not None:
         record = json.loads(done.read_text())
         if done.parent.resolve() != out.resolve():  # never overwrite the record that is reused
-            (out / "metrics.json").write_text(json.dumps({**record, "reused_from": str(done.parent)}, indent=2))
+            atomic_write_text(out / "metrics.json", json.dumps({**record, "reused_from": str(done.parent)}, indent=2))
         log.info("already done in %s: not trained again", done.parent)
         return record["metrics"][cfg.optimized_metric]
     for stale in ("failed.json", "skipped.json"):  # this attempt replaces an earlier one's verdict
@@ -61,10 +65,11 @@ def run_job(cfg: DictConfig) -> float:
         (out / "failed.json").write_text(json.dumps({"error": str(e), "interrupted": True}, indent=2))
         print(f"surgformer: {e}", file=sys.stderr)
         raise
-    except ConfigError as e:  # e.g. a grid point whose head count does not divide its width
-        (out / "skipped.json").write_text(json.dumps({"reason": f"invalid configuration: {e}"}, indent=2))
-        log.error("skipped, invalid configuration: %s", e)
     except Exception as e:  # noqa: BLE001 - one job's crash must not end the sweep
+        if (err := user_error(e)) is not None:  # e.g. a grid point whose head count does not divide its width
+            (out / "skipped.json").write_text(json.dumps({"reason": f"invalid configuration: {err}"}, indent=2))
+            log.error("skipped, invalid configuration: %s", err)
+            return float("nan")
         (out / "failed.json").write_text(json.dumps({"error": f"{type(e).__name__}: {e}",
                                                      "traceback": traceback.format_exc()}, indent=2))
         log.exception("job failed")
@@ -93,14 +98,15 @@ def _ddp_ranks_run_this_job() -> None:
     fabric_launcher._hydra_subprocess_cmd = trainer_launcher._hydra_subprocess_cmd = command
 
 
-def find_done(root: Path, key: str) -> Path | None:
-    """The metrics.json of an original (trained, not reused) run of this config under the multirun root."""
+def find_done(root: Path, key: dict[str, str]) -> Path | None:
+    """The metrics.json of an original (trained, not reused) run of this config, on the same data with the same
+    code (`reuse_key`), under the multirun root."""
     for path in sorted(root.glob("*/*/metrics.json")):
         try:
             record = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
-        if isinstance(record, dict) and record.get("config_hash") == key and "reused_from" not in record:
+        if isinstance(record, dict) and all(record.get(k) == v for k, v in key.items()) and "reused_from" not in record:
             return path
     return None
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -11,6 +12,11 @@ from hydra import compose, initialize_config_dir
 from surgformer.config import register_resolvers
 
 register_resolvers()  # what train.py does before composing: the tests compose configs themselves
+if os.environ.get("PYTEST_XDIST_WORKER"):  # `make test` runs two workers on two cores: one thread each, and so
+    import torch  # do the trainings they start as subprocesses (they inherit the environment)
+
+    os.environ["OMP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data" / "jigsaws"

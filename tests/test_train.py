@@ -149,7 +149,7 @@ def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
 
 
 def test_resume_without_checkpoint_is_clear(tmp_path):
-    with pytest.raises(FileNotFoundError, match="hydra.run.dir"):
+    with pytest.raises(ConfigError, match="hydra.run.dir"):
         training.train(_cfg(tmp_path, "ckpt_path=last", "trainer.max_epochs=1"))
 
 

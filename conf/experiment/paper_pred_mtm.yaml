@@ -5,7 +5,7 @@
 # (or: make reproduce DATA=/path/to/JIGSAWS TASK=Suturing, which runs all five rows and writes the paper's tables)
 defaults:
   - override /task: gesture_pred
-  - override /model: transformer
+  - override /model: transformer_pred
   - override /sweep: louo
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
@@ -13,10 +13,6 @@ data:
   arm: mtm
   hz: 10
   features: group            # the 38 columns of the arm group
-model:
-  N: 4
-  h_enc: 1
-  h_dec: 4
 trainer:
   max_epochs: 40
 task:

@@ -5,7 +5,7 @@
 # (or: make reproduce DATA=/path/to/JIGSAWS TASK=Suturing, which runs all five rows and writes the paper's tables)
 defaults:
   - override /task: gesture_recog
-  - override /model: transformer
+  - override /model: transformer_recog
   - override /sweep: louo
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
@@ -14,10 +14,6 @@ data:
   arm: psm
   hz: 30
   features: group            # the 38 columns of the arm group
-model:
-  N: 1
-  h_enc: 1
-  h_dec: 1
 trainer:
   max_epochs: 15
 task:

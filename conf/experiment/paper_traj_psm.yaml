@@ -5,7 +5,7 @@
 # (or: make reproduce DATA=/path/to/JIGSAWS TASK=Suturing, which runs all five rows and writes the paper's tables)
 defaults:
   - override /task: traj_pred
-  - override /model: transformer
+  - override /model: transformer_traj
   - override /sweep: louo
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
@@ -13,10 +13,6 @@ data:
   arm: psm
   hz: 10
   features: group            # the 38 columns of the arm group
-model:
-  N: 1
-  h_enc: 6
-  h_dec: 11
 trainer:
   max_epochs: 50
 task:

@@ -5,14 +5,10 @@
 #   python train.py +experiment=window_pred [data=jigsaws data.root=... data.task=...]
 defaults:
   - override /task: gesture_pred
-  - override /model: transformer
+  - override /model: transformer_pred
 data:
   hz: 10
   features: group
-model:
-  N: 4
-  h_enc: 1
-  h_dec: 4
 trainer:
   max_epochs: 40
 task:

@@ -4,15 +4,11 @@
 #   python train.py +experiment=window_recog [data=jigsaws data.root=... data.task=...]
 defaults:
   - override /task: gesture_recog
-  - override /model: transformer
+  - override /model: transformer_recog
 data:
   augment: {rotate_deg: 0.0, scale: 0.0, time_warp: 0.0}   # whole-trial models only
   hz: 30
   features: group
-model:
-  N: 1
-  h_enc: 1
-  h_dec: 1
 trainer:
   max_epochs: 15
 task:

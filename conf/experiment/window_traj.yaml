@@ -6,15 +6,11 @@
 #   python train.py +experiment=window_traj [data=jigsaws data.root=... data.task=...]
 defaults:
   - override /task: traj_pred
-  - override /model: transformer
+  - override /model: transformer_traj
 data:
   arm: psm
   hz: 10
   features: group
-model:
-  N: 1
-  h_enc: 6
-  h_dec: 11
 trainer:
   max_epochs: 50
 task:

@@ -12,6 +12,7 @@ rest of the task is still loaded, and `TaskData.summary()` says what was used, r
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -22,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from surgformer.files import atomic_write_text
 
 N_COLS = 76
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -166,6 +169,10 @@ def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> 
         if not any(i.line is not None and start + 1 <= i.line <= end + 1 for i in issues):
             what = "value beyond float32's range (|x| > 3.4e38)" if huge[start].any() else "non-finite value (NaN/inf)"
             issues.append(Issue(path, start + 1, _rows(start, end) + what, "repaired"))
+    if bad.all():  # whatever max_bad_fraction allows: nothing to interpolate from
+        first = issues[0]
+        raise DataError(f"{path}: no usable row ({len(arr)} rows, none of {N_COLS} finite numbers); first at line "
+                        f"{first.line}: {first.message}")
     if bad.any():
         if bad.mean() > max_bad_fraction:
             first = issues[0]
@@ -331,7 +338,8 @@ def _load_kinematics_cached(path: Path, cache: Path | None, max_bad_fraction: fl
         tmp = cache / f".{key}.{os.getpid()}.tmp.npy"
         np.save(tmp, arr)
         os.replace(tmp, npy)
-        meta.write_text(json.dumps([{"line": i.line, "message": i.message, "action": i.action} for i in issues]))
+        atomic_write_text(meta, json.dumps([{"line": i.line, "message": i.message, "action": i.action}
+                                            for i in issues]))
     except OSError as e:
         warnings.warn(f"surgformer: cannot write parse cache {cache}: {e}", stacklevel=2)
     return arr, issues
@@ -358,6 +366,9 @@ def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike |
     def names(folder: Path) -> dict[str, Path]:
         out = {}
         for p in sorted(folder.iterdir()):
+            if not p.is_file() or not os.access(p, os.R_OK):  # a dangling or looping link, a folder, no permission
+                issues.append(Issue(str(p), None, "not a readable regular file (" + _what(p) + ")", "skipped"))
+                continue
             m = _NAME.match(p.name)
             if m and m.group("task") == task:
                 out[p.stem] = p
@@ -382,6 +393,9 @@ def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike |
     for name, path in kin_files.items():
         try:
             kin, kin_issues = _load_kinematics_cached(path, cache, max_bad_fraction)
+        except OSError as e:  # unreadable after the listing (removed, permissions changed)
+            issues.append(Issue(str(path), None, f"cannot be read: {e.strerror or e}", "skipped"))
+            continue
         except DataError as e:  # the message names the file; the issue names it again, without nested tags
             issues.append(Issue(str(path), None, str(e).removeprefix(f"{path}: "), "skipped"))
             continue
@@ -410,6 +424,19 @@ def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike |
     data = TaskData(root, task, trials, unlabelled, issues)
     _check_official_split(data)
     return data
+
+
+def _what(p: Path) -> str:
+    if p.is_symlink():
+        try:
+            p.resolve(strict=True)
+        except (RuntimeError, OSError) as e:  # Python < 3.13 says RuntimeError for a loop, later ELOOP
+            if isinstance(e, RuntimeError) or e.errno == errno.ELOOP:
+                return "a symbolic link that loops"
+            return f"a symbolic link to {os.readlink(p)}, which does not exist"
+    if p.is_dir():
+        return "a folder"
+    return "no read permission" if p.exists() else "gone"
 
 
 def _check_official_split(data: TaskData) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from surgformer import paper
+from surgformer.files import atomic_write_text
 from surgformer.metrics import AXES
 from surgformer.report.aggregate import aggregate
 from surgformer.report.collect import collect
@@ -93,5 +94,5 @@ def paper_tables(out_dir: str | Path) -> Path:
                       f"{r['mean'].get('baseline/constant_position/fde', float('nan')):.2f} mm, damped constant "
                       f"velocity {r['mean'].get('baseline/damped_velocity/fde', float('nan')):.2f} mm."]
     path = out_dir / "paper_tables.md"
-    path.write_text("\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path

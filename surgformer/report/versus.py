@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from surgformer.files import atomic_write_text
 from surgformer.report.render import short_names
 
 
@@ -64,5 +65,5 @@ def write_versus(sweep_dir: str | Path, key: str) -> Path:
     stem = f"versus_{key.replace('.', '_')}"
     fig.savefig(sweep_dir / f"{stem}.png", dpi=120)
     md = sweep_dir / f"{stem}.md"
-    md.write_text("\n".join(lines + [f"![against {key}]({stem}.png)", ""]))
+    atomic_write_text(md, "\n".join(lines + [f"![against {key}]({stem}.png)", ""]))
     return md

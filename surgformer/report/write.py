@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from surgformer.files import atomic_write_text
 from surgformer.report.aggregate import aggregate
 from surgformer.report.collect import collect
 from surgformer.report.render import markdown, plot_by_gesture, side_by_side, write_csv
@@ -16,7 +17,7 @@ def write_report(sweep_dir: str | Path) -> tuple[Path, Path]:
     jobs = collect(sweep_dir)
     rows = aggregate(jobs)
     md, csv_path = sweep_dir / "report.md", sweep_dir / "report.csv"
-    md.write_text(markdown(sweep_dir, jobs, rows))
+    atomic_write_text(md, markdown(sweep_dir, jobs, rows))
     plot_by_gesture(sweep_dir, rows)
     write_csv(csv_path, jobs, rows)
     return md, csv_path

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from surgformer import plots
+from surgformer.files import atomic_write_text
 from surgformer.tasks.base import TaskModule
 
 SEGMENTAL = ("frame_acc", "edit", "f1@10", "f1@25", "f1@50")
@@ -55,7 +56,7 @@ class GestureTask(TaskModule):
         for name, tr in trials.items():
             shown = {k: v for k, v in tr.items() if k not in ("metrics", "hz")}
             figures[f"test/{self.NAME}_{name}"] = plots.gesture_timeline(shown, tr["hz"], f"{name}: {what}")
-        (out / "trials.json").write_text(json.dumps({n: tr["metrics"] for n, tr in trials.items()}, indent=2))
+        atomic_write_text(out / "trials.json", json.dumps({n: tr["metrics"] for n, tr in trials.items()}, indent=2))
         return metrics, figures
 
 

@@ -1,4 +1,4 @@
-# SLURM through hydra-submitit-launcher: python train.py -m hydra/launcher=slurm +experiment=louo task=gesture_pred
+# SLURM through hydra-submitit-launcher: python train.py -m hydra/launcher=slurm sweep=louo task=gesture_pred
 # Each job is one sbatch job; keys are submitit's (see hydra-submitit-launcher's docs).
 defaults:
   - submitit_slurm
