@@ -71,9 +71,6 @@ def check_types(cfg: DictConfig) -> None:
     """Every value a user sets has its documented default's type (a boolean is true or false, a number is a
     number), every enumerated key one of its values, every bounded number in range: else a ConfigError naming
     the key, before anything is built or read. `model.causal=no` is an error, not a true string."""
-    ref = _reference(cfg)
-    given = {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k]) else cfg[k]
-             for k in ref if k in cfg and k not in ("paths", "hydra", "callbacks", "logger", "defaults")}
 
     def walk(ref, val, key):
         if isinstance(ref, dict) and isinstance(val, dict):
@@ -83,7 +80,11 @@ def check_types(cfg: DictConfig) -> None:
             return
         if ref is None or val is None or key == "cv.fold" or (isinstance(ref, str) and "${" in ref):  # free
             return
-        if isinstance(ref, bool):
+        if isinstance(ref, list):
+            if not isinstance(val, list) or len(val) != len(ref) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in val):
+                raise ConfigError(f"{key} must be a list of {len(ref)} numbers (like {ref}), got {val!r}")
+        elif isinstance(ref, bool):
             if not isinstance(val, bool):
                 raise ConfigError(f"{key} must be true or false, got {val!r}")
         elif isinstance(ref, (int, float)):
@@ -95,7 +96,6 @@ def check_types(cfg: DictConfig) -> None:
         elif isinstance(ref, str) and not isinstance(val, str) and key not in ("trainer.accelerator",):
             raise ConfigError(f"{key} must be a string (like {ref!r}), got {val!r}")
 
-    walk(ref, given, "")
     for key, choices in CHOICES.items():
         value = OmegaConf.select(cfg, key)
         if value is not None and value not in choices:
@@ -106,6 +106,15 @@ def check_types(cfg: DictConfig) -> None:
                 value < lo or (hi is not None and value > hi)):
             raise ConfigError(f"{key} must be in [{lo:g}, {'inf' if hi is None else f'{hi:g}'}], got {value!r}")
 
+    ref = _reference(cfg)
+    try:
+        given = {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k]) else cfg[k]
+                 for k in ref if k in cfg and k not in ("paths", "hydra", "callbacks", "logger", "defaults")}
+    except Exception as e:  # a resolver's own error (an unknown arm) arrives wrapped by OmegaConf
+        if (err := user_error(e)) is None:
+            raise
+        raise err from None
+    walk(ref, given, "")
 
 def check_config(cfg: DictConfig) -> None:
     """Values that would otherwise fail deep inside torch after the data has loaded, each named by its key."""

@@ -17,8 +17,8 @@ from tests.conftest import CONF, REPO, TINY, compose_cfg
 
 PKG = REPO / "surgformer"
 # lower layers first: a module may import its own layer and the layers before it, never one after it
-LAYERS = [("errors", "files"), ("data", "metrics", "segmental", "plots", "paper"), ("models",), ("tasks",), ("regimes",),
-          ("config", "checkpoints", "export", "callbacks"),
+LAYERS = [("errors", "files"), ("data", "metrics", "segmental", "plots", "paper"), ("models",), ("tasks",),
+          ("regimes",), ("config", "checkpoints", "export", "callbacks"),
           ("run", "evaluate", "stream", "cascade", "baselines", "report", "bench"), ("sweep",)]
 
 
@@ -77,7 +77,8 @@ def test_the_import_graph_has_no_circle_and_no_arrow_up():
 
 def test_the_regime_is_decided_in_the_regime_modules_only():
     hits = [f"{p.relative_to(REPO)}:{i}" for p in PKG.rglob("*.py") if "regimes" not in p.parts
-            for i, line in enumerate(p.read_text().splitlines(), 1) if "whole_trial" in line and "whole_trials" not in line]
+            for i, line in enumerate(p.read_text().splitlines(), 1)
+            if "whole_trial" in line and "whole_trials" not in line]
     assert len(hits) <= 5, hits
     assert all(len(p.read_text().splitlines()) < 250 for p in (PKG / "tasks").glob("*.py"))
 

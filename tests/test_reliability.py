@@ -1,0 +1,262 @@
+"""Issue 20, results that stay true when data, folders and disks change under them: one test per defect, on
+copies in tmp_path, and a property-based test of every key a user sets."""
+
+import errno
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import surgformer.run as training
+from surgformer.checkpoints import AtomicCheckpointIO, check_checkpoint_file
+from surgformer.config import check_types, reuse_key, run_cli
+from surgformer.data.jigsaws import load_task
+from surgformer.errors import ConfigError
+from surgformer.sweep import find_done
+from tests.conftest import CONF, REPO, TINY, compose_cfg
+
+FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
+ONE = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
+       "trainer.limit_train_batches=3", "trainer.limit_test_batches=2"]
+
+
+def _kin(root, task, name):
+    return root / task / "kinematics" / "AllGestures" / f"{name}.txt"
+
+
+# 1 a re-run sweep never reuses a result made on other data
+def test_the_reuse_key_changes_with_the_data(task_copy, tmp_path):
+    root, task, names = task_copy
+    cfg = compose_cfg("data=jigsaws", f"data.root={root}", f"data.task={task}")
+    job = tmp_path / "multirun" / "sweep" / "job"
+    job.mkdir(parents=True)
+    key = reuse_key(cfg)
+    (job / "metrics.json").write_text(json.dumps({**key, "metrics": {"test/acc": 0.5}}))
+    assert find_done(tmp_path / "multirun", reuse_key(cfg)) == job / "metrics.json"
+    _kin(root, task, names[-1]).unlink()  # one user's trial removed
+    assert reuse_key(cfg)["data_fingerprint"] != key["data_fingerprint"]
+    assert find_done(tmp_path / "multirun", reuse_key(cfg)) is None
+    assert set(key) == {"config_hash", "data_fingerprint", "code_version"}
+
+
+# 2 a boolean is true or false; an enumeration one of its values; a bounded number in range
+@pytest.mark.parametrize("override, key", [
+    ("model.causal=no", "model.causal"), ("model.causal=maybe", "model.causal"), ("test_ckpt=foo", "test_ckpt"),
+    ("data.max_bad_fraction=-1", "data.max_bad_fraction"), ("data.use_cache=yes", "data.use_cache"),
+    ("seed=abc", "seed"), ("data.hz=abc", "data.hz"), ("optim.lr=-1", "optim.lr"), ("data.arm=both", "data.arm"),
+    ("data.features=all", "data.features"), ("task.options.smoothing=abc", "task.options.smoothing"),
+])
+def test_a_value_of_the_wrong_kind_names_its_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        check_types(compose_cfg(override))
+
+
+# 3 a run into a finished run's folder, or into a folder a live run holds, is refused and writes nothing
+def test_a_finished_or_live_run_folder_is_refused(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_text("{}")
+    (run / "config.yaml").write_text("original\n")
+    with pytest.raises(ConfigError, match="holds a finished run"):
+        training.train(compose_cfg(*ONE, output_dir=run))
+    assert (run / "config.yaml").read_text() == "original\n" and not (run / ".lock").exists()
+    live = tmp_path / "live"
+    live.mkdir()
+    (live / ".lock").write_text(str(os.getppid()))  # a live process holds it
+    with pytest.raises(ConfigError, match="in use by a live run"):
+        training.train(compose_cfg(*ONE, output_dir=live))
+    assert not (live / "config.yaml").exists()
+
+
+def test_a_stale_lock_is_taken_over():
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    with training.run_folder(REPO / "outputs" / ".lock-test", False) as out:
+        pass
+    out.rmdir()
+    out.mkdir(parents=True)
+    (out / ".lock").write_text(dead.stdout.strip())
+    with training.run_folder(out, False):
+        assert (out / ".lock").read_text() == str(os.getpid())
+    assert not (out / ".lock").exists()
+    out.rmdir()
+
+
+# 4 links that lead nowhere (or in a circle) are reported and skipped; the rest loads
+def test_symlinks_that_lead_nowhere_are_skipped(task_copy):
+    root, task, names = task_copy
+    kin = root / task / "kinematics" / "AllGestures"
+    (kin / f"{task}_Z001.txt").symlink_to(kin / f"{task}_Z001.txt")  # a link to itself
+    (kin / f"{task}_Y001.txt").symlink_to(kin / "missing.txt")
+    data = load_task(root, task, use_cache=False)
+    assert sorted(t.name for t in data.trials) == sorted(names)
+    said = {os.path.basename(i.path): i.message for i in data.issues if i.action == "skipped"}
+    assert "loops" in said[f"{task}_Z001.txt"] and "does not exist" in said[f"{task}_Y001.txt"]
+
+
+# 5 a file with no usable row is skipped whatever data.max_bad_fraction allows
+def test_a_fully_unreadable_file_is_skipped_even_at_fraction_one(task_copy):
+    root, task, names = task_copy
+    _kin(root, task, names[0]).write_text("a b c\nnan\n" * 20)
+    data = load_task(root, task, use_cache=False, max_bad_fraction=1.0)
+    assert names[0] not in {t.name for t in data.trials} and len(data.trials) == len(names) - 1
+    assert any("no usable row" in i.message and i.action == "skipped" for i in data.issues)
+
+
+# 6 resuming from a checkpoint of another configuration is refused, naming both
+@pytest.mark.slow
+def test_resuming_another_configurations_checkpoint_is_refused(tmp_path):
+    training.train(compose_cfg(*ONE, "data.arm=mtm", output_dir=tmp_path))
+    (tmp_path / "metrics.json").unlink()  # as if stopped: keep its checkpoint
+    with pytest.raises(ConfigError, match="arm: 'mtm' there, 'psm' here"):
+        training.train(compose_cfg(*ONE, "data.arm=psm", "ckpt_path=last", output_dir=tmp_path))
+
+
+# 7 a full disk never leaves a truncated checkpoint: the previous one stays whole and resumable
+@pytest.mark.slow
+def test_a_full_disk_keeps_the_previous_last_checkpoint_resumable(tmp_path, monkeypatch):
+    import lightning.fabric.plugins.io.torch_io as torch_io
+
+    real, saves = torch_io._atomic_save, []
+
+    def full_disk(checkpoint, path):
+        saves.append("last" in str(path))
+        if sum(saves) > 1 and saves[-1]:  # the second epoch's last.ckpt: the disk is full halfway through
+            with open(path, "wb") as f:
+                f.write(b"PK\x03\x04 half")
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(checkpoint, path)
+
+    monkeypatch.setattr(torch_io, "_atomic_save", full_disk)
+    run = [*ONE, "trainer.max_epochs=2"]
+    with pytest.raises(OSError, match="No space left"):
+        training.train(compose_cfg(*run, output_dir=tmp_path))
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    assert check_checkpoint_file(last)["epoch"] == 0  # the first epoch's, whole
+    assert not [p for p in last.parent.iterdir() if p.name.endswith(".tmp")]
+    monkeypatch.setattr(torch_io, "_atomic_save", real)
+    training.train(compose_cfg(*run, "ckpt_path=last", output_dir=tmp_path))
+    assert json.loads((tmp_path / "metrics.json").read_text())["epochs"] == 2
+
+
+def test_the_atomic_writer_replaces_whole_or_not_at_all(tmp_path, monkeypatch):
+    io, path = AtomicCheckpointIO(), tmp_path / "c.ckpt"
+    io.save_checkpoint({"state_dict": {"w": torch.ones(2)}}, path)
+    monkeypatch.setattr(torch, "save", lambda *a, **k: (_ for _ in ()).throw(OSError(errno.ENOSPC, "full")))
+    with pytest.raises(OSError):
+        io.save_checkpoint({"state_dict": {"w": torch.zeros(2)}}, path)
+    assert torch.load(path, weights_only=True)["state_dict"]["w"].tolist() == [1.0, 1.0]
+
+
+# 8 a training run says which files the reader repaired or skipped, and keeps the list
+@pytest.mark.slow
+def test_a_training_run_reports_its_data_repairs(task_copy, tmp_path, caplog):
+    root, task, names = task_copy
+    lines = _kin(root, task, names[0]).read_text().splitlines()
+    lines[7] = " ".join(["nan"] * 76)
+    _kin(root, task, names[0]).write_text("\n".join(lines) + "\n")
+    cfg = compose_cfg(*FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
+                      "trainer.limit_train_batches=2", "data=jigsaws", f"data.root={root}", f"data.task={task}",
+                      "cv.fold=B", "cv.val_frac=0", output_dir=tmp_path / "run")
+    with caplog.at_level("WARNING", logger="surgformer"):
+        training.train(cfg)
+    assert any("1 files repaired" in r.getMessage() for r in caplog.records)
+    issues = json.loads((tmp_path / "run" / "metrics.json").read_text())["data_issues"]
+    assert any(f"{names[0]}.txt:8" in i and "repaired" in i for i in issues)
+
+
+# 9 one line and exit 2, not a traceback
+@pytest.mark.slow
+@pytest.mark.parametrize("args, said", [
+    (["seed=abc"], "seed must be a whole number"), (["data.arm=both"], "data.arm must be one of"),
+    (["ckpt_path=last"], "no checkpoint at"), (["model.dropuot=0.1"], "dropuot"),
+])
+def test_train_py_says_one_line_and_exits_2(tmp_path, args, said):
+    r = subprocess.run([sys.executable, "train.py", *args, f"hydra.run.dir={tmp_path}/run"], cwd=REPO,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and said in r.stderr and "Traceback" not in r.stderr, r.stderr[-1500:]
+
+
+def test_the_command_lines_exit_2_with_one_line(tmp_path, capsys):
+    from surgformer import cascade, evaluate, export
+
+    plain = tmp_path / "plain.ckpt"
+    torch.save({"state_dict": {}}, plain)  # a torch file, not a Lightning checkpoint
+    assert run_cli(export.main, ["--ckpt", str(plain), "--out", str(tmp_path / "m.pt")]) == 2
+    assert "not a surgformer checkpoint" in capsys.readouterr().err
+    run = tmp_path / "sweep" / "cv.fold=B"
+    run.mkdir(parents=True)
+    (run / "checkpoints").mkdir()
+    (run / "metrics.json").write_text(json.dumps({"task": "traj_pred", "fold": "B", "metrics": {}}))
+    assert run_cli(cascade.main, ["--recog", str(tmp_path / "sweep"), "--pred", str(tmp_path / "sweep"),
+                                  "--out", str(tmp_path / "c")]) == 2
+    assert "no finished LOUO gesture_recog run" in capsys.readouterr().err
+    assert run_cli(evaluate.main, [str(tmp_path / "sweep"), "--out", str(tmp_path / "e"), "foo"]) == 2
+    assert "key=value" in capsys.readouterr().err
+
+
+# 10 test_ckpt=best without validation trials says what it tests
+@pytest.mark.slow
+def test_best_without_validation_trials_says_it_tests_the_last_epoch(tmp_path, caplog):
+    with caplog.at_level("WARNING", logger="surgformer"):
+        training.train(compose_cfg(*ONE, "cv.val_frac=0", "test_ckpt=best", output_dir=tmp_path))
+    assert any("no validation trials" in r.getMessage() for r in caplog.records)
+    assert json.loads((tmp_path / "metrics.json").read_text())["tested_checkpoint"] == "last"
+
+
+# every key a user sets: a value of the wrong kind is a config error naming the key (or a documented repair)
+def _user_keys():
+    import yaml
+
+    keys = {}
+
+    def walk(d, prefix):
+        for k, v in d.items():
+            if k in ("defaults", "_target_", "name", "source", "root", "fold", "synthetic", "cache_dir", "task"):
+                continue
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            elif v is not None and not (isinstance(v, str) and "${" in v):
+                keys[f"{prefix}{k}"] = v
+
+    for group in ("data/synthetic", "cv/louo", "trainer/default"):
+        walk(yaml.safe_load((CONF / f"{group}.yaml").read_text()), group.split("/")[0] + ".")
+    walk({k: v for k, v in yaml.safe_load((CONF / "model" / "mstcn.yaml").read_text()).items()}, "model.")
+    walk(yaml.safe_load((CONF / "task" / "gesture_recog.yaml").read_text())["task"]["options"], "task.options.")
+    keys.pop("data.task", None)
+    walk({k: v for k, v in yaml.safe_load((CONF / "train.yaml").read_text()).items()
+          if k in ("seed", "test_ckpt", "reuse", "optim")}, "")
+    return {k: v for k, v in keys.items() if k not in ("trainer.accelerator", "trainer.strategy",
+                                                        "trainer.precision", "task.options.start",
+                                                        "task.options.decoder")}
+
+
+USER_KEYS = _user_keys()
+
+
+def _bad_value(default):
+    if isinstance(default, bool):
+        return st.sampled_from(["no", "maybe", "1.5", "abc"])
+    if isinstance(default, (int, float)):
+        return st.sampled_from(["abc", "true", "[1]"])
+    return st.sampled_from(["not_a_choice", "123"])
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.sampled_from(sorted(USER_KEYS)).flatmap(lambda k: st.tuples(st.just(k), _bad_value(USER_KEYS[k]))))
+def test_any_wrong_kind_of_value_for_a_user_key_is_refused_naming_it(key_value):
+    key, value = key_value
+    cfg = compose_cfg(f"{key}={value}")
+    with pytest.raises(ConfigError, match=key.rsplit(".", 1)[-1]):
+        check_types(cfg)
+        training.build(cfg, 0)  # what the type check lets through, the task's or model's own check refuses
+
+
+def test_the_property_test_covers_every_group_a_user_sets():
+    groups = {k.split(".")[0] if k.count(".") else k for k in USER_KEYS}
+    assert {"data", "cv", "trainer", "model", "task", "optim", "seed", "test_ckpt", "reuse"} <= groups
+    assert {"model.causal", "task.options.filter", "data.augment.rotate_deg", "optim.betas"} <= set(USER_KEYS)
