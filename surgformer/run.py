@@ -33,16 +33,21 @@ EXIT_INTERRUPTED = 143
 
 
 def _quiet_lightning() -> None:
-    """Drop the three console messages that say nothing about the run, each by its own text: Lightning's litlogger
-    advertisement, torch's deprecation of the LeafSpec that Lightning's _pytree builds, and the notice that an
-    epoch of few batches (whole trials) is shorter than the logging interval. Every other warning stays."""
+    """Drop the console messages that say nothing about the run, each by its own text: Lightning's litlogger
+    advertisement, its lines about accelerators it does not use (one per job of a sweep), torch's deprecation of
+    the LeafSpec that Lightning's _pytree builds, and the notice that an epoch of few batches (whole trials) is
+    shorter than the logging interval. Every other warning stays."""
 
     class NoTip(logging.Filter):
         def filter(self, record):
-            return not str(record.msg).startswith("💡 Tip")
+            msg = str(record.msg)
+            unused = msg.startswith(("GPU available", "TPU available", "HPU available")) and (
+                "used: False" in msg or "using: 0" in msg)  # an accelerator that is used is still said
+            return not (msg.startswith(("💡 Tip", "`Trainer.fit` stopped: `max_epochs")) or unused)
 
     logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(NoTip())
     warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
+    warnings.filterwarnings("ignore", message=r"Total length of `list` across ranks is zero")  # no validation trials
     warnings.filterwarnings("ignore", message=r"The number of training batches \(\d+\) is smaller than the logging "
                                               r"interval")
 
@@ -174,17 +179,18 @@ def _callbacks_and_loggers(cfg: DictConfig, has_val: bool):
     return callbacks, loggers
 
 
-def train(cfg: DictConfig) -> float:
+def train(cfg: DictConfig, console: bool = True) -> float:
+    """One run; `console=False` (a sweep's job) leaves the closing headline to the sweep's progress line."""
     t0 = time.time()
     metric_name = cfg.get("optimized_metric")
     if not metric_name:
         raise ConfigError("optimized_metric is not set: name the test metric that train() returns")
     check_types(cfg)  # before any file is written
     with run_folder(Path(cfg.paths.output_dir), cfg.get("ckpt_path") is not None) as out:
-        return _train(cfg, out, t0, metric_name)
+        return _train(cfg, out, t0, metric_name, console)
 
 
-def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str) -> float:
+def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: bool) -> float:
     seed = cfg.seed if cfg.seed is not None else random.randrange(2**31)  # None = random, 0 is a seed
     L.seed_everything(seed, workers=True, verbose=False)
     if is_rank_zero():
@@ -264,7 +270,8 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str) -> float:
     atomic_write_text(out / "metrics.json", json.dumps(record, indent=2))
     log.debug("test metrics: %s", json.dumps({k: round(v, 4) for k, v in metrics.items()
                                               if "by_gesture" not in k}))
-    print(summary(record, out))  # the console's last lines
+    if console:
+        print(summary(record, out))  # the console's last lines
     return metrics[metric_name]
 
 
@@ -286,8 +293,8 @@ def summary(record: dict, out: Path) -> str:
     m = record["metrics"]
     rows = [(k, m[k]) for k in record["headline"] if k in m]
     width = max(len(k) for k, _ in rows) if rows else 0
-    lines = [f"surgformer: {record['task']} on {record['data_task']} ({record['arm']}, {record['hz']} Hz), "
-             f"{record['split']}"]
+    data = "synthetic " + record["data_task"] if record["data_root"] == "synthetic" else record["data_task"]
+    lines = [f"surgformer: {record['task']} on {data} ({record['arm']}, {record['hz']} Hz), {record['split']}"]
     lines += [f"  {k:<{width}}  {v:.4f}" for k, v in rows]
     lines.append(f"  run folder: {out}")
     return "\n".join(lines)

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from surgformer.config import reuse_key, user_error
 from surgformer.files import atomic_write_text
@@ -49,6 +49,14 @@ def run_job(cfg: DictConfig) -> float:
     _ddp_ranks_run_this_job()
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
+    label = _name_lines(out.parent, hc)
+    try:
+        return _run_sweep_job(cfg, out)
+    finally:
+        _progress(out.parent, label, hc)
+
+
+def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
     done = find_done(out.parent.parent, reuse_key(cfg)) if cfg.get("reuse", True) else None  # <root>/<sweep>/<job>
     if done is not None:
         record = json.loads(done.read_text())
@@ -60,7 +68,7 @@ def run_job(cfg: DictConfig) -> float:
         (out / stale).unlink(missing_ok=True)
     env = dict(os.environ)
     try:
-        return train(cfg)
+        return train(cfg, console=False)
     except Interrupted as e:
         (out / "failed.json").write_text(json.dumps({"error": str(e), "interrupted": True}, indent=2))
         print(f"surgformer: {e}", file=sys.stderr)
@@ -79,6 +87,69 @@ def run_job(cfg: DictConfig) -> float:
         os.environ.clear()
         os.environ.update(env)
     return float("nan")
+
+
+class _JobName(logging.Filter):
+    """Prefix every line this job logs with its name (the overrides that tell it from the sweep's other jobs), so
+    two jobs' lines interleaved on one console can be told apart."""
+
+    def __init__(self, label: str):
+        super().__init__()
+        self.label = label
+
+    def filter(self, record):
+        if not getattr(record, "_named", False):
+            record.msg, record._named = f"[{self.label}] {record.msg}", True
+        return True
+
+
+def _varying(sweep_dir: Path) -> list[str]:
+    try:
+        jobs = json.loads((sweep_dir / "expected_jobs.json").read_text())
+    except (OSError, ValueError):
+        return []
+    keys = sorted({k for j in jobs for k in j})
+    return [k for k in keys if len({j.get(k) for j in jobs}) > 1]
+
+
+def _name_lines(sweep_dir: Path, hc) -> str:
+    over = dict(o.split("=", 1) for o in hc.overrides.task if "=" in o)
+    keys = _varying(sweep_dir) or sorted(over)
+    label = ",".join(f"{k.removeprefix('cv.')}={over[k]}" for k in keys if k in over) or f"job {hc.job.num}"
+    for name in ("surgformer", "lightning.pytorch.utilities.rank_zero"):
+        lg = logging.getLogger(name)
+        lg.filters = [f for f in lg.filters if not isinstance(f, _JobName)] + [_JobName(label)]
+    return label
+
+
+def _progress(sweep_dir: Path, label: str, hc) -> None:
+    """One line per finished job: its headline metrics, how many of the sweep's jobs are done and about how long
+    the rest will take (the mean time of the jobs trained so far, over the launcher's parallel jobs)."""
+    try:
+        n = len(json.loads((sweep_dir / "expected_jobs.json").read_text()))
+    except (OSError, ValueError):
+        return
+    done, times, record = 0, [], None
+    for job in sweep_dir.iterdir():
+        if not job.is_dir():
+            continue
+        finished = [f for f in ("metrics.json", "failed.json", "skipped.json") if (job / f).is_file()]
+        done += bool(finished)
+        if "metrics.json" in finished:
+            try:
+                rec = json.loads((job / "metrics.json").read_text())
+            except (OSError, ValueError):
+                continue
+            if "reused_from" not in rec and rec.get("wall_time_s"):
+                times.append(rec["wall_time_s"])
+            if job.name == Path(hc.runtime.output_dir).name:
+                record = rec
+    parallel = max(1, int(OmegaConf.select(hc, "launcher.n_jobs", default=1) or 1))
+    left = (n - done) * (sum(times) / len(times)) / parallel / 60 if times else float("nan")
+    shown = ", ".join(f"{k.split('/', 1)[1]} {record['metrics'][k]:.4f}" for k in record.get("headline", [])[:3]
+                      if k in record.get("metrics", {})) if record else "no result"
+    eta = f", about {left:.0f} min left" if done < n and left == left else ""
+    log.info("finished (%s); %d of %d done%s", shown, min(done, n), n, eta)
 
 
 def _ddp_ranks_run_this_job() -> None:

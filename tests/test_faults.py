@@ -16,7 +16,7 @@ import torch
 import surgformer.run as training
 from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.data.jigsaws import load_task, parse_transcription
-from surgformer.models import ConfigError
+from surgformer.errors import ConfigError
 from tests.conftest import REPO, TINY, compose_cfg
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
@@ -126,7 +126,7 @@ def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 143, err[-2000:]
-    assert "stopped by SIGTERM" in err and "ckpt_path=last" in err
+    assert "stopped by SIGTERM in epoch 2 of 4" in err and "ckpt_path=last" in err  # the epoch the log was in
     assert not (run / "metrics.json").exists() and (run / "checkpoints" / "last.ckpt").is_file()
     r = _py(["train.py", *args, f"hydra.run.dir={run}", "ckpt_path=last"])
     assert r.returncode == 0, r.stderr[-2000:]

@@ -185,3 +185,23 @@ def test_torchscript_export_parity(ckpts, tmp_path, key):
     ref = Exportable(m)(*x)
     torch.testing.assert_close(loaded(*x), ref, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(traced(*x), ref, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_replay_summarises_a_file_of_the_wrong_layout_and_refuses_what_it_cannot_use(ckpts, synthetic_root,
+                                                                                     tmp_path):
+    from surgformer import stream
+    from surgformer.config import run_cli
+
+    src = synthetic_root / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
+    wrong = tmp_path / "wrong.txt"  # every row short of columns: a file of another layout
+    wrong.write_text("\n".join(" ".join(r.split()[:40]) for r in src.read_text().splitlines()[:200]) + "\n")
+    r = subprocess.run([sys.executable, "-m", "surgformer.stream", "--ckpt", str(ckpts["gesture_recog"]),
+                        "--replay", str(wrong), "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and len(r.stderr.splitlines()) <= 8, r.stderr  # five lines, a count, the verdict
+    assert "... and 195 more bad frames skipped" in r.stderr
+    recog, pred = str(ckpts["gesture_recog"]), str(ckpts["gesture_pred"])
+    assert run_cli(stream.main, ["--ckpt", recog, "--replay", str(src), "--recognizer", recog]) == 2
+    binary = tmp_path / "t.txt"
+    binary.write_bytes(bytes(range(256)) * 8)
+    assert run_cli(stream.main, ["--ckpt", pred, "--replay", str(src), "--transcription", str(binary)]) == 2

@@ -301,3 +301,24 @@ def test_metrics_against_one_override_as_a_table_and_a_plot(tmp_path):
     assert "| model.causal=false: test/trial/offline/edit |" in text
     assert "model.causal=false: test/trial/online/edit" not in text
     assert (sweep / "versus_model_window_s.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_a_louo_sweeps_console_names_each_job_counts_progress_and_ends_with_the_table(tmp_path):
+    sweep = tmp_path / "sweep"
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "sweep=louo", "hydra/launcher=joblib",
+                        "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    console = (r.stdout + r.stderr).splitlines()
+    epochs = [ln for ln in console if "epoch 1/1" in ln]
+    assert len(epochs) == 3 and {ln.split("[fold=")[1][0] for ln in epochs} == {"B", "C", "D"}
+    progress = [ln for ln in console if "finished (" in ln]
+    assert len(progress) == 3 and any("3 of 3 done" in ln for ln in progress)
+    assert any("about" in ln and "min left" in ln for ln in progress)
+    assert all("] - [fold=" in ln for ln in console if "[surgformer]" in ln)  # every line the jobs log
+    assert not [ln for ln in console if "run folder:" in ln]  # the jobs' own headline blocks: the progress line
+    assert not [ln for ln in console if "GPU available" in ln or "TPU available" in ln]
+    tail = [ln for ln in r.stdout.splitlines() if ln.strip()]
+    assert tail[-1] == f"surgformer: sweep report written to {sweep / 'report.md'}"
+    assert tail[-2].startswith("| ") and any(ln.startswith("## Side by side: gesture_pred") for ln in tail[-8:])

@@ -7,7 +7,9 @@ from pathlib import Path
 
 from hydra.experimental.callback import Callback
 
+from surgformer.report.aggregate import aggregate
 from surgformer.report.collect import expected_jobs
+from surgformer.report.render import side_by_side
 
 EXIT_FAILED_JOBS = 1
 
@@ -27,8 +29,11 @@ class ReportCallback(Callback):
 
         sweep_dir = Path(config.hydra.sweep.dir)
         md, _ = write_report(sweep_dir)
-        print(f"surgformer: sweep report written to {md}")
-        failed = [j.name for j in collect(sweep_dir) if j.status == "failed"]
+        jobs = collect(sweep_dir)
+        failed = [j.name for j in jobs if j.status == "failed"]
         if failed:
             print(f"surgformer: {len(failed)} job(s) failed (listed in the report): {', '.join(failed[:5])}")
+        print("\n".join(side_by_side(aggregate(jobs))).rstrip())  # the headline table, then where the rest is
+        print(f"surgformer: sweep report written to {md}")
+        if failed:
             raise SystemExit(EXIT_FAILED_JOBS)
