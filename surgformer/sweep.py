@@ -19,6 +19,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from surgformer.config import reuse_key, user_error
+from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
 from surgformer.run import Interrupted, train
 
@@ -74,7 +75,8 @@ def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
         print(f"surgformer: {e}", file=sys.stderr)
         raise
     except Exception as e:  # noqa: BLE001 - one job's crash must not end the sweep
-        if (err := user_error(e)) is not None:  # e.g. a grid point whose head count does not divide its width
+        if isinstance(err := user_error(e), ConfigError):  # e.g. a grid point whose head count does not divide
+            # its width; a data error stays a failure (the data, not the grid point, needs fixing)
             (out / "skipped.json").write_text(json.dumps({"reason": f"invalid configuration: {err}"}, indent=2))
             log.error("skipped, invalid configuration: %s", err)
             return float("nan")
