@@ -20,9 +20,10 @@ install: $(STAMP)
 train: $(STAMP)
 	$(PY) train.py $(ARGS)
 
-# two workers on two cores (tests/conftest.py gives each one thread); ARGS="-n 0" runs them in one process
+# two workers on two cores (tests/conftest.py gives each one thread and keeps tests that share a trained
+# fixture together); ARGS="-n 0" runs them in one process
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile $(ARGS)
+	$(PY) -m pytest -q -n 2 --dist loadgroup $(ARGS)
 
 # the edit loop: everything but the subprocess sweeps and end-to-end trainings (under a minute)
 test-fast: $(STAMP)

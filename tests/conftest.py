@@ -74,3 +74,14 @@ def compose_cfg(*overrides: str, output_dir: Path | None = None):
     if output_dir is not None:
         cfg.paths.output_dir = str(output_dir)
     return cfg
+
+
+def pytest_collection_modifyitems(items):
+    """`make test` spreads single tests over its two workers (--dist loadgroup); the tests that share a module's
+    trained fixture stay on one worker, so each fixture trains once."""
+    for item in items:
+        defs = getattr(item, "_fixtureinfo", None)
+        shared = [name for name, fds in (defs.name2fixturedefs.items() if defs else [])
+                  if fds and fds[-1].scope == "module"]
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}:{shared[0]}"))
