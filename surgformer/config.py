@@ -48,7 +48,7 @@ def check_root(data) -> None:
 
 
 CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.features": ("group", "dipietro", "both"),
-           "data.source": ("synthetic", "jigsaws"), "cv.name": ("louo", "loso", "holdout")}
+           "data.source": ("synthetic", "jigsaws"), "cv.name": ("louo", "loso", "holdout", "all")}
 RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "optim.lr": (1e-12, None),
           "optim.lr_factor": (1e-12, None), "optim.weight_decay": (0.0, None), "optim.warmup": (1, None),
           "cv.train_frac": (1e-9, 0.999)}

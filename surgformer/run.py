@@ -227,19 +227,23 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
         if use_best:
             val[cfg.task.monitor] = float(checkpoint.best_model_score)
-        trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
+        if dm.has_test:
+            trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
     except SIGTERMException:
         raise Interrupted(f"stopped by SIGTERM in epoch {trainer.current_epoch + 1} of {trainer.max_epochs}: no "
                           f"result recorded; resume with the same overrides plus hydra.run.dir={out} "
                           "ckpt_path=last") from None
 
-    metrics = {**module.final_test_metrics, **module.baselines(dm)}
-    if metric_name not in metrics:
+    if not dm.has_test:  # a final model: its validation trials are all it can be scored on
+        metrics, metric_name = dict(val), cfg.task.monitor
+    else:
+        metrics = {**module.final_test_metrics, **module.baselines(dm)}
+    if metric_name not in metrics and dm.has_test:
         raise ConfigError(f"optimized_metric={metric_name!r} is not a test metric of {cfg.task.name}; "
                           f"available: {sorted(k for k in metrics if k.startswith('test/'))}")
     if not trainer.is_global_zero:
-        return metrics[metric_name]
-    extra, figures = analyse(module, dm, out)
+        return metrics.get(metric_name, math.nan)
+    extra, figures = analyse(module, dm, out) if dm.has_test else ({}, {})
     metrics.update(extra)
     for lg in loggers:
         if isinstance(lg, TensorBoardLogger):
@@ -263,6 +267,10 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         "regime": module.REGIME, "headline": module.headline(), "direction": cfg.task.direction,
         "monitor": cfg.task.monitor, "validation": val, "data_issues": data_issues,
     }
+    if not dm.has_test:
+        record.update(final=True, headline=[k for k in metrics if k != "val/loss"][:6],
+                      note="trained on every labelled trial (every user): a model for use, not a LOUO figure; "
+                           "metrics are the validation trials'")
     bad = sorted(k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)
                  and k.startswith("test/") and k in record["headline"])
     if bad:
@@ -272,7 +280,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
                                               if "by_gesture" not in k}))
     if console:
         print(summary(record, out))  # the console's last lines
-    return metrics[metric_name]
+    return metrics.get(metric_name, math.nan)
 
 
 def analyse(module, dm, out: Path) -> tuple[dict, dict]:

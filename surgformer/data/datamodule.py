@@ -57,7 +57,7 @@ class WindowDataModule(L.LightningDataModule):
         self.data = load_data(self.root, self.task, **self.load_kw)
         self.seqs = Sequences.from_trials(self.data.trials, self.arm, self.hz, self.features)
         self.trial_split, self.split = self.make_split()
-        for part in ("train", "test"):
+        for part in ("train", "test") if self.has_test else ("train",):
             if len(getattr(self.split, part)) == 0:
                 raise DataError(f"{self.split.description}: no {part} window of {self.spec.span} samples at "
                                 f"{self.hz} Hz (trials too short?)")
@@ -65,13 +65,13 @@ class WindowDataModule(L.LightningDataModule):
 
     def make_split(self) -> tuple[TrialSplit | None, Split]:
         seqs, cv = self.seqs, self.cv
-        if cv["name"] in ("louo", "loso"):
-            t = trial_split(seqs, "user" if cv["name"] == "louo" else "trial", str(cv["fold"]),
+        if cv["name"] in ("louo", "loso", "all"):
+            t = trial_split(seqs, {"louo": "user", "loso": "trial"}.get(cv["name"], "all"), str(cv.get("fold")),
                             cv.get("val_frac", 0.0), self.seed)
             return t, Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description)
         if cv["name"] == "holdout":
             return None, holdout_split(seqs, self.spec, cv.get("train_frac", 0.7), cv.get("val_frac", 0.0), self.seed)
-        raise DataError(f"cv.name must be 'louo', 'loso' or 'holdout', got {cv['name']!r}")
+        raise DataError(f"cv.name must be 'louo', 'loso', 'holdout' or 'all', got {cv['name']!r}")
 
     def make_sets(self) -> None:
         seqs = self.seqs
@@ -87,6 +87,11 @@ class WindowDataModule(L.LightningDataModule):
     @property
     def sizes(self) -> dict[str, int]:
         return {part: len(ds) for part, ds in self.sets.items()}
+
+    @property
+    def has_test(self) -> bool:
+        """False for a final model (cv=all): every labelled trial trained, nothing left to test on."""
+        return self.cv["name"] != "all"
 
     def _loader(self, part: str, shuffle: bool) -> DataLoader:
         ds = self.sets[part]

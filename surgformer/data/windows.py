@@ -105,7 +105,14 @@ class TrialSplit:
 def trial_split(seqs: Sequences, by: str, fold: str, val_frac: float, seed: int) -> TrialSplit:
     """LOUO (by="user": test every trial of user `fold`) or LOSO (by="trial": test every user's trial number
     `fold`, JIGSAWS' super trial out: the surgeons are seen in training, the test trials are not). Validation
-    trials are whole trials of the training users, drawn by `seed`."""
+    trials are whole trials of the training users, drawn by `seed`. by="all": every trial trains (a final model,
+    no test trial)."""
+    if by == "all":  # a model for use: every labelled trial trains (less the validation trials), none is tested
+        n_val = min(len(seqs.names) - 1, int(round(val_frac * len(seqs.names)))) if val_frac > 0 else 0
+        perm = np.random.default_rng(seed).permutation(len(seqs.names))
+        val, train = sorted(perm[:n_val].tolist()), sorted(perm[n_val:].tolist())
+        return TrialSplit(train, val, [], f"every labelled trial: {len(train)} train / {len(val)} val trials, "
+                                          "no test user")
     groups = [str(g) for g in (seqs.users if by == "user" else seqs.numbers)]
     present = sorted(set(groups), key=lambda g: (len(g), g))  # numerically for trial numbers
     kind = "user" if by == "user" else "trial number"

@@ -173,6 +173,16 @@ class TrialRecognition(TrialRegime, GestureRecognition):
     def timeline_title(self) -> str:
         return "recognition, " + ("online (frames up to each one)" if self.net.causal else "offline (whole trial)")
 
+    @torch.no_grad()
+    def frame_posteriors(self, kin: np.ndarray) -> np.ndarray:
+        """A recording's raw 30 Hz kinematics [n,76] -> posteriors [n,16] at 30 Hz (online: each frame's from
+        the frames up to it; offline: from the whole recording), held between samples, HMM-filtered if set."""
+        step = self.rate_step
+        k, _ = self.normalise_frame(torch.from_numpy(np.asarray(kin[::step], dtype=np.float32)))
+        logits = self.net(k[None], torch.ones(1, len(k), dtype=torch.bool))[-1][0]
+        probs = self.hmm(logits.log_softmax(-1)).exp() if self.filter == "hmm" else logits.softmax(-1)
+        return np.repeat(probs.numpy(), step, 0)[: len(kin)]
+
     def export_inputs(self, batch=2):
         return torch.randn(batch, self.spec.obs, self.n_feat), torch.ones(batch, self.spec.obs, dtype=torch.bool)
 

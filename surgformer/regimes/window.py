@@ -250,6 +250,20 @@ class WindowRecognition(WindowRegime, GestureRecognition):
     def timeline_title(self) -> str:
         return "recognition, online (window ending at each frame) and offline (windows averaged)"
 
+    @torch.no_grad()
+    def frame_posteriors(self, kin: np.ndarray, batch: int = 256) -> np.ndarray:
+        """A recording's raw 30 Hz kinematics [n,76] -> posteriors [n,16] at 30 Hz: each frame's from the window
+        ending there (online), held between samples; NaN before the first full window."""
+        step, T = self.rate_step, self.spec.obs
+        k, _ = self.normalise_frame(torch.from_numpy(np.asarray(kin[::step], dtype=np.float32)))
+        out = np.full((len(k), self.n_classes), np.nan, dtype=np.float32)
+        if len(k) >= T:
+            windows = k.unfold(0, T, 1).transpose(1, 2)  # [W,T,F], window w ends at sample w + T - 1
+            start = self.start_vector(1, torch.Generator().manual_seed(0))
+            probs = [self.predict(w, start.expand(len(w), -1))[1][:, -1] for w in windows.split(batch)]
+            out[T - 1:] = torch.cat(probs).numpy()
+        return np.repeat(out, step, 0)[: len(kin)]
+
     def export_inputs(self, batch=2):
         return torch.randn(batch, self.spec.obs, self.n_feat), torch.rand(batch, self.n_classes)
 

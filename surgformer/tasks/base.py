@@ -113,8 +113,8 @@ class TaskModule(L.LightningModule):
         """A raw 76-column frame -> (normalised model features, normalised tooltip positions)."""
         if not hasattr(self, "_frame_cols"):  # built once: this runs on every streamed frame
             self._frame_cols = (torch.tensor(self.columns), torch.tensor(POSITION_COLS[self.hparams.arm]))
-        k = (frame[self._frame_cols[0]] - self.feat_mean) / self.feat_std
-        p = (frame[self._frame_cols[1]] * M_TO_MM - self.pos_mean) / self.pos_std
+        k = (frame[..., self._frame_cols[0]] - self.feat_mean) / self.feat_std  # [..., 76]: a frame or a trial
+        p = (frame[..., self._frame_cols[1]] * M_TO_MM - self.pos_mean) / self.pos_std
         return k, p
 
     def onehot(self, g: torch.Tensor) -> torch.Tensor:

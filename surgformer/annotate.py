@@ -1,0 +1,165 @@
+"""Label new recordings with a trained recogniser:
+
+    python -m surgformer.annotate --ckpt RUN_OR_CKPT_OR_SWEEP --input FILE_OR_DIR --out DIR
+
+--ckpt takes a checkpoint, a run folder (the checkpoint it was tested with; a final model: +experiment=final)
+or a sweep (its fold models' posteriors averaged). --input takes a 76-column JIGSAWS kinematics file or a
+folder of them (unlabelled recordings are the main use; where a transcription sits in the JIGSAWS layout beside
+the file, the scores against it are added). For every recording DIR holds:
+  <name>.txt             a transcription in JIGSAWS's format ("start end G<k>", 1-based 30 Hz frames, inclusive)
+  <name>.confidence.txt  the same segments with the mean posterior of the chosen gesture over each one
+  <name>.posteriors.csv  per-frame posteriors (frame, G0..G15)
+  <name>.png             the timeline (and the ground truth, where there is one)
+and DIR/summary.csv, DIR/summary.md: per recording and gesture, segments, total and mean seconds and the share
+of the recording (what skill-assessment work reads next). A bad file is reported with its file and line and
+skipped; the rest are annotated. Exit code 0: every file annotated; 1: some were skipped; 2: a usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from surgformer import plots, segmental
+from surgformer.checkpoints import CheckpointError, finished_runs, load_module, trained_folder
+from surgformer.config import run_cli
+from surgformer.data.jigsaws import N_CLASSES, DataError, parse_kinematics, parse_transcription
+from surgformer.files import atomic_write_text
+
+HZ = 30
+
+
+def checkpoints(path: str | Path) -> list[Path]:
+    """The checkpoints --ckpt names: a file, a run (the checkpoint it was tested with) or a sweep (every run)."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    runs = [path] if (path / "metrics.json").is_file() else finished_runs(path)
+    if not runs:
+        raise CheckpointError(f"{path}: no checkpoint, run or sweep of runs")
+    out = []
+    for run in runs:
+        folder = trained_folder(run)
+        rec = json.loads((folder / "metrics.json").read_text())
+        out.append(folder / "checkpoints" / f"{rec.get('tested_checkpoint', 'last')}.ckpt")
+    return out
+
+
+def recordings(path: str | Path) -> list[Path]:
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise DataError(f"--input {path}: no such file or folder")
+    return sorted(p for p in path.iterdir() if p.suffix == ".txt" and not p.name.startswith("."))
+
+
+def transcription_of(kin: Path) -> Path | None:
+    """<Task>/transcriptions/<name>.txt beside <Task>/kinematics/AllGestures/<name>.txt, if there is one."""
+    cand = kin.parent.parent.parent / "transcriptions" / kin.name
+    return cand if kin.parent.name == "AllGestures" and cand.is_file() else None
+
+
+def transcription(labels: np.ndarray, probs: np.ndarray) -> tuple[str, str]:
+    """JIGSAWS transcription lines of the labelled segments (class 0, no gesture, is left out, as in the
+    release), and the same lines with each segment's mean posterior of its gesture."""
+    lines, conf = [], []
+    for g, s, e in segmental.segments(labels):
+        if g <= 0:
+            continue
+        lines.append(f"{s + 1} {e} G{g}")
+        conf.append(f"{s + 1} {e} G{g} {float(np.nanmean(probs[s:e, g])):.3f}")
+    return "\n".join(lines) + "\n", "\n".join(conf) + "\n"
+
+
+def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
+    n = len(labels)
+    rows = []
+    for g in sorted(set(labels.tolist()) - {-1}):
+        segs = [(s, e) for gg, s, e in segmental.segments(labels) if gg == g]
+        total = sum(e - s for s, e in segs) / HZ
+        rows.append({"recording": name, "gesture": f"G{g}", "segments": len(segs), "total_s": round(total, 2),
+                     "mean_s": round(total / len(segs), 2), "share": round(total * HZ / n, 4)})
+    return rows
+
+
+def annotate(modules, path: Path, out: Path, max_bad_fraction: float) -> tuple[list[dict], dict]:
+    """One recording: its files in `out`, its summary rows and its scores against a transcription (if any)."""
+    kin, issues = parse_kinematics(str(path), path.read_bytes(), max_bad_fraction)
+    for i in issues:
+        print(f"warning: {i}", file=sys.stderr)
+    probs = np.mean([m.frame_posteriors(kin.astype(np.float64)) for m in modules], 0)
+    known = ~np.isnan(probs).any(1)
+    labels = np.where(known, np.nan_to_num(probs).argmax(1), segmental.NONE)
+    name = path.stem
+    text, conf = transcription(labels, probs)
+    atomic_write_text(out / f"{name}.txt", text)
+    atomic_write_text(out / f"{name}.confidence.txt", conf)
+    with open(out / f"{name}.posteriors.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame", *(f"G{g}" for g in range(N_CLASSES))])
+        for i, p in enumerate(probs):
+            w.writerow([i + 1, *("" if np.isnan(v) else f"{v:.4f}" for v in p)])
+    rows, scores, shown = summary_rows(name, labels), {}, {"estimate": labels}
+    truth = transcription_of(path)
+    if truth is not None:
+        true, _ = parse_transcription(str(truth), truth.read_text(errors="replace"), len(kin))
+        scores = segmental.trial_metrics(labels, true)
+        shown["ground truth"] = true
+    fig = plots.gesture_timeline(shown, HZ, f"{name}: {len(modules)} model(s)")
+    fig.savefig(out / f"{name}.png", dpi=100)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return rows, scores
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m surgformer.annotate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt", required=True, help="a recognition checkpoint, run folder or sweep")
+    p.add_argument("--input", required=True, help="a kinematics file or a folder of them")
+    p.add_argument("--out", required=True)
+    p.add_argument("--max-bad-fraction", type=float, default=0.05, help="as data.max_bad_fraction")
+    a = p.parse_args(argv)
+    modules = [load_module(c, "gesture_recog") for c in checkpoints(a.ckpt)]
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, scores, skipped = [], {}, []
+    files = recordings(a.input)
+    for path in files:
+        try:
+            r, s = annotate(modules, path, out, a.max_bad_fraction)
+        except (DataError, OSError) as e:
+            skipped.append(path)
+            print(f"skipped: {e}", file=sys.stderr)
+            continue
+        rows += r
+        if s:
+            scores[path.stem] = s
+    fields = ["recording", "gesture", "segments", "total_s", "mean_s", "share"]
+    with open(out / "summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        w.writerows(rows)
+    md = ["| " + " | ".join(fields) + " |", "|" + "---|" * len(fields)]
+    md += ["| " + " | ".join(str(r[k]) for k in fields) + " |" for r in rows]
+    if scores:
+        keys = list(next(iter(scores.values())))
+        md += ["", "Against the transcriptions beside the recordings:", "", "| recording | " + " | ".join(keys) + " |",
+               "|---|" + "---|" * len(keys)]
+        md += [f"| {n} | " + " | ".join(f"{v:.3f}" for v in s.values()) + " |" for n, s in scores.items()]
+    atomic_write_text(out / "summary.md", "\n".join(md) + "\n")
+    done = len(files) - len(skipped)
+    print(f"annotated {done} of {len(files)} recordings into {out}" + (f"; skipped {len(skipped)}: "
+          + ", ".join(p.name for p in skipped) if skipped else ""))
+    return 1 if skipped else 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -1,0 +1,68 @@
+"""Issue 21: a model for use (+experiment=final) and `surgformer.annotate` on new recordings."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+import surgformer.run as training
+from surgformer.annotate import main as annotate
+from surgformer.data.jigsaws import load_task, parse_transcription
+from surgformer.regimes import make_module
+from surgformer.stream import Streamer
+from tests.conftest import TINY, compose_cfg
+
+FAST = ["trainer.enable_progress_bar=false", "trainer.max_epochs=1", "model.stages=1", "model.layers=3"]
+
+
+@pytest.mark.slow
+def test_a_final_model_annotates_a_folder_and_its_transcriptions_read_back(synthetic_root, tmp_path, capsys):
+    run = tmp_path / "final"
+    training.train(compose_cfg(*TINY, *FAST, "+experiment=final", output_dir=run))
+    rec = json.loads((run / "metrics.json").read_text())
+    assert rec["final"] and rec["fold"] is None and "no test user" in rec["split"]
+    assert not [k for k in rec["metrics"] if k.startswith(("test/", "baseline/"))] and "val/acc" in rec["metrics"]
+    assert rec["split"].startswith("every labelled trial: 14 train / 2 val")  # TINY: 8 users x 2, every user
+
+    src = synthetic_root / "Suturing"  # recordings in the JIGSAWS layout, so the scores are added
+    data = tmp_path / "new" / "Suturing"
+    (data / "kinematics" / "AllGestures").mkdir(parents=True)
+    (data / "transcriptions").mkdir()
+    for name in ("Suturing_B001", "Suturing_C002"):
+        shutil.copy(src / "kinematics" / "AllGestures" / f"{name}.txt", data / "kinematics" / "AllGestures")
+        shutil.copy(src / "transcriptions" / f"{name}.txt", data / "transcriptions")
+    (data / "kinematics" / "AllGestures" / "broken.txt").write_text("1 2 3\nnan\n")
+    out = tmp_path / "out"
+    assert annotate(["--ckpt", str(run), "--input", str(data / "kinematics" / "AllGestures"), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "broken.txt: no usable row" in err and "line 1" in err  # the bad file named, the others annotated
+    for name in ("Suturing_B001", "Suturing_C002"):
+        n = len((data / "kinematics" / "AllGestures" / f"{name}.txt").read_text().splitlines())
+        labels, issues = parse_transcription(name, (out / f"{name}.txt").read_text(), n)
+        assert issues == []  # the reader reads our transcription back as valid
+        probs = np.genfromtxt(out / f"{name}.posteriors.csv", delimiter=",", skip_header=1)[:, 1:]
+        assert probs.shape == (n, 16) and np.allclose(probs.sum(1), 1, atol=1e-3)
+        labelled = probs.argmax(1) > 0
+        assert (labels[labelled] == probs.argmax(1)[labelled]).all()
+        conf = [float(line.split()[3]) for line in (out / f"{name}.confidence.txt").read_text().splitlines()]
+        assert len(conf) == len((out / f"{name}.txt").read_text().splitlines()) and all(0 <= c <= 1 for c in conf)
+        assert (out / f"{name}.png").stat().st_size > 0
+    rows = (out / "summary.csv").read_text().splitlines()
+    assert rows[0] == "recording,gesture,segments,total_s,mean_s,share" and {r.split(",")[0] for r in rows[1:]} == {
+        "Suturing_B001", "Suturing_C002"}
+    assert "Against the transcriptions" in (out / "summary.md").read_text()
+
+
+def test_window_posteriors_are_the_streamed_online_outputs(synthetic_root):
+    torch.manual_seed(0)
+    m = make_module("gesture_recog", model={"name": "transformer", "d_ff": 16}, hz=10, decoder="parallel").eval()
+    kin = load_task(synthetic_root, "Suturing").trials[0].kinematics[:300].astype(np.float64)
+    probs = m.frame_posteriors(kin)
+    s = Streamer(m, jit=False)
+    streamed = {i: out["probs"] for i, frame in enumerate(kin) if (out := s.step(frame)) is not None}
+    assert np.isnan(probs[: 3 * 9]).all() and len(streamed) == 300 // 3 - 9
+    for i, p in streamed.items():  # the window ending at frame i, held over the next two 30 Hz frames
+        np.testing.assert_allclose(probs[i], p, atol=1e-5)
+        np.testing.assert_allclose(probs[i + 1], p, atol=1e-5)
