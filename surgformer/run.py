@@ -97,11 +97,7 @@ def _resume_path(ckpt_path: str | None, ckpt_dir: Path, module) -> str | None:
     configuration: another task, arm, rate, feature set or model would be recorded as a clean run of this one."""
     if ckpt_path is None:
         return None
-    path = ckpt_dir / "last.ckpt" if ckpt_path == "last" else Path(ckpt_path)
-    if not path.is_file():
-        raise ConfigError(f"ckpt_path={ckpt_path}: no checkpoint at {path} (to resume a run, pass its folder as "
-                          "hydra.run.dir=<run dir> together with ckpt_path=last)")
-    ckpt = check_checkpoint_file(path)
+    path, ckpt = _checkpoint_file(ckpt_path, ckpt_dir)
     theirs = {"task": (ckpt.get("surgformer") or {}).get("task"), **ckpt.get("hyper_parameters", {})}
     ours = {"task": module.NAME, **module.hparams}
     def text(v):
@@ -114,6 +110,14 @@ def _resume_path(ckpt_path: str | None, ckpt_dir: Path, module) -> str | None:
         raise ConfigError(f"ckpt_path={path} was trained with other settings ({shown}): resume with the run's own "
                           "overrides, or train anew in another folder")
     return str(path)
+
+
+def _checkpoint_file(ckpt_path: str, ckpt_dir: Path) -> tuple[Path, dict]:
+    path = ckpt_dir / "last.ckpt" if ckpt_path == "last" else Path(ckpt_path)
+    if not path.is_file():
+        raise ConfigError(f"ckpt_path={ckpt_path}: no checkpoint at {path} (to resume a run, pass its folder as "
+                          "hydra.run.dir=<run dir> together with ckpt_path=last)")
+    return path, check_checkpoint_file(path)
 
 
 RESUMABLE = ("optim",)  # what may change on resume (a lower learning rate for the rest of the epochs)
@@ -196,6 +200,8 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     if is_rank_zero():
         OmegaConf.save(cfg, out / "config.yaml", resolve=True)
 
+    if cfg.get("ckpt_path") is not None:  # a missing or damaged checkpoint is said before any data is read
+        _checkpoint_file(cfg.ckpt_path, out / "checkpoints")
     module, dm = build(cfg, seed)
     data_issues = [str(i) for i in dm.data.issues if i.action != "note"]
     fixed = {a: len({i.path for i in dm.data.issues if i.action == a}) for a in ("repaired", "skipped")}

@@ -264,7 +264,7 @@ MESSAGES = {"empty": "empty file", "random": "not a checkpoint", "truncated": "t
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", list(MESSAGES))
-def test_corrupt_checkpoints_get_one_clear_message(kind, pred_ckpt, tmp_path):
+def test_corrupt_checkpoints_get_one_clear_message(kind, pred_ckpt, tmp_path, capsys, monkeypatch):
     bad = tmp_path / "last.ckpt"
     _corrupt(kind, pred_ckpt, bad)
     with pytest.raises(CheckpointError, match=MESSAGES[kind]) as e:
@@ -274,10 +274,15 @@ def test_corrupt_checkpoints_get_one_clear_message(kind, pred_ckpt, tmp_path):
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)
     bad.rename(run / "checkpoints" / "last.ckpt")
+    monkeypatch.setattr(training, "build", lambda *a: pytest.fail("data was read before the checkpoint was checked"))
     with pytest.raises(CheckpointError, match=MESSAGES[kind]):
         training.train(compose_cfg(*ONE, "ckpt_path=last", output_dir=run))
-    r = _py(["-m", "surgformer.stream", "--ckpt", str(run / "checkpoints" / "last.ckpt"), "--replay", str(bad)])
-    assert r.returncode == 2 and MESSAGES[kind] in r.stderr and "weights_only=False" not in r.stderr
+    from surgformer import stream
+    from surgformer.config import run_cli  # what `python -m surgformer.stream` runs
+
+    assert run_cli(stream.main, ["--ckpt", str(run / "checkpoints" / "last.ckpt"), "--replay", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert MESSAGES[kind] in err and "weights_only=False" not in err
 
 
 # 11 -----------------------------------------------------------------------------------------------------------

@@ -171,9 +171,8 @@ def test_a_training_run_reports_its_data_repairs(task_copy, tmp_path, caplog):
 
 # 9 one line and exit 2, not a traceback
 @pytest.mark.slow
-@pytest.mark.parametrize("args, said", [
-    (["seed=abc"], "seed must be a whole number"), (["data.arm=both"], "data.arm must be one of"),
-    (["ckpt_path=last"], "no checkpoint at"), (["model.dropuot=0.1"], "dropuot"),
+@pytest.mark.parametrize("args, said", [  # the project's own message (any ConfigError: one path), and Hydra's
+    (["seed=abc", "ckpt_path=last"], "seed must be a whole number"), (["model.dropuot=0.1"], "dropuot"),
 ])
 def test_train_py_says_one_line_and_exits_2(tmp_path, args, said):
     r = subprocess.run([sys.executable, "train.py", *args, f"hydra.run.dir={tmp_path}/run"], cwd=REPO,
@@ -197,6 +196,12 @@ def test_the_command_lines_exit_2_with_one_line(tmp_path, capsys):
     assert "no finished LOUO gesture_recog run" in capsys.readouterr().err
     assert run_cli(evaluate.main, [str(tmp_path / "sweep"), "--out", str(tmp_path / "e"), "foo"]) == 2
     assert "key=value" in capsys.readouterr().err
+
+
+def test_a_missing_checkpoint_to_resume_is_said_before_any_data_is_read(tmp_path, monkeypatch):
+    monkeypatch.setattr(training, "build", lambda *a: pytest.fail("data was read"))
+    with pytest.raises(ConfigError, match="no checkpoint at"):
+        training.train(compose_cfg(*ONE, "ckpt_path=last", output_dir=tmp_path))
 
 
 # 10 test_ckpt=best without validation trials says what it tests

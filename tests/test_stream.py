@@ -126,7 +126,7 @@ def test_pipeline_feeds_estimates(ckpts, synthetic_root):
         Pipeline(pipe.stages[0], None, pipe.stages[2])
 
 
-def test_replay_cli_reports_bad_frames(ckpts, synthetic_root, tmp_path):
+def test_replay_cli_reports_bad_frames(ckpts, synthetic_root, tmp_path, capsys):
     src = synthetic_root / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
     lines = src.read_text().splitlines()[:90]
     lines[10] = " ".join(lines[10].split()[:70])
@@ -144,9 +144,12 @@ def test_replay_cli_reports_bad_frames(ckpts, synthetic_root, tmp_path):
     assert "90 frames, 60 outputs, 3 bad frames skipped" in r.stdout
     rows = (tmp_path / "o.csv").read_text().splitlines()[1:]
     assert len(rows) == 60 and all(int(row.split(",")[1]) == int(row.split(",")[0]) - 1 for row in rows)
-    r = subprocess.run([sys.executable, "-m", "surgformer.stream", "--ckpt", str(ckpts["gesture_recog"]),
-                        "--replay", str(bad), "--task", "traj_pred"], cwd=REPO, capture_output=True, text=True)
-    assert r.returncode == 2 and "is a gesture_recog checkpoint" in r.stderr
+    from surgformer import stream
+    from surgformer.config import run_cli  # what `python -m surgformer.stream` runs
+
+    assert run_cli(stream.main, ["--ckpt", str(ckpts["gesture_recog"]), "--replay", str(bad), "--task",
+                                 "traj_pred"]) == 2
+    assert "is a gesture_recog checkpoint" in capsys.readouterr().err
 
 
 def test_checkpoints_load_weights_only_and_check_task(ckpts):

@@ -19,7 +19,7 @@ PKG = REPO / "surgformer"
 # lower layers first: a module may import its own layer and the layers before it, never one after it
 LAYERS = [("errors", "files"), ("data", "metrics", "segmental", "plots", "paper"), ("models",), ("tasks",),
           ("regimes",), ("config", "checkpoints", "export", "callbacks"),
-          ("run", "evaluate", "stream", "cascade", "baselines", "report", "bench"), ("sweep",)]
+          ("run", "evaluate", "stream", "cascade", "baselines", "report", "bench", "annotate"), ("sweep",)]
 
 
 def _modules() -> dict[str, Path]:
@@ -115,13 +115,13 @@ def test_a_models_own_sizes_are_what_it_builds():
     assert len(module.net.layers) == 2 and module.REGIME == "trial"
 
 
-@pytest.mark.parametrize("override", ["+model.foo=1", "+model.N=2"])
-def test_an_unknown_model_key_exits_2_naming_it(tmp_path, override):
-    r = subprocess.run([sys.executable, "train.py", override, f"hydra.run.dir={tmp_path}"], cwd=REPO,
+def test_an_unknown_model_key_exits_2_naming_it(tmp_path):
+    r = subprocess.run([sys.executable, "train.py", "+model.foo=1", f"hydra.run.dir={tmp_path}"], cwd=REPO,
                        capture_output=True, text=True)
-    key = override.split("=")[0].removeprefix("+")
-    assert r.returncode == 2 and f"{key} is not a key of model mstcn" in r.stderr
+    assert r.returncode == 2 and "model.foo is not a key of model mstcn" in r.stderr
     assert not (tmp_path / "checkpoints").exists()
+    with pytest.raises(ConfigError, match="model.N is not a key of model mstcn"):  # another model's key
+        build(compose_cfg(*TINY, "+model.N=2"), 0)
 
 
 def test_the_design_cards_depth_sweep_builds_three_transformers_of_different_depth():

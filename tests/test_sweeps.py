@@ -35,7 +35,12 @@ def _records(sweep: Path) -> dict[str, dict]:
 
 @pytest.mark.slow
 def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tmp_path):
-    sweep = _sweep(tmp_path, "sweep=louo", "model.d_ff=16,32")
+    sweep = tmp_path / "sweep"  # two jobs at a time, as a user runs a LOUO on two cores
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "sweep=louo", "model.d_ff=16,32",
+                        "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    _a_console_a_person_can_follow(r, sweep)
     records = _records(sweep)
     assert len(records) == 6  # users B, C, D (what the data holds) x 2 configurations
     assert all("cv.fold=" in name and "model.d_ff=" in name for name in records)
@@ -303,20 +308,17 @@ def test_metrics_against_one_override_as_a_table_and_a_plot(tmp_path):
     assert (sweep / "versus_model_window_s.png").stat().st_size > 1000
 
 
-@pytest.mark.slow
-def test_a_louo_sweeps_console_names_each_job_counts_progress_and_ends_with_the_table(tmp_path):
-    sweep = tmp_path / "sweep"
-    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "sweep=louo", "hydra/launcher=joblib",
-                        "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}"], cwd=tmp_path, capture_output=True,
-                       text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-3000:]
+def _a_console_a_person_can_follow(r, sweep):
+    """Issue 21: every line a job logs names it, a progress line per finished job, no lines about accelerators
+    nobody uses, and the sweep ends with its headline table and the report's path."""
     console = (r.stdout + r.stderr).splitlines()
     epochs = [ln for ln in console if "epoch 1/1" in ln]
-    assert len(epochs) == 3 and {ln.split("[fold=")[1][0] for ln in epochs} == {"B", "C", "D"}
+    assert len(epochs) == 6 and {ln.split("[fold=")[1][0] for ln in epochs} == {"B", "C", "D"}
+    assert all("d_ff=" in ln for ln in epochs)  # the other swept key names the job too
     progress = [ln for ln in console if "finished (" in ln]
-    assert len(progress) == 3 and any("3 of 3 done" in ln for ln in progress)
+    assert len(progress) == 6 and any("6 of 6 done" in ln for ln in progress)
     assert any("about" in ln and "min left" in ln for ln in progress)
-    assert all("] - [fold=" in ln for ln in console if "[surgformer]" in ln)  # every line the jobs log
+    assert all("] - [fold=" in ln for ln in console if "[surgformer]" in ln)
     assert not [ln for ln in console if "run folder:" in ln]  # the jobs' own headline blocks: the progress line
     assert not [ln for ln in console if "GPU available" in ln or "TPU available" in ln]
     tail = [ln for ln in r.stdout.splitlines() if ln.strip()]
