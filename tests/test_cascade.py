@@ -52,7 +52,7 @@ def test_cascade_outputs_do_not_depend_on_test_ground_truth():
 
 
 @pytest.mark.slow
-def test_cascade_cli_from_louo_sweeps(tmp_path):
+def test_cascade_cli_from_louo_sweeps(tmp_path, capsys):
     base = [sys.executable, str(REPO / "train.py"), "-m", "data.synthetic.users=BC",
             "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=8", "data.arm=psm", "model.N=1",
             "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false"]
@@ -65,11 +65,12 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
         r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}", *extra], cwd=tmp_path,
                            capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr[-3000:]
-    r = subprocess.run([sys.executable, "-m", "surgformer.cascade", "--recog", str(tmp_path / "gesture_recog"),
-                        "--pred", str(tmp_path / "gesture_pred"), "--traj", str(tmp_path / "traj_pred"),
-                        "--out", str(tmp_path / "cascade"), "beam=2", "start=zeros"],
-                       cwd=REPO, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-3000:]
+    from surgformer import cascade
+    from surgformer.config import run_cli  # what `python -m surgformer.cascade` runs
+
+    assert run_cli(cascade.main, ["--recog", str(tmp_path / "gesture_recog"), "--pred", str(tmp_path / "gesture_pred"),
+                                  "--traj", str(tmp_path / "traj_pred"), "--out", str(tmp_path / "cascade"), "beam=2",
+                                  "start=zeros"]) == 0
     folds = {p.parent.name: json.loads(p.read_text()) for p in (tmp_path / "cascade").glob("*/metrics.json")}
     assert set(folds) == {"cv.fold=B", "cv.fold=C"}
     assert all(f["recognizer_options"] == {"beam": "2", "start": "zeros"} for f in folds.values())
@@ -77,10 +78,10 @@ def test_cascade_cli_from_louo_sweeps(tmp_path):
     mean = sum(f["metrics"]["pred/estimate_fed/acc"] for f in folds.values()) / 2
     assert f"| pred/estimate_fed/acc | {mean:.4f} |" in report
     # a window predictor has no test-time options: asking for one is an error that names it
-    r = subprocess.run([sys.executable, "-m", "surgformer.cascade", "--recog", str(tmp_path / "gesture_recog"),
-                        "--pred", str(tmp_path / "gesture_pred"), "--out", str(tmp_path / "cascade2"),
-                        "--pred-options", "switch_margin=0.5"], cwd=REPO, capture_output=True, text=True, timeout=900)
-    assert r.returncode != 0 and "switch_margin=0.5: only no options change at test time for gesture_pred" in r.stderr
+    capsys.readouterr()
+    assert run_cli(cascade.main, ["--recog", str(tmp_path / "gesture_recog"), "--pred", str(tmp_path / "gesture_pred"),
+                                  "--out", str(tmp_path / "cascade2"), "--pred-options", "switch_margin=0.5"]) == 2
+    assert "switch_margin=0.5: only no options change at test time for gesture_pred" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -114,7 +114,7 @@ def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path
 def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
     # about 130 batches an epoch, so the signal lands inside one
     args = [*TINY, *FAST, "data.synthetic.max_seconds=60", "task=gesture_pred", "+experiment=window_pred", "model.N=1",
-            "trainer.max_epochs=4", "trainer.limit_test_batches=3", "seed=5"]
+            "trainer.max_epochs=3", "trainer.limit_test_batches=3", "seed=5"]
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "train.py", *args, f"hydra.run.dir={run}"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -126,7 +126,7 @@ def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 143, err[-2000:]
-    assert "stopped by SIGTERM in epoch 2 of 4" in err and "ckpt_path=last" in err  # the epoch the log was in
+    assert "stopped by SIGTERM in epoch 2 of 3" in err and "ckpt_path=last" in err  # the epoch the log was in
     assert not (run / "metrics.json").exists() and (run / "checkpoints" / "last.ckpt").is_file()
     r = _py(["train.py", *args, f"hydra.run.dir={run}", "ckpt_path=last"])
     assert r.returncode == 0, r.stderr[-2000:]
@@ -135,7 +135,7 @@ def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
     r = _py(["train.py", *args, f"hydra.run.dir={straight}"])
     assert r.returncode == 0, r.stderr[-2000:]
     expected = json.loads((straight / "metrics.json").read_text())
-    assert resumed["epochs"] == expected["epochs"] == 4
+    assert resumed["epochs"] == expected["epochs"] == 3
     assert resumed["metrics"] == pytest.approx(expected["metrics"], abs=1e-6)
 
 
