@@ -26,9 +26,9 @@ train: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup $(ARGS)
 
-# the edit loop: everything but the subprocess sweeps and end-to-end trainings (under a minute)
+# the edit loop: everything but the subprocess sweeps and end-to-end trainings (under a minute), two workers
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow" $(ARGS)
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m "not slow" $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check surgformer tests train.py

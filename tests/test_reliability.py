@@ -251,6 +251,7 @@ def _bad_value(default):
     return st.sampled_from(["not_a_choice", "123"])
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.sampled_from(sorted(USER_KEYS)).flatmap(lambda k: st.tuples(st.just(k), _bad_value(USER_KEYS[k]))))
 def test_any_wrong_kind_of_value_for_a_user_key_is_refused_naming_it(key_value):

@@ -115,6 +115,7 @@ def test_a_models_own_sizes_are_what_it_builds():
     assert len(module.net.layers) == 2 and module.REGIME == "trial"
 
 
+@pytest.mark.slow
 def test_an_unknown_model_key_exits_2_naming_it(tmp_path):
     r = subprocess.run([sys.executable, "train.py", "+model.foo=1", f"hydra.run.dir={tmp_path}"], cwd=REPO,
                        capture_output=True, text=True)
