@@ -403,12 +403,8 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     @torch.no_grad()
     def paths(self, dm, current: dict[int, np.ndarray] | None = None,
               future: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
-        """Each test trial's predicted path [n, T_pred, 6] in mm at every sample that ends a window (NaN
-        elsewhere), fed the ground truth (None) or the estimates: `current` labels per trial and `future`, the
-        forecast [n, T_pred] made at each sample (GesturePrediction.forecast); windows lacking one get none."""
-        P, obs = self.spec.pred, self.spec.obs
-        out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P, 6), np.nan)
-               for i in dm.trial_split.test}
+        """TrajectoryPrediction.paths, from this regime's batches."""
+        obs, out = self.spec.obs, self.no_paths(dm)
         for batch in dm.test_dataloader():
             g, g_fut = batch["g"], None
             if current is not None:

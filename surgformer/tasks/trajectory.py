@@ -65,6 +65,18 @@ class TrajectoryPrediction(TaskModule):
         mult = damped_sum(self.damping, self.spec.pred).to(last)
         return (last - before)[..., None, :] * mult[:, None]
 
+    def paths(self, dm, current: dict[int, np.ndarray] | None = None,
+              future: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """Each test trial's predicted path [n, T_pred, 6] in mm at every sample that ends a window (NaN
+        elsewhere), fed the ground truth (None) or the estimates: `current` labels per trial and `future`, the
+        forecast [n, T_pred] made at each sample (GesturePrediction.forecast); windows lacking one get none."""
+        raise NotImplementedError
+
+    def no_paths(self, dm) -> dict[int, np.ndarray]:
+        """paths() before any is filled in: NaN at every sample of every test trial."""
+        return {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), self.spec.pred, 6), np.nan)
+                for i in dm.trial_split.test}
+
     def window_outputs(self) -> dict[str, np.ndarray]:
         """The last predicted step of every test window: trial, t (the window's first observed sample), pred,
         true, gesture (performed then), held (the last observed position); the regime gathers them."""
