@@ -221,7 +221,7 @@ def bench_sweep(cache: str, epochs: int) -> dict:
     import subprocess
     import sys
 
-    args = ["+experiment=louo", "task=gesture_pred", f"trainer.max_epochs={epochs}",
+    args = ["sweep=louo", "task=gesture_pred", f"trainer.max_epochs={epochs}",
             "trainer.enable_progress_bar=false", "hydra/hydra_logging=disabled", "hydra/job_logging=disabled"]
     env = {**__import__("os").environ, "SURGFORMER_CACHE": cache}
     wall, train_wall = {}, []
