@@ -202,7 +202,7 @@ def bench_decoding(cache: str, windows: int = 1280, batch_sizes=(64, 256)) -> li
         data = [b for _, b in zip(range(windows // bs), dm.test_dataloader())]
         n = sum(len(b["k"]) for b in data)
         def run(use_cache, module=module, data=data):
-            return [module.decode(b["k"], module.start_vector(len(b["k"]), torch.Generator().manual_seed(0)),
+            return [module.net.generate(b["k"], module.start_vector(len(b["k"]), torch.Generator().manual_seed(0)),
                                   use_cache=use_cache).argmax(-1) for b in data]
 
         res = {name: _timed(lambda uc=uc: run(uc), 2) for name, uc in (("cached", True), ("recompute", False))}

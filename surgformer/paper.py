@@ -34,11 +34,13 @@ PAPER_ROWS = {"gesture_recog": "recog_psm", "gesture_pred": "pred_psm", "traj_pr
 
 def paper_setting(task: str) -> dict:
     """The paper's rate and window-Transformer sizes for a task: {"hz": ..., "model": {N, h_enc, h_dec}}, from its
-    experiment config."""
+    experiment config and the model option it chooses."""
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.load(CONF / "experiment" / f"paper_{PAPER_ROWS[task]}.yaml")
-    return {"hz": int(cfg.data.hz), "model": {k: int(cfg.model[k]) for k in ("N", "h_enc", "h_dec")}}
+    model = next(d["override /model"] for d in cfg.defaults if "override /model" in d)  # transformer_<row>
+    sizes = OmegaConf.load(CONF / "model" / f"{model}.yaml")
+    return {"hz": int(cfg.data.hz), "model": {k: int(sizes[k]) for k in ("N", "h_enc", "h_dec")}}
 
 
 def paper_hz(task: str) -> int:

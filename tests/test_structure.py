@@ -144,3 +144,11 @@ def test_choosing_a_window_model_is_enough(tmp_path):
     """The recogniser's default turns augmentation on; a window model is built without it, not refused."""
     module, dm = build(compose_cfg(*TINY, "model=bilstm", output_dir=tmp_path), 0)
     assert module.REGIME == "window" and type(dm).__name__ == "WindowDataModule"
+
+
+def test_the_paper_settings_are_read_from_the_paper_experiments():
+    from surgformer.paper import paper_setting
+
+    assert paper_setting("gesture_recog") == {"hz": 30, "model": {"N": 1, "h_enc": 1, "h_dec": 1}}
+    assert paper_setting("gesture_pred") == {"hz": 10, "model": {"N": 4, "h_enc": 1, "h_dec": 4}}
+    assert paper_setting("traj_pred") == {"hz": 10, "model": {"N": 1, "h_enc": 6, "h_dec": 11}}
