@@ -54,6 +54,11 @@ RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "o
           "cv.train_frac": (1e-9, 0.999)}
 
 
+# keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;
+# Lightning takes devices as 1, [0, 1] or "auto", precision as "32-true" or 16
+FREE = ("cv.fold", "trainer.devices", "trainer.precision", "trainer.accelerator", "trainer.strategy")
+
+
 def _reference(cfg: DictConfig) -> dict:
     """The documented defaults of the configuration's chosen options, read from conf/: each key's type."""
     def load(*parts):
@@ -78,7 +83,7 @@ def check_types(cfg: DictConfig) -> None:
                 if k in val and k not in ("defaults", "_target_"):
                     walk(r, val[k], f"{key}.{k}" if key else k)
             return
-        if ref is None or val is None or key == "cv.fold" or (isinstance(ref, str) and "${" in ref):  # free
+        if ref is None or val is None or key in FREE or (isinstance(ref, str) and "${" in ref):
             return
         if isinstance(ref, list):
             if not isinstance(val, list) or len(val) != len(ref) or not all(
@@ -93,7 +98,7 @@ def check_types(cfg: DictConfig) -> None:
                                                                                 and isinstance(val, float)
                                                                                 and key.startswith("data.")):
                 raise ConfigError(f"{key} must be a{' whole' if isinstance(ref, int) else ''} number, got {val!r}")
-        elif isinstance(ref, str) and not isinstance(val, str) and key not in ("trainer.accelerator",):
+        elif isinstance(ref, str) and not isinstance(val, str):
             raise ConfigError(f"{key} must be a string (like {ref!r}), got {val!r}")
 
     for key, choices in CHOICES.items():

@@ -235,9 +235,9 @@ def _user_keys():
     keys.pop("data.task", None)
     walk({k: v for k, v in yaml.safe_load((CONF / "train.yaml").read_text()).items()
           if k in ("seed", "test_ckpt", "reuse", "optim")}, "")
-    return {k: v for k, v in keys.items() if k not in ("trainer.accelerator", "trainer.strategy",
-                                                        "trainer.precision", "task.options.start",
-                                                        "task.options.decoder")}
+    from surgformer.config import FREE  # free-form keys (Lightning's devices, precision, ...), checked by Lightning
+
+    return {k: v for k, v in keys.items() if k not in (*FREE, "task.options.start", "task.options.decoder")}
 
 
 USER_KEYS = _user_keys()
