@@ -23,6 +23,7 @@ import json
 import sys
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 
 from surgformer import plots, segmental
@@ -78,10 +79,10 @@ def transcription(labels: np.ndarray, probs: np.ndarray) -> tuple[str, str]:
 
 
 def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
-    n = len(labels)
+    n, runs = len(labels), segmental.segments(labels)
     rows = []
-    for g in sorted(set(labels.tolist()) - {-1}):
-        segs = [(s, e) for gg, s, e in segmental.segments(labels) if gg == g]
+    for g in sorted(set(labels.tolist()) - {segmental.NONE}):
+        segs = [(s, e) for gg, s, e in runs if gg == g]
         total = sum(e - s for s, e in segs) / HZ
         rows.append({"recording": name, "gesture": f"G{g}", "segments": len(segs), "total_s": round(total, 2),
                      "mean_s": round(total / len(segs), 2), "share": round(total * HZ / n, 4)})
@@ -113,8 +114,6 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float) -> tuple[l
         shown["ground truth"] = true
     fig = plots.gesture_timeline(shown, HZ, f"{name}: {len(modules)} model(s)")
     fig.savefig(out / f"{name}.png", dpi=100)
-    import matplotlib.pyplot as plt
-
     plt.close(fig)
     return rows, scores
 

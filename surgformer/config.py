@@ -4,6 +4,7 @@ entry point and by anything composing configs itself)."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import sys
@@ -56,6 +57,7 @@ RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "o
 
 # keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;
 # Lightning takes devices as 1, [0, 1] or "auto", precision as "32-true" or 16
+OWNED = ("data", "data.synthetic", "data.augment", "cv", "task", "task.options", "optim")  # Lightning checks trainer
 FREE = ("cv.fold", "trainer.devices", "trainer.precision", "trainer.accelerator", "trainer.strategy")
 
 
@@ -79,6 +81,9 @@ def check_types(cfg: DictConfig) -> None:
 
     def walk(ref, val, key):
         if isinstance(ref, dict) and isinstance(val, dict):
+            extra = sorted(set(val) - set(ref) - {"defaults", "_target_"})
+            if extra and ref and key in OWNED:  # a key no part of the project reads: a misspelt one
+                raise ConfigError(f"{key}.{extra[0]} is not a key of {key} (its keys: {', '.join(ref)})")
             for k, r in ref.items():
                 if k in val and k not in ("defaults", "_target_"):
                     walk(r, val[k], f"{key}.{k}" if key else k)
@@ -94,9 +99,7 @@ def check_types(cfg: DictConfig) -> None:
                 raise ConfigError(f"{key} must be true or false, got {val!r}")
         elif isinstance(ref, (int, float)):
             if isinstance(val, bool) or not isinstance(val, (int, float)) or (isinstance(ref, int) and
-                                                                                not isinstance(ref, bool)
-                                                                                and isinstance(val, float)
-                                                                                and key.startswith("data.")):
+                                                                                isinstance(val, float)):
                 raise ConfigError(f"{key} must be a{' whole' if isinstance(ref, int) else ''} number, got {val!r}")
         elif isinstance(ref, str) and not isinstance(val, str):
             raise ConfigError(f"{key} must be a string (like {ref!r}), got {val!r}")
@@ -182,6 +185,7 @@ def data_fingerprint(data: DictConfig | dict) -> str:
     return h.hexdigest()
 
 
+@functools.cache  # the source does not change while a process runs: hash it once, not per job
 def code_version() -> str:
     """The package version and a hash of the source that trains and scores (surgformer/, less report/)."""
     from surgformer import __version__

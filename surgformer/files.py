@@ -1,5 +1,6 @@
-"""Writes that never leave half a file: the new content goes to a temporary file beside the target, which is
-renamed over it only once complete (a full disk or a kill mid-write leaves the previous file as it was)."""
+"""Where the project's files are (CONF, the config groups) and writes that never leave half a file: the new
+content goes to a temporary file beside the target, renamed over it only once complete (a full disk or a kill
+mid-write leaves the previous file as it was)."""
 
 from __future__ import annotations
 

@@ -77,7 +77,6 @@ def build(cfg: DictConfig, seed: int):
     """The task's LightningModule for the configured model's regime (checked first: an unknown model key or a
     bad head count fails before any data is read) and its data module, set up, with what the module takes
     from the training split copied in."""
-    check_types(cfg)  # before anything is built: `model.causal=no` is an error, not a true string
     data = OmegaConf.to_container(cfg.data, resolve=True)
     module = make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True),
                          optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"], t_obs=data["t_obs"],
@@ -92,12 +91,13 @@ def build(cfg: DictConfig, seed: int):
     return module, dm
 
 
-def _resume_path(ckpt_path: str | None, ckpt_dir: Path, module) -> str | None:
-    """The checkpoint to resume from, refused (one line, exit 2) unless it is a readable checkpoint of this very
-    configuration: another task, arm, rate, feature set or model would be recorded as a clean run of this one."""
-    if ckpt_path is None:
+def _resume_path(found: tuple[Path, dict] | None, module) -> str | None:
+    """The checkpoint to resume from (`_checkpoint_file`'s, read once), refused (one line, exit 2) unless it is of
+    this very configuration: another task, arm, rate, feature set or model would be recorded as a clean run of
+    this one."""
+    if found is None:
         return None
-    path, ckpt = _checkpoint_file(ckpt_path, ckpt_dir)
+    path, ckpt = found
     theirs = {"task": (ckpt.get("surgformer") or {}).get("task"), **ckpt.get("hyper_parameters", {})}
     ours = {"task": module.NAME, **module.hparams}
     def text(v):
@@ -189,7 +189,7 @@ def train(cfg: DictConfig, console: bool = True) -> float:
     metric_name = cfg.get("optimized_metric")
     if not metric_name:
         raise ConfigError("optimized_metric is not set: name the test metric that train() returns")
-    check_types(cfg)  # before any file is written
+    check_types(cfg)  # before anything is built or written: `model.causal=no` is an error, not a true string
     with run_folder(Path(cfg.paths.output_dir), cfg.get("ckpt_path") is not None) as out:
         return _train(cfg, out, t0, metric_name, console)
 
@@ -200,8 +200,8 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     if is_rank_zero():
         OmegaConf.save(cfg, out / "config.yaml", resolve=True)
 
-    if cfg.get("ckpt_path") is not None:  # a missing or damaged checkpoint is said before any data is read
-        _checkpoint_file(cfg.ckpt_path, out / "checkpoints")
+    # a missing or damaged checkpoint is said before any data is read
+    found = _checkpoint_file(cfg.ckpt_path, out / "checkpoints") if cfg.get("ckpt_path") is not None else None
     module, dm = build(cfg, seed)
     data_issues = [str(i) for i in dm.data.issues if i.action != "note"]
     fixed = {a: len({i.path for i in dm.data.issues if i.action == a}) for a in ("repaired", "skipped")}
@@ -211,7 +211,6 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
                     dm.task)
     log.info("%s on %s/%s (%s, %d Hz): %s; %s", cfg.task.name, dm.root or "synthetic", dm.task, dm.arm, dm.hz,
              dm.description, ", ".join(f"{k} {v}" for k, v in dm.sizes.items()))
-    ckpt_dir = out / "checkpoints"
     has_val = dm.sizes["val"] > 0
     callbacks, loggers = _callbacks_and_loggers(cfg, has_val)
     checkpoint = next((c for c in callbacks if isinstance(c, ModelCheckpoint) and c.monitor), None)  # best.ckpt
@@ -220,7 +219,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         trainer_cfg["enable_progress_bar"] = sys.stderr.isatty()
     trainer = instantiate(trainer_cfg, logger=loggers or False, callbacks=callbacks, default_root_dir=str(out),
                           plugins=[AtomicCheckpointIO()])
-    resume = _resume_path(cfg.get("ckpt_path"), ckpt_dir, module)
+    resume = _resume_path(found, module)
     if cfg.test_ckpt == "best" and not has_val:
         log.warning("test_ckpt=best: this run has no validation trials (cv.val_frac=0), so nothing is best by "
                     "them: the last epoch's weights are tested")

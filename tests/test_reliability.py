@@ -56,6 +56,27 @@ def test_a_value_of_the_wrong_kind_names_its_key(override, key):
         check_types(compose_cfg(override))
 
 
+# a misspelt key is refused wherever it is set: the config groups, a task module built in code, a data module
+@pytest.mark.parametrize("override, key", [
+    ("+data.foo=1", "data.foo"), ("+task.options.decoer=parallel", "task.options.decoer"), ("+cv.fold2=C", "cv.fold2"),
+    ("+data.augment.rotate=5", "data.augment.rotate"),
+])
+def test_a_key_nothing_reads_is_refused_naming_it(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + " is not a key"):
+        check_types(compose_cfg(override))
+
+
+def test_task_and_data_modules_refuse_keys_they_do_not_take():
+    from surgformer.data.datamodule import WindowDataModule
+    from surgformer.regimes import make_module
+
+    with pytest.raises(ConfigError, match="task.options.decoer is not an option of gesture_recog"):
+        make_module("gesture_recog", decoer="parallel")
+    module = make_module("gesture_pred", hz=10)
+    with pytest.raises(TypeError, match="batchsize"):
+        WindowDataModule(module.spec, batchsize=32)
+
+
 # 3 a run into a finished run's folder, or into a folder a live run holds, is refused and writes nothing
 def test_a_finished_or_live_run_folder_is_refused(tmp_path):
     run = tmp_path / "run"
@@ -73,17 +94,12 @@ def test_a_finished_or_live_run_folder_is_refused(tmp_path):
     assert not (live / "config.yaml").exists()
 
 
-def test_a_stale_lock_is_taken_over():
+def test_a_stale_lock_is_taken_over(tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    with training.run_folder(REPO / "outputs" / ".lock-test", False) as out:
-        pass
-    out.rmdir()
-    out.mkdir(parents=True)
-    (out / ".lock").write_text(dead.stdout.strip())
-    with training.run_folder(out, False):
-        assert (out / ".lock").read_text() == str(os.getpid())
-    assert not (out / ".lock").exists()
-    out.rmdir()
+    (tmp_path / ".lock").write_text(dead.stdout.strip())  # a run that died without cleaning up
+    with training.run_folder(tmp_path, False):
+        assert (tmp_path / ".lock").read_text() == str(os.getpid())
+    assert not (tmp_path / ".lock").exists()
 
 
 # 4 links that lead nowhere (or in a circle) are reported and skipped; the rest loads

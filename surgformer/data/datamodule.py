@@ -42,7 +42,7 @@ class WindowDataModule(L.LightningDataModule):
     def __init__(self, spec: WindowSpec, root: str | None = None, task: str = "Suturing", arm: str = "mtm",
                  hz: int = 30, batch_size: int = 64, num_workers: int = 0, cache_dir: str | None = None,
                  use_cache: bool = True, synthetic: dict | None = None, max_bad_fraction: float = 0.05,
-                 cv: dict | None = None, seed: int = 0, features: str = "group", **_ignored):
+                 cv: dict | None = None, seed: int = 0, features: str = "group", source: str = "synthetic"):
         super().__init__()
         self.spec, self.root, self.task, self.arm, self.hz = spec, root, task, arm, hz
         self.batch_size, self.num_workers, self.seed, self.features = batch_size, num_workers, seed, features

@@ -47,6 +47,8 @@ class TrialRegime:
         """task.d_enc / d_dec size the window Transformer's head-count grids; a whole-trial model has none."""
 
     def make_datamodule(self, cv: dict, seed: int, **data):
+        for key in ("t_obs", "t_pred"):  # the window spec holds them
+            data.pop(key, None)
         return TrialDataModule(self.spec, cv=cv, seed=seed, **data)
 
     def configure_optimizers(self):

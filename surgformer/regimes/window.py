@@ -11,6 +11,7 @@ how that task's batch meets the window model.
 from __future__ import annotations
 
 import logging
+from collections import deque
 
 import numpy as np
 import torch
@@ -61,7 +62,7 @@ class WindowRegime:
     def make_datamodule(self, cv: dict, seed: int, **data):
         if any(v for v in (data.pop("augment", None) or {}).values()):  # the task's default: not for windows
             log.info("data.augment acts on whole-trial models: the window model reads the windows as recorded")
-        for key in ("trials_per_batch", "crop_s"):
+        for key in ("trials_per_batch", "crop_s", "t_obs", "t_pred"):  # whole trials only; the window spec's
             data.pop(key, None)
         return WindowDataModule(self.spec, cv=cv, seed=seed, **data)
 
@@ -105,8 +106,6 @@ class WindowAdapter:
     """Streaming: the last T_obs samples (normalised) and the task's traced forward at batch 1."""
 
     def __init__(self, module, jit: bool = True, start_seed: int = 0):
-        from collections import deque
-
         self.m = module
         # TorchScript at batch 1: the same arithmetic without Python's per-op cost (recognition's 30 decoder steps)
         self.net = trace(module, batch=1, optimize=True) if jit else Exportable(module)

@@ -12,6 +12,7 @@ module, never a task's name or a regime:
 
 from __future__ import annotations
 
+import inspect
 import warnings
 
 import lightning as L
@@ -40,6 +41,12 @@ class TaskModule(L.LightningModule):
                  t_pred: float = 1.0, n_feat: int = N_FEATURES, n_classes: int = N_CLASSES, seed: int = 0,
                  arm: str = "mtm", features: str = "group", **task_kw):
         super().__init__()
+        options = {p for c in type(self).__mro__ if issubclass(c, TaskModule) and c is not TaskModule
+                   and "__init__" in vars(c) for p in inspect.signature(c.__init__).parameters} - {"self", "kw"}
+        unknown = sorted(set(task_kw) - options)
+        if unknown:  # the task classes pass their own options on by name: anything else is a misspelt key
+            raise ConfigError(f"task.options.{unknown[0]} is not an option of {self.NAME} (its options: "
+                              f"{', '.join(sorted(options))})")
         self.save_hyperparameters()
         self.model_cfg = dict(model or {})
         self.optim = {"warmup": 2000, "lr_factor": 1.0, "betas": (0.9, 0.98), "eps": 1e-9, "lr": 5e-4,
