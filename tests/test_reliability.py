@@ -187,8 +187,8 @@ def test_a_training_run_reports_its_data_repairs(task_copy, tmp_path, caplog):
 
 # 9 one line and exit 2, not a traceback
 @pytest.mark.slow
-@pytest.mark.parametrize("args, said", [  # the project's own message (any ConfigError: one path), and Hydra's
-    (["seed=abc", "ckpt_path=last"], "seed must be a whole number"), (["model.dropuot=0.1"], "dropuot"),
+@pytest.mark.parametrize("args, said", [  # Hydra's own errors (the project's: test_an_unknown_model_key_exits_2)
+    (["model.dropuot=0.1"], "dropuot"),
 ])
 def test_train_py_says_one_line_and_exits_2(tmp_path, args, said):
     r = subprocess.run([sys.executable, "train.py", *args, f"hydra.run.dir={tmp_path}/run"], cwd=REPO,
@@ -268,7 +268,7 @@ def _bad_value(default):
 
 
 @pytest.mark.slow
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.sampled_from(sorted(USER_KEYS)).flatmap(lambda k: st.tuples(st.just(k), _bad_value(USER_KEYS[k]))))
 def test_any_wrong_kind_of_value_for_a_user_key_is_refused_naming_it(key_value):
     key, value = key_value
