@@ -3,12 +3,14 @@
     python -m surgformer.annotate --ckpt RUN_OR_CKPT_OR_SWEEP --input FILE_OR_DIR --out DIR
 
 --ckpt takes a checkpoint, a run folder (the checkpoint it was tested with; a final model: +experiment=final)
-or a sweep (its fold models' posteriors averaged). --input takes a 76-column JIGSAWS kinematics file or a
+or a sweep (its fold models' posteriors averaged). --input takes a 76-column JIGSAWS kinematics file, a CSV or
+Parquet recording (data=table: read with the column map the model was trained with, or --table MAP.yaml), or a
 folder of them (unlabelled recordings are the main use; where a transcription sits in the JIGSAWS layout beside
-the file, the scores against it are added). For every recording DIR holds:
+the file, or a label table beside a table recording, the scores against it are added). For every recording DIR
+holds:
   <name>.txt             a transcription in JIGSAWS's format ("start end G<k>", 1-based 30 Hz frames, inclusive)
   <name>.confidence.txt  the same segments with the mean posterior of the chosen gesture over each one
-  <name>.posteriors.csv  per-frame posteriors (frame, G0..G15)
+  <name>.posteriors.csv  per-frame posteriors (frame, and for a table its time on the recording's clock, G0..G15)
   <name>.png             the timeline (and the ground truth, where there is one)
 and DIR/summary.csv, DIR/summary.md: per recording and gesture, segments, total and mean seconds and the share
 of the recording (what skill-assessment work reads next). A bad file is reported with its file and line and
@@ -29,7 +31,8 @@ import numpy as np
 from surgformer import plots, segmental
 from surgformer.checkpoints import CheckpointError, finished_runs, load_module, trained_folder
 from surgformer.config import run_cli
-from surgformer.data.jigsaws import N_CLASSES, DataError, parse_kinematics, parse_transcription
+from surgformer.data.jigsaws import N_CLASSES, DataError, parse_transcription
+from surgformer.data.table import SUFFIXES, UNITS, TableSpec, labels_beside, layout, read_any
 from surgformer.files import atomic_write_text
 
 HZ = 30
@@ -51,13 +54,15 @@ def checkpoints(path: str | Path) -> list[Path]:
     return out
 
 
-def recordings(path: str | Path) -> list[Path]:
+def recordings(path: str | Path, spec: TableSpec | None = None) -> list[Path]:
+    """--input's recordings: the file, or a folder's kinematics files and tables (not their label tables)."""
     path = Path(path)
     if path.is_file():
         return [path]
     if not path.is_dir():
         raise DataError(f"--input {path}: no such file or folder")
-    return sorted(p for p in path.iterdir() if p.suffix == ".txt" and not p.name.startswith("."))
+    return sorted(p for p in path.iterdir() if p.suffix in (".txt", *SUFFIXES) and not p.name.startswith(".")
+                  and not (spec and spec.labels and p.name.endswith(spec.labels)))
 
 
 def transcription_of(kin: Path) -> Path | None:
@@ -89,9 +94,10 @@ def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
     return rows
 
 
-def annotate(modules, path: Path, out: Path, max_bad_fraction: float) -> tuple[list[dict], dict]:
+def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
+             spec: TableSpec | None = None) -> tuple[list[dict], dict]:
     """One recording: its files in `out`, its summary rows and its scores against a transcription (if any)."""
-    kin, issues = parse_kinematics(str(path), path.read_bytes(), max_bad_fraction)
+    kin, issues, info = read_any(path, spec, max_bad_fraction)
     for i in issues:
         print(f"warning: {i}", file=sys.stderr)
     probs = np.mean([m.frame_posteriors(kin.astype(np.float64)) for m in modules], 0)
@@ -101,15 +107,19 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float) -> tuple[l
     text, conf = transcription(labels, probs)
     atomic_write_text(out / f"{name}.txt", text)
     atomic_write_text(out / f"{name}.confidence.txt", conf)
+    clock = [] if "t0" not in info else [f"time_{spec.time_unit}"]  # a table: where each frame is in the file
     with open(out / f"{name}.posteriors.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["frame", *(f"G{g}" for g in range(N_CLASSES))])
+        w.writerow(["frame", *clock, *(f"G{g}" for g in range(N_CLASSES))])
         for i, p in enumerate(probs):
-            w.writerow([i + 1, *("" if np.isnan(v) else f"{v:.4f}" for v in p)])
+            t = [f"{(info['t0'] + i / HZ) / UNITS[spec.time_unit]:.6f}"] if clock else []
+            w.writerow([i + 1, *t, *("" if np.isnan(v) else f"{v:.4f}" for v in p)])
     rows, scores, shown = summary_rows(name, labels), {}, {"estimate": labels}
     truth = transcription_of(path)
-    if truth is not None:
-        true, _ = parse_transcription(str(truth), truth.read_text(errors="replace"), len(kin))
+    found = labels_beside(path, spec, info, len(kin)) if truth is None else \
+        parse_transcription(str(truth), truth.read_text(errors="replace"), len(kin))
+    if found is not None:
+        true = found[0]
         scores = segmental.trial_metrics(labels, true)
         shown["ground truth"] = true
     fig = plots.gesture_timeline(shown, HZ, f"{name}: {len(modules)} model(s)")
@@ -125,15 +135,18 @@ def main(argv=None) -> int:
     p.add_argument("--input", required=True, help="a kinematics file or a folder of them")
     p.add_argument("--out", required=True)
     p.add_argument("--max-bad-fraction", type=float, default=0.05, help="as data.max_bad_fraction")
+    p.add_argument("--table", help="CSV/Parquet recordings' column map (YAML of data.table; 'default': conf's); "
+                                   "default: the one the model was trained with")
     a = p.parse_args(argv)
     modules = [load_module(c, "gesture_recog") for c in checkpoints(a.ckpt)]
+    spec = layout(a.table, modules)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, scores, skipped = [], {}, []
-    files = recordings(a.input)
+    files = recordings(a.input, spec)
     for path in files:
         try:
-            r, s = annotate(modules, path, out, a.max_bad_fraction)
+            r, s = annotate(modules, path, out, a.max_bad_fraction, spec)
         except (DataError, OSError) as e:
             skipped.append(path)
             print(f"skipped: {e}", file=sys.stderr)

@@ -89,6 +89,7 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
     if unexpected or set(missing) - set(module.REFIT_STATE):
         raise CheckpointError(f"{path}: its weights do not fit a {meta['task']} model of its own settings "
                               f"(missing {sorted(missing)}, unexpected {sorted(unexpected)})")
+    module.layout = meta.get("table")  # the recordings' column map, when trained on data=table
     return module.eval()
 
 

@@ -43,13 +43,16 @@ def run_cli(main, argv=None) -> int:
 
 
 def check_root(data) -> None:
+    if data.get("source") == "table" and not data.get("root"):
+        raise ConfigError("data=table needs data.root=/path/to/recordings (a folder of CSV or Parquet files, "
+                          "read through data.table's column map)")
     if data.get("source") == "jigsaws" and not data.get("root"):
         raise ConfigError("data=jigsaws needs data.root=/path/to/JIGSAWS (the folder that holds <Task>/kinematics "
                           "and <Task>/transcriptions); without data=jigsaws the synthetic data is used")
 
 
 CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.features": ("group", "dipietro", "both"),
-           "data.source": ("synthetic", "jigsaws"), "cv.name": ("louo", "loso", "holdout", "all")}
+           "data.source": ("synthetic", "jigsaws", "table"), "cv.name": ("louo", "loso", "holdout", "all")}
 RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "optim.lr": (1e-12, None),
           "optim.lr_factor": (1e-12, None), "optim.weight_decay": (0.0, None), "optim.warmup": (1, None),
           "cv.train_frac": (1e-9, 0.999)}
@@ -57,8 +60,10 @@ RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "o
 
 # keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;
 # Lightning takes devices as 1, [0, 1] or "auto", precision as "32-true" or 16
-OWNED = ("data", "data.synthetic", "data.augment", "cv", "task", "task.options", "optim")  # Lightning checks trainer
-FREE = ("cv.fold", "trainer.devices", "trainer.precision", "trainer.accelerator", "trainer.strategy")
+# Lightning checks trainer
+OWNED = ("data", "data.synthetic", "data.augment", "data.table", "cv", "task", "task.options", "optim")
+FREE = ("cv.fold", "trainer.devices", "trainer.precision", "trainer.accelerator", "trainer.strategy",
+        "data.table.columns")  # the column map: checked by its reader (surgformer/data/table.py), key by key
 
 
 def _reference(cfg: DictConfig) -> dict:
@@ -69,7 +74,9 @@ def _reference(cfg: DictConfig) -> dict:
 
     top = load("train.yaml")
     task = load("task", f"{cfg.task.get('name')}.yaml")
-    return {**top, "data": load("data", "synthetic.yaml"), "model": load("model", f"{cfg.model.get('name')}.yaml"),
+    data = load("data", "synthetic.yaml") | load("data", f"{cfg.data.get('source')}.yaml")
+    data.pop("defaults", None)
+    return {**top, "data": data, "model": load("model", f"{cfg.model.get('name')}.yaml"),
             "cv": load("cv", f"{cfg.cv.get('name')}.yaml"), "trainer": load("trainer", "default.yaml"),
             "task": task.get("task", {})}
 
@@ -80,6 +87,8 @@ def check_types(cfg: DictConfig) -> None:
     the key, before anything is built or read. `model.causal=no` is an error, not a true string."""
 
     def walk(ref, val, key):
+        if key in FREE:
+            return
         if isinstance(ref, dict) and isinstance(val, dict):
             extra = sorted(set(val) - set(ref) - {"defaults", "_target_"})
             if extra and ref and key in OWNED:  # a key no part of the project reads: a misspelt one
@@ -173,7 +182,7 @@ def data_fingerprint(data: DictConfig | dict) -> str:
 
         root = ensure_synthetic(d.get("cache_dir") or default_cache_dir(), task=d["task"], **(d.get("synthetic") or {}))
     h = hashlib.sha1()
-    folder = root / d["task"]
+    folder = root if d.get("source") == "table" else root / d["task"]
     for f in sorted(folder.rglob("*")) if folder.is_dir() else []:
         try:
             st = f.stat()
@@ -211,7 +220,7 @@ def _configured_data(data: DictConfig):
     d = OmegaConf.to_container(data, resolve=True)
     check_root(d)
     return load_data(d["root"], d["task"], d.get("cache_dir"), d.get("use_cache", True), d.get("synthetic"),
-                     d.get("max_bad_fraction", 0.05))
+                     d.get("max_bad_fraction", 0.05), d.get("source", "synthetic"), d.get("table"))
 
 
 def louo_users(data: DictConfig) -> str:

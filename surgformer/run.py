@@ -209,7 +209,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         log.warning("data: %d files repaired, %d skipped: see metrics.json (data_issues) or python -m "
                     "surgformer.data %s --task %s", fixed["repaired"], fixed["skipped"], dm.root or "(synthetic)",
                     dm.task)
-    log.info("%s on %s/%s (%s, %d Hz): %s; %s", cfg.task.name, dm.root or "synthetic", dm.task, dm.arm, dm.hz,
+    log.info("%s on %s (%s, %d Hz): %s; %s", cfg.task.name, dm.where, dm.arm, dm.hz,
              dm.description, ", ".join(f"{k} {v}" for k, v in dm.sizes.items()))
     has_val = dm.sizes["val"] > 0
     callbacks, loggers = _callbacks_and_loggers(cfg, has_val)

@@ -31,6 +31,7 @@ import torch
 from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.config import run_cli
 from surgformer.data.jigsaws import ARMS, FLOAT32_MAX, N_COLS, DataError, parse_transcription
+from surgformer.data.table import SUFFIXES, layout, read_any
 from surgformer.regimes import TASKS
 from surgformer.tasks import TaskModule
 
@@ -136,11 +137,22 @@ def _rows(lines: list[bytes]):
             yield no, FrameError(str(e))
 
 
+def _table_rows(args, s):
+    """A CSV/Parquet recording's frames, resampled to 30 Hz (frame k is 'line' k + 1 of the replay)."""
+    kin, issues, _ = read_any(Path(args.replay), layout(args.table, [s.m]))
+    for i in issues[:SHOWN]:
+        print(f"warning: {i}", file=sys.stderr)
+    return [(k + 1, row) for k, row in enumerate(kin.astype(np.float64))]
+
+
 def replay(args) -> int:
     s = Streamer.from_checkpoint(args.ckpt, args.task, args.arm)
-    lines = Path(args.replay).read_bytes().splitlines()
-    while lines and not lines[-1].strip():
-        lines.pop()  # trailing blank lines are not rows
+    if Path(args.replay).suffix in SUFFIXES:
+        lines = _table_rows(args, s)
+    else:
+        lines = Path(args.replay).read_bytes().splitlines()
+        while lines and not lines[-1].strip():
+            lines.pop()  # trailing blank lines are not rows
     labels = None
     for flag, need in (("recognizer", "gesture"), ("predictor", "future")):
         if getattr(args, flag) and need not in s.needs:
@@ -173,7 +185,8 @@ def _replay(args, s, lines, labels, recog, pred, out_file) -> int:
     if writer:
         writer.writerow(["line", "frame", "output", "latency_ms"])
     latencies, bad, t0 = [], 0, time.perf_counter()
-    for frame_no, (line, x) in enumerate(_rows(lines)):  # the file's clock: frame = line - 1
+    rows = lines if lines and isinstance(lines[0], tuple) else _rows(lines)  # a table's frames come parsed
+    for frame_no, (line, x) in enumerate(rows):  # the file's clock: frame = line - 1
         if args.realtime:
             time.sleep(max(0.0, t0 + frame_no / 30.0 - time.perf_counter()))
         t = time.perf_counter()
@@ -223,7 +236,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m surgformer.stream", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ckpt", required=True, help="checkpoint of the model to stream")
-    p.add_argument("--replay", required=True, help="a 76-column kinematics file, replayed frame by frame")
+    p.add_argument("--replay", required=True, help="a 76-column kinematics file, or a CSV/Parquet recording "
+                                                   "(data=table), replayed frame by frame")
+    p.add_argument("--table", help="a CSV/Parquet recording's column map (YAML of data.table; 'default': "
+                                   "conf's); default: the one the model was trained with")
     p.add_argument("--task", choices=sorted(TASKS), help="refuse a checkpoint of another task")
     p.add_argument("--arm", choices=sorted(ARMS), help="refuse a checkpoint of another arm")
     p.add_argument("--transcription", help="ground-truth gestures for the prediction tasks' inputs")

@@ -1,16 +1,15 @@
 """The cascade: each stage's decoder input is the previous stage's estimate, never the test ground truth."""
 
 import json
-import subprocess
-import sys
 
 import pytest
 import torch
 
+import surgformer.run as training
 from surgformer.cascade import cascade_fold
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.regimes import make_module
-from tests.conftest import REPO, WINDOW
+from tests.conftest import WINDOW, compose_cfg
 
 SYN = {"users": "BCD", "trials_per_user": 2, "max_seconds": 8.0}
 
@@ -53,18 +52,18 @@ def test_cascade_outputs_do_not_depend_on_test_ground_truth():
 
 @pytest.mark.slow
 def test_cascade_cli_from_louo_sweeps(tmp_path, capsys):
-    base = [sys.executable, str(REPO / "train.py"), "-m", "data.synthetic.users=BC",
-            "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=8", "data.arm=psm", "model.N=1",
-            "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.enable_progress_bar=false"]
+    # the folders a LOUO sweep writes, trained in this process (sweeps themselves are tested in test_sweeps)
+    base = ["data.synthetic.users=BC", "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=8",
+            "data.arm=psm", "model.N=1", "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+            "trainer.enable_progress_bar=false"]
     for task in ("gesture_recog", "gesture_pred", "traj_pred"):
         # an autoregressive recogniser, so the cascade's test-time decoding options below apply
-        # (a sweep and a setting, each from its own group)
-        extra = ["sweep=louo", f"+experiment={WINDOW[task]}"]
+        extra = [f"+experiment={WINDOW[task]}"]
         if task == "gesture_recog":
             extra.append("task.options.decoder=autoregressive")
-        r = subprocess.run(base + [f"task={task}", f"hydra.sweep.dir={tmp_path / task}", *extra], cwd=tmp_path,
-                           capture_output=True, text=True, timeout=900)
-        assert r.returncode == 0, r.stderr[-3000:]
+        for fold in "BC":
+            training.train(compose_cfg(*base, f"task={task}", f"cv.fold={fold}", *extra,
+                                       output_dir=tmp_path / task / f"cv.fold={fold}"))
     from surgformer import cascade
     from surgformer.config import run_cli  # what `python -m surgformer.cascade` runs
 

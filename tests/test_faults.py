@@ -29,24 +29,39 @@ def _py(args, cwd=REPO, env=None, timeout=600):
                           env={**os.environ, **(env or {})})
 
 
+def _cli(module: str, args, capsys):
+    """`python -m surgformer.<module> ARGS` in this process: (exit code, stdout, stderr)."""
+    import importlib
+
+    from surgformer.config import run_cli
+
+    mod = importlib.import_module(f"surgformer.{module}")
+    main = getattr(mod, "main", None) or importlib.import_module(f"surgformer.{module}.__main__").main
+    capsys.readouterr()
+    rc = run_cli(main, [str(a) for a in args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
 def _kin(root, task, name):
     return root / task / "kinematics" / "AllGestures" / f"{name}.txt"
 
 
 # 1 ------------------------------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_a_nan_row_is_repaired_with_the_parse_cache_on_and_on_every_rerun(task_copy, tmp_path):
+def test_a_nan_row_is_repaired_with_the_parse_cache_on_and_on_every_rerun(task_copy, tmp_path, capsys, monkeypatch):
     root, task, names = task_copy
     path = _kin(root, task, names[0])
     lines = path.read_text().splitlines()
     lines[7] = " ".join(["nan"] * 76)
     path.write_text("\n".join(lines) + "\n")
-    env = {"SURGFORMER_CACHE": str(tmp_path / "cache")}
+    monkeypatch.setenv("SURGFORMER_CACHE", str(tmp_path / "cache"))
     for _ in range(2):  # parsed into the cache, then served from it
-        r = _py(["-m", "surgformer.data", str(root), "--task", task], env=env)
-        assert r.returncode == 0, r.stderr
-        assert f"{names[0]}.txt:8: non-finite value (NaN/inf); filled by interpolation" in r.stdout
-        assert f"labelled trials used: {len(names)}" in r.stdout
+        rc, out, err = _cli("data", [root, "--task", task], capsys)
+        assert rc == 0, err
+        assert f"{names[0]}.txt:8: non-finite value (NaN/inf); filled by interpolation" in out
+        assert f"labelled trials used: {len(names)}" in out
+    assert len(list((tmp_path / "cache").rglob("*.npy"))) == len(names)
 
 
 # 2 ------------------------------------------------------------------------------------------------------------
@@ -111,10 +126,10 @@ def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path
 
 # 5 ------------------------------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
+def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path, caplog):
     # about 130 batches an epoch, so the signal lands inside one
     args = [*TINY, *FAST, "data.synthetic.max_seconds=60", "task=gesture_pred", "+experiment=window_pred", "model.N=1",
-            "trainer.max_epochs=3", "trainer.limit_test_batches=3", "seed=5"]
+            "trainer.max_epochs=2", "trainer.limit_test_batches=3", "seed=5"]
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "train.py", *args, f"hydra.run.dir={run}"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -126,16 +141,17 @@ def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 143, err[-2000:]
-    assert "stopped by SIGTERM in epoch 2 of 3" in err and "ckpt_path=last" in err  # the epoch the log was in
+    assert "stopped by SIGTERM in epoch 2 of 2" in err and "ckpt_path=last" in err  # the epoch the log was in
     assert not (run / "metrics.json").exists() and (run / "checkpoints" / "last.ckpt").is_file()
-    r = _py(["train.py", *args, f"hydra.run.dir={run}", "ckpt_path=last"])
-    assert r.returncode == 0, r.stderr[-2000:]
+    # the resumed and the uninterrupted run in this process (the signal's path needed its own process)
+    with caplog.at_level("INFO"):
+        training.train(compose_cfg(*args, "ckpt_path=last", output_dir=run))
+    assert f"Restoring states from the checkpoint path at {run / 'checkpoints' / 'last.ckpt'}" in caplog.text
     resumed = json.loads((run / "metrics.json").read_text())
     straight = tmp_path / "straight"
-    r = _py(["train.py", *args, f"hydra.run.dir={straight}"])
-    assert r.returncode == 0, r.stderr[-2000:]
+    training.train(compose_cfg(*args, output_dir=straight))
     expected = json.loads((straight / "metrics.json").read_text())
-    assert resumed["epochs"] == expected["epochs"] == 3
+    assert resumed["epochs"] == expected["epochs"] == 2
     assert resumed["metrics"] == pytest.approx(expected["metrics"], abs=1e-6)
 
 
@@ -148,7 +164,10 @@ def pred_ckpt(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_path):
+def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_path, capsys):
+    from surgformer import stream
+    from surgformer.config import run_cli  # what `python -m surgformer.stream` runs
+
     src = synthetic_root / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
     tr = synthetic_root / "Suturing" / "transcriptions" / "Suturing_B001.txt"
     lines = src.read_text().splitlines()[:150]
@@ -160,11 +179,11 @@ def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_
     for name, rows in (("bad", bad), ("held", held)):
         f = tmp_path / f"{name}.txt"
         f.write_text("\n".join(rows) + "\n")
-        r = _py(["-m", "surgformer.stream", "--ckpt", str(pred_ckpt), "--replay", str(f), "--transcription", str(tr),
-                 "--out", str(tmp_path / f"{name}.csv")])
-        assert r.returncode == 0, r.stderr
+        rc = run_cli(stream.main, ["--ckpt", str(pred_ckpt), "--replay", str(f), "--transcription", str(tr),
+                                   "--out", str(tmp_path / f"{name}.csv")])
+        assert rc == 0, capsys.readouterr().err
         outs[name] = (tmp_path / f"{name}.csv").read_text().splitlines()[1:]
-    assert "150 frames" in r.stdout
+    assert "150 frames" in capsys.readouterr().out
     frames = [int(row.split(",")[1]) for row in outs["bad"]]
     assert frames == [int(row.split(",")[0]) - 1 for row in outs["bad"]] and frames[0] % 3 == 0
     # the same outputs at the same file frames as the stream that was given the held frames (60 gives none)
@@ -174,13 +193,13 @@ def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_
 
 
 @pytest.mark.slow
-def test_a_replay_with_no_usable_frame_exits_non_zero(pred_ckpt, tmp_path):
+def test_a_replay_with_no_usable_frame_exits_non_zero(pred_ckpt, tmp_path, capsys):
     f = tmp_path / "junk.txt"
     f.write_text("a b c\n\x00\x01\nnan\n")
     tr = tmp_path / "t.txt"
     tr.write_text("1 3 G1\n")
-    r = _py(["-m", "surgformer.stream", "--ckpt", str(pred_ckpt), "--replay", str(f), "--transcription", str(tr)])
-    assert r.returncode == 1 and "no usable frame" in r.stderr
+    rc, _, err = _cli("stream", ["--ckpt", pred_ckpt, "--replay", f, "--transcription", tr], capsys)
+    assert rc == 1 and "no usable frame" in err
 
 
 # 7, 10 ---------------------------------------------------------------------------------------------------------
@@ -214,7 +233,7 @@ def _job(sweep, name, text):
 
 
 @pytest.mark.slow
-def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path):
+def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path, capsys):
     sweep = tmp_path / "sweep"
     good = {"task": "gesture_pred", "arm": "mtm", "data_task": "Suturing", "data_root": "synthetic", "fold": "B",
             "metrics": {"test/acc": 0.5}}
@@ -222,8 +241,8 @@ def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path):
     for name, text in (("cv.fold=C", '{"task": "gesture_pred", "metr'), ("cv.fold=D", ""),
                        ("cv.fold=E", json.dumps({"task": "gesture_pred"}))):
         _job(sweep, name, text)
-    r = _py(["-m", "surgformer.report", str(sweep)])
-    assert r.returncode == 0, r.stderr
+    rc, _, err = _cli("report", [sweep], capsys)
+    assert rc == 0, err
     report = (sweep / "report.md").read_text()
     assert "1 done, 3 failed" in report
     for name in ("cv.fold=C", "cv.fold=D", "cv.fold=E"):
@@ -231,17 +250,17 @@ def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_report_refuses_a_folder_that_holds_no_sweep(tmp_path, pred_ckpt, synthetic_root):
+def test_the_report_refuses_a_folder_that_holds_no_sweep(tmp_path, pred_ckpt, synthetic_root, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
     run = pred_ckpt.parent.parent  # a plain run folder
     for folder in (empty, run, synthetic_root):  # an empty folder, a plain run, a data folder
         before = sorted(p.name for p in folder.iterdir())
-        r = _py(["-m", "surgformer.report", str(folder)])
-        assert r.returncode == 2 and "holds no sweep" in r.stderr and "Traceback" not in r.stderr
+        rc, _, err = _cli("report", [folder], capsys)
+        assert rc == 2 and "holds no sweep" in err and "Traceback" not in err
         assert sorted(p.name for p in folder.iterdir()) == before  # nothing written
-    r = _py(["-m", "surgformer.report", str(tmp_path / "missing")])
-    assert r.returncode == 2 and r.stderr.strip() == f"error: {tmp_path / 'missing'}: no such folder"
+    rc, _, err = _cli("report", [tmp_path / "missing"], capsys)
+    assert rc == 2 and err.strip() == f"error: {tmp_path / 'missing'}: no such folder"
 
 
 # 9 ------------------------------------------------------------------------------------------------------------

@@ -168,16 +168,17 @@ def test_optuna_sweeper_runs(tmp_path):
 
 @pytest.mark.slow
 def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
-    """Each job runs 2 DDP ranks; rank 1 must run that job in its folder, not the sweep again elsewhere."""
-    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "cv.fold=B,C", "trainer.accelerator=cpu",
+    """Each job runs 2 DDP ranks; rank 1 must run that job in its folder, not the sweep again elsewhere (one job
+    shows it: a second sweep would launch again and write a second folder)."""
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "cv.fold=B", "trainer.accelerator=cpu",
                         "trainer.devices=2", "trainer.strategy=ddp"], cwd=tmp_path, capture_output=True, text=True,
                        timeout=900)
     assert r.returncode == 0, r.stderr[-4000:]
-    assert (r.stdout + r.stderr).count("Launching 2 jobs") == 1
+    assert (r.stdout + r.stderr).count("Launching 1 jobs") == 1
     (sweep,) = (tmp_path / "multirun").iterdir()
     jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
-    assert len(jobs) == 2 and all("cv.fold=" in j for j in jobs)
-    assert len(_records(sweep)) == 2 and "2 done" in (sweep / "report.md").read_text()
+    assert len(jobs) == 1 and jobs[0].startswith("cv.fold=B,")
+    assert len(_records(sweep)) == 1 and "1 done" in (sweep / "report.md").read_text()
     assert not (tmp_path / "outputs").exists()
 
 

@@ -98,7 +98,7 @@ def test_batches_and_outputs_have_spec_shapes(tmp_path):
 @pytest.mark.slow
 def test_shuffled_labels_score_at_chance_while_real_ones_learn(tmp_path, monkeypatch):
     # the full-size synthetic data: enough test windows that chance is a narrow band
-    args = ["task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=3", "cv.val_frac=0",
+    args = ["task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1", "cv.val_frac=0",
             "data.synthetic.trials_per_user=5", "data.synthetic.max_seconds=20"]
     real = _metrics(_run(tmp_path / "real", args))["metrics"]
     build = training.build

@@ -1,25 +1,44 @@
 """`python -m surgformer.data ROOT --task Knot_Tying`: what the reader used, repaired and skipped, and why.
-ROOT `synthetic` summarises the embedded synthetic JIGSAWS (generated on first use)."""
+ROOT `synthetic` summarises the embedded synthetic JIGSAWS (generated on first use). With --table MAP.yaml (a
+data.table mapping; `default`: conf/data/table.yaml's), ROOT is a folder of recordings in that layout.
+--write-table DIR writes ROOT's trials as CSV recordings with label tables (the default column map, --hz
+samples a second, timestamps jittered): `python -m surgformer.data synthetic --write-table demo` makes a
+folder that `python train.py data=table data.root=demo` trains on."""
 
 import argparse
 import sys
+from pathlib import Path
 
 from surgformer.data.datamodule import load_data
 from surgformer.data.jigsaws import DataError
+from surgformer.data.table import table_config, write_table
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m surgformer.data", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m surgformer.data", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", help="JIGSAWS root folder (holding <Task>/kinematics/...), or 'synthetic'")
     p.add_argument("--task", default="Suturing", help="Suturing, Knot_Tying, Needle_Passing, ...")
     p.add_argument("--cache-dir", default=None, help="parsed cache (default ~/.cache/surgformer)")
     p.add_argument("--no-cache", action="store_true")
+    p.add_argument("--table", help="ROOT holds recordings read through this data.table map (YAML, or 'default')")
+    p.add_argument("--write-table", metavar="DIR", help="write ROOT's trials as CSV recordings into DIR")
+    p.add_argument("--hz", type=float, default=100.0, help="--write-table: samples a second")
+    p.add_argument("--jitter", type=float, default=0.1, help="--write-table: timestamp jitter, in sample periods")
     a = p.parse_args(argv)
     try:
-        data = load_data(None if a.root == "synthetic" else a.root, a.task, a.cache_dir, not a.no_cache)
-    except DataError as e:
+        table = table_config(a.table) if a.table else None
+        data = load_data(None if a.root == "synthetic" else a.root, a.task, a.cache_dir, not a.no_cache,
+                         source="table" if table else "jigsaws", table=table)
+    except (DataError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if a.write_table:
+        for i, trial in enumerate(data.trials + data.unlabelled):
+            write_table(trial, Path(a.write_table), hz=a.hz, jitter=a.jitter, seed=i)
+        print(f"{len(data.trials) + len(data.unlabelled)} recordings at {a.hz:g} Hz in {a.write_table} (train on "
+              f"them: python train.py data=table data.root={a.write_table} data.task={a.task})")
+        return 0
     print(data.summary())
     return 0
 

@@ -11,6 +11,7 @@ from torch.utils.data import DataLoader
 
 from surgformer.data.jigsaws import DataError, TaskData, default_cache_dir, feature_columns, load_task
 from surgformer.data.synthetic import ensure_synthetic
+from surgformer.data.table import TableSpec, check_mapped, load_table
 from surgformer.data.trials import Augment, Columns, TrialDataset
 from surgformer.data.windows import (
     EpochSampler,
@@ -30,9 +31,15 @@ def _identity(batch):
 
 
 def load_data(root: str | None, task: str, cache_dir: str | None = None, use_cache: bool = True,
-              synthetic: dict | None = None, max_bad_fraction: float = 0.05) -> TaskData:
-    """The configured JIGSAWS folder, or the embedded synthetic JIGSAWS when `root` is None."""
+              synthetic: dict | None = None, max_bad_fraction: float = 0.05, source: str = "synthetic",
+              table: dict | None = None) -> TaskData:
+    """The configured JIGSAWS folder, a folder of recordings in another layout (source table: `table` is its
+    column map), or the embedded synthetic JIGSAWS when `root` is None."""
     cache = cache_dir or default_cache_dir()
+    if source == "table":
+        if root is None:
+            raise DataError("data=table needs data.root=/path/to/recordings (a folder of CSV or Parquet files)")
+        return load_table(root, task, table, cache_dir=cache, use_cache=use_cache, max_bad_fraction=max_bad_fraction)
     if root is None:
         root = ensure_synthetic(cache, task=task, **(synthetic or {}))
     return load_task(root, task, cache_dir=cache, use_cache=use_cache, max_bad_fraction=max_bad_fraction)
@@ -42,12 +49,15 @@ class WindowDataModule(L.LightningDataModule):
     def __init__(self, spec: WindowSpec, root: str | None = None, task: str = "Suturing", arm: str = "mtm",
                  hz: int = 30, batch_size: int = 64, num_workers: int = 0, cache_dir: str | None = None,
                  use_cache: bool = True, synthetic: dict | None = None, max_bad_fraction: float = 0.05,
-                 cv: dict | None = None, seed: int = 0, features: str = "group", source: str = "synthetic"):
+                 cv: dict | None = None, seed: int = 0, features: str = "group", source: str = "synthetic",
+                 table: dict | None = None):
         super().__init__()
         self.spec, self.root, self.task, self.arm, self.hz = spec, root, task, arm, hz
         self.batch_size, self.num_workers, self.seed, self.features = batch_size, num_workers, seed, features
         self.load_kw = dict(cache_dir=cache_dir, use_cache=use_cache, synthetic=synthetic,
-                            max_bad_fraction=max_bad_fraction)
+                            max_bad_fraction=max_bad_fraction, source=source, table=table)
+        # data=table: the column map a checkpoint keeps, so annotate and stream read new recordings alike
+        self.layout = TableSpec.from_config(table).as_dict() if source == "table" else None
         self.cv = dict(cv or {"name": "louo", "fold": "B", "val_frac": 0.1})
         self.data: TaskData | None = None
 
@@ -55,6 +65,7 @@ class WindowDataModule(L.LightningDataModule):
         if self.data is not None:
             return  # idempotent: Lightning calls setup for fit and again for test
         self.data = load_data(self.root, self.task, **self.load_kw)
+        check_mapped(self.data, self.arm, self.features)
         self.seqs = Sequences.from_trials(self.data.trials, self.arm, self.hz, self.features)
         self.trial_split, self.split = self.make_split()
         for part in ("train", "test") if self.has_test else ("train",):
@@ -114,6 +125,10 @@ class WindowDataModule(L.LightningDataModule):
     @property
     def description(self) -> str:
         return self.split.description
+
+    @property
+    def where(self) -> str:
+        return f"{self.task} recordings in {self.root}" if self.layout else f"{self.root or 'synthetic'}/{self.task}"
 
 
 class TrialDataModule(WindowDataModule):

@@ -52,7 +52,7 @@ def feature_columns(arm: str, features: str = "group") -> list[tuple[int, str, i
         raise DataError(f"data.features must be one of {sorted([*FEATURE_SETS, 'both'])}, got {features!r}")
     return [(38 * g + 19 * m + c, f, i) for g in groups for m in (0, 1) for f in fields
             for i, c in enumerate(FIELDS[f])]
-CACHE_VERSION = "v1"
+CACHE_VERSION = "v2"
 _NAME = re.compile(r"^(?P<task>.+)_(?P<user>[A-Z])(?P<trial>\d{3})\.txt$")
 
 
@@ -81,10 +81,11 @@ class Trial:
     labels: np.ndarray | None  # int64 [frames] in 0..15; None when there is no transcription
     skill: str | None = None
     grs: int | None = None
+    stem: str | None = None  # a recording's file name (data=table); JIGSAWS names are <task>_<user><number>
 
     @property
     def name(self) -> str:
-        return f"{self.task}_{self.user}{self.number:03d}"
+        return self.stem or f"{self.task}_{self.user}{self.number:03d}"
 
     def __len__(self) -> int:
         return len(self.kinematics)
@@ -115,6 +116,7 @@ class TaskData:
     unlabelled: list[Trial] = field(default_factory=list)
     issues: list[Issue] = field(default_factory=list)
     official_folds: dict[str, str] = field(default_factory=dict)  # trial name -> user letter of its Test fold
+    mapped: set[str] | None = None  # data=table: the manipulators its column map reads (None: all 76 columns)
 
     @property
     def users(self) -> list[str]:
@@ -319,29 +321,37 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "surgformer"
 
 
-def _load_kinematics_cached(path: Path, cache: Path | None, max_bad_fraction: float):
-    """Parse through a cache keyed by the file's content hash: an edited or replaced file is never stale."""
+def cached_parse(path: Path, cache: Path | None, salt: str, parse) -> tuple[np.ndarray, list[Issue], dict]:
+    """`parse(path, bytes) -> (array, issues, info)` through a cache keyed by the file's content hash and `salt`
+    (what else the result depends on): an edited or replaced file is never stale."""
     data = path.read_bytes()
     if cache is None:
-        return parse_kinematics(str(path), data, max_bad_fraction)
-    key = hashlib.sha1(data).hexdigest() + f"-{max_bad_fraction:g}"
+        return parse(str(path), data)
+    key = hashlib.sha1(data + salt.encode()).hexdigest()
     npy, meta = cache / f"{key}.npy", cache / f"{key}.json"
     if npy.exists() and meta.exists():
         try:
-            issues = [Issue(str(path), i["line"], i["message"], i["action"]) for i in json.loads(meta.read_text())]
-            return np.load(npy), issues
-        except (OSError, ValueError, KeyError):
+            rec = json.loads(meta.read_text())
+            issues = [Issue(str(path), i["line"], i["message"], i["action"]) for i in rec["issues"]]
+            return np.load(npy), issues, rec["info"]
+        except (OSError, ValueError, KeyError, TypeError):
             pass  # unreadable cache entry: parse again and overwrite
-    arr, issues = parse_kinematics(str(path), data, max_bad_fraction)
+    arr, issues, info = parse(str(path), data)
     try:
         cache.mkdir(parents=True, exist_ok=True)
         tmp = cache / f".{key}.{os.getpid()}.tmp.npy"
         np.save(tmp, arr)
         os.replace(tmp, npy)
-        atomic_write_text(meta, json.dumps([{"line": i.line, "message": i.message, "action": i.action}
-                                            for i in issues]))
+        atomic_write_text(meta, json.dumps({"issues": [{"line": i.line, "message": i.message, "action": i.action}
+                                                       for i in issues], "info": info}))
     except OSError as e:
         warnings.warn(f"surgformer: cannot write parse cache {cache}: {e}", stacklevel=2)
+    return arr, issues, info
+
+
+def _load_kinematics_cached(path: Path, cache: Path | None, max_bad_fraction: float):
+    arr, issues, _ = cached_parse(path, cache, f"-{max_bad_fraction:g}",
+                                  lambda p, data: (*parse_kinematics(p, data, max_bad_fraction), {}))
     return arr, issues
 
 

@@ -115,6 +115,7 @@ class TaskModule(L.LightningModule):
     def fit_to(self, dm) -> None:
         """What the module takes from its training split before training: the normalisation (tasks add more)."""
         self.set_normalization(dm.feat_norm, dm.pos_norm)
+        self.layout = getattr(dm, "layout", None)  # data=table's column map, kept in the checkpoint
 
     def normalise_frame(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A raw 76-column frame -> (normalised model features, normalised tooltip positions)."""
@@ -170,6 +171,8 @@ class TaskModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint):
         checkpoint["rng_torch"] = torch.get_rng_state()
         checkpoint["surgformer"] = {"task": self.NAME, "arm": self.hparams.arm}  # checked when streaming
+        if getattr(self, "layout", None):
+            checkpoint["surgformer"]["table"] = self.layout
 
     def on_load_checkpoint(self, checkpoint):
         if "rng_torch" in checkpoint:

@@ -1,0 +1,546 @@
+"""Recordings in other layouts (`data=table`): CSV or Parquet files with a header, one recording each, read
+through a column map and resampled from their own timestamps to JIGSAWS's 30 Hz and 76 columns, so every task,
+model, annotate and stream read them as they read JIGSAWS.
+
+A recording at 50 or 100 Hz, with jittered timestamps or dropped samples, becomes a 30 Hz grid from its first
+timestamp: positions, velocities and gripper angles are interpolated linearly, rotations along the shorter arc
+(quaternions, normalised) or entry by entry and projected back onto a rotation (matrices). A field left out of
+the map is derived where the rest determines it (linear velocity from positions, angular velocity from
+rotations, in the tool's frame) and otherwise constant (identity rotation, gripper 0), said once per load.
+Segment labels are an optional second table beside each recording (`<stem><labels>`, columns start, end,
+gesture: times on the recording's clock, end exclusive). Users come from a column or the file name (`pattern`),
+so LOUO works.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from surgformer.data.jigsaws import (
+    CACHE_VERSION,
+    N_COLS,
+    DataError,
+    Issue,
+    TaskData,
+    Trial,
+    cached_parse,
+    default_cache_dir,
+    feature_columns,
+    parse_transcription,
+)
+
+HZ = 30
+# JIGSAWS's order of the 76 columns: four manipulators of 19 (pos 3, rot 9, vel 3, angvel 3, grip 1)
+MANIPULATORS = ("mtm_left", "mtm_right", "psm_left", "psm_right")
+OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
+WIDTHS = {"pos": 3, "rot": 9, "quat": 4, "vel": 3, "angvel": 3, "grip": 1}
+TABLE_VERSION = 1  # bump when parse_table's output changes: cached parses of older versions are not used
+UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """`data.table`: which files, which columns, and how users and labels are found. Checked on creation,
+    every problem named by its key."""
+    columns: dict  # manipulator -> {field: column name or list of names}; a manipulator set to null is absent
+    files: str = "*.csv"
+    time: str = "time"
+    time_unit: str = "s"
+    user: str | None = None
+    pattern: str = r"(?P<user>[A-Za-z]+)(?P<trial>\d+)$"
+    labels: str | None = ".labels.csv"
+    max_gap_s: float = 0.5
+
+    @classmethod
+    def from_config(cls, d: dict | None) -> TableSpec:
+        d = dict(d or {})
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise DataError(f"data.table.{unknown[0]} is not a key of data.table "
+                            f"(its keys: {', '.join(cls.__dataclass_fields__)})")
+        spec = cls(**{**d, "columns": _columns(d.get("columns"))})
+        if spec.time_unit not in UNITS:
+            raise DataError(f"data.table.time_unit must be one of {', '.join(UNITS)}, got {spec.time_unit!r}")
+        try:
+            groups = re.compile(spec.pattern).groupindex
+        except re.error as e:
+            raise DataError(f"data.table.pattern {spec.pattern!r} is not a regular expression: {e}") from None
+        if spec.user is None and "user" not in groups:
+            raise DataError(f"data.table.pattern {spec.pattern!r} has no (?P<user>...) group and data.table.user "
+                            "names no column: where does a recording's surgeon come from?")
+        if not spec.max_gap_s > 0:
+            raise DataError(f"data.table.max_gap_s must be positive seconds, got {spec.max_gap_s!r}")
+        return spec
+
+    @property
+    def needed(self) -> list[str]:
+        """Every column read, the timestamp first (and the user column, where there is one, last)."""
+        names = [self.time] + [c for m in self.columns.values() for f in m.values() for c in f]
+        return names + ([self.user] if self.user else [])
+
+    def missing(self, path: str, header: list[str], line: str = "") -> DataError | None:
+        """The error for a header that lacks a mapped column, naming the key that maps it."""
+        absent = [c for c in self.needed if c not in header]
+        if not absent:
+            return None
+        key = {self.time: "data.table.time", **({self.user: "data.table.user"} if self.user else {})}
+        for m, fields in self.columns.items():
+            for f, cs in fields.items():
+                key.update({c: f"data.table.columns.{m}.{f}" for c in cs})
+        c = absent[0]
+        hint = f"; set data.table.columns.{key[c].split('.')[3]}=null if it is not recorded" if "columns" in key[c] \
+            else ""
+        return DataError(f"{path}{line}: no column {c!r} ({key[c]} names it{hint}; {len(absent)} mapped column(s) "
+                         f"absent; the file has {', '.join(header[:6])}{' ...' if len(header) > 6 else ''})")
+
+    @property
+    def mapped(self) -> set[str]:
+        return set(self.columns)
+
+    def as_dict(self) -> dict:
+        """What a checkpoint records, so annotate and stream read new recordings as the model was trained."""
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _columns(cols) -> dict:
+    if not isinstance(cols, dict) or not any(v for v in cols.values()):
+        raise DataError("data.table.columns must map at least one manipulator (" + ", ".join(MANIPULATORS)
+                        + ") to its columns, e.g. psm_left: {pos: [x, y, z], quat: [qx, qy, qz, qw], grip: jaw}")
+    out = {}
+    for m, fields in cols.items():
+        if m not in MANIPULATORS:
+            raise DataError(f"data.table.columns.{m}: not a manipulator (expected {', '.join(MANIPULATORS)})")
+        if not fields:
+            continue  # null: this manipulator is not recorded; its 19 columns stay zero
+        if not isinstance(fields, dict):
+            raise DataError(f"data.table.columns.{m} must map fields ({', '.join(WIDTHS)}) to column names")
+        got = {}
+        for f, names in fields.items():
+            if f not in WIDTHS:
+                raise DataError(f"data.table.columns.{m}.{f}: not a field (expected {', '.join(WIDTHS)})")
+            if names is None:
+                continue
+            names = [names] if isinstance(names, str) else list(names)
+            if len(names) != WIDTHS[f] or not all(isinstance(n, str) for n in names):
+                raise DataError(f"data.table.columns.{m}.{f} must name {WIDTHS[f]} column(s), got {names!r}")
+            got[f] = names
+        if "pos" not in got:
+            raise DataError(f"data.table.columns.{m} must name its position columns (pos: [x, y, z])")
+        if "rot" in got and "quat" in got:
+            raise DataError(f"data.table.columns.{m}: give rot (9 matrix entries) or quat (x, y, z, w), not both")
+        out[m] = got
+    return out
+
+
+# ---------------------------------------------------------------- reading one table
+
+def _read_csv(path: str, data: bytes, spec: TableSpec) -> tuple[np.ndarray, list[int], list[Issue], dict]:
+    """The needed columns as float64 [rows, needed] (NaN where a cell is not a number), each row's line number,
+    the issues, and the user column's first value."""
+    text = data.decode("utf-8", errors="replace")
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, None)
+    if header is None:
+        raise DataError(f"{path}: empty file (expected a header row naming the columns)")
+    header = [h.strip() for h in header]
+    if err := spec.missing(path, header, ":1"):
+        raise err
+    numeric = [header.index(c) for c in spec.needed if c != spec.user]
+    user_col = header.index(spec.user) if spec.user else None
+    rows, lines, issues, users = [], [], [], {}
+    for no, cells in enumerate(reader, start=2):
+        if not cells or not any(c.strip() for c in cells):
+            continue
+        if len(cells) != len(header):
+            issues.append(Issue(path, no, f"expected {len(header)} cells, found {len(cells)}", "skipped"))
+            continue
+        vals = []
+        for i in numeric:
+            try:
+                vals.append(float(cells[i]))
+            except ValueError:
+                vals.append(math.nan)
+        rows.append(vals)
+        lines.append(no)
+        if user_col is not None:
+            users.setdefault(cells[user_col].strip(), no)
+    return np.array(rows, dtype=np.float64).reshape(len(rows), len(numeric)), lines, issues, users
+
+
+def _read_parquet(path: str, data: bytes, spec: TableSpec):
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise DataError(f"{path}: reading Parquet needs pyarrow (pip install pyarrow)") from None
+    try:
+        table = pq.read_table(io.BytesIO(data))
+    except Exception as e:  # pyarrow's own error kinds: a damaged or foreign file
+        raise DataError(f"{path}: not a readable Parquet file ({str(e).splitlines()[0][:100]})") from None
+    if err := spec.missing(path, table.column_names):
+        raise err
+    cols = []
+    for c in spec.needed:
+        if c == spec.user:
+            continue
+        try:
+            cols.append(table.column(c).to_numpy(zero_copy_only=False).astype(np.float64))
+        except (TypeError, ValueError):
+            raise DataError(f"{path}: column {c!r} is not numeric") from None
+    arr = np.stack(cols, 1) if cols else np.zeros((table.num_rows, 0))
+    users = {}
+    if spec.user:
+        for no, u in enumerate(table.column(spec.user).to_pylist(), start=1):
+            users.setdefault(str(u), no)
+    return arr, list(range(1, table.num_rows + 1)), [], users
+
+
+def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float = 0.05):
+    """One recording -> (kinematics float32 [frames at 30 Hz, 76], issues, info: t0 (s), user)."""
+    read = _read_parquet if path.endswith(".parquet") else _read_csv
+    arr, lines, issues, users = read(path, data, spec)
+    where = "row" if read is _read_parquet else "line"
+    if len(users) > 1:
+        (u0, _), (u1, no) = list(users.items())[:2]
+        raise DataError(f"{path}:{no}: user column {spec.user!r} changes from {u0!r} to {u1!r} (one recording, "
+                        "one surgeon)")
+    names = spec.needed[: arr.shape[1]]
+    bad = ~np.isfinite(arr).all(1)
+    for i in np.flatnonzero(bad)[:20]:
+        col = names[int(np.flatnonzero(~np.isfinite(arr[i]))[0])]
+        issues.append(Issue(path, lines[i], f"column {col!r}: not a finite number; {where} dropped", "repaired"))
+    t = arr[:, 0] * UNITS[spec.time_unit]
+    keep = ~bad
+    last = -math.inf
+    for i in np.flatnonzero(keep):  # timestamps must increase: an earlier or repeated one is dropped
+        if t[i] <= last:
+            keep[i] = False
+            issues.append(Issue(path, lines[i], f"timestamp {arr[i, 0]:g} is not after the previous row's; "
+                                                f"{where} dropped", "repaired"))
+        else:
+            last = t[i]
+    n_bad = int((~keep).sum()) + sum(1 for i in issues if i.action == "skipped")
+    total = len(arr) + sum(1 for i in issues if i.action == "skipped")
+    if keep.sum() < 2:
+        raise DataError(f"{path}: fewer than 2 usable rows ({total} rows with a header naming the mapped columns)")
+    if n_bad > max_bad_fraction * total:
+        first = min(issues, key=lambda i: i.line or 0)
+        raise DataError(f"{path}: {n_bad} of {total} rows are unusable (more than {max_bad_fraction:.0%}); first "
+                        f"at {where} {first.line}: {first.message}")
+    t, arr, lines = t[keep], arr[keep], [n for n, k in zip(lines, keep) if k]
+    gaps = np.flatnonzero(np.diff(t) > spec.max_gap_s)
+    for i in gaps[:5]:
+        issues.append(Issue(path, lines[i + 1], f"{t[i + 1] - t[i]:.2f} s since the previous sample ({where} "
+                                                f"{lines[i]}); interpolated across", "repaired"))
+    grid = t[0] + np.arange(int(math.floor((t[-1] - t[0]) * HZ + 1e-3)) + 1) / HZ  # timestamps are rounded
+    if len(grid) < 2:
+        raise DataError(f"{path}: the recording spans {t[-1] - t[0]:.3f} s, less than two 30 Hz frames")
+    kin = np.zeros((len(grid), N_COLS))
+    col = {n: j for j, n in enumerate(names)}  # a column mapped twice reads the same values
+    for k, m in enumerate(MANIPULATORS):
+        fields = spec.columns.get(m)
+        if not fields:
+            continue
+        base = 19 * k
+        take = {f: np.stack([np.interp(grid, t, arr[:, col[c]]) for c in cs], 1) for f, cs in fields.items()
+                if f not in ("quat", "rot")}
+        rot = _rotations(grid, t, arr, col, fields)
+        kin[:, base:base + 3] = take["pos"]
+        kin[:, base + 3:base + 12] = rot.reshape(len(grid), 9)
+        kin[:, base + 12:base + 15] = take["vel"] if "vel" in take else np.gradient(take["pos"], 1 / HZ, axis=0)
+        kin[:, base + 15:base + 18] = take["angvel"] if "angvel" in take else _angular_velocity(rot)
+        kin[:, base + 18] = take["grip"][:, 0] if "grip" in take else 0.0
+    user = next(iter(users), None)
+    return kin.astype(np.float32), issues, {"t0": float(t[0]), "user": user}
+
+
+def _rotations(grid, t, arr, col, fields) -> np.ndarray:
+    """[frames, 3, 3] rotations on the grid: quaternions along the shorter arc, normalised (nlerp); matrices
+    entry by entry, then the nearest rotation (SVD); identity where neither is mapped."""
+    if "quat" in fields:
+        q = arr[:, [col[c] for c in fields["quat"]]]
+        q /= np.linalg.norm(q, axis=1, keepdims=True).clip(1e-12)
+        flip = np.cumprod(np.r_[1.0, np.sign(np.einsum("ij,ij->i", q[1:], q[:-1]) + 1e-12)])
+        q = q * flip[:, None]  # q and -q are one rotation: keep neighbours on the same side
+        qi = np.stack([np.interp(grid, t, q[:, j]) for j in range(4)], 1)
+        return quat_to_matrix(qi / np.linalg.norm(qi, axis=1, keepdims=True).clip(1e-12))
+    if "rot" in fields:
+        r = np.stack([np.interp(grid, t, arr[:, col[c]]) for c in fields["rot"]], 1).reshape(-1, 3, 3)
+        u, _, vt = np.linalg.svd(r)
+        d = np.sign(np.linalg.det(u @ vt))
+        u[:, :, 2] *= d[:, None]
+        return u @ vt
+    return np.broadcast_to(np.eye(3), (len(grid), 3, 3)).copy()
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions [n, 4] in (x, y, z, w) order (ROS, dVRK) -> rotation matrices [n, 3, 3]."""
+    x, y, z, w = q.T
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1).reshape(-1, 3, 3)
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """Rotation matrices [n, 3, 3] -> unit quaternions [n, 4] (x, y, z, w), from the largest diagonal term."""
+    out = np.zeros((len(r), 4))
+    for i, m in enumerate(r):
+        tr = np.trace(m)
+        if tr > max(m[0, 0], m[1, 1], m[2, 2]):
+            s = 2 * math.sqrt(1 + tr)
+            out[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+        else:
+            a = int(np.argmax(np.diag(m)))
+            b, c = (a + 1) % 3, (a + 2) % 3
+            s = 2 * math.sqrt(1 + m[a, a] - m[b, b] - m[c, c])
+            v = np.zeros(4)
+            v[a], v[b], v[c], v[3] = s / 4, (m[b, a] + m[a, b]) / s, (m[c, a] + m[a, c]) / s, (m[c, b] - m[b, c]) / s
+            out[i] = v
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def _angular_velocity(rot: np.ndarray) -> np.ndarray:
+    """Angular velocity (rad/s) from rotations on the 30 Hz grid, in the tool's own frame (the skew part of
+    R^T dR/dt), as the synthetic data integrates it."""
+    w = np.transpose(rot, (0, 2, 1)) @ np.gradient(rot, 1 / HZ, axis=0)
+    return 0.5 * np.stack([w[:, 2, 1] - w[:, 1, 2], w[:, 0, 2] - w[:, 2, 0], w[:, 1, 0] - w[:, 0, 1]], 1)
+
+
+def parse_labels(path: str, text: str, t0: float, n_frames: int, unit: float = 1.0) -> tuple[np.ndarray, list[Issue]]:
+    """Per-frame labels from a segment table (header start,end,gesture; times in the recording's time unit, end
+    exclusive; gesture "G3" or "3"): frame k (time t0 + k/30) takes a segment's gesture when start <= t < end.
+    The rows become JIGSAWS transcription lines at the same line numbers, so clipping, overlaps and unknown ids
+    are handled (and reported) as in a JIGSAWS transcription."""
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows:
+        return np.zeros(n_frames, dtype=np.int64), [Issue(path, None, "empty label table", "skipped")]
+    header = [h.strip().lower() for h in rows[0]]
+    if not {"start", "end", "gesture"} <= set(header):
+        raise DataError(f"{path}:1: a label table's header names start, end and gesture; got {rows[0]!r}")
+    s_i, e_i, g_i = (header.index(k) for k in ("start", "end", "gesture"))
+    lines, issues = [""], []
+    for no, cells in enumerate(rows[1:], start=2):
+        try:
+            start, end = float(cells[s_i]) * unit - t0, float(cells[e_i]) * unit - t0
+            g = cells[g_i].strip().upper().removeprefix("G")
+        except (ValueError, IndexError):
+            lines.append(",".join(cells))  # the transcription parser reports it, with this line number
+            continue
+        # a time within a thousandth of a frame of a frame's is that frame's (times are written rounded)
+        first, last = math.ceil(start * HZ - 1e-3), math.ceil(end * HZ - 1e-3) - 1
+        if last < first and start < end:
+            issues.append(Issue(path, no, f"segment {cells[s_i]}-{cells[e_i]} holds no 30 Hz frame", "skipped"))
+            lines.append("")
+            continue
+        lines.append(f"{max(first, 0) + 1} {last + 1} G{g}" if g.isdigit() else ",".join(cells))
+    labels, more = parse_transcription(path, "\n".join(lines), n_frames)
+    return labels, sorted(issues + more, key=lambda i: i.line or 0)
+
+
+# ---------------------------------------------------------------- a folder of recordings
+
+SUFFIXES = (".csv", ".parquet")
+
+
+def layout(table: str | None, modules=()) -> TableSpec | None:
+    """The layout new recordings are read in: --table's map, else the one the (first) model was trained on."""
+    if table:
+        return TableSpec.from_config(table_config(table))
+    found = [m.layout for m in modules if getattr(m, "layout", None)]
+    return TableSpec.from_config(found[0]) if found else None
+
+
+def read_any(path: Path, spec: TableSpec | None, max_bad_fraction: float = 0.05):
+    """A recording of either layout -> (76-column kinematics at 30 Hz, issues, info): a CSV/Parquet table
+    through `spec`, anything else as a JIGSAWS kinematics file (info {})."""
+    from surgformer.data.jigsaws import parse_kinematics
+
+    if path.suffix not in SUFFIXES:
+        return (*parse_kinematics(str(path), path.read_bytes(), max_bad_fraction), {})
+    if spec is None:
+        raise DataError(f"{path}: a table, but the model was not trained on data=table: pass --table MAP.yaml "
+                        "(its data.table column map; 'default': what `python -m surgformer.data --write-table` "
+                        "writes)")
+    return parse_table(str(path), path.read_bytes(), spec, max_bad_fraction)
+
+
+def labels_beside(path: Path, spec: TableSpec | None, info: dict, n_frames: int):
+    """A table recording's label table, as per-frame labels and issues; None where there is none."""
+    lab = path.with_name(path.stem + spec.labels) if spec and spec.labels and path.suffix in SUFFIXES else None
+    if lab is None or not lab.is_file():
+        return None
+    return parse_labels(str(lab), lab.read_text(errors="replace"), info["t0"], n_frames, UNITS[spec.time_unit])
+
+def recording_files(root: Path, spec: TableSpec) -> list[Path]:
+    return sorted(p for p in root.glob(spec.files) if p.is_file() and not p.name.startswith(".")
+                  and not (spec.labels and p.name.endswith(spec.labels)))
+
+
+def read_recording(path: str | Path, spec: TableSpec, max_bad_fraction: float = 0.05, cache: Path | None = None):
+    """One recording file (CSV or Parquet) -> (76-column kinematics at 30 Hz, issues, info); parsed through the
+    same content-hash cache as JIGSAWS files, keyed by the column map too."""
+    salt = json.dumps(spec.as_dict(), sort_keys=True)
+    return cached_parse(Path(path), cache, f"table{TABLE_VERSION}-{salt}-{max_bad_fraction:g}",
+                        lambda p, data: parse_table(p, data, spec, max_bad_fraction))
+
+
+def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str | Path | None = None,
+               use_cache: bool = True, max_bad_fraction: float = 0.05) -> TaskData:
+    """Every recording under `root` matching data.table.files, as trials of `task` (their names: the file stems)."""
+    spec = TableSpec.from_config(table)
+    root = Path(root).expanduser()
+    if not root.is_dir():
+        raise DataError(f"data.root {root}: no such folder (data=table reads the recordings in it)")
+    files = recording_files(root, spec)
+    if not files:
+        raise DataError(f"{root}: no file matches data.table.files={spec.files!r} (found "
+                        f"{', '.join(sorted(p.name for p in root.iterdir())[:8]) or 'nothing'})")
+    cache = ((Path(cache_dir).expanduser() if cache_dir else default_cache_dir()) / "parsed" / CACHE_VERSION
+             if use_cache else None)
+    pattern = re.compile(spec.pattern)
+    issues, trials, unlabelled, count = [], [], [], {}
+    for m in MANIPULATORS:
+        fields = spec.columns.get(m)
+        if fields:
+            what = {"vel": "linear velocity (derived from positions)",
+                    "angvel": "angular velocity (derived from rotations)", "grip": "gripper angle (0)"}
+            absent = [w for f, w in what.items() if f not in fields]
+            if "rot" not in fields and "quat" not in fields:
+                absent = ["rotation (identity)"] + [w.replace("derived from rotations", "0") for w in absent]
+            if absent:
+                issues.append(Issue(str(root), None, f"data.table.columns.{m} maps no {', '.join(absent)}", "note"))
+    for path in files:
+        try:
+            kin, kin_issues, info = read_recording(path, spec, max_bad_fraction, cache)
+        except (DataError, OSError) as e:
+            m = re.match(rf"{re.escape(str(path))}:(\d+): ", str(e))
+            issues.append(Issue(str(path), int(m.group(1)) if m else None,
+                                str(e)[m.end():] if m else str(e).removeprefix(f"{path}: "), "skipped"))
+            continue
+        issues += kin_issues
+        found = pattern.search(path.stem)
+        user = info["user"] or (found.group("user") if found and "user" in found.groupdict() else None)
+        if not user:
+            issues.append(Issue(str(path), None, f"file name does not match data.table.pattern={spec.pattern!r} "
+                                                 "(no user)", "skipped"))
+            continue
+        count[user] = count.get(user, 0) + 1
+        trial_no = found.groupdict().get("trial") if found else None
+        trial = Trial(task, user, int(trial_no) if trial_no else count[user], kin, None, stem=path.stem)
+        found = labels_beside(path, spec, info, len(kin))
+        if found is None:
+            unlabelled.append(trial)
+            continue
+        labels, lab_issues = found
+        issues += lab_issues
+        if labels.any():
+            trial.labels = labels
+            trials.append(trial)
+        else:
+            issues.append(Issue(str(path.stem + spec.labels), None, "label table labels no frame: unlabelled",
+                                "skipped"))
+            unlabelled.append(trial)
+    if not trials:
+        raise DataError(f"{root}: no usable labelled recording (a table and its {spec.labels} label table); "
+                        "problems found:\n" + "\n".join(f"  {i}" for i in issues))
+    if unlabelled:
+        issues.append(Issue(str(root), None, f"{len(unlabelled)} recording(s) without a label table: unlabelled, "
+                                             "not used for supervised tasks", "note"))
+    return TaskData(root, task, trials, unlabelled, issues, mapped=spec.mapped)
+
+
+def check_mapped(data: TaskData, arm: str, features: str) -> None:
+    """The manipulators the model reads (data.arm, data.features) must be in the column map."""
+    if data.mapped is None:
+        return
+    need = {MANIPULATORS[c // 19] for c, _, _ in feature_columns(arm, features)}
+    if need - data.mapped:
+        raise DataError(f"data.arm={arm} (features={features}) reads {', '.join(sorted(need))}, but "
+                        f"data.table.columns maps {', '.join(sorted(data.mapped)) or 'none'}")
+
+
+def write_table(trial: Trial, out: Path, hz: float = 100.0, jitter: float = 0.0, drop: float = 0.0,
+                seed: int = 0, quaternions: bool = True, start: float = 0.0) -> Path:
+    """A JIGSAWS trial as a recording in the table layout (the default column map's names): sampled at `hz`
+    from the 30 Hz frames (positions linearly, rotations as quaternions along the shorter arc), timestamps in
+    seconds with uniform `jitter` (a fraction of the sample period) and a fraction `drop` of samples left out
+    (never the first or last), plus its label table. The test fixture for data=table, and a format example."""
+    rng = np.random.default_rng(seed)
+    kin = trial.kinematics.astype(np.float64)
+    n = len(kin)
+    t30 = np.arange(n) / HZ
+    t = np.arange(int(math.floor(t30[-1] * hz + 1e-9)) + 1) / hz
+    if t[-1] < t30[-1]:
+        t = np.r_[t, t30[-1]]
+    t[1:-1] += rng.uniform(-jitter, jitter, len(t) - 2) / hz
+    keep = np.r_[True, rng.random(len(t) - 2) >= drop, True]
+    t = t[keep]
+    head, cols = ["time"], [t + start]
+    for k, m in enumerate(MANIPULATORS):
+        b = 19 * k
+        fields = [("pos", [f"{m}_{a}" for a in "xyz"], kin[:, b:b + 3])]
+        r = kin[:, b + 3:b + 12].reshape(n, 3, 3)
+        if quaternions:
+            q = matrix_to_quat(r)
+            q *= np.cumprod(np.r_[1.0, np.sign(np.einsum("ij,ij->i", q[1:], q[:-1]) + 1e-12)])[:, None]
+            fields.append(("quat", [f"{m}_q{a}" for a in "xyzw"], q))
+        else:
+            fields.append(("rot", [f"{m}_r{i}{j}" for i in range(1, 4) for j in range(1, 4)], r.reshape(n, 9)))
+        fields += [("vel", [f"{m}_v{a}" for a in "xyz"], kin[:, b + 12:b + 15]),
+                   ("angvel", [f"{m}_w{a}" for a in "xyz"], kin[:, b + 15:b + 18]),
+                   ("grip", [f"{m}_grip"], kin[:, b + 18:b + 19])]
+        for f, names, v in fields:
+            vals = np.stack([np.interp(t, t30, v[:, j]) for j in range(v.shape[1])], 1)
+            if f == "quat":
+                vals /= np.linalg.norm(vals, axis=1, keepdims=True)
+            head += names
+            cols += list(vals.T)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{trial.name}.csv"
+    body = np.stack(cols, 1)
+    with open(path, "w") as f:
+        f.write(",".join(head) + "\n")
+        np.savetxt(f, body, fmt="%.9g", delimiter=",")
+    if trial.labels is not None:
+        rows = ["start,end,gesture"]
+        idx = np.flatnonzero(np.diff(np.r_[-1, trial.labels]) != 0)
+        for s, e in zip(idx, np.r_[idx[1:], n]):
+            if trial.labels[s]:
+                rows.append(f"{start + s / HZ:.6f},{start + e / HZ:.6f},G{trial.labels[s]}")
+        (out / f"{trial.name}.labels.csv").write_text("\n".join(rows) + "\n")
+    return path
+
+
+def table_config(path: str) -> dict:
+    """A data.table mapping from a YAML file (its keys, or a data config holding `table:`); 'default': the one in
+    conf/data/table.yaml (what write_table writes)."""
+    from omegaconf import OmegaConf
+
+    from surgformer.files import CONF
+
+    file = CONF / "data" / "table.yaml" if path == "default" else Path(path)
+    if not file.is_file():
+        raise DataError(f"--table {path}: no such YAML file (a data.table mapping, or 'default')")
+    try:
+        d = OmegaConf.to_container(OmegaConf.load(file), resolve=True)
+    except Exception as e:  # OmegaConf's and YAML's own error kinds
+        raise DataError(f"{file}: not a readable YAML mapping ({str(e).splitlines()[0][:100]})") from None
+    d = d.get("table", d) if isinstance(d, dict) else d
+    if not isinstance(d, dict):
+        raise DataError(f"{file}: expected a data.table mapping (files, time, columns, ...)")
+    TableSpec.from_config(d)  # every problem named now, before any file is read
+    return d
+
+
+def default_columns() -> dict:
+    """The column map of write_table's files (and conf/data/table.yaml's default)."""
+    return {m: {"pos": [f"{m}_{a}" for a in "xyz"], "quat": [f"{m}_q{a}" for a in "xyzw"],
+                "vel": [f"{m}_v{a}" for a in "xyz"], "angvel": [f"{m}_w{a}" for a in "xyz"], "grip": f"{m}_grip"}
+            for m in MANIPULATORS}

@@ -1,0 +1,249 @@
+"""Issue 21.3: recordings in other layouts (data=table): CSV/Parquet with a header and timestamps, any rate,
+resampled to 30 Hz and JIGSAWS's columns; trained, annotated and streamed like the JIGSAWS layout."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import surgformer.run as training
+from surgformer.annotate import main as annotate
+from surgformer.checkpoints import load_module
+from surgformer.config import run_cli
+from surgformer.data.jigsaws import DataError, load_task
+from surgformer.data.synthetic import write_synthetic
+from surgformer.data.table import (
+    TableSpec,
+    default_columns,
+    load_table,
+    matrix_to_quat,
+    parse_table,
+    quat_to_matrix,
+    write_table,
+)
+from surgformer.errors import ConfigError
+from tests.conftest import compose_cfg
+
+SYN = dict(users="BCD", trials_per_user=2, max_seconds=12.0)
+MAP = {"columns": default_columns()}
+
+
+@pytest.fixture(scope="module")
+def both(tmp_path_factory):
+    """The same synthetic trials in the JIGSAWS layout (30 Hz) and as 100 Hz CSV recordings with quaternions,
+    jittered timestamps and dropped samples."""
+    d = tmp_path_factory.mktemp("table")
+    write_synthetic(d / "jigsaws", seed=0, task="Suturing", **SYN)
+    data = load_task(d / "jigsaws", "Suturing", use_cache=False)
+    for i, t in enumerate(data.trials):
+        write_table(t, d / "csv", hz=100, jitter=0.3, drop=0.02, seed=i)
+    return d, data
+
+
+def _frame_err(a, b):
+    """Largest difference per field group of one manipulator (pos, rot, vel, angvel, grip) over the 76 columns."""
+    e = np.abs(a.astype(np.float64) - b).reshape(len(a), 4, 19)
+    return {f: e[:, :, s].max() for f, s in (("pos", slice(0, 3)), ("rot", slice(3, 12)), ("vel", slice(12, 15)),
+                                             ("angvel", slice(15, 18)), ("grip", slice(18, 19)))}
+
+
+def test_a_100_hz_recording_resamples_to_the_30_hz_frames_and_labels(both):
+    d, data = both
+    tab = load_table(d / "csv", "Suturing", MAP, use_cache=False)
+    assert [t.name for t in tab.trials] == [t.name for t in data.trials]
+    assert [t.user for t in tab.trials] == [t.user for t in data.trials]  # users from the file name
+    assert [t.number for t in tab.trials] == [t.number for t in data.trials]
+    for a, b in zip(data.trials, tab.trials):
+        assert len(a) == len(b) and (a.labels == b.labels).all()  # segment times give exactly the frames
+        err = _frame_err(a.kinematics, b.kinematics)
+        assert err["pos"] < 1e-3 and err["rot"] < 0.02 and err["grip"] < 0.05  # metres, matrix entries, rad
+        r = b.kinematics[:, 3:12].reshape(-1, 3, 3).astype(np.float64)
+        assert np.allclose(r @ r.transpose(0, 2, 1), np.eye(3), atol=1e-5)  # interpolated rotations stay rotations
+    assert not [i for i in tab.issues if i.action != "note"]
+
+
+def test_rates_layouts_and_derived_fields(both, tmp_path):
+    d, data = both
+    t = data.trials[0]
+    # 50 Hz, rotation matrices instead of quaternions, no velocity columns: velocities derived from the motion
+    write_table(t, tmp_path, hz=50, jitter=0.2, quaternions=False, start=1234.5)
+    cols = {m: {"pos": f["pos"], "rot": [f"{m}_r{i}{j}" for i in range(1, 4) for j in range(1, 4)],
+                "grip": f["grip"]} for m, f in default_columns().items()}
+    tab = load_table(tmp_path, "Suturing", {"columns": cols}, use_cache=False)
+    (b,) = tab.trials
+    assert (b.labels == t.labels).all()  # the clock starts at the first timestamp, whatever it is
+    err = _frame_err(t.kinematics, b.kinematics)
+    assert err["pos"] < 2e-3 and err["rot"] < 0.05
+    assert err["vel"] < 0.02  # m/s: synthetic velocities are the positions' derivative, as the derived ones
+    assert any("maps no linear velocity (derived from positions), angular velocity" in i.message for i in tab.issues)
+    # angular velocity from rotations: the synthetic rotations integrate the recorded angular velocity
+    w_true, w = t.kinematics[5:-5, 15:18], b.kinematics[5:-5, 15:18]
+    assert np.median(np.abs(w - w_true)) < 0.1 * np.median(np.abs(w_true)) + 1e-3
+
+
+def test_quaternions_and_matrices_round_trip():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    r = quat_to_matrix(q)
+    assert np.allclose(r @ r.transpose(0, 2, 1), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(r), 1)
+    back = matrix_to_quat(r)
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", back, q)), 1, atol=1e-9)  # q or -q: the same rotation
+    assert np.allclose(quat_to_matrix(np.array([[0, 0, np.sin(0.5), np.cos(0.5)]]))[0],
+                       [[np.cos(1), -np.sin(1), 0], [np.sin(1), np.cos(1), 0], [0, 0, 1]])  # 1 rad about z, x y z w
+
+
+def _csv(path, header, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+ONE_ARM = {"columns": {"psm_left": {"pos": ["x", "y", "z"]}}, "user": "surgeon", "time_unit": "ms"}
+
+
+def test_defects_are_named_by_file_and_line_and_the_rest_is_read(tmp_path):
+    spec = TableSpec.from_config(ONE_ARM)
+    rows = [[i * 10, 0.001 * i, 0.0, 0.0, "S1"] for i in range(200)]
+    rows[10][1] = "oops"  # line 12: a cell that is not a number
+    rows[20][0] = rows[19][0]  # line 22: a repeated timestamp
+    rows = rows[:50] + rows[110:]  # 600 ms without samples
+    path = tmp_path / "S1_1.csv"
+    _csv(path, ["time", "x", "y", "z", "surgeon"], rows)
+    kin, issues, info = parse_table(str(path), path.read_bytes(), spec, max_bad_fraction=0.05)
+    msgs = {i.line: i.message for i in issues}
+    assert "column 'x': not a finite number; line dropped" in msgs[12]
+    assert "timestamp 190 is not after the previous row's" in msgs[22]
+    assert "0.61 s since the previous sample (line 51); interpolated across" in msgs[52]  # a gap: bridged, and said
+    assert info == {"t0": 0.0, "user": "S1"}
+    # x moves 1 mm per 10 ms: 0.1 m/s, so the derived velocity; psm_left is columns 39-57
+    assert len(kin) == int(1.99 * 30) + 1 and np.allclose(kin[:, 38], 0.1 * np.arange(len(kin)) / 30, atol=1e-7)
+    assert np.allclose(kin[:, 12 + 38], 0.1, atol=1e-5) and not kin[:, :38].any()  # the MTMs: not recorded
+    # a header without a mapped column names the key that maps it
+    _csv(tmp_path / "bad.csv", ["time", "x", "y", "surgeon"], [[0, 0, 0, "S1"]])
+    with pytest.raises(DataError, match=r"bad.csv:1: no column 'z' \(data.table.columns.psm_left.pos names it; set "
+                                        r"data.table.columns.psm_left=null if it is not recorded"):
+        parse_table(str(tmp_path / "bad.csv"), (tmp_path / "bad.csv").read_bytes(), spec)
+    _csv(tmp_path / "two.csv", ["time", "x", "y", "z", "surgeon"], [[0, 0, 0, 0, "S1"], [10, 0, 0, 0, "S2"]])
+    with pytest.raises(DataError, match="two.csv:3: user column 'surgeon' changes from 'S1' to 'S2'"):
+        parse_table(str(tmp_path / "two.csv"), (tmp_path / "two.csv").read_bytes(), spec)
+    # a folder: the broken recording skipped (named), a bad label line skipped (named), the rest loaded
+    (tmp_path / "S1_1.labels.csv").write_text("start,end,gesture\n0,400,G2\n400,x,G3\n500,1990,G19\n600,1990,4\n")
+    data = load_table(tmp_path, "T", ONE_ARM, use_cache=False)
+    assert [t.name for t in data.trials] == ["S1_1"] and data.users == ["S1"]
+    (t,) = data.trials
+    assert (t.labels[:12] == 2).all() and t.labels[12] == 0 and (t.labels[18:] == 4).all()
+    text = data.summary()
+    assert "bad.csv:1: no column 'z'" in text and "two.csv:3: user column" in text
+    assert "S1_1.labels.csv:3: expected 'start end G<k>'" in text
+    assert "S1_1.labels.csv:4: unknown gesture id G19" in text
+
+
+def test_the_column_map_is_checked_key_by_key():
+    for cfg, msg in [({"columns": {"psm_middle": {"pos": ["x", "y", "z"]}}}, "columns.psm_middle: not a manipulator"),
+                     ({"columns": {"psm_left": {"pos": ["x", "y"]}}}, "psm_left.pos must name 3 column"),
+                     ({"columns": {"psm_left": {"quat": ["a", "b", "c", "d"]}}}, "must name its position columns"),
+                     ({"columns": {"psm_left": {"pos": ["x", "y", "z"], "speed": "v"}}}, "psm_left.speed: not a field"),
+                     ({**ONE_ARM, "time_unit": "min"}, "time_unit must be one of s, ms, us, ns"),
+                     ({**ONE_ARM, "user": None, "pattern": "[a-z]+"}, "has no \\(\\?P<user>...\\) group"),
+                     ({**ONE_ARM, "colums": {}}, "data.table.colums is not a key of data.table")]:
+        with pytest.raises(DataError, match=msg):
+            TableSpec.from_config(cfg)
+
+
+def test_parquet_recordings_read_as_csv_ones(both, tmp_path):
+    pa, pq = pytest.importorskip("pyarrow"), pytest.importorskip("pyarrow.parquet")
+    d, data = both
+    src = sorted((d / "csv").glob("Suturing_B001.*"))
+    with open(src[0]) as f:
+        rows = list(csv.reader(f))
+    cols = {h: [float(r[i]) for r in rows[1:]] for i, h in enumerate(rows[0])}
+    pq.write_table(pa.table(cols), tmp_path / "Suturing_B001.parquet")
+    (tmp_path / "Suturing_B001.labels.csv").write_text(src[1].read_text())
+    tab = load_table(tmp_path, "Suturing", {**MAP, "files": "*.parquet"}, use_cache=False)
+    ref = load_table(d / "csv", "Suturing", MAP, use_cache=False).trials[0]
+    assert np.array_equal(tab.trials[0].kinematics, ref.kinematics) and (tab.trials[0].labels == ref.labels).all()
+
+
+def test_data_table_is_checked_before_anything_is_read(tmp_path):
+    with pytest.raises(ConfigError, match="data=table needs data.root"):
+        training.train(compose_cfg("data=table", output_dir=tmp_path / "a"))
+    with pytest.raises(ConfigError, match="data.table.colums is not a key of data.table"):
+        training.train(compose_cfg("data=table", f"data.root={tmp_path}", "+data.table.colums=1",
+                                   output_dir=tmp_path / "b"))
+
+
+@pytest.mark.slow
+def test_trained_annotated_and_streamed_like_the_jigsaws_layout(both, tmp_path, capsys):
+    """The issue's check: the 100 Hz CSV recordings train, annotate and stream through data=table to the labels
+    the same data gives in the JIGSAWS layout at 30 Hz (within resampling)."""
+    d, _ = both
+    common = ["data.synthetic.users=BCD", "trainer.max_epochs=3", "trainer.enable_progress_bar=false",
+              "model.stages=1", "model.layers=4", "cv.fold=D", "data.task=Suturing"]
+    runs = {"jigsaws": ["data=jigsaws", f"data.root={d / 'jigsaws'}"],
+            "table": ["data=table", f"data.root={d / 'csv'}"]}
+    rec = {}
+    for name, args in runs.items():
+        training.train(compose_cfg(*common, *args, output_dir=tmp_path / name))
+        rec[name] = json.loads((tmp_path / name / "metrics.json").read_text())
+    assert rec["table"]["split"] == rec["jigsaws"]["split"]  # the same users, trials and folds
+    assert rec["table"]["metrics"]["test/acc"] == pytest.approx(rec["jigsaws"]["metrics"]["test/acc"], abs=0.03)
+    # annotate: the table-trained model reads the CSV recordings with the column map its checkpoint keeps
+    for name, folder in (("csv", d / "csv"), ("txt", d / "jigsaws" / "Suturing" / "kinematics" / "AllGestures")):
+        assert run_cli(annotate, ["--ckpt", str(tmp_path / "table"), "--input", str(folder), "--out",
+                                  str(tmp_path / f"ann_{name}")]) == 0
+    labels = {}
+    for name in ("csv", "txt"):
+        post = np.genfromtxt(tmp_path / f"ann_{name}" / "Suturing_D001.posteriors.csv", delimiter=",", skip_header=1)
+        labels[name] = post[:, -16:].argmax(1)
+    assert (labels["csv"] == labels["txt"]).mean() > 0.97
+    assert "Against the transcriptions" in (tmp_path / "ann_csv" / "summary.md").read_text()  # the label tables
+    # stream: the CSV replayed at 30 Hz gives the labels the JIGSAWS file gives
+    from surgformer import stream
+
+    ckpt = tmp_path / "table" / "checkpoints" / "last.ckpt"
+    assert load_module(ckpt).layout == TableSpec.from_config(MAP).as_dict()  # what annotate and stream read with
+    out = {}
+    for name, f in (("csv", d / "csv" / "Suturing_D001.csv"),
+                    ("txt", d / "jigsaws" / "Suturing" / "kinematics" / "AllGestures" / "Suturing_D001.txt")):
+        res = tmp_path / f"{name}.out"
+        assert run_cli(stream.main, ["--ckpt", str(ckpt), "--replay", str(f), "--out", str(res)]) == 0
+        out[name] = [row.split(",")[2].split()[0] for row in res.read_text().splitlines()[1:]]
+    assert len(out["csv"]) == len(out["txt"]) and np.mean([a == b for a, b in zip(out["csv"], out["txt"])]) > 0.95
+
+
+def test_the_dvrk_example_in_the_docs_reads_a_dvrk_style_recording(both, tmp_path):
+    """docs/data.md's example config, merged over conf/data/table.yaml as Hydra merges it, reads a recording
+    with those columns (nanosecond stamps, a user column, PSMs only)."""
+    from omegaconf import OmegaConf
+
+    from tests.conftest import REPO
+
+    doc = (REPO / "docs" / "data.md").read_text().split("A dVRK-style example")[1]
+    example = OmegaConf.create(doc.split("```yaml\n")[1].split("```")[0])
+    cfg = OmegaConf.merge(OmegaConf.load(REPO / "conf" / "data" / "table.yaml"), example)
+    table = OmegaConf.to_container(cfg.table)
+    _, data = both
+    t = data.trials[0]
+    kin = t.kinematics.astype(np.float64)
+    quat = {g: matrix_to_quat(kin[:, 19 * g + 3:19 * g + 12].reshape(-1, 3, 3)) for g in (2, 3)}
+    header = ["header_stamp", "operator"]
+    cols = [np.arange(len(kin)) * round(1e9 / 30) + 1_700_000_000_000_000_000, None]
+    for psm, g in (("PSM2", 2), ("PSM1", 3)):  # PSM2 is the left tool, PSM1 the right
+        header += [f"{psm}_{a}" for a in ("x", "y", "z", "qx", "qy", "qz", "qw", "jaw")]
+        cols += [kin[:, 19 * g + i] for i in range(3)] + list(quat[g].T) + [kin[:, 19 * g + 18]]
+    rows = [[int(cols[0][i]), "expert1", *(f"{c[i]:.9g}" for c in cols[2:])] for i in range(len(kin))]
+    _csv(tmp_path / "session_1.csv", header, rows)
+    (tmp_path / "session_1.labels.csv").write_text("start,end,gesture\n1700000000000000000,1700000001000000000,G1\n")
+    loaded = load_table(tmp_path, "Suturing_dVRK", table, use_cache=False)
+    (trial,) = loaded.trials
+    assert trial.user == "expert1" and (trial.labels[:30] == 1).all() and not trial.labels[30:].any()
+    got = trial.kinematics.astype(np.float64)
+    for g in (2, 3):  # the PSMs as recorded (on the 30 Hz frames already); velocities derived; the MTMs absent
+        c = 19 * g
+        assert np.abs(got[:, c:c + 12] - kin[:, c:c + 12]).max() < 1e-5
+        assert np.abs(got[:, c + 12:c + 15] - kin[:, c + 12:c + 15]).max() < 1e-3
+        assert np.allclose(got[:, c + 18], kin[:, c + 18], atol=1e-6)
+    assert not got[:, :38].any()
