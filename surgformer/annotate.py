@@ -12,6 +12,11 @@ holds:
   <name>.confidence.txt  the same segments with the mean posterior of the chosen gesture over each one
   <name>.posteriors.csv  per-frame posteriors (frame, and for a table its time on the recording's clock, G0..G15)
   <name>.png             the timeline (and the ground truth, where there is one)
+  <name>.forecast.csv    with --pred (and --traj): at every frame the predictor samples, the estimated current
+                         gesture, the next one it predicts within its horizon and in how many seconds (empty:
+                         no change foreseen), and with --traj each tooltip's predicted position at the horizon
+                         (mm); the predictors are fed the recogniser's labels, as in the cascade (with an online
+                         recogniser every forecast reads only the frames up to its own)
 and DIR/summary.csv, DIR/summary.md: per recording and gesture, segments, total and mean seconds and the share
 of the recording (what skill-assessment work reads next). A bad file is reported with its file and line and
 skipped; the rest are annotated. Exit code 0: every file annotated; 1: some were skipped; 2: a usage error.
@@ -34,6 +39,7 @@ from surgformer.config import run_cli
 from surgformer.data.jigsaws import N_CLASSES, DataError, parse_transcription
 from surgformer.data.table import SUFFIXES, UNITS, TableSpec, labels_beside, layout, read_any
 from surgformer.files import atomic_write_text
+from surgformer.stream import Streamer
 
 HZ = 30
 
@@ -94,8 +100,33 @@ def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
     return rows
 
 
+def forecasts(labels: np.ndarray, kin: np.ndarray, pred, traj=None) -> list[dict]:
+    """Per frame the predictor samples: the current gesture (the recogniser's label), the first predicted gesture
+    that differs from it and when (seconds), and with a trajectory model the tooltips' positions at the horizon."""
+    pred.reset()
+    if traj is not None:
+        traj.reset()
+    rows = []
+    for t, frame in enumerate(kin.astype(np.float64)):
+        cur = int(labels[t]) if labels[t] != segmental.NONE else None
+        p = pred.step(frame, gesture=cur)
+        fut = p["future_gestures"] if p else None
+        path = traj.step(frame, gesture=cur if fut is not None else None, future=fut) if traj is not None else None
+        if p is None:
+            continue
+        change = next((k for k, g in enumerate(fut) if g != cur), None)
+        row = {"frame": t + 1, "current": f"G{cur}", "next": "" if change is None else f"G{fut[change]}",
+               "change_in_s": "" if change is None else round((change + 1) * pred.every / HZ, 3)}
+        if traj is not None:
+            end = path["future_positions_mm"][-1] if path else [""] * 6
+            row |= {f"{side}_{a}_mm": v if v == "" else round(float(v), 2)
+                    for (side, a), v in zip([(s, a) for s in ("left", "right") for a in "xyz"], end)}
+        rows.append(row)
+    return rows
+
+
 def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
-             spec: TableSpec | None = None) -> tuple[list[dict], dict]:
+             spec: TableSpec | None = None, pred=None, traj=None) -> tuple[list[dict], dict]:
     """One recording: its files in `out`, its summary rows and its scores against a transcription (if any)."""
     kin, issues, info = read_any(path, spec, max_bad_fraction)
     for i in issues:
@@ -122,6 +153,12 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
         true = found[0]
         scores = segmental.trial_metrics(labels, true)
         shown["ground truth"] = true
+    if pred is not None:
+        rows_f = forecasts(labels, kin, pred, traj)
+        with open(out / f"{name}.forecast.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, list(rows_f[0]) if rows_f else ["frame"])
+            w.writeheader()
+            w.writerows(rows_f)
     fig = plots.gesture_timeline(shown, HZ, f"{name}: {len(modules)} model(s)")
     fig.savefig(out / f"{name}.png", dpi=100)
     plt.close(fig)
@@ -137,16 +174,23 @@ def main(argv=None) -> int:
     p.add_argument("--max-bad-fraction", type=float, default=0.05, help="as data.max_bad_fraction")
     p.add_argument("--table", help="CSV/Parquet recordings' column map (YAML of data.table; 'default': conf's); "
                                    "default: the one the model was trained with")
+    p.add_argument("--pred", help="a gesture_pred checkpoint or run: forecasts of the next gesture and when")
+    p.add_argument("--traj", help="a traj_pred checkpoint or run (needs --pred): the tooltips at the horizon")
     a = p.parse_args(argv)
     modules = [load_module(c, "gesture_recog") for c in checkpoints(a.ckpt)]
     spec = layout(a.table, modules)
+    if a.traj and not a.pred:
+        raise CheckpointError("--traj needs --pred: the trajectory model reads the predicted future gestures")
+    # each model reads its own arm's columns of the same 76-column frames
+    pred, traj = (Streamer(load_module(checkpoints(c)[0], task), jit=False) if c else None
+                  for c, task in ((a.pred, "gesture_pred"), (a.traj, "traj_pred")))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, scores, skipped = [], {}, []
     files = recordings(a.input, spec)
     for path in files:
         try:
-            r, s = annotate(modules, path, out, a.max_bad_fraction, spec)
+            r, s = annotate(modules, path, out, a.max_bad_fraction, spec, pred, traj)
         except (DataError, OSError) as e:
             skipped.append(path)
             print(f"skipped: {e}", file=sys.stderr)

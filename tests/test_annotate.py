@@ -1,5 +1,6 @@
 """Issue 21: a model for use (+experiment=final) and `surgformer.annotate` on new recordings."""
 
+import csv
 import json
 import shutil
 
@@ -66,3 +67,45 @@ def test_window_posteriors_are_the_streamed_online_outputs(synthetic_root):
     for i, p in streamed.items():  # the window ending at frame i, held over the next two 30 Hz frames
         np.testing.assert_allclose(probs[i], p, atol=1e-5)
         np.testing.assert_allclose(probs[i + 1], p, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_forecasts_say_what_comes_next_and_when_from_past_frames_only(synthetic_root, tmp_path, capsys):
+    """--pred/--traj: at each sampled frame the next gesture, when, and the tooltips at the horizon, fed the
+    online recogniser's labels; changing the frames after t changes no forecast made at t."""
+    args = [*TINY, *FAST[:2], "data.synthetic.users=BC", "trainer.limit_train_batches=2", "cv.fold=B",
+            "trainer.limit_test_batches=1"]
+    runs = {}
+    for task, extra in (("gesture_recog", FAST[2:]), ("gesture_pred", ["+experiment=window_pred", "model.N=1"]),
+                        ("traj_pred", ["+experiment=window_traj", "model.N=1"])):
+        runs[task] = tmp_path / task
+        training.train(compose_cfg(*args, f"task={task}", *extra, output_dir=runs[task]))
+    src = synthetic_root / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
+    lines = src.read_text().splitlines()[:240]
+    later = [" ".join("0.5" for _ in range(76)) if i >= 150 else ln for i, ln in enumerate(lines)]
+    out = {}
+    for name, rows in (("orig", lines), ("later", later)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "rec.txt").write_text("\n".join(rows) + "\n")
+        assert annotate(["--ckpt", str(runs["gesture_recog"]), "--input", str(tmp_path / name), "--out",
+                         str(tmp_path / f"out_{name}"), "--pred", str(runs["gesture_pred"]),
+                         "--traj", str(runs["traj_pred"])]) == 0
+        with open(tmp_path / f"out_{name}" / "rec.forecast.csv") as f:
+            out[name] = list(csv.DictReader(f))
+    rows = out["orig"]
+    assert list(rows[0]) == ["frame", "current", "next", "change_in_s", *(f"{s}_{a}_mm" for s in ("left", "right")
+                                                                          for a in "xyz")]
+    frames = [int(r["frame"]) for r in rows]
+    assert frames == sorted(frames) and frames[-1] <= 240 and len(frames) > 30
+    true = parse_transcription("rec", (tmp_path / "out_orig" / "rec.txt").read_text(), 240)[0]
+    for r in rows:
+        assert r["current"] == f"G{true[int(r['frame']) - 1]}"  # fed the recogniser's own labels
+        if r["next"]:
+            assert r["next"] != r["current"] and 0 < float(r["change_in_s"]) <= 1.0  # within the 1 s horizon
+        else:
+            assert r["change_in_s"] == ""
+    assert {r["frame"] for r in rows if r["left_x_mm"] != ""}  # trajectories came out
+    # no forecast made at a frame before 150 reads the frames after it
+    before = [r for r in out["orig"] if int(r["frame"]) <= 150]
+    assert before == [r for r in out["later"] if int(r["frame"]) <= 150]
+    assert out["orig"] != out["later"]  # ... and the later frames do change the later forecasts

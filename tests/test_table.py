@@ -247,3 +247,25 @@ def test_the_dvrk_example_in_the_docs_reads_a_dvrk_style_recording(both, tmp_pat
         assert np.abs(got[:, c + 12:c + 15] - kin[:, c + 12:c + 15]).max() < 1e-3
         assert np.allclose(got[:, c + 18], kin[:, c + 18], atol=1e-6)
     assert not got[:, :38].any()
+
+
+def test_a_louo_sweep_over_recordings_finds_their_users(both, tmp_path):
+    from omegaconf import OmegaConf
+
+    from surgformer.config import data_fingerprint, louo_users
+
+    d, _ = both
+    cfg = compose_cfg("data=table", f"data.root={d / 'csv'}", "sweep=louo")
+    assert louo_users(cfg.data) == "B,C,D"  # what `-m sweep=louo` sweeps cv.fold over
+    # by a user column instead of the file name: every recording of one surgeon
+    for f in sorted((d / "csv").glob("Suturing_[BC]00?.csv")):
+        rows = f.read_text().splitlines()
+        who = "ann" if "_B" in f.name else "bob"
+        (tmp_path / f.name).write_text("\n".join([rows[0] + ",who", *(r + f",{who}" for r in rows[1:])]) + "\n")
+        (tmp_path / f.name.replace(".csv", ".labels.csv")).write_text(
+            (d / "csv" / f.name.replace(".csv", ".labels.csv")).read_text())
+    by_column = OmegaConf.merge(cfg.data, {"root": str(tmp_path), "table": {"user": "who"}})
+    assert louo_users(by_column) == "ann,bob"
+    before = data_fingerprint(by_column)
+    (tmp_path / "Suturing_B001.labels.csv").write_text("start,end,gesture\n0,1,G1\n")
+    assert data_fingerprint(by_column) != before  # an edited label table is new data: no stale reuse

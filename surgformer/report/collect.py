@@ -24,8 +24,10 @@ class Job:
 
     @property
     def config(self) -> str:
-        """The configuration a fold belongs to: every override but the fold (and Hydra's own)."""
-        keep = [f"{k}={v}" for k, v in sorted(self.overrides.items()) if k != "cv.fold" and not k.startswith("hydra")]
+        """The configuration a fold belongs to: every override but the fold, the seed (seeds of a configuration
+        are repeats of it, averaged per fold) and Hydra's own."""
+        keep = [f"{k}={v}" for k, v in sorted(self.overrides.items()) if k not in ("cv.fold", "seed")
+                and not k.startswith("hydra")]
         return ",".join(keep) or "(defaults)"
 
 

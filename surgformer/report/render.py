@@ -38,7 +38,8 @@ def side_by_side(rows: list[dict]) -> list[str]:
         lines += ["| configuration | folds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
         for name, r in zip(names, members):
             cells = [f"{r['mean'][m]:.4f} ± {r['std'][m]:.4f}" if m in r["mean"] else "" for m in cols]
-            lines.append(f"| {name} | {r['n_folds']} | " + " | ".join(cells) + " |")
+            n = f"{r['n_folds']} x {r['n_seeds']} seeds" if r.get("n_seeds", 1) > 1 else r["n_folds"]
+            lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
 
@@ -113,11 +114,11 @@ def markdown(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
         for m in cols:
             paper = row["paper"].get(m)
             lines.append(f"| {m} | {row['mean'][m]:.4f} | {row['std'][m]:.4f} | {'' if paper is None else paper} |")
-        lines += ["", "| fold | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-        for j in sorted((j for j in jobs if j.status == "done" and j.config == row["config"]),
-                        key=lambda j: str(j.record.get("fold"))):
-            vals = [f"{j.record['metrics'].get(m, NAN):.4f}" for m in cols]
-            lines.append(f"| {j.record.get('fold')} | " + " | ".join(vals) + " |")
+        seeds = f" (mean of {row['n_seeds']} seeds)" if row.get("n_seeds", 1) > 1 else ""
+        lines += ["", f"| fold{seeds} | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+        for fold in row["folds"]:
+            vals = [f"{row['folds_of'].get(m, {}).get(fold, NAN):.4f}" for m in cols]
+            lines.append(f"| {fold} | " + " | ".join(vals) + " |")
         lines.append("")
         lines += by_gesture(row, i)
     problems = [j for j in jobs if j.status != "done"]
@@ -142,8 +143,17 @@ def best_lines(rows: list[dict]) -> list[str]:
     if on_test:
         return [f"Best configuration by {metric}, chosen on the test data (no validation metric recorded; "
                 f"optimistic): `{row['config']}` ({row['mean'][metric]:.4f})", ""]
+    top = row.get("kept_over", row)
     lines = [f"Best configuration by {metric} (mean over folds on the validation trials of the training users, "
-             f"never the test users): `{row['config']}` ({row['val']:.4f})"]
+             f"never the test users): `{top['config']}` ({top['val']:.4f})"]
+    if row.get("ties"):
+        from surgformer.report.paired import describe
+
+        lines += [f"- tied with `{r['config']}` ({r['val']:.4f}): paired difference {describe(p)}"
+                  for r, p in row["ties"]]
+        if "kept_over" in row:
+            lines.append(f"- a tie keeps the simpler model: `{row['config']}` ({row['n_params']} parameters against "
+                         f"{top['n_params']})")
     test = next((m for m in row["headline"] if m.startswith("test/")), None)
     by_test = best([dict(r, val=None) for r in rows])
     if by_test and test:

@@ -1,6 +1,7 @@
 """Headline metrics against one override of a sweep (e.g. the context length `model.window_s`), as a table and
 a plot: `python -m surgformer.report SWEEP --vs model.window_s`. Rows that differ in other overrides (e.g.
-`model.causal`) are separate lines."""
+`model.causal`) are separate lines. Below them, every pair of values compared fold by fold (paired difference,
+95% interval, folds where one is better; surgformer.report.paired): an interval that spans zero is a tie."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import math
 from pathlib import Path
 
 from surgformer.files import atomic_write_text
+from surgformer.report.paired import pairs_table
 from surgformer.report.render import short_names
 
 
@@ -53,6 +55,12 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
         ax.set_title(m.removeprefix("test/"), fontsize=9)
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
+    out += ["", f"### Paired differences between values of {key} (fold by fold)", ""]
+    for name, members in lines_of.items():
+        members = sorted(members, key=lambda r: _x(r["overrides"][key]))
+        if len(members) > 1:
+            out += ([f"{name}:", ""] if name != "all" else []) + pairs_table(
+                members, [f"{key}={r['overrides'][key]}" for r in members], metrics) + [""]
     return out + [""], fig
 
 

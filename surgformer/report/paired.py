@@ -1,0 +1,64 @@
+"""Comparisons that are not noise: two configurations compared fold by fold (the same test user, the same
+validation trials), as the mean paired difference with a 95% t interval and "better on k of n folds". A
+difference whose interval spans zero is a tie. Seeds of one fold are averaged first, so a fold counts once."""
+
+from __future__ import annotations
+
+import math
+
+# two-sided 95% quantiles of Student's t by degrees of freedom (beyond 30: the normal's 1.96)
+T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042]
+ERRORS = ("loss", "mae", "rmse", "ade", "fde", "nll", "ece", "error")
+
+
+def lower_is_better(metric: str) -> bool:
+    return any(e in metric for e in ERRORS)
+
+
+def t975(df: int) -> float:
+    return T975[df - 1] if 1 <= df <= len(T975) else 1.96
+
+
+def paired(a: dict[str, float], b: dict[str, float], lower_better: bool = False) -> dict:
+    """b against a over the folds both have: mean difference b - a, its 95% t interval, the folds on which b is
+    better, and the verdict ("tie" when the interval spans zero; no interval from one fold)."""
+    folds = sorted(set(a) & set(b))
+    d = [b[f] - a[f] for f in folds]
+    n = len(d)
+    if n == 0:
+        return {"n": 0, "mean": math.nan, "lo": math.nan, "hi": math.nan, "better": 0, "verdict": "no common fold"}
+    mean = sum(d) / n
+    half = t975(n - 1) * math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1) / n) if n > 1 else math.nan
+    better = sum((x < 0) if lower_better else (x > 0) for x in d)
+    if n < 2:
+        verdict = "one fold: no interval"
+    elif mean - half <= 0 <= mean + half:
+        verdict = "tie"
+    else:
+        verdict = "better" if (mean < 0) == lower_better else "worse"
+    return {"n": n, "mean": mean, "lo": mean - half, "hi": mean + half, "better": better, "verdict": verdict}
+
+
+def describe(p: dict) -> str:
+    if p["n"] < 2:
+        return f"{p['mean']:+.4f} ({p['verdict']})"
+    return (f"{p['mean']:+.4f} [{p['lo']:+.4f}, {p['hi']:+.4f}], better on {p['better']} of {p['n']} folds: "
+            f"{p['verdict']}")
+
+
+def pairs_table(rows: list[dict], names: list[str], metrics: list[str]) -> list[str]:
+    """Markdown: every pair of rows (the later against the earlier), each metric's paired difference over folds.
+    Validation (`val:`, what choices are made on) first, then the test metrics."""
+    lines = ["| b vs a | metric | b - a, mean [95% interval], folds where b is better: verdict |", "|---|---|---|"]
+    for i, a in enumerate(rows):
+        for j in range(i + 1, len(rows)):
+            b = rows[j]
+            if a.get("monitor") and a.get("val_folds") and b.get("val_folds"):
+                p = paired(a["val_folds"], b["val_folds"], a.get("direction") == "minimize")
+                lines.append(f"| {names[j]} vs {names[i]} | val: {a['monitor']} | {describe(p)} |")
+            for m in metrics:
+                if m in a["folds_of"] and m in b["folds_of"]:
+                    p = paired(a["folds_of"][m], b["folds_of"][m], lower_is_better(m))
+                    lines.append(f"| {names[j]} vs {names[i]} | {m} | {describe(p)} |")
+    return lines

@@ -1,0 +1,83 @@
+"""Issue 22.3: comparisons that are not noise: paired differences over folds (seeds averaged per fold), a 95%
+interval, "better on k of n folds", ties that keep the simpler model."""
+
+import math
+
+import pytest
+
+from surgformer.report import Job, aggregate
+from surgformer.report.aggregate import best
+from surgformer.report.paired import lower_is_better, paired
+from surgformer.report.render import best_lines
+from surgformer.report.versus import versus
+
+
+def test_a_configuration_against_itself_is_a_tie_of_zero_width():
+    a = {"B": 0.71, "C": 0.64, "D": 0.80}
+    p = paired(a, dict(a))
+    assert p["mean"] == 0 and p["lo"] == 0 and p["hi"] == 0 and p["better"] == 0 and p["verdict"] == "tie"
+
+
+def test_paired_difference_and_t_interval_by_hand():
+    a, b = {"B": 0.5, "C": 0.6, "D": 0.7, "E": 0.4}, {"B": 0.6, "C": 0.8, "D": 0.75, "X": 0.9}
+    p = paired(a, b)  # folds B, C, D only (the ones both have): d = 0.1, 0.2, 0.05
+    sd = math.sqrt(((0.1 - 0.35 / 3) ** 2 + (0.2 - 0.35 / 3) ** 2 + (0.05 - 0.35 / 3) ** 2) / 2)
+    assert p["n"] == 3 and p["mean"] == pytest.approx(0.35 / 3)
+    assert p["hi"] - p["mean"] == pytest.approx(4.303 * sd / math.sqrt(3))  # t(0.975, 2 dof)
+    assert p["better"] == 3 and p["verdict"] == "tie"  # better on every fold, yet the interval spans zero
+    clear = paired({f: 0.5 + 0.01 * i for i, f in enumerate("BCDEFGHI")}, {f: 0.6 + 0.01 * i for i, f in
+                                                                           enumerate("BCDEFGHI")})
+    assert clear["verdict"] == "better" and clear["lo"] == pytest.approx(0.1) and clear["better"] == 8
+    # an error metric: lower is better, so a positive difference is worse
+    assert lower_is_better("test/fde") and lower_is_better("val/loss") and not lower_is_better("test/acc")
+    worse = paired({"B": 1.0, "C": 2.0, "D": 3.0}, {"B": 2.0, "C": 3.1, "D": 4.0}, lower_better=True)
+    assert worse["verdict"] == "worse" and worse["better"] == 0
+    assert paired({"B": 0.5}, {"B": 0.7})["verdict"] == "one fold: no interval"
+
+
+def _job(config: dict, fold: str, seed: int, acc: float, val: float, n_params: int = 1000) -> Job:
+    rec = {"task": "gesture_recog", "arm": "psm", "data_task": "Knot_Tying", "data_root": "/x", "fold": fold,
+           "seed": seed, "metrics": {"test/acc": acc}, "headline": ["test/acc"], "monitor": "val/acc",
+           "direction": "maximize", "validation": {"val/acc": val}, "n_params": n_params}
+    return Job(f"{config},cv.fold={fold},seed={seed}", "done", {**config, "cv.fold": fold, "seed": str(seed)}, rec)
+
+
+def test_seeds_are_averaged_per_fold_before_folds_are():
+    jobs = [_job({"model.width": "64"}, f, s, acc, 0.5) for f, s, acc in
+            [("B", 1, 0.6), ("B", 2, 0.8), ("B", 3, 0.7), ("C", 1, 0.4), ("C", 2, 0.5), ("C", 3, 0.6)]]
+    (row,) = aggregate(jobs)
+    assert row["n_folds"] == 2 and row["n_seeds"] == 3 and row["folds_of"]["test/acc"] == pytest.approx(
+        {"B": 0.7, "C": 0.5})
+    assert row["mean"]["test/acc"] == pytest.approx(0.6) and row["std"]["test/acc"] == pytest.approx(
+        math.sqrt(0.02))  # over the 2 fold means, not the 6 jobs
+
+
+def test_a_tie_on_validation_keeps_the_simpler_model():
+    folds = "BCDEFGHI"
+    noise = [0.01, -0.012, 0.004, -0.003, 0.008, -0.009, 0.002, -0.001]
+    big = [_job({"model.width": "128"}, f, 0, 0.8, 0.70 + 0.02 * i, 90_000) for i, f in enumerate(folds)]
+    small = [_job({"model.width": "32"}, f, 0, 0.79, 0.70 + 0.02 * i + n - 0.001, 9_000)
+             for i, (f, n) in enumerate(zip(folds, noise))]
+    rows = aggregate(big + small)
+    row, metric, on_test = best(rows)
+    assert metric == "val/acc" and not on_test
+    assert row["config"] == "model.width=32" and row["kept_over"]["config"] == "model.width=128"
+    text = "\n".join(best_lines(rows))
+    assert "`model.width=128`" in text and "a tie keeps the simpler model: `model.width=32` (9000 parameters" in text
+    # a clear gain on validation is no tie: the bigger model stays
+    clear = [_job({"model.width": "32"}, f, 0, 0.7, 0.65 + 0.02 * i + n, 9_000)
+             for i, (f, n) in enumerate(zip(folds, noise))]
+    row, _, _ = best(aggregate(big + clear))
+    assert row["config"] == "model.width=128" and not row["ties"]
+
+
+def test_versus_tabulates_every_pair_of_values_fold_by_fold():
+    jobs = []
+    for w, shift in (("32", 0.0), ("64", 0.05), ("128", 0.051)):
+        jobs += [_job({"model.width": w}, f, 0, 0.6 + shift + 0.01 * i, 0.5 + shift) for i, f in enumerate("BCD")]
+    lines, _ = versus(aggregate(jobs), "model.width")
+    text = "\n".join(lines)
+    assert "| model.width=64 vs model.width=32 | test/acc | +0.0500 [+0.0500, +0.0500], better on 3 of 3 folds: " \
+           "better |" in text
+    assert "| model.width=128 vs model.width=32 | test/acc |" in text
+    assert "| model.width=128 vs model.width=64 | val: val/acc | +0.0010 [+0.0010, +0.0010]" in text
