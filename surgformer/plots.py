@@ -69,3 +69,18 @@ def trajectory_paths(frames: np.ndarray, pred: np.ndarray, true: np.ndarray, hz:
     fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def reliability(points: list[tuple[float, float, int]], title: str):
+    """A reliability diagram: per bin of predicted chance, the observed frequency (marker size: windows)."""
+    fig, ax = plt.subplots(figsize=(3.6, 3.4))
+    ax.plot([0, 1], [0, 1], color="0.7", lw=1, label="calibrated")
+    if points:
+        pred, seen, n = zip(*points)
+        ax.scatter(pred, seen, s=[10 + 60 * k / max(n) for k in n], zorder=3, label="model")
+        ax.plot(pred, seen, lw=1)
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="predicted chance", ylabel="observed frequency")
+    ax.set_title(title, fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig

@@ -69,9 +69,8 @@ def test_a_nan_row_is_repaired_with_the_parse_cache_on_and_on_every_rerun(task_c
 def test_data_jigsaws_without_a_root_stops_naming_data_root(tmp_path):
     with pytest.raises(ConfigError, match="data=jigsaws needs data.root"):
         training.train(compose_cfg("data=jigsaws", "data.task=Knot_Tying", output_dir=tmp_path))
-    r = _py(["train.py", "data=jigsaws", "data.task=Knot_Tying", f"hydra.run.dir={tmp_path / 'run'}"])
-    assert r.returncode == 2 and "data.root" in r.stderr and r.stderr.strip().count("\n") < 3
-    assert not (tmp_path / "run" / "metrics.json").exists()
+    assert not (tmp_path / "metrics.json").exists() and not (tmp_path / "checkpoints").exists()
+    # (train.py exits 2 with one line for a ConfigError: test_structure)
 
 
 # 3 ------------------------------------------------------------------------------------------------------------

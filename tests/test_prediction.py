@@ -183,3 +183,24 @@ def test_auto_head_is_the_duration_head_for_whole_trial_models_and_the_classifie
     assert whole.hparams.head == "duration"  # the checkpoint records what was built, not "auto"
     with pytest.raises(Exception, match="needs a whole-trial model"):
         make_module("gesture_pred", model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="duration")
+
+
+def test_forecast_baselines_read_the_training_users_only_and_score_by_hand():
+    """The survival and grammar baselines fitted on the training trial (G1 lasts 3 samples there) and scored on
+    a test trial of another user (G1 lasts 5): hand-computed (surgformer/forecasts.py has the definitions)."""
+    train, test = np.array([1, 1, 1, 2, 2] * 2), np.array([1] * 5 + [2] * 5)
+    labels = np.r_[train, test]
+    seqs = Sequences(feats=np.zeros((20, 1), np.float32), pos=np.zeros((20, 6), np.float32), labels=labels,
+                     offsets=np.array([0, 10, 20]), names=["T_B001", "T_C001"], users=["B", "C"], numbers=[1, 1])
+    spec = WindowSpec(0, 3, 3)
+    split = Split(seqs.starts(spec.span, [0]), np.zeros(0, int), seqs.starts(spec.span, [1]), "B / C")
+    dm = SimpleNamespace(seqs=seqs, spec=spec, split=split, trial_split=SimpleNamespace(train=[0], val=[], test=[1]),
+                         split_frames=lambda part: seqs.covered(getattr(split, part), spec.span))
+    b = make_module("gesture_pred", model={}, hz=10, t_obs=0.3, t_pred=0.3).baselines(dm)
+    # last observed samples t = 2..6 of the test trial; remaining 3 2 1 5 4; the training users' G1 and G2
+    # remain 1 1 1 2 1 (G1 at 3 and 4 samples outlasts every training G1: ends at the next sample)
+    assert b["baseline/survival/time_to_change/mae_s"] == pytest.approx((2 + 1 + 0 + 3 + 3) / 5 / 10)
+    assert b["baseline/survival/change_prob/ece"] == pytest.approx(0.4)  # always sure of a change; 3 of 5 came
+    assert b["baseline/grammar/next/acc"] == 1.0  # G1 -> G2 (the trial's last G2 has no next: not scored)
+    # holding, on the windows whose gesture changes within 3 samples (t = 2, 3, 4): 2 + 1 + 0 of 9 steps
+    assert b["baseline/previous_gesture/change/acc"] == pytest.approx(3 / 9)

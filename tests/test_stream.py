@@ -1,8 +1,5 @@
 """Streaming: equals the offline path on the same windows, survives bad frames, refuses unsafe checkpoints."""
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
@@ -13,7 +10,7 @@ from surgformer.data.jigsaws import load_task
 from surgformer.data.windows import Sequences
 from surgformer.export import example_inputs, export_torchscript
 from surgformer.stream import FrameError, Pipeline, Streamer
-from tests.conftest import REPO, TINY, compose_cfg
+from tests.conftest import TINY, compose_cfg
 
 pytestmark = pytest.mark.slow  # every test here trains models first
 
@@ -134,14 +131,17 @@ def test_replay_cli_reports_bad_frames(ckpts, synthetic_root, tmp_path, capsys):
     lines[30] = lines[30].replace(lines[30].split()[5], "oops", 1)
     bad = tmp_path / "bad.txt"
     bad.write_text("\n".join(lines) + "\n")
-    r = subprocess.run([sys.executable, "-m", "surgformer.stream", "--ckpt", str(ckpts["gesture_recog"]),
-                        "--replay", str(bad), "--out", str(tmp_path / "o.csv")], cwd=REPO, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    from surgformer import stream
+    from surgformer.config import run_cli  # what `python -m surgformer.stream` runs
+
+    capsys.readouterr()
+    assert run_cli(stream.main, ["--ckpt", str(ckpts["gesture_recog"]), "--replay", str(bad), "--out",
+                                 str(tmp_path / "o.csv")]) == 0
+    r = capsys.readouterr()
     for line in (11, 21, 31):
-        assert f"bad.txt:{line}: bad frame skipped" in r.stderr
+        assert f"bad.txt:{line}: bad frame skipped" in r.err
     # a bad frame is a gap on the file's clock (issue 14.6): 90 frames, outputs from frame 29 on but frame 30
-    assert "90 frames, 60 outputs, 3 bad frames skipped" in r.stdout
+    assert "90 frames, 60 outputs, 3 bad frames skipped" in r.out
     rows = (tmp_path / "o.csv").read_text().splitlines()[1:]
     assert len(rows) == 60 and all(int(row.split(",")[1]) == int(row.split(",")[0]) - 1 for row in rows)
     from surgformer import stream
@@ -192,17 +192,18 @@ def test_torchscript_export_parity(ckpts, tmp_path, key):
 
 @pytest.mark.slow
 def test_replay_summarises_a_file_of_the_wrong_layout_and_refuses_what_it_cannot_use(ckpts, synthetic_root,
-                                                                                     tmp_path):
+                                                                                     tmp_path, capsys):
     from surgformer import stream
     from surgformer.config import run_cli
 
     src = synthetic_root / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
     wrong = tmp_path / "wrong.txt"  # every row short of columns: a file of another layout
     wrong.write_text("\n".join(" ".join(r.split()[:40]) for r in src.read_text().splitlines()[:200]) + "\n")
-    r = subprocess.run([sys.executable, "-m", "surgformer.stream", "--ckpt", str(ckpts["gesture_recog"]),
-                        "--replay", str(wrong), "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1 and len(r.stderr.splitlines()) <= 8, r.stderr  # five lines, a count, the verdict
-    assert "... and 195 more bad frames skipped" in r.stderr
+    capsys.readouterr()
+    assert run_cli(stream.main, ["--ckpt", str(ckpts["gesture_recog"]), "--replay", str(wrong), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) <= 8, err  # five lines, a count, the verdict
+    assert "... and 195 more bad frames skipped" in err
     recog, pred = str(ckpts["gesture_recog"]), str(ckpts["gesture_pred"])
     assert run_cli(stream.main, ["--ckpt", recog, "--replay", str(src), "--recognizer", recog]) == 2
     binary = tmp_path / "t.txt"

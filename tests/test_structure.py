@@ -17,7 +17,7 @@ from tests.conftest import CONF, REPO, TINY, compose_cfg
 
 PKG = REPO / "surgformer"
 # lower layers first: a module may import its own layer and the layers before it, never one after it
-LAYERS = [("errors", "files"), ("data", "metrics", "segmental", "plots", "paper"), ("models",), ("tasks",),
+LAYERS = [("errors", "files"), ("data", "metrics", "segmental", "plots", "paper", "forecasts"), ("models",), ("tasks",),
           ("regimes",), ("config", "checkpoints", "export", "callbacks"),
           ("run", "evaluate", "stream", "cascade", "baselines", "report", "bench", "annotate"), ("sweep",)]
 

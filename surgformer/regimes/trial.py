@@ -269,8 +269,16 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             t = self.trial_windows(n)
             if len(t):
                 self.metrics[stage]["acc"].update((labels[j, t] == target[j, t]).float().mean(), len(t))
-        self.keep_trials(stage, batch, probs=decided.exp())
+        self.keep_trials(stage, batch, probs=decided.exp(), raw=logps[-1].exp())
         return self.loss(batch, logps)
+
+    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C]: the
+        ones its labels are read from (after switch_margin) and the model's own."""
+        rows = [(i, v, self.trial_windows(len(v["probs"]))) for i, v in sorted(self.test_outputs().items())]
+        back = self.spec.past + self.spec.obs - 1  # a window's start, from its last observed sample
+        starts = np.concatenate([dm.seqs.offsets[i] + t - back for i, _, t in rows])
+        return (starts, *(np.concatenate([v[k][t] for _, v, t in rows]) for k in ("probs", "raw")))
 
     def trial_labels(self, dm):
         out = {}

@@ -324,6 +324,13 @@ class WindowPrediction(WindowRegime, GesturePrediction):
                     out[tr][t + obs - 1] = labels[j]
         return out
 
+    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C]: the
+        ones its labels are read from, and the model's own (the same here: no test-time option changes them)."""
+        out = self.test_outputs()
+        starts = dm.seqs.offsets[out["trial"]] + out["t"] - dm.spec.past
+        return starts, out["probs"], out["probs"]
+
     def export_inputs(self, batch=2):
         return (torch.randn(batch, self.spec.obs, self.n_feat),
                 torch.randint(0, self.n_classes, (batch, self.spec.obs)))

@@ -11,11 +11,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from surgformer import segmental
+from surgformer import forecasts, plots, segmental
 from surgformer.errors import ConfigError
 from surgformer.tasks.gestures import GestureTask
 
 HEADS = ("auto", "classifier", "duration")  # auto: the regime's (duration for whole-trial models)
+TIME_CAP_S = 10  # time to change is scored up to this many seconds (a longer gesture counts as 10 s)
 
 
 def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: int) -> torch.Tensor:
@@ -94,6 +95,9 @@ class GesturePrediction(GestureTask):
 
     def headline(self):
         return ["test/acc", "baseline/previous_gesture/acc", "baseline/grammar/acc", "baseline/majority/acc",
+                "test/change/acc", "baseline/previous_gesture/change/acc", "baseline/grammar/change/acc",
+                "test/next/acc", "baseline/grammar/next/acc", "test/time_to_change/mae_s",
+                "baseline/survival/time_to_change/mae_s", "test/change_prob/ece", "baseline/survival/change_prob/ece",
                 *self.segmental_headline()]
 
     def timeline_title(self) -> str:
@@ -104,40 +108,98 @@ class GesturePrediction(GestureTask):
         return "next: " + " ".join(f"G{g}" for g in out["future_gestures"])
 
     # -- baselines
-    def grammar(self, dm) -> tuple[np.ndarray, np.ndarray]:
-        """From the training trials' transcriptions: the most frequent gesture after each one, and each
-        gesture's mean duration in samples (a gesture never seen gets itself and an infinite duration)."""
+    def training_segments(self, dm) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        """From the training trials' transcriptions: the most frequent gesture after each one (a gesture never
+        seen, or never followed, gets itself) and every segment's duration in samples, by gesture."""
         C = self.n_classes
-        follow, total, count = np.zeros((C, C)), np.zeros(C), np.zeros(C)
+        follow, durations = np.zeros((C, C)), {}
         covered = dm.split_frames("train")  # cv=holdout has no training trials: the trials its windows touch
         train = dm.trial_split.train if dm.trial_split is not None else np.unique(dm.seqs.trial_of(np.flatnonzero(
             covered)))
         for i in train:
             segs = segmental.segments(dm.seqs.labels[dm.seqs.offsets[i]: dm.seqs.offsets[i + 1]])
             for (a, s, e), nxt in zip(segs, [*segs[1:], None]):
-                total[a] += e - s
-                count[a] += 1
+                durations.setdefault(int(a), []).append(e - s)
                 if nxt is not None:
                     follow[a, nxt[0]] += 1
         nxt = np.where(follow.sum(1) > 0, follow.argmax(1), np.arange(C))
-        return nxt, np.where(count > 0, total / np.maximum(count, 1), np.inf)
+        return nxt, {g: np.array(d) for g, d in durations.items()}
+
+    def grammar(self, dm) -> tuple[np.ndarray, np.ndarray]:
+        """The most frequent gesture after each one, and each gesture's mean duration in samples on the training
+        users (a gesture never seen gets itself and an infinite duration)."""
+        nxt, durations = self.training_segments(dm)
+        mean = np.full(self.n_classes, np.inf)
+        for g, d in durations.items():
+            mean[g] = d.mean()
+        return nxt, mean
+
+    def test_windows(self, dm, starts: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Each test window's (or these windows') last observed sample, its current gesture, its T_pred future
+        labels, and what the forecast metrics score: how long the current gesture has lasted, how long it still
+        lasts and the gesture after it (NONE where the trial ends first)."""
+        s = dm.spec
+        t = (dm.split.test if starts is None else starts) + s.past + s.obs - 1
+        elapsed_, remaining, nxt = forecasts.segments_of(dm.seqs.labels, dm.seqs.offsets)
+        return {"t": t, "current": dm.seqs.labels[t], "target": dm.seqs.labels[t[:, None] + 1 + np.arange(s.pred)],
+                "elapsed": elapsed_[t], "remaining": remaining[t], "next": nxt[t]}
 
     def baselines(self, dm):
         """On the test windows: majority class; the current gesture held (previous_gesture); the transcription
         grammar: the current gesture until its mean duration on the training users has passed, then the most
-        frequent gesture after it."""
-        labels = dm.seqs.labels
-        s, starts = dm.spec, dm.split.test
-        obs = starts[:, None] + s.past + np.arange(s.obs)
-        fut = starts[:, None] + s.past + s.obs + np.arange(s.pred)
-        target, last = labels[fut], labels[obs[:, -1]][:, None]
-        nxt, mean_dur = self.grammar(dm)
-        since = elapsed(labels, dm.seqs.offsets)[obs[:, -1]][:, None]  # samples the current gesture has lasted
+        frequent gesture after it; the survival baseline: the training users' mean remaining duration of the
+        gesture given the time already spent in it, and the share of those segments that end within the
+        horizon (its chance of a change). Forecast metrics (surgformer/forecasts.py) for each."""
+        w, P = self.test_windows(dm), dm.spec.pred
+        target, last = w["target"], w["current"][:, None]
+        nxt, durations = self.training_segments(dm)
+        _, mean_dur = self.grammar(dm)
         # frame t+j would be the gesture's (since + 1 + j)-th sample
-        grammar = np.where(since + 1 + np.arange(1, s.pred + 1) > mean_dur[last], nxt[last], last)
-        return {"baseline/majority/acc": float((target == self.majority(dm)).mean()),
-                "baseline/previous_gesture/acc": float((last == target).mean()),
-                "baseline/grammar/acc": float((grammar == target).mean())}
+        grammar = np.where(w["elapsed"][:, None] + 1 + np.arange(1, P + 1) > mean_dur[last], nxt[last], last)
+        out = {"baseline/majority/acc": float((target == self.majority(dm)).mean()),
+               "baseline/previous_gesture/acc": float((last == target).mean()),
+               "baseline/grammar/acc": float((grammar == target).mean())}
+        held = np.broadcast_to(last, target.shape)
+        for name, pred in (("previous_gesture", held), ("grammar", grammar)):
+            out[f"baseline/{name}/change/acc"], _ = forecasts.change_accuracy(pred, target, w["current"])
+        has_next = w["next"] != forecasts.NONE
+        out["baseline/grammar/next/acc"] = float((nxt[w["current"]] == w["next"])[has_next].mean())
+        cap = TIME_CAP_S * self.hz
+        rem, p_change = forecasts.survival_baseline(durations, w["current"], w["elapsed"], cap, P)
+        out["baseline/survival/time_to_change/mae_s"] = float(
+            np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
+        out["baseline/survival/change_prob/ece"] = forecasts.ece(p_change, w["remaining"] <= P)[0]
+        return out
+
+    def forecast_metrics(self, dm) -> tuple[dict, object]:
+        """The model's forecast metrics on the test windows (beside the baselines'), and its reliability diagram.
+        Time to change needs a survival curve: the duration head gives it, a classifier head does not (its
+        per-step marginals may leave and return to the current gesture), so it reports no time to change."""
+        starts, decided, raw = self.window_probs(dm)
+        w, P = self.test_windows(dm, starts), dm.spec.pred
+        cur, idx = w["current"], np.arange(len(w["current"]))
+        out = {}
+        out["test/change/acc"], out["test/change/windows"] = forecasts.change_accuracy(decided.argmax(-1), w["target"],
+                                                                                     cur)
+        has_next = w["next"] != forecasts.NONE
+        out["test/next/acc"] = float((forecasts.next_from_probs(raw, cur) == w["next"])[has_next].mean())
+        stay = raw[idx, :, cur]  # [N, P] P(g_{t+j} = current)
+        if self.head == "duration":  # S_j: the chance it has not ended by step j
+            cap = TIME_CAP_S * self.hz
+            rem = np.minimum(forecasts.median_remaining(stay), cap)
+            out["test/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
+            p_change = 1 - stay[:, -1]
+        else:  # a lower bound: the largest per-step chance of another gesture
+            p_change = (1 - stay).max(1)
+        out["test/change_prob/ece"], points = forecasts.ece(p_change, w["remaining"] <= P)
+        return out, plots.reliability(points, f"chance of a change within {P / self.hz:g} s "
+                                              f"(ECE {out['test/change_prob/ece']:.3f})")
+
+    def analyse(self, dm, out):
+        metrics, figures = super().analyse(dm, out)
+        more, fig = self.forecast_metrics(dm)
+        figures["test/change_reliability"] = fig
+        return {**metrics, **more}, figures
 
 
 def pad(rows: list[np.ndarray], value: int) -> torch.Tensor:
@@ -151,8 +213,4 @@ def pad(rows: list[np.ndarray], value: int) -> torch.Tensor:
 def elapsed(labels: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """For every frame, how many samples earlier its gesture began (0 on a segment's first frame), within its
     trial: uses no later frame."""
-    idx = np.arange(len(labels))
-    start = np.zeros(len(labels), dtype=bool)
-    start[offsets[:-1][offsets[:-1] < len(labels)]] = True
-    start[1:] |= labels[1:] != labels[:-1]
-    return idx - np.maximum.accumulate(np.where(start, idx, 0))
+    return forecasts.segments_of(labels, offsets)[0]

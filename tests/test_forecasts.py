@@ -1,0 +1,78 @@
+"""Issue 19.1: forecast metrics that say what comes next and when, against hand-computed values."""
+
+import numpy as np
+import pytest
+import torch
+
+from surgformer.forecasts import (
+    NONE,
+    change_accuracy,
+    ece,
+    median_remaining,
+    next_from_probs,
+    segments_of,
+    survival_baseline,
+)
+from surgformer.tasks.prediction import mixture_logprobs
+
+
+def test_segments_know_their_past_their_rest_and_what_follows():
+    labels = np.array([3, 3, 3, 5, 5, 2, 7, 7])  # two trials: [3 3 3 5 5] and [2 7 7]
+    elapsed, remaining, nxt = segments_of(labels, np.array([0, 5, 8]))
+    assert elapsed.tolist() == [0, 1, 2, 0, 1, 0, 0, 1]
+    assert remaining.tolist() == [3, 2, 1, 2, 1, 1, 2, 1]  # to the next gesture, or the trial's end
+    assert nxt.tolist() == [5, 5, 5, NONE, NONE, 7, NONE, NONE]  # a trial's last gesture is followed by none
+
+
+def test_change_windows_are_the_windows_where_the_gesture_changes():
+    current = np.array([1, 1, 2])
+    target = np.array([[1, 1, 1], [1, 4, 4], [2, 2, 3]])
+    pred = np.array([[1, 1, 1], [1, 1, 4], [2, 3, 3]])
+    acc, n = change_accuracy(pred, target, current)
+    assert n == 2 and acc == pytest.approx(4 / 6)  # windows 1 and 2 (2 of 3 right each), not window 0
+    assert np.isnan(change_accuracy(pred[:1], target[:1], current[:1])[0])
+
+
+def test_the_next_gesture_is_the_most_likely_other_one_even_when_it_never_wins_a_step():
+    probs = np.zeros((1, 3, 4))
+    probs[0, :, 1] = 0.7  # the current gesture wins every step
+    probs[0, :, 2] = [0.1, 0.1, 0.1]
+    probs[0, :, 3] = [0.2, 0.2, 0.0]
+    assert next_from_probs(probs, np.array([1])).tolist() == [3]  # mass 0.4 against 0.3, never above 0.7
+
+
+def test_median_remaining_from_a_survival_curve():
+    # a constant hazard h = 0.2 per step: S_j = 0.8^j <= 1/2 from j = 4 on, inside a 5-step horizon or past a
+    # 2-step one (continued at the last step's hazard)
+    h = 0.2
+    assert median_remaining((1 - h) ** np.arange(1, 6)[None])[0] == 4
+    assert median_remaining((1 - h) ** np.arange(1, 3)[None])[0] == 4
+    assert median_remaining(np.array([[1.0, 0.0, 0.0]]))[0] == 2  # certain to end at step 2
+    assert median_remaining(np.array([[0.9, 0.9, 0.9]]))[0] > 1000  # no hazard at the end: far beyond any cap
+    # the duration head's mixture gives its survival as the current gesture's probability per step
+    P = 5
+    hazard = torch.full((1, P + 4), 0.0)
+    hazard[0, :P] = torch.logit(torch.tensor(h))
+    lp = mixture_logprobs(hazard, torch.tensor([1]), P)
+    assert np.allclose(lp[0, :, 1].exp().numpy(), (1 - h) ** np.arange(1, P + 1), atol=1e-6)
+
+
+def test_survival_baseline_uses_the_segments_that_outlast_the_time_spent():
+    durations = {4: np.array([2, 5, 10]), 6: np.array([3])}
+    current, elapsed = np.array([4, 4, 4, 6, 9]), np.array([0, 3, 10, 5, 0])
+    rem, p = survival_baseline(durations, current, elapsed, cap=6, horizon=2)
+    # G4, nothing spent: remaining 2, 5, 10 -> capped 2, 5, 6
+    assert rem[0] == pytest.approx(13 / 3) and p[0] == pytest.approx(1 / 3)
+    assert rem[1] == pytest.approx((2 + 6) / 2) and p[1] == pytest.approx(1 / 2)  # 5-3=2, 10-3=7 -> cap 6
+    assert rem[2] == 1 and p[2] == 1  # past every G4 seen: ends at the next sample
+    assert rem[3] == 1 and rem[4] == 1  # G6 longer than any seen; G9 never seen
+
+
+def test_ece_of_a_calibrated_and_an_overconfident_forecast():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(size=20000)
+    outcome = rng.uniform(size=20000) < p  # events happen as often as predicted
+    err, points = ece(p, outcome)
+    assert err < 0.02 and len(points) == 10 and all(abs(a - b) < 0.05 for a, b, _ in points)
+    err, points = ece(np.full(100, 0.9), np.r_[np.ones(50), np.zeros(50)])  # says 90%, happens half the time
+    assert err == pytest.approx(0.4) and points == [(pytest.approx(0.9), 0.5, 100)]
