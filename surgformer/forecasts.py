@@ -101,3 +101,60 @@ def ece(prob: np.ndarray, outcome: np.ndarray, bins: int = 10) -> tuple[float, l
             points.append((float(prob[m].mean()), float(outcome[m].mean()), int(m.sum())))
             err += m.mean() * abs(prob[m].mean() - outcome[m].mean())
     return float(err), points
+
+
+# ---------------------------------------------------------------- trajectories with their uncertainty
+# paths [N, K, T_pred, 6] (mm; the two tooltips' xyz), weights as log-probabilities [N, K], endpoint spreads as
+# per-axis standard deviations [N, K, 6] (a mixture of diagonal Gaussians at the horizon).
+
+def tooltip_errors(paths: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """[N, K, P, 6] hypotheses, [N, P, 6] truth -> [N, K, P] Euclidean error, the mean of the two tooltips'."""
+    d = (paths - true[:, None]).reshape(*paths.shape[:-1], 2, 3)
+    return np.linalg.norm(d, axis=-1).mean(-1)
+
+
+def min_of_k(paths: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Best-of-K: per window the smallest ADE and the smallest FDE over the K hypotheses (each minimised on its
+    own, as Trajectron++ and Social-GAN report them). K = 1: ADE and FDE."""
+    err = tooltip_errors(paths, true)
+    return err.mean(-1).min(1), err[..., -1].min(1)
+
+
+def _log_normal(x: np.ndarray, mu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """log N(x | mu, diag sigma^2), summed over the last axis."""
+    return (-0.5 * ((x - mu) / sigma) ** 2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)).sum(-1)
+
+
+def mixture_logpdf(x: np.ndarray, mu: np.ndarray, sigma: np.ndarray, logw: np.ndarray) -> np.ndarray:
+    """[N, ..., D] points under each window's mixture ([N, K, D] means and spreads, [N, K] log weights)."""
+    extra = x.ndim - 2
+    shape = (mu.shape[0],) + (1,) * extra + mu.shape[1:]
+    lp = _log_normal(x[..., None, :], mu.reshape(shape), sigma.reshape(shape)) + logw.reshape(shape[:-1])
+    top = lp.max(-1, keepdims=True)
+    return (top + np.log(np.exp(lp - top).sum(-1, keepdims=True)))[..., 0]
+
+
+def endpoint_nll(end: np.ndarray, mu: np.ndarray, sigma: np.ndarray, logw: np.ndarray) -> np.ndarray:
+    """[N] negative log-likelihood (nats, positions in mm) of the true endpoints of both tooltips (6 numbers)."""
+    return -mixture_logpdf(end, mu, sigma, logw)
+
+
+def coverage(end: np.ndarray, mu: np.ndarray, sigma: np.ndarray, logw: np.ndarray, levels=(0.5, 0.9),
+             samples: int = 400, seed: int = 0) -> dict[float, float]:
+    """The fraction of true endpoints inside each level's highest-density region of the forecast, per tooltip
+    (its 3-D marginal) and averaged over the two: the region holds the points whose density is above the
+    (1 - level) quantile of the density of draws from the forecast (exact in the limit of many draws)."""
+    rng = np.random.default_rng(seed)
+    n, k, _ = mu.shape
+    w = np.exp(logw - logw.max(1, keepdims=True))
+    w /= w.sum(1, keepdims=True)
+    comp = (rng.random((n, samples, 1)) > np.cumsum(w, 1)[:, None, :]).sum(-1).clip(max=k - 1)  # [N, S]
+    inside = {lv: [] for lv in levels}
+    for tool in (slice(0, 3), slice(3, 6)):
+        m, s = mu[..., tool], sigma[..., tool]
+        pick = np.take_along_axis(m, comp[..., None], 1), np.take_along_axis(s, comp[..., None], 1)
+        draws = pick[0] + pick[1] * rng.standard_normal((n, samples, 3))
+        lp_draws, lp_true = mixture_logpdf(draws, m, s, logw), mixture_logpdf(end[:, tool], m, s, logw)
+        for lv in levels:
+            inside[lv].append(lp_true >= np.quantile(lp_draws, 1 - lv, axis=1))
+    return {lv: float(np.mean(v)) for lv, v in inside.items()}

@@ -7,8 +7,11 @@ import torch
 from surgformer.forecasts import (
     NONE,
     change_accuracy,
+    coverage,
     ece,
+    endpoint_nll,
     median_remaining,
+    min_of_k,
     next_from_probs,
     segments_of,
     survival_baseline,
@@ -76,3 +79,30 @@ def test_ece_of_a_calibrated_and_an_overconfident_forecast():
     assert err < 0.02 and len(points) == 10 and all(abs(a - b) < 0.05 for a, b, _ in points)
     err, points = ece(np.full(100, 0.9), np.r_[np.ones(50), np.zeros(50)])  # says 90%, happens half the time
     assert err == pytest.approx(0.4) and points == [(pytest.approx(0.9), 0.5, 100)]
+
+
+def test_best_of_k_with_one_hypothesis_is_ade_and_fde():
+    rng = np.random.default_rng(0)
+    true, pred = rng.normal(size=(7, 4, 6)), rng.normal(size=(7, 4, 6))
+    ade, fde = min_of_k(pred[:, None], true)
+    err = (np.linalg.norm((pred - true)[..., :3], axis=-1) + np.linalg.norm((pred - true)[..., 3:], axis=-1)) / 2
+    assert np.allclose(ade, err.mean(1)) and np.allclose(fde, err[:, -1])
+    # a second hypothesis that is exact wins on every window
+    ade, fde = min_of_k(np.stack([pred, true], 1), true)
+    assert np.allclose(ade, 0) and np.allclose(fde, 0)
+
+
+def test_likelihood_and_coverage_of_known_gaussians():
+    rng = np.random.default_rng(0)
+    n = 4000
+    mu, sigma, logw = np.zeros((n, 1, 6)), np.full((n, 1, 6), 2.0), np.zeros((n, 1))
+    end = rng.normal(0, 2.0, (n, 6))
+    c = coverage(end, mu, sigma, logw)
+    assert abs(c[0.5] - 0.5) < 0.03 and abs(c[0.9] - 0.9) < 0.02  # a calibrated forecast covers as it says
+    assert coverage(end * 3, mu, sigma, logw)[0.9] < 0.5  # an overconfident one does not
+    nll = endpoint_nll(end[:1], mu[:1], sigma[:1], logw[:1])[0]
+    assert nll == pytest.approx(0.5 * (end[0] ** 2).sum() / 4 + 6 * np.log(2.0) + 3 * np.log(2 * np.pi))
+    # a mixture of two equal modes: the likelihood halves each component's
+    two = endpoint_nll(np.zeros((1, 6)), np.zeros((1, 2, 6)), np.ones((1, 2, 6)), np.log(np.full((1, 2), 0.5)))
+    assert two[0] == pytest.approx(endpoint_nll(np.zeros((1, 6)), np.zeros((1, 1, 6)), np.ones((1, 1, 6)),
+                                                np.zeros((1, 1)))[0])

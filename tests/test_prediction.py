@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from surgformer.data.windows import Sequences, Split, WindowSpec
+from surgformer.errors import ConfigError
 from surgformer.metrics import trajectory_errors
 from surgformer.regimes import make_module
 from surgformer.tasks.prediction import ContextState, elapsed, gesture_context, mixture_logprobs
@@ -204,3 +205,52 @@ def test_forecast_baselines_read_the_training_users_only_and_score_by_hand():
     assert b["baseline/grammar/next/acc"] == 1.0  # G1 -> G2 (the trial's last G2 has no next: not scored)
     # holding, on the windows whose gesture changes within 3 samples (t = 2, 3, 4): 2 + 1 + 0 of 9 steps
     assert b["baseline/previous_gesture/change/acc"] == pytest.approx(3 / 9)
+
+
+def test_uncertain_baselines_are_fitted_on_the_training_users_only():
+    """Training trial: constant velocity, so damped constant velocity is exact there (spread ~0, every exact
+    scale 1); the test trial wobbles. Fitted on the test trial, the spread would be wide and the scales spread."""
+    from surgformer.tasks.trajectory import uncertain_baselines
+
+    t = np.arange(12, dtype=np.float64)
+    train = np.stack([t, 2 * t, -t, t, t, t], 1)
+    test = train + np.stack([np.sin(3 * t)] * 6, 1)
+    pos = np.r_[train, test]
+    seqs = Sequences(feats=np.zeros((24, 1), np.float32), pos=pos.astype(np.float32), labels=np.zeros(24, int),
+                     offsets=np.array([0, 12, 24]), names=["T_B001", "T_C001"], users=["B", "C"], numbers=[1, 1])
+    spec = WindowSpec(0, 2, 3)
+    split = Split(seqs.starts(spec.span, [0]), np.zeros(0, int), seqs.starts(spec.span, [1]), "B / C")
+    dm = SimpleNamespace(seqs=seqs, spec=spec, split=split, trial_split=SimpleNamespace(train=[0], val=[], test=[1]))
+    b = uncertain_baselines(dm, damping=1.0, k=5)
+    true, guesses = baseline_paths(dm, "test", 1.0)
+    fde = trajectory_errors(guesses["damped_velocity"], true, "x/")["x/fde"]
+    assert b["baseline/damped_velocity_5/min_fde@5"] == pytest.approx(fde, rel=1e-5)  # five copies of scale 1
+    assert b["baseline/damped_velocity_gaussian/endpoint_nll"] > 1e4  # a spread of ~0 fitted where CV was exact
+    assert b["baseline/damped_velocity_gaussian/coverage@90"] < 0.2
+
+
+def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
+    torch.manual_seed(0)
+    small = {"name": "mstcn", "stages": 1, "layers": 2, "width": 8, "dropout": 0.0}
+    one = make_module("traj_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, damped=True,
+                      relative=True).eval()
+    B, T = 2, 9
+    batch = {"k": torch.randn(B, T, one.n_feat), "p": torch.randn(B, T, 6), "g": torch.randint(0, 16, (B, T)),
+             "mask": torch.ones(B, T, dtype=torch.bool), "length": torch.tensor([T, T]), "start": torch.zeros(B)}
+    y = one.net(one.trial_inputs(batch), batch["mask"])[-1]
+    before = torch.cat([batch["p"][:, :1], batch["p"][:, :-1]], 1)
+    today = batch["p"][:, :, None] + one.guess(batch["p"], before) + y.unflatten(-1, (3, 6))
+    assert one.trial_dims()[1] == 18 and torch.allclose(one.trial_paths(batch)[-1], today)
+    k3 = make_module("traj_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, modes=3)
+    assert k3.trial_dims()[1] == 3 * (3 * 6 + 1 + 3)
+    paths, logw, log_sigma = k3.trial_modes(batch)[-1]
+    assert paths.shape == (B, T, 3, 3, 6) and logw.shape == (B, T, 3) and log_sigma.shape == (B, T, 3, 3)
+    assert torch.allclose(logw.exp().sum(-1), torch.ones(B, T))
+    best = logw.argmax(-1)
+    point = k3.trial_paths(batch)[-1]
+    assert torch.equal(point[1, 4], paths[1, 4, best[1, 4]])  # the point forecast: the most likely mode
+    loss = k3.loss(batch)
+    loss.backward()  # the mixture's likelihood trains every part of the output
+    assert torch.isfinite(loss) and all(p.grad is not None for p in k3.net.parameters() if p.requires_grad)
+    with pytest.raises(ConfigError, match="modes > 1 .* needs a whole-trial model"):
+        make_module("traj_pred", model={"name": "transformer"}, hz=10, arm="psm", modes=3)

@@ -23,6 +23,8 @@ task:
                              # per-frame displacements (whole-trial models): where a surgeon works does not matter
     damped: true             # true: predict the correction to a damped constant-velocity guess (damping fitted
                              # on the training users)
+    modes: 1                 # K > 1 (whole-trial models): K weighted hypotheses of the path with a spread per step,
+                             # trained by their likelihood; adds best-of-K, endpoint NLL and 50/90% coverage
 data:
   hz: 10
   arm: psm

@@ -339,11 +339,28 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     samples. `relative`: positions (in the kinematics too) as per-frame displacements."""
 
     def trial_dims(self):
-        P, C = self.spec.pred, self.n_classes
-        return self.n_feat + 6 + C + P * C, P * 6
+        P, C, K = self.spec.pred, self.n_classes, self.modes
+        return self.n_feat + 6 + C + P * C, P * 6 if K == 1 else K * (P * 6 + 1 + P)
 
     def make_metrics(self):
         return {}
+
+    def read_modes(self, y: torch.Tensor, base: torch.Tensor):
+        """The net's output [..., d_out] and the guess [..., T_pred, 6] -> paths [..., K, T_pred, 6] (normalised),
+        log weights [..., K] and log spreads [..., K, T_pred] (None for one path: K = 1 is today's model)."""
+        P, K = self.spec.pred, self.modes
+        if K == 1:
+            return (base + y.unflatten(-1, (P, 6)))[..., None, :, :], torch.zeros_like(y[..., :1]), None
+        mu = y[..., :K * P * 6].unflatten(-1, (K, P, 6))
+        logw = y[..., K * P * 6:K * P * 6 + K].log_softmax(-1)
+        log_sigma = y[..., K * P * 6 + K:].unflatten(-1, (K, P)).clamp(-6.0, 3.0)
+        return base[..., None, :, :] + mu, logw, log_sigma
+
+    @staticmethod
+    def most_likely(paths: torch.Tensor, logw: torch.Tensor) -> torch.Tensor:
+        """[..., K, P, 6], [..., K] -> [..., P, 6]: the point forecast, the most likely mode's path."""
+        idx = logw.argmax(-1)[..., None, None, None].expand(*paths.shape[:-3], 1, *paths.shape[-2:])
+        return paths.gather(-3, idx)[..., 0, :, :]
 
     def compute_metrics(self, stage):
         kept = getattr(self, f"{stage}_paths", [])
@@ -363,20 +380,33 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         g_fut = futures(g, self.spec.pred) if g_fut is None else g_fut
         return torch.cat([k, p, self.onehot(g), self.onehot(g_fut).flatten(2)], -1)
 
-    def trial_paths(self, batch, g_fut=None) -> list[torch.Tensor]:
-        """Predicted positions [B,T,T_pred,6] (normalised) of every stage."""
+    def trial_modes(self, batch, g_fut=None) -> list[tuple]:
+        """Every stage's (paths [B,T,K,T_pred,6] normalised, log weights [B,T,K], log spreads or None)."""
         p = batch["p"]
         before = torch.cat([p[:, :1], p[:, :-1]], 1)
         base = p[:, :, None] + self.guess(p, before)
-        return [base + y.unflatten(-1, (self.spec.pred, 6)) for y in self.net(self.trial_inputs(batch, g_fut),
-                                                                              batch["mask"])]
+        return [self.read_modes(y, base) for y in self.net(self.trial_inputs(batch, g_fut), batch["mask"])]
 
-    def loss(self, batch, paths=None):
-        paths = paths if paths is not None else self.trial_paths(batch)
+    def trial_paths(self, batch, g_fut=None) -> list[torch.Tensor]:
+        """Predicted positions [B,T,T_pred,6] (normalised) of every stage: the most likely mode's."""
+        return [self.most_likely(paths, logw) for paths, logw, _ in self.trial_modes(batch, g_fut)]
+
+    def loss(self, batch, modes=None):
+        """One path: L2 summed over T_pred (the paper's). K modes: the negative log-likelihood of the true path
+        under the mixture (isotropic Gaussians per step, in normalised units)."""
+        modes = modes if modes is not None else self.trial_modes(batch)
         target = futures(batch["p"], self.spec.pred)
         T = batch["p"].shape[1]
         ok = torch.arange(T, device=target.device)[None] + self.spec.pred < batch["length"][:, None]
-        return sum(((y - target) ** 2).sum((2, 3))[ok].mean() for y in paths)
+        total = 0.0
+        for paths, logw, log_sigma in modes:
+            if log_sigma is None:
+                total = total + ((paths[..., 0, :, :] - target) ** 2).sum((2, 3))[ok].mean()
+                continue
+            d2 = ((paths - target[..., None, :, :]) ** 2).sum(-1)  # [B,T,K,P]
+            log_n = (-0.5 * d2 * torch.exp(-2 * log_sigma) - 6 * log_sigma).sum(-1)  # constants dropped
+            total = total - torch.logsumexp(logw + log_n, -1)[ok].mean()
+        return total
 
     def on_validation_epoch_start(self):
         self.val_paths = []
@@ -386,20 +416,25 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         self.test_paths = []
 
     def evaluate(self, batch, stage, batch_idx):
-        paths = self.trial_paths(batch)
+        modes = self.trial_modes(batch)
+        paths_k, logw, log_sigma = modes[-1]
+        point = self.most_likely(paths_k, logw)
         target = futures(batch["p"], self.spec.pred)
         kept = self.val_paths if stage == "val" else self.test_paths
         for j, n in enumerate(batch["length"].tolist()):
             t = self.trial_windows(n)
-            kept.append((self.to_mm(paths[-1][j, t]).detach().cpu(), self.to_mm(target[j, t]).cpu()))
+            kept.append((self.to_mm(point[j, t]).detach().cpu(), self.to_mm(target[j, t]).cpu()))
         if stage == "test":
             g_last = futures(batch["g"], self.spec.pred)[..., -1]
-            self.keep_trials(stage, batch, path=self.to_mm(paths[-1]), true=self.to_mm(target), gesture=g_last,
-                             held=self.to_mm(batch["p"]))
-        return self.loss(batch, paths)
+            extra = {} if log_sigma is None else {  # the mixture at the horizon, in mm (spread per axis)
+                "modes": self.to_mm(paths_k), "logw": logw,
+                "sigma": torch.exp(log_sigma[..., -1:]) * self.pos_std}
+            self.keep_trials(stage, batch, path=self.to_mm(point), true=self.to_mm(target), gesture=g_last,
+                             held=self.to_mm(batch["p"]), **extra)
+        return self.loss(batch, modes)
 
     def window_outputs(self) -> dict[str, np.ndarray]:
-        rows = {"trial": [], "t": [], "pred": [], "true": [], "gesture": [], "held": []}
+        rows = {"trial": [], "t": [], "pred": [], "true": [], "gesture": [], "held": [], "true_path": []}
         for i, v in sorted(self.test_outputs().items()):
             t = self.trial_windows(len(v["path"]))
             rows["trial"].append(np.full(len(t), i))
@@ -408,6 +443,10 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
             rows["true"].append(v["true"][t, -1])
             rows["gesture"].append(v["gesture"][t])
             rows["held"].append(v["held"][t])
+            rows["true_path"].append(v["true"][t])
+            for k in ("modes", "logw", "sigma"):
+                if k in v:
+                    rows.setdefault(k, []).append(v[k][t])
         return {k: np.concatenate(v) for k, v in rows.items()}
 
     @torch.no_grad()
@@ -457,8 +496,8 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     def stream_output(self, y, state):
         p = state["p"]
-        path = p + self.guess(p, state["before"]) + y[0].unflatten(-1, (self.spec.pred, 6))
-        return {"future_positions_mm": self.to_mm(path).numpy()}
+        paths, logw, _ = self.read_modes(y[0], p + self.guess(p, state["before"]))
+        return {"future_positions_mm": self.to_mm(self.most_likely(paths, logw)).numpy()}
 
 
 MODULES = {c.NAME: c for c in (TrialRecognition, TrialPrediction, TrialTrajectory)}

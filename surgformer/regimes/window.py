@@ -348,6 +348,12 @@ class WindowTrajectory(WindowRegime, TrajectoryPrediction):
     """[K, onehot G][t+1..t+T_obs] and [P[t+1..t+T_obs], onehot G[t+T_obs+1..]] -> P[t+T_obs+1..t+T_obs+T_pred]
     (the paper). `relative`: positions relative to the last observed one, in the encoder's kinematics too."""
 
+    def __init__(self, modes: int = 1, **kw):
+        if modes != 1:
+            raise ConfigError("task.options.modes > 1 (several hypotheses of the path) needs a whole-trial model "
+                              "(model=mstcn, ...): the paper's window Transformer decodes one path")
+        super().__init__(modes=modes, **kw)
+
     def dims(self):
         return self.n_feat + self.n_classes, 6 + self.n_classes, 6
 

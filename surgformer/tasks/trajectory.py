@@ -8,8 +8,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from surgformer import plots
+from surgformer import forecasts, plots
 from surgformer.data.jigsaws import feature_columns
+from surgformer.errors import ConfigError
 from surgformer.metrics import D_COLUMNS, tooltip_distance, trajectory_errors, with_distance
 from surgformer.tasks.base import TaskModule
 
@@ -32,13 +33,20 @@ class TrajectoryPrediction(TaskModule):
     observed position, in the encoder's kinematics too; whole trial: per-frame displacements), so where a
     surgeon works does not matter; `residual` predicts the displacement from the last observed position;
     `damped` adds it to a damped constant-velocity guess (damping fitted on the training users). L2 loss
-    summed over T_pred; metrics in mm: the paper's per axis and d at the last step, FDE and ADE."""
+    summed over T_pred; metrics in mm: the paper's per axis and d at the last step, FDE and ADE. `modes` K > 1
+    (whole-trial models): K weighted hypotheses of the path, each with a spread per step (a mixture of
+    Gaussians over paths, trained by its likelihood); the point forecast is the most likely mode, and the
+    forecast's own metrics (best-of-K, likelihood and coverage of the true endpoint) come beside the
+    baselines' (surgformer/forecasts.py)."""
 
     NAME = "traj_pred"
     STREAM_INPUTS = ("gesture", "future")
 
-    def __init__(self, residual: bool = False, relative: bool = False, damped: bool = False, **kw):
-        super().__init__(residual=residual, relative=relative, damped=damped, **kw)
+    def __init__(self, residual: bool = False, relative: bool = False, damped: bool = False, modes: int = 1, **kw):
+        if isinstance(modes, bool) or not isinstance(modes, int) or modes < 1:
+            raise ConfigError(f"task.options.modes must be a whole number >= 1, got {modes!r}")
+        self.modes = modes  # before the net is built: it sizes the output
+        super().__init__(residual=residual, relative=relative, damped=damped, modes=modes, **kw)
         self.residual, self.relative, self.damped = residual or relative or damped, relative, damped
         self.register_buffer("damping", torch.tensor(0.0))
         kinds = feature_columns(self.hparams.arm, self.hparams.get("features", "group"))
@@ -48,8 +56,17 @@ class TrajectoryPrediction(TaskModule):
     def headline(self):
         base = [f"baseline/{b}/{m}" for b in ("constant_position", "constant_velocity", "damped_velocity")
                 for m in ("fde", "mae_d")]
+        k = self.baseline_modes
+        uncertain = [f"test/min_fde@{k}", f"baseline/damped_velocity_{k}/min_fde@{k}", "test/endpoint_nll",
+                     "baseline/damped_velocity_gaussian/endpoint_nll", "test/coverage@90",
+                     "baseline/damped_velocity_gaussian/coverage@90"] if self.modes > 1 else []
         return ["test/fde", "test/ade", "test/mae_d", "test/mae_d1", "test/mae_d2", "test/rmse_d1", "test/rmse_d2",
-                *base]
+                *base, *uncertain]
+
+    @property
+    def baseline_modes(self) -> int:
+        """How many hypotheses the best-of-K baseline gets: the model's K (5 for a one-path model)."""
+        return self.modes if self.modes > 1 else 5
 
     def fit_to(self, dm):
         super().fit_to(dm)
@@ -85,6 +102,13 @@ class TrajectoryPrediction(TaskModule):
     def analyse(self, dm, out):
         o = self.window_outputs()
         metrics, fig = per_gesture(o, dm, float(self.damping))
+        if "modes" in o:  # the forecast's own uncertainty, on the same windows as the baselines'
+            k = self.modes
+            ade, fde = forecasts.min_of_k(o["modes"], o["true_path"])
+            args = (o["true"], o["modes"][:, :, -1], o["sigma"], o["logw"])
+            metrics |= {f"test/min_ade@{k}": float(ade.mean()), f"test/min_fde@{k}": float(fde.mean()),
+                        "test/endpoint_nll": float(forecasts.endpoint_nll(*args).mean()),
+                        **{f"test/coverage@{round(100 * lv)}": c for lv, c in forecasts.coverage(*args).items()}}
         figures = {f"test/{self.NAME}_errors_by_gesture": fig}
         trial = int(o["trial"].min())
         sel = o["trial"] == trial
@@ -101,7 +125,7 @@ class TrajectoryPrediction(TaskModule):
         out = {}
         for name, path in guesses.items():
             out.update(trajectory_errors(path, true, f"baseline/{name}/"))
-        return out
+        return out | uncertain_baselines(dm, float(self.damping), self.baseline_modes)
 
     def describe(self, out: dict) -> str:
         last = out["future_positions_mm"][-1]
@@ -131,6 +155,34 @@ def trivial_guesses(last: torch.Tensor, before: torch.Tensor, damping: float, st
     return {"constant_position": last[:, None].expand(-1, steps, -1),
             "constant_velocity": last[:, None] + ahead * v,
             "damped_velocity": last[:, None] + damped_sum(damping, steps).to(last.dtype)[:, None] * v}
+
+
+def uncertain_baselines(dm, damping: float, k: int) -> dict[str, float]:
+    """Damped constant velocity made uncertain, fitted on the training users' windows only: with a Gaussian
+    around its endpoint whose per-axis spread is its endpoint error's RMS there (NLL, coverage), and as K
+    hypotheses that scale its displacement by K quantiles of the scale that would have been exact there
+    (best-of-K, so best-of-K is never compared with one guess)."""
+    fits = {}
+    for part in ("train", "test"):
+        true, g = baseline_paths(dm, part, damping)
+        last = g["constant_position"]
+        fits[part] = true.numpy(), last.numpy(), (g["damped_velocity"] - last).numpy()
+    true, last, move = fits["train"]
+    resid = true[:, -1] - last[:, -1] - move[:, -1]
+    sigma = np.sqrt((resid ** 2).mean(0)).clip(1e-3)  # [6] mm
+    d, e = move[:, -1], true[:, -1] - last[:, -1]
+    exact = (d * e).sum(1) / np.maximum((d * d).sum(1), 1e-9)  # the scale of the guess that hits the endpoint
+    scales = np.quantile(exact, (np.arange(k) + 0.5) / k)
+    true, last, move = fits["test"]
+    n = len(true)
+    paths = last[:, None] + scales[None, :, None, None] * move[:, None]
+    ade, fde = forecasts.min_of_k(paths, true)
+    args = (true[:, -1], (last + move)[:, None, -1], np.broadcast_to(sigma, (n, 1, 6)), np.zeros((n, 1)))
+    return {f"baseline/damped_velocity_{k}/min_ade@{k}": float(ade.mean()),
+            f"baseline/damped_velocity_{k}/min_fde@{k}": float(fde.mean()),
+            "baseline/damped_velocity_gaussian/endpoint_nll": float(forecasts.endpoint_nll(*args).mean()),
+            **{f"baseline/damped_velocity_gaussian/coverage@{round(100 * lv)}": c
+               for lv, c in forecasts.coverage(*args).items()}}
 
 
 def fit_damping(dm) -> float:
