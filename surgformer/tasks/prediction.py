@@ -173,8 +173,9 @@ class GesturePrediction(GestureTask):
 
     def forecast_metrics(self, dm) -> tuple[dict, object]:
         """The model's forecast metrics on the test windows (beside the baselines'), and its reliability diagram.
-        Time to change needs a survival curve: the duration head gives it, a classifier head does not (its
-        per-step marginals may leave and return to the current gesture), so it reports no time to change."""
+        Time to change needs a survival curve: the duration head gives it (over its horizon; past it, the
+        training users' survival curve), a classifier head does not (its per-step marginals may leave and
+        return to the current gesture), so it reports no time to change."""
         starts, decided, raw = self.window_probs(dm)
         w, P = self.test_windows(dm, starts), dm.spec.pred
         cur, idx = w["current"], np.arange(len(w["current"]))
@@ -186,7 +187,12 @@ class GesturePrediction(GestureTask):
         stay = raw[idx, :, cur]  # [N, P] P(g_{t+j} = current)
         if self.head == "duration":  # S_j: the chance it has not ended by step j
             cap = TIME_CAP_S * self.hz
-            rem = np.minimum(forecasts.median_remaining(stay), cap)
+            # within the horizon the model's median; where it expects the gesture to outlast the horizon, the
+            # horizon plus the training users' mean remaining duration after it (the model sees only T_pred)
+            _, durations = self.training_segments(dm)
+            tail, _ = forecasts.survival_baseline(durations, cur, w["elapsed"] + P, cap, P)
+            inside = (stay <= 0.5).any(1)
+            rem = np.minimum(np.where(inside, forecasts.median_remaining(stay), P + tail), cap)
             out["test/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
             p_change = 1 - stay[:, -1]
         else:  # a lower bound: the largest per-step chance of another gesture
