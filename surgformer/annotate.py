@@ -39,6 +39,7 @@ from surgformer.config import run_cli
 from surgformer.data.jigsaws import N_CLASSES, DataError, parse_transcription
 from surgformer.data.table import SUFFIXES, UNITS, TableSpec, labels_beside, layout, read_any
 from surgformer.files import atomic_write_text
+from surgformer.forecasts import next_change
 from surgformer.stream import Streamer
 
 HZ = 30
@@ -114,9 +115,9 @@ def forecasts(labels: np.ndarray, kin: np.ndarray, pred, traj=None) -> list[dict
         path = traj.step(frame, gesture=cur if fut is not None else None, future=fut) if traj is not None else None
         if p is None:
             continue
-        change = next((k for k, g in enumerate(fut) if g != cur), None)
-        row = {"frame": t + 1, "current": f"G{cur}", "next": "" if change is None else f"G{fut[change]}",
-               "change_in_s": "" if change is None else round((change + 1) * pred.every / HZ, 3)}
+        nxt, when = next_change(fut, cur, pred.every / HZ)
+        row = {"frame": t + 1, "current": f"G{cur}", "next": "" if nxt is None else f"G{nxt}",
+               "change_in_s": "" if when is None else when}
         if traj is not None:
             end = path["future_positions_mm"][-1] if path else [""] * 6
             row |= {f"{side}_{a}_mm": v if v == "" else round(float(v), 2)

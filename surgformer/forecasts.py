@@ -40,6 +40,13 @@ def segments_of(labels: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np
     return elapsed, remaining, nxt
 
 
+def next_change(future, current: int | None, step_s: float) -> tuple[int | None, float | None]:
+    """One forecast [T_pred] of gestures after a frame whose gesture is `current`: the first predicted gesture
+    that differs and in how many seconds (None, None: no change within the horizon)."""
+    k = next((j for j, g in enumerate(future) if g != current), None)
+    return (None, None) if k is None else (int(future[k]), round((k + 1) * step_s, 3))
+
+
 def change_mask(target: np.ndarray, current: np.ndarray) -> np.ndarray:
     """[N, P] future labels, [N] current label -> [N] whether the gesture changes inside the horizon."""
     return (target != current[:, None]).any(1)

@@ -32,6 +32,7 @@ from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.config import run_cli
 from surgformer.data.jigsaws import ARMS, FLOAT32_MAX, N_COLS, DataError, parse_transcription
 from surgformer.data.table import SUFFIXES, layout, read_any
+from surgformer.forecasts import next_change
 from surgformer.regimes import TASKS
 from surgformer.tasks import TaskModule
 
@@ -118,6 +119,9 @@ class Pipeline:
         current = out["recognition"]["gesture"] if out["recognition"] else None
         if pred is not None:
             out["prediction"] = pred.step(frame, gesture=current)
+            if out["prediction"]:  # what a user acts on: the next gesture and when
+                nxt, when = next_change(out["prediction"]["future_gestures"], current, pred.every / 30)
+                out["prediction"] |= {"next_gesture": nxt, "change_in_s": when}
         if traj is not None:
             future = out["prediction"]["future_gestures"] if out.get("prediction") else None
             out["trajectory"] = traj.step(frame, gesture=current if future is not None else None, future=future)

@@ -119,6 +119,13 @@ def test_pipeline_feeds_estimates(ckpts, synthetic_root):
     outs = [pipe.step(f) for f in trial.kinematics[:120]]
     assert outs[29]["recognition"] is not None and outs[29]["prediction"] is None  # the recogniser is warm first
     assert any(o["trajectory"] is not None for o in outs)
+    for o in outs:  # each forecast says what comes next and when: the first predicted gesture that differs
+        p = o["prediction"]
+        if p:
+            cur, fut = o["recognition"]["gesture"], list(p["future_gestures"])
+            changes = [j for j, g in enumerate(fut) if g != cur]
+            assert (p["next_gesture"], p["change_in_s"]) == ((fut[changes[0]], (changes[0] + 1) / 10) if changes
+                                                             else (None, None))  # 10 Hz predictor
     with pytest.raises(ValueError, match="prediction stage"):
         Pipeline(pipe.stages[0], None, pipe.stages[2])
 
