@@ -85,3 +85,14 @@ def pytest_collection_modifyitems(items):
                   if fds and fds[-1].scope == "module"]
         if shared:
             item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}:{shared[0]}"))
+    # the long ones (sweeps, end-to-end trainings) first, so the quick ones fill the workers' last minutes; a
+    # group's tests stay together (its module fixture is set up once)
+    group = {it: (m.args[0] if (m := it.get_closest_marker("xdist_group")) else it.nodeid) for it in items}
+    first, slow = {}, set()
+    for i, it in enumerate(items):
+        first.setdefault(group[it], i)
+        if it.get_closest_marker("slow"):
+            slow.add(group[it])
+    longest = ("test_sweeps", "test_faults")  # subprocess sweeps: the long poles
+    items.sort(key=lambda it: (group[it] not in slow, it.module.__name__.split(".")[-1] not in longest,
+                               first[group[it]]))

@@ -81,3 +81,18 @@ def test_versus_tabulates_every_pair_of_values_fold_by_fold():
            "better |" in text
     assert "| model.width=128 vs model.width=32 | test/acc |" in text
     assert "| model.width=128 vs model.width=64 | val: val/acc | +0.0010 [+0.0010, +0.0010]" in text
+
+
+def test_the_report_sets_each_model_metric_against_its_baselines_fold_by_fold():
+    from surgformer.report.render import against_baselines
+
+    jobs = []
+    for i, f in enumerate("BCDE"):
+        rec = {"task": "traj_pred", "fold": f, "headline": ["test/fde"], "monitor": "val/fde",
+               "metrics": {"test/fde": 5.0 + i, "baseline/damped_velocity/fde": 6.0 + i,
+                           "baseline/constant_position/fde": 5.0 + i + 0.1 * (-1) ** i, "baseline/x/ade": 1.0}}
+        jobs.append(Job(f"cv.fold={f}", "done", {"cv.fold": f}, rec))
+    text = "\n".join(against_baselines(aggregate(jobs)[0]))
+    assert "| test/fde | damped_velocity | -1.0000 [-1.0000, -1.0000], better on 4 of 4 folds: better |" in text
+    assert "| test/fde | constant_position | +0.0000 [" in text and "better on 2 of 4 folds: tie |" in text
+    assert "ade" not in text  # only baselines scored the same way

@@ -44,6 +44,25 @@ def side_by_side(rows: list[dict]) -> list[str]:
     return lines
 
 
+def against_baselines(row: dict) -> list[str]:
+    """Each headline test metric against every baseline scored the same way (baseline/<name>/<same metric>),
+    fold by fold: the paired difference with its 95% interval (surgformer/report/paired.py)."""
+    from surgformer.report.paired import describe, lower_is_better, paired
+
+    out = []
+    for m in (m for m in row["headline"] if m.startswith("test/") and m in row["folds_of"]):
+        rest = m.removeprefix("test/")
+        for b in sorted(k for k in row["folds_of"] if k.startswith("baseline/") and "by_gesture" not in k
+                        and k.split("/", 2)[-1] == rest):
+            p = paired(row["folds_of"][b], row["folds_of"][m], lower_is_better(m))
+            out.append(f"| {m} | {b.split('/')[1]} | {describe(p)} |")
+    if not out or row["n_folds"] < 2:
+        return []
+    return ["Model against each baseline, fold by fold (model - baseline):", "",
+            "| metric | baseline | mean [95% interval], folds where the model is better: verdict |", "|---|---|---|",
+            *out, ""]
+
+
 def gestures(row: dict) -> list[str]:
     return sorted({m.split("/")[2] for m in row["mean"] if m.startswith("test/by_gesture/")}, key=lambda g: int(g[1:]))
 
@@ -120,6 +139,7 @@ def markdown(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
             vals = [f"{row['folds_of'].get(m, {}).get(fold, NAN):.4f}" for m in cols]
             lines.append(f"| {fold} | " + " | ".join(vals) + " |")
         lines.append("")
+        lines += against_baselines(row)
         lines += by_gesture(row, i)
     problems = [j for j in jobs if j.status != "done"]
     if problems:
