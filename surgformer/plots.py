@@ -84,3 +84,30 @@ def reliability(points: list[tuple[float, float, int]], title: str):
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def trajectory_modes(held: np.ndarray, true: np.ndarray, modes: np.ndarray, weights: np.ndarray,
+                     sigma: np.ndarray, title: str):
+    """A few windows, the right tooltip seen from above (x, y in mm): the observed position, the true path, the
+    K hypotheses (opacity: weight) and each one's 90% region at the horizon (an ellipse of its spread)."""
+    from matplotlib.patches import Ellipse
+
+    n = len(true)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.2), squeeze=False)
+    r = 2.146  # the 90% radius of a 2-D standard normal
+    for ax, h, tr, ms, w, sg in zip(axes[0], held, true, modes, weights, sigma):
+        ax.plot(*np.r_[h[None, 3:5], tr[:, 3:5]].T, color="k", lw=1.5, label="true")
+        for k, (m, wk, s) in enumerate(zip(ms, w, sg)):
+            alpha = 0.25 + 0.75 * wk / w.max()
+            ax.plot(*np.r_[h[None, 3:5], m[:, 3:5]].T, color="tab:red", lw=1, alpha=alpha,
+                    label="hypotheses" if k == 0 else None)
+            ax.add_patch(Ellipse(m[-1, 3:5], 2 * r * s[3], 2 * r * s[4], fill=False, color="tab:red", alpha=alpha,
+                                 lw=0.8))
+        ax.plot(*h[3:5], "ko", ms=3)
+        ax.set_aspect("equal", "datalim")
+        ax.set_xlabel("x (mm)", fontsize=8)
+    axes[0, 0].set_ylabel("y (mm)", fontsize=8)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return fig

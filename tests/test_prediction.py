@@ -254,3 +254,23 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
     assert torch.isfinite(loss) and all(p.grad is not None for p in k3.net.parameters() if p.requires_grad)
     with pytest.raises(ConfigError, match="modes > 1 .* needs a whole-trial model"):
         make_module("traj_pred", model={"name": "transformer"}, hz=10, arm="psm", modes=3)
+
+
+@pytest.mark.slow
+def test_a_k_mode_trajectory_run_records_its_uncertainty_beside_the_baselines(tmp_path):
+    import json
+
+    import surgformer.run as training
+    from tests.conftest import TINY, compose_cfg
+
+    training.train(compose_cfg(*TINY, "task=traj_pred", "task.options.modes=3", "trainer.max_epochs=1",
+                               "model.stages=1", "model.layers=3", "trainer.enable_progress_bar=false", "cv.fold=B",
+                               output_dir=tmp_path))
+    rec = json.loads((tmp_path / "metrics.json").read_text())
+    m = rec["metrics"]
+    assert m["test/min_fde@3"] <= m["test/fde"] + 1e-9 and m["test/min_ade@3"] <= m["test/ade"] + 1e-9
+    assert 0 <= m["test/coverage@50"] <= m["test/coverage@90"] <= 1 and np.isfinite(m["test/endpoint_nll"])
+    for k in ("baseline/damped_velocity_3/min_fde@3", "baseline/damped_velocity_gaussian/endpoint_nll",
+              "baseline/damped_velocity_gaussian/coverage@90"):
+        assert k in m and k in rec["headline"]
+    assert (tmp_path / "plots" / "traj_pred_modes.png").stat().st_size > 0

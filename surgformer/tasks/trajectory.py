@@ -102,6 +102,7 @@ class TrajectoryPrediction(TaskModule):
     def analyse(self, dm, out):
         o = self.window_outputs()
         metrics, fig = per_gesture(o, dm, float(self.damping))
+        figures = {f"test/{self.NAME}_errors_by_gesture": fig}
         if "modes" in o:  # the forecast's own uncertainty, on the same windows as the baselines'
             k = self.modes
             ade, fde = forecasts.min_of_k(o["modes"], o["true_path"])
@@ -109,7 +110,11 @@ class TrajectoryPrediction(TaskModule):
             metrics |= {f"test/min_ade@{k}": float(ade.mean()), f"test/min_fde@{k}": float(fde.mean()),
                         "test/endpoint_nll": float(forecasts.endpoint_nll(*args).mean()),
                         **{f"test/coverage@{round(100 * lv)}": c for lv, c in forecasts.coverage(*args).items()}}
-        figures = {f"test/{self.NAME}_errors_by_gesture": fig}
+            # four windows where the true path moves most: where several hypotheses matter
+            show = np.argsort(-np.abs(o["true"] - o["held"]).sum(1))[:4]
+            figures[f"test/{self.NAME}_modes"] = plots.trajectory_modes(
+                o["held"][show], o["true_path"][show], o["modes"][show], np.exp(o["logw"][show]), o["sigma"][show],
+                f"{k} hypotheses and their 90% regions at {self.spec.pred / self.hz:g} s, right tooltip")
         trial = int(o["trial"].min())
         sel = o["trial"] == trial
         name = dm.seqs.names[trial]
