@@ -96,3 +96,14 @@ def test_the_report_sets_each_model_metric_against_its_baselines_fold_by_fold():
     assert "| test/fde | damped_velocity | -1.0000 [-1.0000, -1.0000], better on 4 of 4 folds: better |" in text
     assert "| test/fde | constant_position | +0.0000 [" in text and "better on 2 of 4 folds: tie |" in text
     assert "ade" not in text  # only baselines scored the same way
+
+
+def test_coverage_is_better_when_closer_to_its_level_not_higher():
+    from surgformer.report.render import against_baselines
+
+    jobs = [Job(f"cv.fold={f}", "done", {"cv.fold": f}, {
+        "task": "traj_pred", "fold": f, "headline": ["test/coverage@90"],
+        "metrics": {"test/coverage@90": 0.90 + d, "baseline/g/coverage@90": 0.99}})
+        for f, d in zip("BCD", (0, .01, -.01))]
+    text = "\n".join(against_baselines(aggregate(jobs)[0]))
+    assert "| test/coverage@90: distance to 0.9 | g |" in text and "better on 3 of 3 folds" in text
