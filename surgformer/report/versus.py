@@ -39,8 +39,9 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     xs = sorted({r["overrides"][key] for r in rows}, key=_x)
     out = [f"## {', '.join(metrics)} against {key} (mean over folds)", "",
            "| configuration | " + " | ".join(f"{key}={x}" for x in xs) + " |", "|---|" + "---|" * len(xs)]
-    fig, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.0), squeeze=False)
-    for m, ax in zip(metrics, axes[0]):
+    shown = metrics[:6]  # the plot: the first headline metrics, each with its baselines (dashed); the table: all
+    fig, axes = plt.subplots(1, len(shown), figsize=(3.2 * len(shown), 3.0), squeeze=False)
+    for m, ax in zip(shown, axes[0]):
         for name, members in lines_of.items():
             by_x = {r["overrides"][key]: r for r in members if m in r["mean"]}
             if not by_x:
@@ -49,11 +50,17 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
                      else "" for x in xs]
             out.append(f"| {name}: {m} | " + " | ".join(cells) + " |")
             pos = [i for i, x in enumerate(xs) if x in by_x]
-            ax.plot(pos, [by_x[xs[i]]["mean"][m] for i in pos], marker="o", label=name)
+            ax.plot(pos, [by_x[xs[i]]["mean"][m] for i in pos], marker="o", label="model" if name == "all" else name)
+            rest = m.removeprefix("test/")
+            for b in sorted({k for r in members for k in r["mean"] if k.startswith("baseline/")
+                             and "by_gesture" not in k and k.split("/", 2)[-1] == rest}):
+                ax.plot(pos, [by_x[xs[i]]["mean"].get(b, math.nan) for i in pos], ls="--", marker=".",
+                        label=f"{b.split('/')[1]}" + ("" if name == "all" else f" ({name})"))
         ax.set_xticks(range(len(xs)), [x if _x(x) != math.inf else "whole" for x in xs], fontsize=8)
         ax.set_xlabel(key, fontsize=8)
         ax.set_title(m.removeprefix("test/"), fontsize=9)
-    axes[0][0].legend(fontsize=7)
+    for ax in axes[0]:
+        ax.legend(fontsize=6)
     fig.tight_layout()
     out += ["", f"### Paired differences between values of {key} (fold by fold)", ""]
     for name, members in lines_of.items():
