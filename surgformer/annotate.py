@@ -39,8 +39,7 @@ from surgformer.config import run_cli
 from surgformer.data.jigsaws import N_CLASSES, DataError, parse_transcription
 from surgformer.data.table import SUFFIXES, UNITS, TableSpec, labels_beside, layout, read_any
 from surgformer.files import atomic_write_text
-from surgformer.forecasts import next_change
-from surgformer.stream import Streamer
+from surgformer.stream import Pipeline, Streamer
 
 HZ = 30
 
@@ -101,25 +100,22 @@ def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
     return rows
 
 
-def forecasts(labels: np.ndarray, kin: np.ndarray, pred, traj=None) -> list[dict]:
+def forecasts(labels: np.ndarray, kin: np.ndarray, pipe: Pipeline) -> list[dict]:
     """Per frame the predictor samples: the current gesture (the recogniser's label), the first predicted gesture
-    that differs from it and when (seconds), and with a trajectory model the tooltips' positions at the horizon."""
-    pred.reset()
-    if traj is not None:
-        traj.reset()
+    that differs from it and when (seconds), and with a trajectory model the tooltips' positions at the horizon:
+    the stream's pipeline, fed these labels instead of a streaming recogniser."""
+    pipe.reset()
     rows = []
-    for t, frame in enumerate(kin.astype(np.float64)):
-        cur = int(labels[t]) if labels[t] != segmental.NONE else None
-        p = pred.step(frame, gesture=cur)
-        fut = p["future_gestures"] if p else None
-        path = traj.step(frame, gesture=cur if fut is not None else None, future=fut) if traj is not None else None
+    for t, frame in enumerate(kin):
+        out = pipe.step(frame, gesture=int(labels[t]) if labels[t] != segmental.NONE else None)
+        p = out["prediction"]
         if p is None:
             continue
-        nxt, when = next_change(fut, cur, pred.every / HZ)
-        row = {"frame": t + 1, "current": f"G{cur}", "next": "" if nxt is None else f"G{nxt}",
-               "change_in_s": "" if when is None else when}
-        if traj is not None:
-            end = path["future_positions_mm"][-1] if path else [""] * 6
+        row = {"frame": t + 1, "current": f"G{labels[t]}",
+               "next": "" if p["next_gesture"] is None else f"G{p['next_gesture']}",
+               "change_in_s": "" if p["change_in_s"] is None else p["change_in_s"]}
+        if "trajectory" in out:
+            end = out["trajectory"]["future_positions_mm"][-1] if out["trajectory"] else [""] * 6
             row |= {f"{side}_{a}_mm": v if v == "" else round(float(v), 2)
                     for (side, a), v in zip([(s, a) for s in ("left", "right") for a in "xyz"], end)}
         rows.append(row)
@@ -127,12 +123,13 @@ def forecasts(labels: np.ndarray, kin: np.ndarray, pred, traj=None) -> list[dict
 
 
 def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
-             spec: TableSpec | None = None, pred=None, traj=None) -> tuple[list[dict], dict]:
+             spec: TableSpec | None = None, pipe: Pipeline | None = None) -> tuple[list[dict], dict]:
     """One recording: its files in `out`, its summary rows and its scores against a transcription (if any)."""
     kin, issues, info = read_any(path, spec, max_bad_fraction)
+    kin = kin.astype(np.float64)
     for i in issues:
         print(f"warning: {i}", file=sys.stderr)
-    probs = np.mean([m.frame_posteriors(kin.astype(np.float64)) for m in modules], 0)
+    probs = np.mean([m.frame_posteriors(kin) for m in modules], 0)
     known = ~np.isnan(probs).any(1)
     labels = np.where(known, np.nan_to_num(probs).argmax(1), segmental.NONE)
     name = path.stem
@@ -154,8 +151,8 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
         true = found[0]
         scores = segmental.trial_metrics(labels, true)
         shown["ground truth"] = true
-    if pred is not None:
-        rows_f = forecasts(labels, kin, pred, traj)
+    if pipe is not None:
+        rows_f = forecasts(labels, kin, pipe)
         with open(out / f"{name}.forecast.csv", "w", newline="") as f:
             w = csv.DictWriter(f, list(rows_f[0]) if rows_f else ["frame"])
             w.writeheader()
@@ -185,13 +182,14 @@ def main(argv=None) -> int:
     # each model reads its own arm's columns of the same 76-column frames
     pred, traj = (Streamer(load_module(checkpoints(c)[0], task), jit=False) if c else None
                   for c, task in ((a.pred, "gesture_pred"), (a.traj, "traj_pred")))
+    pipe = Pipeline(None, pred, traj) if pred else None
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, scores, skipped = [], {}, []
     files = recordings(a.input, spec)
     for path in files:
         try:
-            r, s = annotate(modules, path, out, a.max_bad_fraction, spec, pred, traj)
+            r, s = annotate(modules, path, out, a.max_bad_fraction, spec, pipe)
         except (DataError, OSError) as e:
             skipped.append(path)
             print(f"skipped: {e}", file=sys.stderr)

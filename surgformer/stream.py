@@ -106,17 +106,24 @@ class Streamer:
 
 
 class Pipeline:
-    """Recognition -> prediction -> trajectory, each stage fed the previous stage's estimates (the cascade)."""
+    """Recognition -> prediction -> trajectory, each stage fed the previous stage's estimates (the cascade). With
+    no recogniser (None), step() is given each frame's current gesture (e.g. labels made offline: annotate)."""
 
-    def __init__(self, recognizer: Streamer, predictor: Streamer | None = None, trajectory: Streamer | None = None):
+    def __init__(self, recognizer: Streamer | None, predictor: Streamer | None = None,
+                 trajectory: Streamer | None = None):
         if trajectory is not None and predictor is None:
             raise ValueError("a trajectory stage needs a prediction stage for its future gestures")
         self.stages = (recognizer, predictor, trajectory)
 
-    def step(self, frame) -> dict:
+    def reset(self) -> None:
+        for s in self.stages:
+            if s is not None:
+                s.reset()
+
+    def step(self, frame, gesture: int | None = None) -> dict:
         recog, pred, traj = self.stages
-        out = {"recognition": recog.step(frame)}
-        current = out["recognition"]["gesture"] if out["recognition"] else None
+        out = {"recognition": recog.step(frame)} if recog is not None else {}
+        current = out["recognition"]["gesture"] if out.get("recognition") else gesture
         if pred is not None:
             out["prediction"] = pred.step(frame, gesture=current)
             if out["prediction"]:  # what a user acts on: the next gesture and when
@@ -157,6 +164,7 @@ def replay(args) -> int:
         lines = Path(args.replay).read_bytes().splitlines()
         while lines and not lines[-1].strip():
             lines.pop()  # trailing blank lines are not rows
+        lines = list(_rows(lines))
     labels = None
     for flag, need in (("recognizer", "gesture"), ("predictor", "future")):
         if getattr(args, flag) and need not in s.needs:
@@ -189,8 +197,7 @@ def _replay(args, s, lines, labels, recog, pred, out_file) -> int:
     if writer:
         writer.writerow(["line", "frame", "output", "latency_ms"])
     latencies, bad, t0 = [], 0, time.perf_counter()
-    rows = lines if lines and isinstance(lines[0], tuple) else _rows(lines)  # a table's frames come parsed
-    for frame_no, (line, x) in enumerate(rows):  # the file's clock: frame = line - 1
+    for frame_no, (line, x) in enumerate(lines):  # (line, frame or FrameError); the file's clock: frame = line - 1
         if args.realtime:
             time.sleep(max(0.0, t0 + frame_no / 30.0 - time.perf_counter()))
         t = time.perf_counter()

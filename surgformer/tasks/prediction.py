@@ -129,10 +129,13 @@ class GesturePrediction(GestureTask):
         """The most frequent gesture after each one, and each gesture's mean duration in samples on the training
         users (a gesture never seen gets itself and an infinite duration)."""
         nxt, durations = self.training_segments(dm)
+        return nxt, self.mean_durations(durations)
+
+    def mean_durations(self, durations: dict[int, np.ndarray]) -> np.ndarray:
         mean = np.full(self.n_classes, np.inf)
         for g, d in durations.items():
             mean[g] = d.mean()
-        return nxt, mean
+        return mean
 
     def test_windows(self, dm, starts: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Each test window's (or these windows') last observed sample, its current gesture, its T_pred future
@@ -152,8 +155,8 @@ class GesturePrediction(GestureTask):
         horizon (its chance of a change). Forecast metrics (surgformer/forecasts.py) for each."""
         w, P = self.test_windows(dm), dm.spec.pred
         target, last = w["target"], w["current"][:, None]
-        nxt, durations = self.training_segments(dm)
-        _, mean_dur = self.grammar(dm)
+        nxt, durations = self.training_segments(dm)  # read once for the grammar and the survival baseline
+        mean_dur = self.mean_durations(durations)
         # frame t+j would be the gesture's (since + 1 + j)-th sample
         grammar = np.where(w["elapsed"][:, None] + 1 + np.arange(1, P + 1) > mean_dur[last], nxt[last], last)
         out = {"baseline/majority/acc": float((target == self.majority(dm)).mean()),

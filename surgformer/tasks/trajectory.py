@@ -130,7 +130,7 @@ class TrajectoryPrediction(TaskModule):
         out = {}
         for name, path in guesses.items():
             out.update(trajectory_errors(path, true, f"baseline/{name}/"))
-        return out | uncertain_baselines(dm, float(self.damping), self.baseline_modes)
+        return out | uncertain_baselines(dm, float(self.damping), self.baseline_modes, (true, guesses))
 
     def describe(self, out: dict) -> str:
         last = out["future_positions_mm"][-1]
@@ -162,14 +162,15 @@ def trivial_guesses(last: torch.Tensor, before: torch.Tensor, damping: float, st
             "damped_velocity": last[:, None] + damped_sum(damping, steps).to(last.dtype)[:, None] * v}
 
 
-def uncertain_baselines(dm, damping: float, k: int) -> dict[str, float]:
+def uncertain_baselines(dm, damping: float, k: int, test=None) -> dict[str, float]:
     """Damped constant velocity made uncertain, fitted on the training users' windows only: with a Gaussian
     around its endpoint whose per-axis spread is its endpoint error's RMS there (NLL, coverage), and as K
     hypotheses that scale its displacement by K quantiles of the scale that would have been exact there
-    (best-of-K, so best-of-K is never compared with one guess)."""
+    (best-of-K, so best-of-K is never compared with one guess). `test`: baseline_paths of the test windows,
+    where the caller has them."""
     fits = {}
     for part in ("train", "test"):
-        true, g = baseline_paths(dm, part, damping)
+        true, g = test if part == "test" and test is not None else baseline_paths(dm, part, damping)
         last = g["constant_position"]
         fits[part] = true.numpy(), last.numpy(), (g["damped_velocity"] - last).numpy()
     true, last, move = fits["train"]
