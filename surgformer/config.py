@@ -12,8 +12,9 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from surgformer.data.datamodule import load_data
-from surgformer.data.jigsaws import DataError, feature_width
+from surgformer.data.datamodule import input_width, load_data
+from surgformer.data.jigsaws import DataError, default_cache_dir, feature_width
+from surgformer.data.synthetic import ensure_synthetic
 from surgformer.data.windows import rate_step, samples
 from surgformer.errors import ConfigError
 from surgformer.files import CONF
@@ -52,10 +53,11 @@ def check_root(data) -> None:
 
 
 CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.features": ("group", "dipietro", "both"),
-           "data.source": ("synthetic", "jigsaws", "table"), "cv.name": ("louo", "loso", "holdout", "all")}
+           "data.source": ("synthetic", "jigsaws", "table"), "cv.name": ("louo", "loso", "holdout", "all"),
+           "data.pool_mode": ("joint", "finetune")}
 RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "optim.lr": (1e-12, None),
           "optim.lr_factor": (1e-12, None), "optim.weight_decay": (0.0, None), "optim.warmup": (1, None),
-          "cv.train_frac": (1e-9, 0.999)}
+          "cv.train_frac": (1e-9, 0.999), "data.finetune_frac": (0.0, 1.0)}
 
 
 # keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;
@@ -63,7 +65,8 @@ RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "o
 # Lightning checks trainer
 OWNED = ("data", "data.synthetic", "data.augment", "data.table", "cv", "task", "task.options", "optim")
 FREE = ("cv.fold", "trainer.devices", "trainer.precision", "trainer.accelerator", "trainer.strategy",
-        "data.table.columns")  # the column map: checked by its reader (surgformer/data/table.py), key by key
+        "data.table.columns",  # the column map: checked by its reader (surgformer/data/table.py), key by key
+        "data.pool")  # a list of task names, checked by the data module
 
 
 def _reference(cfg: DictConfig) -> dict:
@@ -171,26 +174,28 @@ def config_hash(cfg: DictConfig) -> str:
 
 
 def data_fingerprint(data: DictConfig | dict) -> str:
-    """What the data is: the name, size and modification time of every file of the configured task folder (the
-    synthetic data's generated folder included). Removing a user's trials, or editing a file, changes it."""
+    """What the data is: the name, size and modification time of every file of the configured task folder and of
+    each pooled task's (the synthetic data's generated folders included). Removing a user's trials, or editing a
+    file, changes it."""
     d = OmegaConf.to_container(data, resolve=True) if isinstance(data, DictConfig) else dict(data)
     check_root(d)
-    root = Path(d["root"]).expanduser() if d.get("root") else None
-    if root is None:
-        from surgformer.data.jigsaws import default_cache_dir
-        from surgformer.data.synthetic import ensure_synthetic
-
-        root = ensure_synthetic(d.get("cache_dir") or default_cache_dir(), task=d["task"], **(d.get("synthetic") or {}))
+    pool = [d["pool"]] if isinstance(d.get("pool"), str) else list(d.get("pool") or [])
+    if d.get("root"):
+        root = Path(d["root"]).expanduser()
+        folders = [root] if d.get("source") == "table" else [root / t for t in [d["task"], *pool]]
+    else:  # synthetic: each task (the pooled ones too) is a generated folder of its own
+        folders = [ensure_synthetic(d.get("cache_dir") or default_cache_dir(), task=t, **(d.get("synthetic") or {}))
+                   / t for t in [d["task"], *pool]]
     h = hashlib.sha1()
-    folder = root if d.get("source") == "table" else root / d["task"]
-    for f in sorted(folder.rglob("*")) if folder.is_dir() else []:
-        try:
-            st = f.stat()
-        except OSError:  # a dangling link: the reader skips it, the fingerprint names it
-            h.update(f"{f.relative_to(folder)}:unreadable\n".encode())
-            continue
-        if f.is_file():
-            h.update(f"{f.relative_to(folder)}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+    for folder in folders:
+        for f in sorted(folder.rglob("*")) if folder.is_dir() else []:
+            try:
+                st = f.stat()
+            except OSError:  # a dangling link: the reader skips it, the fingerprint names it
+                h.update(f"{f.relative_to(folder)}:unreadable\n".encode())
+                continue
+            if f.is_file():
+                h.update(f"{f.relative_to(folder)}:{st.st_size}:{st.st_mtime_ns}\n".encode())
     return h.hexdigest()
 
 
@@ -261,7 +266,8 @@ def divisors(d: int) -> str:
 
 
 RESOLVERS = {"louo_users": louo_users, "loso_trials": loso_trials, "unique_dir": unique_dir, "divisors": divisors,
-             "job_dir": job_dir, "feature_width": feature_width, "sum": lambda *xs: sum(int(x) for x in xs)}
+             "job_dir": job_dir, "feature_width": feature_width, "input_width": input_width,
+             "sum": lambda *xs: sum(int(x) for x in xs)}
 
 
 def register_resolvers() -> None:

@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from surgformer.checkpoints import AtomicCheckpointIO, check_checkpoint_file
 from surgformer.config import check_config, check_types, reuse_key
-from surgformer.data.jigsaws import feature_width
+from surgformer.data.datamodule import input_width
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
 from surgformer.regimes import make_module
@@ -81,7 +81,8 @@ def build(cfg: DictConfig, seed: int):
     module = make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True),
                          optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"], t_obs=data["t_obs"],
                          t_pred=data["t_pred"], seed=seed, arm=data["arm"], features=data.get("features", "group"),
-                         n_feat=feature_width(data["arm"], data.get("features", "group")),
+                         n_feat=input_width(data["arm"], data.get("features", "group"), data.get("pool"),
+                                            data.get("task_input", False)),
                          **OmegaConf.to_container(cfg.task.options, resolve=True))
     check_config(cfg)  # the model's own checks came first (its keys, head counts); none of these reads data
     module.check_widths(cfg.task.d_enc, cfg.task.d_dec)
@@ -215,6 +216,8 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     callbacks, loggers = _callbacks_and_loggers(cfg, has_val)
     checkpoint = next((c for c in callbacks if isinstance(c, ModelCheckpoint) and c.monitor), None)  # best.ckpt
     trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
+    if dm.reload_each_epoch:  # pooled pre-training then fine-tuning: the training set changes at an epoch
+        trainer_cfg["reload_dataloaders_every_n_epochs"] = 1
     if trainer_cfg.get("enable_progress_bar") is None:  # auto: a bar on a terminal, one line an epoch in a file
         trainer_cfg["enable_progress_bar"] = sys.stderr.isatty()
     trainer = instantiate(trainer_cfg, logger=loggers or False, callbacks=callbacks, default_root_dir=str(out),
@@ -265,7 +268,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
         "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name,
         "fold": str(cfg.cv.fold) if cfg.cv.name in ("louo", "loso") else None,
-        "split": dm.description, "seed": seed, "metrics": metrics,
+        "split": dm.description, "pool": dm.pool_record, "seed": seed, "metrics": metrics,
         "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
         "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
         **reuse_key(cfg), "model": cfg.model.get("name", "transformer"),

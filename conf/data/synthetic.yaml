@@ -12,6 +12,11 @@ t_pred: 1.0                  # seconds
 batch_size: 64               # windows per batch (window models)
 trials_per_batch: 4          # whole trials per batch (whole-trial models)
 crop_s: null                 # whole-trial models: train on random crops of this many seconds (null: whole trials)
+pool: []                     # other tasks whose training users' trials train too, e.g. [Needle_Passing] (the test
+                             # user's trials of every task stay out; validation and selection: data.task's only)
+pool_mode: joint             # joint: one training on the pooled trials | finetune: the last finetune_frac of the
+finetune_frac: 0.3           # epochs train on data.task's trials alone
+task_input: false            # with data.pool: a task indicator per frame (one column per task)
 augment:                     # whole-trial models, training only: a new surgeon's style (0: off)
   rotate_deg: 0.0            # workspace turned about the camera's z axis by up to this many degrees
   scale: 0.0                 # positions and linear velocities scaled by U(1-s, 1+s)

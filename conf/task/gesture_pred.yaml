@@ -13,7 +13,8 @@ task:
   monitor: val/acc
   monitor_mode: max
   direction: maximize
-  d_enc: ${feature_width:${data.arm},${data.features}}   # encoder width (38 features of one arm group), for grids
+  d_enc: ${input_width:${data.arm},${data.features},${data.pool},${data.task_input}}
+                             # encoder width (38 features of one arm group, + the task indicator), for grids
   d_dec: 16
   options:
     hold_prior: true         # true: start from "the current gesture goes on": a learned bonus on its logit

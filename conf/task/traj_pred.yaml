@@ -15,7 +15,8 @@ task:
   monitor: val/fde
   monitor_mode: min
   direction: minimize
-  d_enc: ${sum:${feature_width:${data.arm},${data.features}},16}   # 38 kinematic features + 16 one-hot gestures
+  d_enc: ${sum:${input_width:${data.arm},${data.features},${data.pool},${data.task_input}},16}
+                             # 38 kinematic features (+ the task indicator) + 16 one-hot gestures
   d_dec: 22                  # 6 positions + 16 one-hot gestures
   options:
     residual: false          # true: predict the displacement from the last observed position (not in the paper)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from surgformer.data.jigsaws import DataError, TaskData, default_cache_dir, feature_columns, load_task
+from surgformer.data.jigsaws import DataError, TaskData, default_cache_dir, feature_columns, feature_width, load_task
 from surgformer.data.synthetic import ensure_synthetic
 from surgformer.data.table import TableSpec, check_mapped, load_table
 from surgformer.data.trials import Augment, Columns, TrialDataset
@@ -28,6 +28,31 @@ from surgformer.data.windows import (
 
 def _identity(batch):
     return batch
+
+
+POOL_MODES = ("joint", "finetune")
+
+
+def task_columns(pool, task_input: bool) -> int:
+    """Task-indicator columns after the kinematics (data.task_input with data.pool): one per task, the target's
+    first; none for one task (today's inputs)."""
+    return 1 + len(pool) if task_input and pool else 0
+
+
+def input_width(arm: str, features: str = "group", pool=(), task_input: bool = False) -> int:
+    """What a model reads per frame: the kinematics columns plus the task indicator."""
+    return feature_width(arm, features) + task_columns(pool or (), task_input)
+
+
+def _pool_list(pool, task: str) -> list[str]:
+    if pool is None:
+        return []
+    pool = [pool] if isinstance(pool, str) else list(pool)
+    if not all(isinstance(p, str) and p for p in pool):
+        raise DataError(f"data.pool must be a list of task names (e.g. [Needle_Passing]), got {pool!r}")
+    if task in pool or len(set(pool)) < len(pool):
+        raise DataError(f"data.pool={pool}: each pooled task once, none the target task data.task={task}")
+    return pool
 
 
 def load_data(root: str | None, task: str, cache_dir: str | None = None, use_cache: bool = True,
@@ -50,8 +75,19 @@ class WindowDataModule(L.LightningDataModule):
                  hz: int = 30, batch_size: int = 64, num_workers: int = 0, cache_dir: str | None = None,
                  use_cache: bool = True, synthetic: dict | None = None, max_bad_fraction: float = 0.05,
                  cv: dict | None = None, seed: int = 0, features: str = "group", source: str = "synthetic",
-                 table: dict | None = None):
+                 table: dict | None = None, pool: list[str] | None = None, pool_mode: str = "joint",
+                 finetune_frac: float = 0.3, task_input: bool = False):
         super().__init__()
+        # data.pool: other tasks' trials join training (the test user's never); pool_mode=finetune trains the last
+        # finetune_frac of the epochs on the target task alone; task_input adds a task indicator per frame
+        self.pool = _pool_list(pool, task)
+        if pool_mode not in POOL_MODES:
+            raise DataError(f"data.pool_mode must be one of {', '.join(POOL_MODES)}, got {pool_mode!r}")
+        if self.pool and source == "table":
+            raise DataError("data.pool reads other task folders of a JIGSAWS layout (data=jigsaws or synthetic), "
+                            "not data=table")
+        self.pool_mode, self.finetune_frac = pool_mode, float(finetune_frac)
+        self.n_task_cols = task_columns(self.pool, task_input)
         self.spec, self.root, self.task, self.arm, self.hz = spec, root, task, arm, hz
         self.batch_size, self.num_workers, self.seed, self.features = batch_size, num_workers, seed, features
         self.load_kw = dict(cache_dir=cache_dir, use_cache=use_cache, synthetic=synthetic,
@@ -66,7 +102,13 @@ class WindowDataModule(L.LightningDataModule):
             return  # idempotent: Lightning calls setup for fit and again for test
         self.data = load_data(self.root, self.task, **self.load_kw)
         check_mapped(self.data, self.arm, self.features)
-        self.seqs = Sequences.from_trials(self.data.trials, self.arm, self.hz, self.features)
+        self.pooled = {p: load_data(self.root, p, **self.load_kw) for p in self.pool}  # the target's data stays .data
+        trials = self.data.trials + [t for d in self.pooled.values() for t in d.trials]
+        self.seqs = Sequences.from_trials(trials, self.arm, self.hz, self.features)
+        if self.n_task_cols:  # the task indicator: which task each frame is from (the target's is column 0)
+            task_of = np.repeat([0] * len(self.data.trials) + [j + 1 for j, d in enumerate(self.pooled.values())
+                                                              for _ in d.trials], np.diff(self.seqs.offsets))
+            self.seqs.feats = np.concatenate([self.seqs.feats, np.eye(self.n_task_cols, dtype=np.float32)[task_of]], 1)
         self.trial_split, self.split = self.make_split()
         for part in ("train", "test") if self.has_test else ("train",):
             if len(getattr(self.split, part)) == 0:
@@ -78,22 +120,68 @@ class WindowDataModule(L.LightningDataModule):
         seqs, cv = self.seqs, self.cv
         if cv["name"] in ("louo", "loso", "all"):
             t = trial_split(seqs, {"louo": "user", "loso": "trial"}.get(cv["name"], "all"), str(cv.get("fold")),
-                            cv.get("val_frac", 0.0), self.seed)
-            return t, Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description)
+                            cv.get("val_frac", 0.0), self.seed, n=len(self.data.trials))
+            t.description += self.pool_description(t.pool)
+            split = Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description,
+                          pool=seqs.starts(self.spec.span, t.pool))
+            return t, split
         if cv["name"] == "holdout":
+            if self.pool:
+                raise DataError("data.pool needs whole trials kept apart by user (cv=louo, loso or all), not "
+                                "cv=holdout's shuffled windows")
             return None, holdout_split(seqs, self.spec, cv.get("train_frac", 0.7), cv.get("val_frac", 0.0), self.seed)
         raise DataError(f"cv.name must be 'louo', 'loso', 'holdout' or 'all', got {cv['name']!r}")
 
+    def pool_description(self, pool: list[int]) -> str:
+        if not self.pool:
+            return ""
+        self.pool_trials = {p: sum(1 for i in pool if self.seqs.names[i].startswith(p + "_")) for p in self.pool}
+        how = self.pool_mode + (f" (last {self.finetune_frac:.0%} of the epochs on {self.task} alone)"
+                                if self.pool_mode == "finetune" else "") + (", task input" if self.n_task_cols else "")
+        return "; pooled: " + ", ".join(f"{p} {n} trials" for p, n in self.pool_trials.items()) + f", {how}"
+
+    @property
+    def pool_record(self) -> dict | None:
+        """What metrics.json says of the pooling: the tasks, the trials each gave, how."""
+        if not self.pool:
+            return None
+        return {"tasks": {self.task: len(self.trial_split.train), **self.pool_trials}, "mode": self.pool_mode,
+                "finetune_frac": self.finetune_frac if self.pool_mode == "finetune" else None,
+                "task_input": bool(self.n_task_cols)}
+
+    @property
+    def allowed_classes(self) -> np.ndarray | None:
+        """Pooled: the gestures the target task's own training trials contain, what its outputs are limited to."""
+        if not self.pool:
+            return None
+        frames = np.zeros(len(self.seqs.labels), dtype=bool)
+        for i in self.trial_split.train:
+            frames[self.seqs.offsets[i]: self.seqs.offsets[i + 1]] = True
+        return np.unique(self.seqs.labels[frames])
+
+    @property
+    def reload_each_epoch(self) -> bool:
+        """pool_mode=finetune: the training set changes at an epoch, so the trainer asks for it every epoch."""
+        return bool(self.pool) and self.pool_mode == "finetune"
+
+    def train_part(self) -> str:
+        trainer = self.trainer
+        if not self.reload_each_epoch or trainer is None:
+            return "train"
+        switch = round(trainer.max_epochs * (1 - self.finetune_frac))
+        return "train_target" if trainer.current_epoch >= switch else "train"
+
     def make_sets(self) -> None:
         seqs = self.seqs
-        frames = seqs.covered(self.split.train, self.spec.span)
+        frames = seqs.covered(np.concatenate([self.split.train, self.split.pool]), self.spec.span)
         self.feat_norm = Normalizer.fit(seqs.feats[frames])
         self.pos_norm = Normalizer.fit(seqs.pos[frames])
         feats = torch.from_numpy(self.feat_norm(seqs.feats))
         pos = torch.from_numpy(self.pos_norm(seqs.pos))
         labels = torch.from_numpy(seqs.labels)
-        self.sets = {part: WindowDataset(feats, pos, labels, seqs, getattr(self.split, part), self.spec)
-                     for part in ("train", "val", "test")}
+        parts = {"train": np.concatenate([self.split.train, self.split.pool]), "val": self.split.val,
+                 "test": self.split.test} | ({"train_target": self.split.train} if self.reload_each_epoch else {})
+        self.sets = {part: WindowDataset(feats, pos, labels, seqs, starts, self.spec) for part, starts in parts.items()}
 
     @property
     def sizes(self) -> dict[str, int]:
@@ -111,7 +199,7 @@ class WindowDataModule(L.LightningDataModule):
                           persistent_workers=self.num_workers > 0)
 
     def train_dataloader(self):
-        return self._loader("train", True)
+        return self._loader(self.train_part(), True)
 
     def val_dataloader(self):
         return self._loader("val", False) if len(self.sets["val"]) else []
@@ -155,14 +243,15 @@ class TrialDataModule(WindowDataModule):
     def make_sets(self) -> None:
         seqs, t = self.seqs, self.trial_split
         frames = np.zeros(len(seqs.labels), dtype=bool)
-        for i in t.train:
+        for i in t.train + t.pool:
             frames[seqs.offsets[i]: seqs.offsets[i + 1]] = True
         self.feat_norm = Normalizer.fit(seqs.feats[frames])
         self.pos_norm = Normalizer.fit(seqs.pos[frames])
         cols = Columns(feature_columns(self.arm, self.features))
         labels30 = [tr.labels for tr in self.data.trials]
-        self.sets = {"train": TrialDataset(seqs, t.train, self.feat_norm, self.pos_norm, cols, self.augment,
-                                           self.crop, self.seed)}
+        parts = {"train": t.train + t.pool} | ({"train_target": t.train} if self.reload_each_epoch else {})
+        self.sets = {part: TrialDataset(seqs, trials, self.feat_norm, self.pos_norm, cols, self.augment, self.crop,
+                                        self.seed) for part, trials in parts.items()}
         for part in ("val", "test"):
             self.sets[part] = TrialDataset(seqs, getattr(t, part), self.feat_norm, self.pos_norm, cols,
                                            labels30=labels30)
@@ -178,4 +267,4 @@ class TrialDataModule(WindowDataModule):
         return {part: len(ds) for part, ds in self.sets.items()} | {"test_windows": len(self.split.test)}
 
 
-__all__ = ["TrialDataModule", "WindowDataModule", "load_data"]
+__all__ = ["TrialDataModule", "WindowDataModule", "input_width", "load_data", "task_columns"]

@@ -8,7 +8,7 @@ A window is `past + obs + pred` consecutive samples of one trial at the task's r
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -92,28 +92,39 @@ class Split:
     val: np.ndarray
     test: np.ndarray
     description: str
+    pool: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # pooled tasks' training windows
 
 
 @dataclass
 class TrialSplit:
-    train: list[int]  # trial indices
+    train: list[int]  # trial indices (the target task's)
     val: list[int]
     test: list[int]
     description: str
+    pool: list[int] = field(default_factory=list)  # the pooled tasks' trials that train too (data.pool)
 
 
-def trial_split(seqs: Sequences, by: str, fold: str, val_frac: float, seed: int) -> TrialSplit:
+def trial_split(seqs: Sequences, by: str, fold: str, val_frac: float, seed: int, n: int | None = None) -> TrialSplit:
     """LOUO (by="user": test every trial of user `fold`) or LOSO (by="trial": test every user's trial number
     `fold`, JIGSAWS' super trial out: the surgeons are seen in training, the test trials are not). Validation
     trials are whole trials of the training users, drawn by `seed`. by="all": every trial trains (a final model,
-    no test trial)."""
+    no test trial). Only the first `n` trials (default: all) are split, the target task's; the rest (the pooled
+    tasks', data.pool) train, less the test user's under LOUO: a surgeon never seen, in any task."""
+    n_all = len(seqs.names)
+    n = n_all if n is None else n
+    t = _split_target(seqs, by, fold, val_frac, seed, n)
+    t.pool = [i for i in range(n, n_all) if by != "user" or seqs.users[i] != str(fold)]
+    return t
+
+
+def _split_target(seqs: Sequences, by: str, fold: str, val_frac: float, seed: int, n: int) -> TrialSplit:
     if by == "all":  # a model for use: every labelled trial trains (less the validation trials), none is tested
-        n_val = min(len(seqs.names) - 1, int(round(val_frac * len(seqs.names)))) if val_frac > 0 else 0
-        perm = np.random.default_rng(seed).permutation(len(seqs.names))
+        n_val = min(n - 1, int(round(val_frac * n))) if val_frac > 0 else 0
+        perm = np.random.default_rng(seed).permutation(n)
         val, train = sorted(perm[:n_val].tolist()), sorted(perm[n_val:].tolist())
         return TrialSplit(train, val, [], f"every labelled trial: {len(train)} train / {len(val)} val trials, "
                                           "no test user")
-    groups = [str(g) for g in (seqs.users if by == "user" else seqs.numbers)]
+    groups = [str(g) for g in (seqs.users if by == "user" else seqs.numbers)[:n]]
     present = sorted(set(groups), key=lambda g: (len(g), g))  # numerically for trial numbers
     kind = "user" if by == "user" else "trial number"
     if str(fold) not in present:

@@ -180,24 +180,28 @@ class Transformer(nn.Module):
         return F.one_hot(labels, self.d_dec).to(self.out.weight.dtype)
 
     @torch.inference_mode()  # cheaper per op than no_grad: ~20% of the cached decoding time at batch 64
-    def generate(self, src: torch.Tensor, start: torch.Tensor, use_cache: bool = True) -> torch.Tensor:
+    def generate(self, src: torch.Tensor, start: torch.Tensor, use_cache: bool = True,
+                 bias: torch.Tensor | None = None) -> torch.Tensor:
         """Greedy autoregressive decoding of src [B,T,d_enc] from the first input start [B,d_dec]: logits
-        [B,T,d_out]. use_cache=False recomputes every prefix (the reference the cache is tested against)."""
+        [B,T,d_out]. use_cache=False recomputes every prefix (the reference the cache is tested against). `bias`
+        [d_out] is added to every step's logits before its label is chosen (outputs limited to some classes)."""
         memory = self.encode(src)
         logits, x = [], start[:, None]
+        bias = 0.0 if bias is None else bias
         if not use_cache:
             for _ in range(src.shape[1]):
-                logits.append(self.decode(x, memory)[:, -1])
+                logits.append(self.decode(x, memory)[:, -1] + bias)
                 x = torch.cat([x, self.label_input(logits[-1].argmax(-1))[:, None]], 1)
         else:
             cache, x = self.new_cache(), start
             for j in range(src.shape[1]):
-                logits.append(self.decode_step(x, memory, j, cache))
+                logits.append(self.decode_step(x, memory, j, cache) + bias)
                 x = self.label_input(logits[-1].argmax(-1))
         return torch.stack(logits, 1)
 
     @torch.inference_mode()
-    def beam_search(self, src: torch.Tensor, start: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def beam_search(self, src: torch.Tensor, start: torch.Tensor, width: int,
+                    bias: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The label sequence of highest total log-probability: labels [B,T] and the distributions [B,T,d_out]
         the model gave at each step of the chosen sequence."""
         B, T, C = src.shape[0], src.shape[1], self.d_out
@@ -209,7 +213,8 @@ class Transformer(nn.Module):
         dists = torch.zeros(B, width, 0, C, device=src.device)
         rows = torch.arange(B, device=src.device)[:, None] * width
         for j in range(T):
-            logp = self.decode_step(x, memory, j, cache).log_softmax(-1).view(B, width, C)
+            logp = (self.decode_step(x, memory, j, cache) + (0.0 if bias is None else bias)).log_softmax(-1)
+            logp = logp.view(B, width, C)
             score, idx = (score[..., None] + logp).view(B, -1).topk(width, -1)
             parent, token = idx // C, idx % C
             self.reorder_cache(cache, (rows + parent).view(-1))

@@ -125,11 +125,12 @@ class TrialRecognition(TrialRegime, GestureRecognition):
 
     def evaluate(self, batch, stage, batch_idx):
         outputs = self.net(batch["k"], batch["mask"])
-        probs = outputs[-1].softmax(-1)
+        y = self.restrict(outputs[-1])
+        probs = y.softmax(-1)
         if self.filter == "hmm":
             probs = probs.clone()
             for j, n in enumerate(batch["length"].tolist()):
-                probs[j, :n] = self.hmm(outputs[-1][j, :n].log_softmax(-1)).exp()
+                probs[j, :n] = self.hmm(y[j, :n].log_softmax(-1)).exp()
         m, step = self.metrics[stage], self.rate_step
         for j, (n, true30) in enumerate(zip(batch["length"].tolist(), batch["g30"])):
             labels = hold(probs[j, :n].argmax(-1).cpu().numpy(), step, len(true30))
@@ -181,7 +182,7 @@ class TrialRecognition(TrialRegime, GestureRecognition):
         the frames up to it; offline: from the whole recording), held between samples, HMM-filtered if set."""
         step = self.rate_step
         k, _ = self.normalise_frame(torch.from_numpy(np.asarray(kin[::step], dtype=np.float32)))
-        logits = self.net(k[None], torch.ones(1, len(k), dtype=torch.bool))[-1][0]
+        logits = self.restrict(self.net(k[None], torch.ones(1, len(k), dtype=torch.bool))[-1][0])
         probs = self.hmm(logits.log_softmax(-1)).exp() if self.filter == "hmm" else logits.softmax(-1)
         return np.repeat(probs.numpy(), step, 0)[: len(kin)]
 
@@ -190,12 +191,13 @@ class TrialRecognition(TrialRegime, GestureRecognition):
 
     def export_forward(self, k, mask):
         """(k [B,T,F], mask [B,T]) -> logits [B,T,16]."""
-        return self.net(k, mask)[-1]
+        return self.restrict(self.net(k, mask)[-1])
 
     def stream_frame_input(self, state, k, p, gesture=None, future=None):
         return k[None]
 
     def stream_output(self, y, state):
+        y = self.restrict(y)
         probs = y[0].softmax(-1)
         if self.filter == "hmm":
             probs = self.hmm(y[:1].log_softmax(-1), state)[0].exp()
@@ -228,9 +230,9 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     def logprobs(self, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         P = self.spec.pred
         if self.head == "duration":  # hold_prior: a learned offset that makes "the gesture goes on" the start
-            return mixture_logprobs(y if self.hold is None else torch.cat([y[..., :P] - self.hold, y[..., P:]], -1),
-                                    g, P)
-        logits = y.unflatten(-1, (P, self.n_classes))
+            hazard = y[..., :P] if self.hold is None else y[..., :P] - self.hold
+            return mixture_logprobs(torch.cat([hazard, self.restrict(y[..., P:])], -1), g, P)
+        logits = self.restrict(y.unflatten(-1, (P, self.n_classes)))
         if self.hold is not None:
             logits = logits + self.hold * self.onehot(g)[..., None, :]
         return logits.log_softmax(-1)

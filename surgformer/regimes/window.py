@@ -174,7 +174,7 @@ class WindowRecognition(WindowRegime, GestureRecognition):
 
     def parallel_logits(self, k: torch.Tensor) -> torch.Tensor:
         """One pass without label input: the decoder sees only its positional encodings (LSTM/TCN: ignored)."""
-        return self.net(k, k.new_zeros(*k.shape[:2], self.n_classes))
+        return self.restrict(self.net(k, k.new_zeros(*k.shape[:2], self.n_classes)))
 
     def sampling_prob(self) -> float:
         """Scheduled sampling (Bengio et al. 2015): the chance that a decoder input is the model's own label,
@@ -205,9 +205,9 @@ class WindowRecognition(WindowRegime, GestureRecognition):
         if not self.autoregressive:
             logits = self.parallel_logits(k)
         elif self.beam > 1:
-            return self.net.beam_search(k, start, self.beam)
+            return self.net.beam_search(k, start, self.beam, bias=self.class_bias)
         else:
-            logits = self.net.generate(k, start)
+            logits = self.net.generate(k, start, bias=self.class_bias)
         return logits.argmax(-1), logits.softmax(-1)
 
     def evaluate(self, batch, stage, batch_idx):
@@ -268,7 +268,7 @@ class WindowRecognition(WindowRegime, GestureRecognition):
 
     def export_forward(self, k, start):
         """(k [B,T,F], start [B,16]) -> logits [B,T,16], greedy (beam search is for offline evaluation)."""
-        return self.net.generate(k, start) if self.autoregressive else self.parallel_logits(k)
+        return self.net.generate(k, start, bias=self.class_bias) if self.autoregressive else self.parallel_logits(k)
 
     def stream_window(self, net, k, context):
         probs = net(k, context["start"])[0, -1].softmax(-1)
@@ -295,7 +295,7 @@ class WindowPrediction(WindowRegime, GesturePrediction):
         logits = self.net(batch["k"], self.onehot(batch["g_obs"]))
         if self.hold is not None:
             logits = logits + self.hold * self.onehot(batch["g_obs"][:, -1:])
-        return logits
+        return self.restrict(logits)
 
     def loss(self, batch):
         return ce_sum(self.forward_batch(batch), batch["g_fut"])

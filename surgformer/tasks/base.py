@@ -33,7 +33,7 @@ class TaskModule(L.LightningModule):
     PAST = 0  # samples before the observation the window needs (recognition: 1, for G[t])
     ONLINE_ONLY = True  # a whole-trial model of this task must be causal (it forecasts what it has not seen)
     TEST_TIME: dict = {}  # options that change only how a trained model decodes (surgformer.evaluate)
-    REFIT_STATE: tuple[str, ...] = ()  # buffers fitted on the training split that an older checkpoint may lack
+    REFIT_STATE: tuple[str, ...] = ("class_bias",)  # buffers fitted on the training split an older checkpoint may lack
     STREAM_INPUTS: tuple[str, ...] = ()  # what a stream must give each frame besides kinematics (gesture, future)
     STAGES = ("val", "test")
 
@@ -59,6 +59,9 @@ class TaskModule(L.LightningModule):
         for name, dim in (("feat_mean", n_feat), ("feat_std", n_feat), ("pos_mean", 6), ("pos_std", 6)):
             self.register_buffer(name, torch.zeros(dim) if "mean" in name else torch.ones(dim))
         self.register_buffer("eye", torch.eye(n_classes), persistent=False)  # onehot by row lookup: one op
+        # pooled training (data.pool): large negative for the gestures the target task's training trials lack, so
+        # its outputs never name them (added to gesture logits outside training; zeros: no restriction)
+        self.register_buffer("class_bias", torch.zeros(n_classes))
         self.outputs: dict = {}
 
     # -- what each task (or its regime class) defines
@@ -116,12 +119,27 @@ class TaskModule(L.LightningModule):
         """What the module takes from its training split before training: the normalisation (tasks add more)."""
         self.set_normalization(dm.feat_norm, dm.pos_norm)
         self.layout = getattr(dm, "layout", None)  # data=table's column map, kept in the checkpoint
+        allowed = getattr(dm, "allowed_classes", None)
+        self.class_bias.zero_()
+        if allowed is not None:
+            self.class_bias.fill_(-1e4)
+            self.class_bias[torch.as_tensor(allowed)] = 0.0
+
+    def restrict(self, logits: torch.Tensor) -> torch.Tensor:
+        """Gesture logits [..., C] limited to the target task's gestures (pooled training); as is in training,
+        where the pooled tasks' frames need all of them."""
+        return logits if self.training else logits + self.class_bias
 
     def normalise_frame(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A raw 76-column frame -> (normalised model features, normalised tooltip positions)."""
         if not hasattr(self, "_frame_cols"):  # built once: this runs on every streamed frame
             self._frame_cols = (torch.tensor(self.columns), torch.tensor(POSITION_COLS[self.hparams.arm]))
-        k = (frame[..., self._frame_cols[0]] - self.feat_mean) / self.feat_std  # [..., 76]: a frame or a trial
+            n_task = self.n_feat - len(self.columns)  # a pooled model's task indicator: this is its target task
+            self._task_code = torch.eye(n_task)[0] if n_task else None
+        k = frame[..., self._frame_cols[0]]  # [..., 76]: a frame or a trial
+        if self._task_code is not None:
+            k = torch.cat([k, self._task_code.expand(*k.shape[:-1], -1)], -1)
+        k = (k - self.feat_mean) / self.feat_std
         p = (frame[..., self._frame_cols[1]] * M_TO_MM - self.pos_mean) / self.pos_std
         return k, p
 

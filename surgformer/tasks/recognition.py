@@ -12,6 +12,7 @@ import torch
 
 from surgformer.data.windows import WindowSpec, samples
 from surgformer.errors import ConfigError
+from surgformer.tasks.base import TaskModule
 from surgformer.tasks.gestures import GestureTask
 
 FILTERS = ("none", "hmm")
@@ -29,7 +30,7 @@ class GestureRecognition(GestureTask):
     NAME = "gesture_recog"
     ONLINE_ONLY = False
     PAST = 1
-    REFIT_STATE = ("log_trans", "log_prior")
+    REFIT_STATE = TaskModule.REFIT_STATE + ("log_trans", "log_prior")
 
     def __init__(self, start: str = "random", decoder: str = "autoregressive", scheduled_sampling: float = 0.0,
                  beam: int = 1, smoothing: float = 0.15, filter: str = "none", filter_weight: float = 0.5, **kw):
