@@ -142,6 +142,9 @@ def _online_modules(cache: str) -> dict:
         cfg = yaml.safe_load((REPO / "conf" / "model" / f"{name}.yaml").read_text())
         torch.manual_seed(0)
         out[f"gesture_recog, {name} (online, 10 Hz)"] = make_module("gesture_recog", model=cfg, hz=10, arm="psm").eval()
+        if name == "mstcn":  # an ensemble's work per frame: its members', still bounded
+            out["gesture_recog, mstcn x3 ensemble (online, 10 Hz)"] = make_module(
+                "gesture_recog", model=cfg, hz=10, arm="psm", ensemble=3).eval()
     return out
 
 

@@ -57,7 +57,7 @@ CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.feat
            "data.pool_mode": ("joint", "finetune")}
 RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "optim.lr": (1e-12, None),
           "optim.lr_factor": (1e-12, None), "optim.weight_decay": (0.0, None), "optim.warmup": (1, None),
-          "cv.train_frac": (1e-9, 0.999), "data.finetune_frac": (0.0, 1.0)}
+          "cv.train_frac": (1e-9, 0.999), "data.finetune_frac": (0.0, 1.0), "ensemble": (1, None)}
 
 
 # keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;

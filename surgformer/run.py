@@ -26,6 +26,7 @@ from surgformer.config import check_config, check_types, reuse_key
 from surgformer.data.datamodule import input_width
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
+from surgformer.models.ensemble import Ensemble
 from surgformer.regimes import make_module
 
 log = logging.getLogger("surgformer")
@@ -81,6 +82,7 @@ def build(cfg: DictConfig, seed: int):
     module = make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True),
                          optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"], t_obs=data["t_obs"],
                          t_pred=data["t_pred"], seed=seed, arm=data["arm"], features=data.get("features", "group"),
+                         ensemble=cfg.get("ensemble", 1),
                          n_feat=input_width(data["arm"], data.get("features", "group"), data.get("pool"),
                                             data.get("task_input", False)),
                          **OmegaConf.to_container(cfg.task.options, resolve=True))
@@ -235,8 +237,10 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
         if use_best:
             val[cfg.task.monitor] = float(checkpoint.best_model_score)
+        members = None
         if dm.has_test:
             trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
+            members = score_members(trainer, module, dm)
     except SIGTERMException:
         raise Interrupted(f"stopped by SIGTERM in epoch {trainer.current_epoch + 1} of {trainer.max_epochs}: no "
                           f"result recorded; resume with the same overrides plus hydra.run.dir={out} "
@@ -268,7 +272,8 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
         "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name,
         "fold": str(cfg.cv.fold) if cfg.cv.name in ("louo", "loso") else None,
-        "split": dm.description, "pool": dm.pool_record, "seed": seed, "metrics": metrics,
+        "split": dm.description, "pool": dm.pool_record, "ensemble": module.ensemble, "members": members,
+        "seed": seed, "metrics": metrics,
         "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
         "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
         **reuse_key(cfg), "model": cfg.model.get("name", "transformer"),
@@ -290,6 +295,21 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     if console:
         print(summary(record, out))  # the console's last lines
     return metrics.get(metric_name, math.nan)
+
+
+def score_members(trainer, module, dm) -> list[dict] | None:
+    """An ensemble's members, each tested alone on the same weights (their test metrics); the ensemble's own
+    outputs and metrics are kept for the analysis that follows."""
+    if not isinstance(module.net, Ensemble):
+        return None
+    kept, final = module.outputs, module.final_test_metrics
+    members = []
+    for i in range(len(module.net)):
+        with module.net.member(i):
+            trainer.test(module, datamodule=dm, verbose=False)
+        members.append(module.final_test_metrics)
+    module.outputs, module.final_test_metrics = kept, final
+    return members
 
 
 def analyse(module, dm, out: Path) -> tuple[dict, dict]:

@@ -10,6 +10,8 @@ outputs meet a per-frame model.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -20,6 +22,7 @@ from surgformer.data.datamodule import TrialDataModule
 from surgformer.errors import ConfigError
 from surgformer.metrics import trajectory_errors
 from surgformer.models import build_trial_model
+from surgformer.models.ensemble import Ensemble, mean_output, mean_posterior
 from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
 from surgformer.tasks.prediction import ContextState, GesturePrediction, futures, gesture_context, mixture_logprobs, pad
 from surgformer.tasks.recognition import GestureRecognition
@@ -41,7 +44,12 @@ class TrialRegime:
             raise ConfigError(f"{self.NAME} forecasts frames it has not seen: its whole-trial model must be "
                               "causal (model.causal=true)")
         d_in, d_out = self.trial_dims()
-        return build_trial_model(self.model_cfg, d_in, d_out, self.hz, self.REFINE)
+        nets = [build_trial_model(self.model_cfg, d_in, d_out, self.hz, self.REFINE) for _ in range(self.ensemble)]
+        return nets[0] if len(nets) == 1 else Ensemble(nets, self.combine_members)
+
+    def combine_members(self, outs: list[torch.Tensor]) -> torch.Tensor:
+        """An ensemble's output from its members' (each [..., d_out]), in the same layout."""
+        raise NotImplementedError
 
     def check_widths(self, d_enc: int, d_dec: int) -> None:
         """task.d_enc / d_dec size the window Transformer's head-count grids; a whole-trial model has none."""
@@ -105,6 +113,9 @@ class TrialRecognition(TrialRegime, GestureRecognition):
 
     def trial_dims(self):
         return self.n_feat, self.n_classes
+
+    def combine_members(self, outs):
+        return mean_posterior(outs)  # the members' frame posteriors, averaged
 
     def make_metrics(self):  # window accuracy and frame accuracy at 30 Hz, computed per trial
         return {"acc": MeanMetric(), "frame_acc": MeanMetric()}
@@ -213,6 +224,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def __init__(self, head: str = "duration", **kw):
         super().__init__(head="duration" if head == "auto" else head, **kw)
+        if self.ensemble > 1 and self.head != "duration":
+            raise ConfigError("ensemble > 1 for gesture_pred needs task.options.head=duration (the default)")
 
     def trial_dims(self):
         P, C = self.spec.pred, self.n_classes
@@ -220,6 +233,16 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def make_metrics(self):
         return {"acc": MeanMetric()}
+
+    def combine_members(self, outs):
+        """The members' chances that the current gesture goes on to each step (after the hold prior), averaged
+        (and the hazards that give them), and their next-gesture distributions, averaged."""
+        P, shift = self.spec.pred, 0.0 if self.hold is None else self.hold
+        h = torch.stack([o[..., :P] for o in outs]) - shift
+        log_s = torch.logsumexp(F.logsigmoid(-h).cumsum(-1), 0) - math.log(len(outs))  # mean survival, log
+        log_stay = (log_s - F.pad(log_s[..., :-1], (1, 0))).clamp(max=-1e-7)  # log(1 - hazard) of each step
+        hazard = torch.log(-torch.expm1(log_stay)) - log_stay + shift  # its logit, before the hold prior
+        return torch.cat([hazard, mean_posterior([o[..., P:] for o in outs])], -1)
 
     def trial_logprobs(self, batch, g: torch.Tensor | None = None) -> list[torch.Tensor]:
         """log-probabilities [B,T,T_pred,C] of every stage, from current gestures g (default: the batch's)."""
@@ -342,7 +365,12 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     def trial_dims(self):
         P, C, K = self.spec.pred, self.n_classes, self.modes
+        if self.ensemble > 1 and K > 1:  # K weighted modes per member: no one K-mode mixture is their average
+            raise ConfigError("ensemble > 1 for traj_pred averages one path per member: task.options.modes=1")
         return self.n_feat + 6 + C + P * C, P * 6 if K == 1 else K * (P * 6 + 1 + P)
+
+    def combine_members(self, outs):
+        return mean_output(outs)  # the members' forecasts, averaged
 
     def make_metrics(self):
         return {}

@@ -22,6 +22,7 @@ from torch import nn
 from surgformer.data.jigsaws import M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS, feature_columns
 from surgformer.data.windows import WindowSpec, rate_step, samples
 from surgformer.errors import ConfigError
+from surgformer.models.ensemble import Ensemble
 
 # TaskModule overrides transfer_batch_to_device on purpose; Lightning warns whenever a DataModule comes with it
 warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
@@ -39,7 +40,7 @@ class TaskModule(L.LightningModule):
 
     def __init__(self, model: dict | None = None, optim: dict | None = None, hz: int = 10, t_obs: float = 1.0,
                  t_pred: float = 1.0, n_feat: int = N_FEATURES, n_classes: int = N_CLASSES, seed: int = 0,
-                 arm: str = "mtm", features: str = "group", **task_kw):
+                 arm: str = "mtm", features: str = "group", ensemble: int = 1, **task_kw):
         super().__init__()
         options = {p for c in type(self).__mro__ if issubclass(c, TaskModule) and c is not TaskModule
                    and "__init__" in vars(c) for p in inspect.signature(c.__init__).parameters} - {"self", "kw"}
@@ -52,6 +53,9 @@ class TaskModule(L.LightningModule):
         self.optim = {"warmup": 2000, "lr_factor": 1.0, "betas": (0.9, 0.98), "eps": 1e-9, "lr": 5e-4,
                       "weight_decay": 0.0, **(optim or {})}
         self.n_feat, self.n_classes, self.hz = n_feat, n_classes, hz
+        if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
+            raise ConfigError(f"ensemble must be a whole number of members >= 1, got {ensemble!r}")
+        self.ensemble = ensemble  # K > 1: the regime builds K models side by side (surgformer/models/ensemble.py)
         self.spec = self.window(hz, t_obs, t_pred)
         self.net = self.build_net()
         self.metrics = nn.ModuleDict({s: nn.ModuleDict(self.make_metrics()) for s in self.STAGES})
@@ -156,12 +160,20 @@ class TaskModule(L.LightningModule):
         return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
     def training_step(self, batch, batch_idx):
-        loss = self.loss(batch)
+        if isinstance(self.net, Ensemble):  # each member learns from its own outputs, as if trained alone
+            losses = []
+            for i in range(len(self.net)):
+                with self.net.member(i):
+                    losses.append(self.loss(batch))
+            loss = torch.stack(losses).sum()
+        else:
+            loss = self.loss(batch)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"training loss became {float(loss)} at step {self.global_step} (epoch "
                                      f"{self.current_epoch}): check the data for extreme values, or lower the "
                                      "learning rate")
-        self.log("train/loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=self.batch_size_of(batch))
+        self.log("train/loss", loss / self.ensemble, on_step=True, on_epoch=True, prog_bar=True,
+                 batch_size=self.batch_size_of(batch))
         return loss
 
     def validation_step(self, batch, batch_idx):

@@ -1,0 +1,123 @@
+"""Ensembles (`ensemble=K`): K identical members equal one model, members train alone, the ensemble averages
+posteriors / forecasts, streams as it scores offline, and a run records every member's scores."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import surgformer.run as training
+from surgformer.data.jigsaws import load_task
+from surgformer.data.windows import Sequences
+from surgformer.errors import ConfigError
+from surgformer.regimes import make_module
+from tests.conftest import TINY, compose_cfg
+
+MSTCN = {"name": "mstcn", "causal": True, "stages": 2, "layers": 3, "width": 8, "dropout": 0.0}
+TASKS = {"gesture_recog": {}, "gesture_pred": {"head": "duration", "hold_prior": True},
+         "traj_pred": {"relative": True, "damped": True}}
+
+
+def _batch(m, T=40, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"k": torch.randn(2, T, m.n_feat, generator=g), "p": torch.randn(2, T, 6, generator=g),
+            "g": torch.randint(0, 16, (2, T), generator=g), "mask": torch.ones(2, T, dtype=torch.bool),
+            "start": torch.zeros(2, dtype=torch.long), "length": torch.tensor([T, T])}
+
+
+def _outputs(m, b):
+    """What each task reads its labels / forecasts from."""
+    with torch.no_grad():
+        if m.NAME == "gesture_recog":
+            return m.export_forward(b["k"], b["mask"]).softmax(-1)
+        if m.NAME == "gesture_pred":
+            return m.trial_logprobs(b)[-1].exp()
+        return m.trial_paths(b)[-1]
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_k_identical_members_equal_one_member(task):
+    torch.manual_seed(0)
+    one = make_module(task, model=MSTCN, hz=10, arm="psm", **TASKS[task]).eval()
+    three = make_module(task, model=MSTCN, hz=10, arm="psm", ensemble=3, **TASKS[task]).eval()
+    for member in three.net.members:
+        member.load_state_dict(one.net.state_dict())
+    b = _batch(one)
+    torch.testing.assert_close(_outputs(three, b), _outputs(one, b), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_the_ensemble_averages_its_members(task):
+    torch.manual_seed(1)
+    m = make_module(task, model=MSTCN, hz=10, arm="psm", ensemble=2, **TASKS[task]).eval()
+    b = _batch(m)
+    alone = []
+    for i in range(2):
+        with m.net.member(i):
+            alone.append(_outputs(m, b))
+    both = _outputs(m, b)
+    assert not torch.allclose(alone[0], alone[1])  # members start from their own initialisation
+    if task == "gesture_pred":  # the averaged factors: the chance the gesture goes on is the members' mean
+        cur = torch.nn.functional.one_hot(b["g"], 16).bool()[..., None, :].expand_as(both)
+        torch.testing.assert_close(both[cur], (alone[0][cur] + alone[1][cur]) / 2, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(both.sum(-1), torch.ones_like(both.sum(-1)), atol=1e-5, rtol=0)
+    else:  # recognition: the averaged posterior; trajectory: the averaged path
+        torch.testing.assert_close(both, (alone[0] + alone[1]) / 2, atol=1e-5, rtol=1e-5)
+
+
+def test_each_member_learns_from_its_own_outputs_only():
+    torch.manual_seed(0)
+    m = make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=2)
+    b = _batch(m)
+    losses = []
+    for i in range(2):
+        with m.net.member(i):
+            losses.append(m.loss(b))
+    m.zero_grad()
+    losses[0].backward()
+    grads = [[p.grad for p in member.parameters()] for member in m.net.members]
+    assert all(g is not None and g.abs().sum() > 0 for g in grads[0][:2])
+    assert all(g is None for g in grads[1])  # member 0's loss moves member 0 alone
+
+
+def test_ensembles_refuse_what_they_cannot_average():
+    with pytest.raises(ConfigError, match="whole-trial model"):
+        make_module("gesture_recog", hz=10, arm="psm", ensemble=2)  # the window Transformer
+    with pytest.raises(ConfigError, match="modes=1"):
+        make_module("traj_pred", model=MSTCN, hz=10, arm="psm", ensemble=2, modes=3)
+    with pytest.raises(ConfigError, match="head=duration"):
+        make_module("gesture_pred", model=MSTCN, hz=10, arm="psm", ensemble=2, head="classifier")
+    with pytest.raises(ConfigError, match="ensemble must be"):
+        make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=0)
+
+
+def test_an_ensemble_streams_as_it_scores_offline(synthetic_root):
+    from surgformer.stream import Streamer
+
+    torch.manual_seed(0)
+    m = make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=3).eval()
+    trial = load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+    seqs = Sequences.from_trials([trial], "psm", 10)
+    s = Streamer(m)
+    outs = [s.step(f) for f in trial.kinematics[: 3 * len(seqs.labels)]][::3]
+    k = ((torch.from_numpy(seqs.feats) - m.feat_mean) / m.feat_std)[None]
+    with torch.no_grad():
+        offline = m.export_forward(k, torch.ones(1, k.shape[1], dtype=torch.bool))[0].softmax(-1)
+    torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
+
+
+@pytest.mark.slow
+def test_a_run_records_the_ensemble_and_each_member(tmp_path):
+    cfg = compose_cfg(*TINY, "ensemble=2", "model.stages=1", "model.layers=3", "trainer.max_epochs=2",
+                      "trainer.enable_progress_bar=false", output_dir=tmp_path)
+    training.train(cfg)
+    rec = json.loads((tmp_path / "metrics.json").read_text())
+    assert rec["ensemble"] == 2 and len(rec["members"]) == 2
+    assert all("test/acc" in m for m in rec["members"]) and rec["members"][0] != rec["members"][1]
+    from surgformer.checkpoints import load_run
+    from surgformer.evaluate import run_test
+
+    module, _, dm = load_run(tmp_path)  # the checkpoint rebuilds the ensemble: its test is the recorded one
+    assert len(module.net) == 2
+    assert run_test(module, dm)["test/acc"] == pytest.approx(rec["metrics"]["test/acc"], abs=1e-6)
