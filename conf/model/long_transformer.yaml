@@ -4,6 +4,8 @@
 # full attention over the trial).
 name: long_transformer
 causal: true
+lookahead_s: 0.0             # online (causal) only: each frame's label L seconds late, from the frames up to t + L
+                             # (0: online; null: offline, as causal=false; surgformer/models/lookahead.py)
 window_s: 30.0               # seconds of attention: online the last window_s, offline window_s centred on the frame;
                              # null: the whole trial (so far). Streaming needs a number
 N: 2                         # layers

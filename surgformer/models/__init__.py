@@ -12,6 +12,7 @@ from functools import partial
 
 from surgformer.errors import ConfigError
 from surgformer.models.long_transformer import LongTransformer
+from surgformer.models.lookahead import Lookahead
 from surgformer.models.lstm import LSTMNet, TrialLSTM
 from surgformer.models.mstcn import MSTCN
 from surgformer.models.tcn import TCN
@@ -55,14 +56,33 @@ def build_window_model(cfg: dict, d_enc: int, d_dec: int, d_out: int, steps: int
     return cls(d_enc, d_dec, d_out, steps, aligned, **kw)
 
 
+def lookahead_samples(cfg: dict, hz: int) -> int | None:
+    """`model.lookahead_s` at the model's rate: 0 online, L > 0 samples late, None offline (`null`)."""
+    L = cfg.get("lookahead_s", 0.0)
+    if L is None or not cfg.get("causal", True):
+        if L:
+            raise ConfigError("model.lookahead_s > 0 needs model.causal=true (lookahead_s=null: offline)")
+        return None
+    if isinstance(L, bool) or not isinstance(L, (int, float)) or L < 0:
+        raise ConfigError(f"model.lookahead_s must be seconds >= 0 or null (offline), got {L!r}")
+    return max(1, round(float(L) * hz)) if L > 0 else 0
+
+
 def build_trial_model(cfg: dict, d_in: int, d_out: int, hz: int, refine=None):
-    """A whole-trial model; `window_s` (seconds of attention) becomes frames at the model's rate `hz`."""
+    """A whole-trial model; `window_s` (seconds of attention) becomes frames at the model's rate `hz`;
+    `lookahead_s` > 0 gives each frame's output L seconds late (Lookahead), null builds the offline model."""
     cls, kw = model_class(cfg), model_kwargs(cfg)
+    ahead = lookahead_samples(cfg, hz)
+    kw.pop("lookahead_s", None)
+    if ahead is None:
+        kw["causal"] = False
     if "window_s" in kw:  # null: no window (the whole trial)
         w = kw.pop("window_s")
         kw["window"] = None if w is None else max(1, round(float(w) * hz))
-    return cls(d_in, d_out, refine, **kw)
+    net = cls(d_in, d_out, refine, **kw)
+    return Lookahead(net, ahead) if ahead else net
 
 
 __all__ = ["MODELS", "ConfigError", "LSTMNet", "LongTransformer", "MSTCN", "TCN", "TrialLSTM", "Transformer",
-           "build_trial_model", "build_window_model", "check_heads", "model_class", "model_kwargs", "model_regime"]
+           "Lookahead", "build_trial_model", "build_window_model", "check_heads", "lookahead_samples", "model_class",
+           "model_kwargs", "model_regime"]

@@ -58,7 +58,7 @@ class Layer(nn.Module):
 
 
 class LongTransformer(nn.Module):
-    REGIME, KEYS = "trial", ("causal", "window_s", "N", "heads", "d_model", "d_ff", "dropout")
+    REGIME, KEYS = "trial", ("causal", "lookahead_s", "window_s", "N", "heads", "d_model", "d_ff", "dropout")
 
     def __init__(self, d_in: int, d_out: int, refine=None, N: int = 2, heads: int = 2, d_model: int | None = 64,
                  d_ff: int = 256, dropout: float = 0.1, causal: bool = True, window: int | None = 300):

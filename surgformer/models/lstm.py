@@ -56,7 +56,7 @@ class TrialLSTM(nn.Module):
     t; streams with its recurrent state) or bidirectional (causal=false: offline). Padded batches are packed, so
     each trial's outputs are its own. forward(x [B,T,d_in], mask [B,T]) -> [out [B,T,d_out]]."""
 
-    REGIME, KEYS = "trial", ("causal", "hidden", "layers", "dropout")
+    REGIME, KEYS = "trial", ("causal", "lookahead_s", "hidden", "layers", "dropout")
 
     def __init__(self, d_in: int, d_out: int, refine=None, hidden: int = 128, layers: int = 1, dropout: float = 0.3,
                  causal: bool = True):

@@ -66,7 +66,7 @@ class Stage(nn.Module):
 class MSTCN(nn.Module):
     """stages: 1 prediction stage + (stages - 1) refinement stages; layers per stage, width feature maps."""
 
-    REGIME, KEYS = "trial", ("causal", "stages", "layers", "width", "dropout")
+    REGIME, KEYS = "trial", ("causal", "lookahead_s", "stages", "layers", "width", "dropout")
 
     def __init__(self, d_in: int, d_out: int, refine=None, stages: int = 4, layers: int = 10, width: int = 64,
                  dropout: float = 0.5, causal: bool = True):

@@ -21,7 +21,7 @@ from surgformer import segmental
 from surgformer.data.datamodule import TrialDataModule
 from surgformer.errors import ConfigError
 from surgformer.metrics import trajectory_errors
-from surgformer.models import build_trial_model
+from surgformer.models import build_trial_model, lookahead_samples
 from surgformer.models.ensemble import Ensemble, mean_output, mean_posterior
 from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
 from surgformer.tasks.prediction import ContextState, GesturePrediction, futures, gesture_context, mixture_logprobs, pad
@@ -39,10 +39,15 @@ class TrialRegime:
         """Input and output width per frame."""
         raise NotImplementedError
 
+    @property
+    def lookahead(self) -> int:
+        """Samples each label comes late (model.lookahead_s; 0 online or offline)."""
+        return lookahead_samples(self.model_cfg, self.hz) or 0
+
     def build_net(self):
-        if self.ONLINE_ONLY and not self.model_cfg.get("causal", True):
+        if self.ONLINE_ONLY and (not self.model_cfg.get("causal", True) or self.model_cfg.get("lookahead_s", 0) != 0):
             raise ConfigError(f"{self.NAME} forecasts frames it has not seen: its whole-trial model must be "
-                              "causal (model.causal=true)")
+                              "causal (model.causal=true, model.lookahead_s=0)")
         d_in, d_out = self.trial_dims()
         nets = [build_trial_model(self.model_cfg, d_in, d_out, self.hz, self.REFINE) for _ in range(self.ensemble)]
         return nets[0] if len(nets) == 1 else Ensemble(nets, self.combine_members)
@@ -96,11 +101,17 @@ class TrialAdapter:
         self.reset()
 
     def reset(self) -> None:
-        self.state, self.task_state = self.m.net.stream_state(), {}
+        self.state, self.task_state, self.samples = self.m.net.stream_state(), {}, 0
 
     def step(self, k, p, gesture, future):
+        """This sample's output; with model.lookahead_s, the label of the sample L before (None for the first L)."""
         x = self.m.stream_frame_input(self.task_state, k, p, gesture, future)
-        return self.m.stream_output(self.m.net.stream_step(x, self.state), self.task_state)
+        out = self.m.stream_output(self.m.net.stream_step(x, self.state), self.task_state)
+        self.samples += 1
+        late = self.m.lookahead
+        if not late:
+            return out
+        return None if self.samples <= late else {**out, "late_s": late / self.m.hz}
 
 
 class TrialRecognition(TrialRegime, GestureRecognition):
@@ -170,8 +181,8 @@ class TrialRecognition(TrialRegime, GestureRecognition):
     def online_labels(self, dm) -> dict[int, np.ndarray]:
         """Each test trial's labels as known live (frame f from frames up to f), at the model's rate: what the
         cascade feeds the next stage."""
-        if not self.net.causal:
-            raise ConfigError("the cascade needs an online recogniser (model.causal=true)")
+        if not self.net.causal or self.lookahead:
+            raise ConfigError("the cascade needs an online recogniser (model.causal=true, model.lookahead_s=0)")
         return {t: v["probs"].argmax(-1) for t, v in self.test_outputs().items()}
 
     def trial_labels(self, dm):
@@ -185,6 +196,8 @@ class TrialRecognition(TrialRegime, GestureRecognition):
         return out
 
     def timeline_title(self) -> str:
+        if self.lookahead:
+            return f"recognition, {self.lookahead / self.hz:g} s late (frames up to that much after each one)"
         return "recognition, " + ("online (frames up to each one)" if self.net.causal else "offline (whole trial)")
 
     @torch.no_grad()
