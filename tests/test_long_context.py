@@ -17,6 +17,7 @@ from surgformer.tasks.gestures import hold
 from tests.conftest import TINY, compose_cfg
 
 MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
+          "mstcn++": {"name": "mstcn", "dual_dilated": True, "stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
           "long_transformer": {"N": 2, "heads": 2, "d_model": 16, "d_ff": 32, "dropout": 0.0, "window_s": 1.0},
           "trial_lstm": {"hidden": 16, "dropout": 0.0}}
 
