@@ -1,5 +1,6 @@
 """MS-TCN (Farha & Gall 2019) over whole trials: a prediction stage and refinement stages of dilated residual
-convolutions (or, `dual_dilated`, MS-TCN++'s prediction stage: Li et al. 2020); `causal=True` pads on the left only, so the output at frame t uses frames up to t (online).
+convolutions (or, `dual_dilated`, MS-TCN++'s prediction stage: Li et al. 2020); `causal=True` pads on the left
+only, so the output at frame t uses frames up to t (online).
 
 forward(x [B,T,d_in], mask [B,T]) -> [stage outputs [B,T,d_out]], the last one the model's output. Each
 refinement stage reads `refine(previous output)` (class probabilities for the gesture tasks). Features are
