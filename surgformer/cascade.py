@@ -10,6 +10,9 @@ predictor's. Per fold, on that fold's test trials:
   recognition  end-to-end accuracy (and teacher-forced, for the paper's autoregressive decoder);
   prediction   the current gestures are the recogniser's online labels (each frame from frames up to it:
                usable live), held to the predictor's rate, instead of the ground truth;
+  forecasts    what comes next and when (change-window accuracy, next gesture, time to change, the chance of a
+               change's ECE) fed ground truth and fed the recogniser's labels, each beside its baselines fed
+               the same (holding the current gesture, the grammar, the survival baseline);
   trajectory   the current gestures are those labels and the future gestures the predictor's forecasts.
 Ground-truth-fed and estimate-fed figures are computed on the same windows (those whose every observed sample
 has a recogniser estimate), each beside its trivial baseline: holding the true current gesture and holding
@@ -27,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from surgformer import forecasts
 from surgformer.checkpoints import finished_runs, load_run
 from surgformer.config import run_cli
 from surgformer.errors import ConfigError
@@ -66,8 +70,9 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
     if dm_recog.seqs.names != dm_pred.seqs.names:
         raise ValueError("the recognition and prediction runs were tested on different trials")
     current = at_rate(online, pred)
-    est, gt = pred.forecast(dm_pred, current), pred.forecast(dm_pred)
+    (est, *est_w), (gt, *gt_w) = pred.forecast_windows(dm_pred, current), pred.forecast_windows(dm_pred)
     rows = _windows(est)  # the windows every estimate exists for
+    metrics.update(forecast_rows(pred, dm_pred, current, est_w, gt_w))
     hits = {"gt_fed": 0, "estimate_fed": 0, "baseline/hold_true": 0, "baseline/hold_estimate": 0}
     n, kept = 0, []
     P = pred.spec.pred
@@ -113,9 +118,38 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
     return metrics, out
 
 
+def forecast_rows(pred, dm, current: dict[int, np.ndarray], est_w: list, gt_w: list) -> dict[str, float]:
+    """What comes next and when (surgformer/forecasts.py) on the windows every estimate exists for, fed ground
+    truth and fed the recogniser's labels, each beside its baselines fed the same: pred/<fed>/<metric> and
+    pred/<fed>/baseline/<name>/<metric>."""
+    starts = est_w[0]
+    keep = np.isin(gt_w[0], starts)
+    order = np.argsort(gt_w[0][keep])  # both sorted by start, so row i is the same window in both
+    gt_w = [x[keep][order] for x in gt_w]
+    est_order = np.argsort(starts)
+    est_w = [x[est_order] for x in est_w]
+    labels = dm.seqs.labels.copy()  # the estimated labels in place of the truth, for what the model was fed
+    for t, v in current.items():
+        labels[dm.seqs.offsets[t]: dm.seqs.offsets[t + 1]] = v
+    since = forecasts.segments_of(labels, dm.seqs.offsets)[0]
+    ends = est_w[0] + dm.spec.past + dm.spec.obs - 1
+    out = {}
+    for fed, windows, view in (("gt_fed", gt_w, None), ("estimate_fed", est_w, (labels[ends], since[ends]))):
+        w = pred.test_windows(dm, windows[0])
+        scores, _ = pred.forecast_scores(dm, *windows, view=view)
+        cur, el = (w["current"], w["elapsed"]) if view is None else view
+        scores |= pred.baseline_forecasts(dm, w, cur, el)
+        out.update({f"pred/{fed}/{k.removeprefix('test/')}": v for k, v in scores.items()})
+    return out
+
+
 BASELINES = ("constant_position", "damped_velocity")  # damping: the trajectory run's, fitted on its training users
 HEADLINE = ["recog/end_to_end/acc", "recog/teacher_forced/acc", "pred/gt_fed/acc", "pred/baseline/hold_true/acc",
-            "pred/estimate_fed/acc", "pred/baseline/hold_estimate/acc", "traj/gt_fed/fde", "traj/estimate_fed/fde",
+            "pred/estimate_fed/acc", "pred/baseline/hold_estimate/acc", "pred/gt_fed/change/acc",
+            "pred/estimate_fed/change/acc", "pred/gt_fed/next/acc", "pred/estimate_fed/next/acc",
+            "pred/estimate_fed/baseline/grammar/next/acc", "pred/gt_fed/time_to_change/mae_s",
+            "pred/estimate_fed/time_to_change/mae_s", "pred/estimate_fed/baseline/survival/time_to_change/mae_s",
+            "traj/gt_fed/fde", "traj/estimate_fed/fde",
             "traj/baseline/constant_position/fde", "traj/baseline/damped_velocity/fde", "traj/gt_fed/mae_d",
             "traj/estimate_fed/mae_d", "traj/baseline/constant_position/mae_d", "traj/baseline/damped_velocity/mae_d",
             "traj/gt_fed/ade", "traj/estimate_fed/ade", "pred/windows", "traj/windows"]
@@ -130,6 +164,8 @@ def stage_table(records: list[dict]) -> str:
         if not vals:
             return ""
         m, s = mean_std(vals)
+        if pct is None:  # a plain number (seconds, ECE)
+            return f"{m:.2f} ± {s:.2f}"
         return f"{100 * m:.1f}% ± {100 * s:.1f}" if pct else f"{m:.2f} ± {s:.2f} mm"
 
     lines = [f"Cascade, {len(records)} fold(s): {', '.join(sorted(str(r['fold']) for r in records))}", "",
@@ -139,6 +175,16 @@ def stage_table(records: list[dict]) -> str:
              f"| prediction 1 s ahead, accuracy | {cell('pred/gt_fed/acc', True)} | "
              f"{cell('pred/estimate_fed/acc', True)} | hold the current gesture: "
              f"{cell('pred/baseline/hold_true/acc', True)} / {cell('pred/baseline/hold_estimate/acc', True)} |"]
+    for key, what, base, pct in (
+            ("change/acc", "accuracy on the windows where the gesture changes", "previous_gesture/change/acc", True),
+            ("next/acc", "next gesture", "grammar/next/acc", True),
+            ("time_to_change/mae_s", "time to change, MAE (s)", "survival/time_to_change/mae_s", None),
+            ("change_prob/ece", "chance of a change, ECE", "survival/change_prob/ece", None)):
+        name = {"previous_gesture": "hold the current gesture", "grammar": "grammar", "survival": "survival"}[
+            base.split("/")[0]]
+        lines.append(f"| prediction, {what} | {cell(f'pred/gt_fed/{key}', pct)} | "
+                     f"{cell(f'pred/estimate_fed/{key}', pct)} | {name}: {cell(f'pred/gt_fed/baseline/{base}', pct)}"
+                     f" / {cell(f'pred/estimate_fed/baseline/{base}', pct)} |")
     for k in TRAJ:
         lines.append(f"| trajectory 1 s ahead, {k.upper().replace('_', ' ')} | {cell(f'traj/gt_fed/{k}')} | "
                      f"{cell(f'traj/estimate_fed/{k}')} | constant position: "

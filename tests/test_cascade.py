@@ -115,3 +115,29 @@ def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth():
     metrics2, out2 = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
     assert torch.equal(out2["pred"], out["pred"]) and torch.equal(out2["traj"], out["traj"])
     assert metrics2["traj/gt_fed/fde"] != metrics["traj/gt_fed/fde"]  # the ground-truth-fed row did change
+
+
+def test_forecast_rows_fed_a_perfect_recogniser_equal_the_ground_truth_fed_ones(monkeypatch):
+    """What comes next and when, end to end: fed labels equal to the truth, every estimate-fed figure (model and
+    baselines) is the ground-truth-fed one; the ground-truth-fed baselines are the predictor's own."""
+    from surgformer import cascade
+    from surgformer.data.datamodule import TrialDataModule
+
+    torch.manual_seed(0)
+    small = {"name": "mstcn", "stages": 2, "layers": 4, "width": 16, "dropout": 0.0}
+    pred = make_module("gesture_pred", model=small, hz=10, arm="psm", head="duration").eval()
+    dm = TrialDataModule(pred.spec, task="Suturing", arm="psm", hz=10, synthetic=SYN,
+                         cv={"name": "louo", "fold": "B", "val_frac": 0.0})
+    dm.setup()
+    pred.fit_to(dm)
+    monkeypatch.setattr(cascade, "recognise", lambda recog, dm_r: (
+        {t: dm_r.data.trials[t].labels for t in dm_r.trial_split.test}, {}))
+    metrics, _ = cascade_fold(None, pred, None, dm, dm)
+    keys = [k.removeprefix("pred/gt_fed/") for k in metrics if k.startswith("pred/gt_fed/") and k != "pred/gt_fed/acc"]
+    assert {"change/acc", "next/acc", "time_to_change/mae_s", "change_prob/ece", "baseline/grammar/next/acc",
+            "baseline/survival/time_to_change/mae_s"} <= set(keys)
+    for k in keys:
+        assert metrics[f"pred/estimate_fed/{k}"] == pytest.approx(metrics[f"pred/gt_fed/{k}"], abs=1e-9), k
+    own = pred.baselines(dm)  # every test window has an estimate here: the same windows as the run's own
+    for k in ("grammar/next/acc", "survival/time_to_change/mae_s", "previous_gesture/change/acc"):
+        assert metrics[f"pred/gt_fed/baseline/{k}"] == pytest.approx(own[f"baseline/{k}"], abs=1e-9)

@@ -106,3 +106,32 @@ def test_likelihood_and_coverage_of_known_gaussians():
     two = endpoint_nll(np.zeros((1, 6)), np.zeros((1, 2, 6)), np.ones((1, 2, 6)), np.log(np.full((1, 2), 0.5)))
     assert two[0] == pytest.approx(endpoint_nll(np.zeros((1, 6)), np.zeros((1, 1, 6)), np.ones((1, 1, 6)),
                                                 np.zeros((1, 1)))[0])
+
+
+def test_a_k_mode_trajectory_model_streams_its_modes_as_offline(synthetic_root):
+    from surgformer.regimes import make_module
+    from tests.test_long_context import MODELS, _offline_batch, _stream_equals_offline, _trial
+
+    trial = _trial(synthetic_root)
+    torch.manual_seed(0)
+    traj = make_module("traj_pred", model={"name": "mstcn", "causal": True, **MODELS["mstcn"]}, hz=10, arm="psm",
+                       relative=True, damped=True, modes=3).eval()
+    traj.damping.fill_(0.8)
+
+    def fut(j, s):
+        idx = np.minimum(j + 1 + np.arange(10), len(s.labels) - 1)
+        return {"gesture": int(s.labels[j]), "future": np.where(j + 1 + np.arange(10) < len(s.labels),
+                                                                 s.labels[idx], 0)}
+
+    outs, seqs = _stream_equals_offline(traj, trial, fut)
+    with torch.no_grad():
+        paths, logw, log_sigma = traj.trial_modes(_offline_batch(traj, seqs))[-1]
+    modes = torch.from_numpy(np.stack([o["modes_mm"] for o in outs]))
+    torch.testing.assert_close(modes, traj.to_mm(paths[0]), atol=1e-4, rtol=1e-5)
+    weights = np.stack([o["mode_weights"] for o in outs])
+    np.testing.assert_allclose(weights, logw[0].exp().numpy(), atol=1e-5)
+    np.testing.assert_allclose(weights.sum(1), 1.0, atol=1e-5)
+    best = weights.argmax(1)
+    np.testing.assert_allclose(np.stack([o["future_positions_mm"] for o in outs]),
+                               modes.numpy()[np.arange(len(best)), best], atol=1e-4)
+    assert np.stack([o["mode_sigma_mm"] for o in outs]).shape == (len(outs), 3, 10, 6)

@@ -332,22 +332,34 @@ class TrialPrediction(TrialRegime, GesturePrediction):
                                      "hz": dm.hz}
         return out
 
-    @torch.no_grad()
     def forecast(self, dm, current: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
         """Each test trial's forecast [n, T_pred] at every sample that ends a window (its last observed one;
         NONE elsewhere), fed the ground-truth current gestures (current=None) or `current` (per trial, labels at
         this model's rate): a window whose observed samples lack an estimate (NONE) gets none."""
+        return self.forecast_windows(dm, current)[0]
+
+    @torch.no_grad()
+    def forecast_windows(self, dm, current: dict[int, np.ndarray] | None = None):
+        """forecast()'s labels per trial, and the forecast windows' starts (global sample index) with their
+        distributions [N, T_pred, C] (after switch_margin, and the model's own), as window_probs gives them."""
         P, obs, none = self.spec.pred, self.spec.obs, segmental.NONE
         out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), none) for i in dm.trial_split.test}
+        starts, decided, raw = [], [], []
+        back = self.spec.past + obs - 1  # a window's start, from its last observed sample
         for batch in dm.test_dataloader():
             g = batch["g"] if current is None else pad([current[int(tr)] for tr in batch["trial"]], none)
-            labels = self.decide(self.trial_logprobs(batch, g.clamp(min=0))[-1], g.clamp(min=0)).argmax(-1).numpy()
+            logp = self.trial_logprobs(batch, g.clamp(min=0))[-1]
+            probs = self.decide(logp, g.clamp(min=0)).exp()
+            labels = probs.argmax(-1).numpy()
             for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
                 known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs  # window all estimated
                 t = self.trial_windows(n)
                 t = t[known[t]]
                 out[tr][t] = labels[j, t]
-        return out
+                starts.append(dm.seqs.offsets[tr] + t - back)
+                decided.append(probs[j, t].numpy())
+                raw.append(logp[j, t].exp().numpy())
+        return out, np.concatenate(starts), np.concatenate(decided), np.concatenate(raw)
 
     def export_inputs(self, batch=2):
         return (torch.randn(batch, self.spec.obs, self.n_feat),
@@ -538,9 +550,15 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         return torch.cat([k, dp, self.eye[int(gesture)], self.eye[fut].flatten()])[None]
 
     def stream_output(self, y, state):
+        """The most likely path in mm; with K modes also every mode's path, weight and spread per step and axis
+        (mm, one standard deviation of its isotropic Gaussian in normalised units)."""
         p = state["p"]
-        paths, logw, _ = self.read_modes(y[0], p + self.guess(p, state["before"]))
-        return {"future_positions_mm": self.to_mm(self.most_likely(paths, logw)).numpy()}
+        paths, logw, log_sigma = self.read_modes(y[0], p + self.guess(p, state["before"]))
+        out = {"future_positions_mm": self.to_mm(self.most_likely(paths, logw)).numpy()}
+        if log_sigma is not None:
+            out |= {"modes_mm": self.to_mm(paths).numpy(), "mode_weights": logw.exp().numpy(),
+                    "mode_sigma_mm": (torch.exp(log_sigma)[..., None] * self.pos_std).numpy()}
+        return out
 
 
 MODULES = {c.NAME: c for c in (TrialRecognition, TrialPrediction, TrialTrajectory)}

@@ -309,23 +309,33 @@ class WindowPrediction(WindowRegime, GesturePrediction):
         self.keep(stage, batch, pred=logits.argmax(-1)[:, -1], true=y[:, -1], probs=logits.softmax(-1))
         return ce_sum(logits, y)
 
-    @torch.no_grad()
     def forecast(self, dm, current: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
         """Each test trial's forecast [n, T_pred] at every sample that ends a window (NONE elsewhere), fed the
         ground-truth current gestures (current=None) or `current` (per trial, labels at this model's rate): a
         window whose observed samples lack an estimate (NONE) gets none."""
+        return self.forecast_windows(dm, current)[0]
+
+    @torch.no_grad()
+    def forecast_windows(self, dm, current: dict[int, np.ndarray] | None = None):
+        """forecast()'s labels per trial, and the forecast windows' starts with their distributions [N, T_pred, C]
+        (twice, as window_probs gives them: no test-time option changes them here)."""
         P, obs = self.spec.pred, self.spec.obs
         out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), segmental.NONE)
                for i in dm.trial_split.test}
+        starts, probs = [], []
         for batch in dm.test_dataloader():
             rows = list(zip(batch["trial"].tolist(), batch["t"].tolist()))
             g = batch["g_obs"] if current is None else torch.stack([
                 torch.from_numpy(current[tr][t: t + obs]) for tr, t in rows])
-            labels = self.forward_batch(dict(batch, g_obs=g.clamp(min=0))).argmax(-1).numpy()
+            p = self.forward_batch(dict(batch, g_obs=g.clamp(min=0))).softmax(-1)
+            labels = p.argmax(-1).numpy()
             for j, (tr, t) in enumerate(rows):
                 if (g[j] >= 0).all():
                     out[tr][t + obs - 1] = labels[j]
-        return out
+                    starts.append(dm.seqs.offsets[tr] + t - dm.spec.past)
+                    probs.append(p[j].numpy())
+        probs = np.stack(probs) if probs else np.zeros((0, P, self.n_classes), dtype=np.float32)
+        return out, np.asarray(starts, dtype=np.int64), probs, probs
 
     def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C]: the

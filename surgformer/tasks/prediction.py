@@ -153,38 +153,52 @@ class GesturePrediction(GestureTask):
         frequent gesture after it; the survival baseline: the training users' mean remaining duration of the
         gesture given the time already spent in it, and the share of those segments that end within the
         horizon (its chance of a change). Forecast metrics (surgformer/forecasts.py) for each."""
-        w, P = self.test_windows(dm), dm.spec.pred
-        target, last = w["target"], w["current"][:, None]
+        w = self.test_windows(dm)
+        out = {"baseline/majority/acc": float((w["target"] == self.majority(dm)).mean())}
+        return out | self.baseline_forecasts(dm, w, w["current"], w["elapsed"])
+
+    def baseline_forecasts(self, dm, w: dict, cur: np.ndarray, since: np.ndarray) -> dict[str, float]:
+        """The baselines of windows `w` given the current gesture `cur` and the samples it has lasted `since`
+        (the truth, or a recogniser's estimates in the cascade); scored against the truth."""
+        target, last, P = w["target"], cur[:, None], dm.spec.pred
         nxt, durations = self.training_segments(dm)  # read once for the grammar and the survival baseline
         mean_dur = self.mean_durations(durations)
         # frame t+j would be the gesture's (since + 1 + j)-th sample
-        grammar = np.where(w["elapsed"][:, None] + 1 + np.arange(1, P + 1) > mean_dur[last], nxt[last], last)
-        out = {"baseline/majority/acc": float((target == self.majority(dm)).mean()),
-               "baseline/previous_gesture/acc": float((last == target).mean()),
+        grammar = np.where(since[:, None] + 1 + np.arange(1, P + 1) > mean_dur[last], nxt[last], last)
+        out = {"baseline/previous_gesture/acc": float((last == target).mean()),
                "baseline/grammar/acc": float((grammar == target).mean())}
         held = np.broadcast_to(last, target.shape)
         for name, pred in (("previous_gesture", held), ("grammar", grammar)):
             out[f"baseline/{name}/change/acc"], _ = forecasts.change_accuracy(pred, target, w["current"])
         has_next = w["next"] != forecasts.NONE
-        out["baseline/grammar/next/acc"] = float((nxt[w["current"]] == w["next"])[has_next].mean())
+        out["baseline/grammar/next/acc"] = float((nxt[cur] == w["next"])[has_next].mean())
         cap = TIME_CAP_S * self.hz
-        rem, p_change = forecasts.survival_baseline(durations, w["current"], w["elapsed"], cap, P)
+        rem, p_change = forecasts.survival_baseline(durations, cur, since, cap, P)
         out["baseline/survival/time_to_change/mae_s"] = float(
             np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
         out["baseline/survival/change_prob/ece"] = forecasts.ece(p_change, w["remaining"] <= P)[0]
         return out
 
     def forecast_metrics(self, dm) -> tuple[dict, object]:
-        """The model's forecast metrics on the test windows (beside the baselines'), and its reliability diagram.
-        Time to change needs a survival curve: the duration head gives it (over its horizon; past it, the
-        training users' survival curve), a classifier head does not (its per-step marginals may leave and
-        return to the current gesture), so it reports no time to change."""
-        starts, decided, raw = self.window_probs(dm)
+        """The model's forecast metrics on the test windows (beside the baselines'), and its reliability diagram."""
+        out, points = self.forecast_scores(dm, *self.window_probs(dm))
+        P = dm.spec.pred
+        return out, plots.reliability(points, f"chance of a change within {P / self.hz:g} s "
+                                              f"(ECE {out['test/change_prob/ece']:.3f})")
+
+    def forecast_scores(self, dm, starts, decided, raw, view: tuple | None = None) -> tuple[dict, list]:
+        """Forecast metrics of the windows starting at `starts` from their forecast distributions [N, T_pred, C]
+        (`decided`: what labels are read from; `raw`: the model's own), and the reliability diagram's points.
+        `view` (current gestures, samples each has lasted) is what the model was fed: the truth by default, a
+        recogniser's estimates in the cascade; the targets are the truth. Time to change needs a survival
+        curve: the duration head gives it (over its horizon; past it, the training users' survival curve), a
+        classifier head does not (its per-step marginals may leave and return to the current gesture)."""
         w, P = self.test_windows(dm, starts), dm.spec.pred
-        cur, idx = w["current"], np.arange(len(w["current"]))
+        cur, since = (w["current"], w["elapsed"]) if view is None else view
+        idx = np.arange(len(cur))
         out = {}
         out["test/change/acc"], out["test/change/windows"] = forecasts.change_accuracy(decided.argmax(-1), w["target"],
-                                                                                     cur)
+                                                                                     w["current"])
         has_next = w["next"] != forecasts.NONE
         out["test/next/acc"] = float((forecasts.next_from_probs(raw, cur) == w["next"])[has_next].mean())
         stay = raw[idx, :, cur]  # [N, P] P(g_{t+j} = current)
@@ -193,7 +207,7 @@ class GesturePrediction(GestureTask):
             # within the horizon the model's median; where it expects the gesture to outlast the horizon, the
             # horizon plus the training users' mean remaining duration after it (the model sees only T_pred)
             _, durations = self.training_segments(dm)
-            tail, _ = forecasts.survival_baseline(durations, cur, w["elapsed"] + P, cap, P)
+            tail, _ = forecasts.survival_baseline(durations, cur, since + P, cap, P)
             inside = (stay <= 0.5).any(1)
             rem = np.minimum(np.where(inside, forecasts.median_remaining(stay), P + tail), cap)
             out["test/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
@@ -201,8 +215,7 @@ class GesturePrediction(GestureTask):
         else:  # a lower bound: the largest per-step chance of another gesture
             p_change = (1 - stay).max(1)
         out["test/change_prob/ece"], points = forecasts.ece(p_change, w["remaining"] <= P)
-        return out, plots.reliability(points, f"chance of a change within {P / self.hz:g} s "
-                                              f"(ECE {out['test/change_prob/ece']:.3f})")
+        return out, points
 
     def analyse(self, dm, out):
         metrics, figures = super().analyse(dm, out)
