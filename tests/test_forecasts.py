@@ -110,20 +110,14 @@ def test_likelihood_and_coverage_of_known_gaussians():
 
 def test_a_k_mode_trajectory_model_streams_its_modes_as_offline(synthetic_root):
     from surgformer.regimes import make_module
-    from tests.test_long_context import MODELS, _offline_batch, _stream_equals_offline, _trial
+    from tests.test_long_context import MODELS, _offline_batch, _stream_equals_offline, _trial, true_futures
 
     trial = _trial(synthetic_root)
     torch.manual_seed(0)
     traj = make_module("traj_pred", model={"name": "mstcn", "causal": True, **MODELS["mstcn"]}, hz=10, arm="psm",
                        relative=True, damped=True, modes=3).eval()
     traj.damping.fill_(0.8)
-
-    def fut(j, s):
-        idx = np.minimum(j + 1 + np.arange(10), len(s.labels) - 1)
-        return {"gesture": int(s.labels[j]), "future": np.where(j + 1 + np.arange(10) < len(s.labels),
-                                                                 s.labels[idx], 0)}
-
-    outs, seqs = _stream_equals_offline(traj, trial, fut)
+    outs, seqs = _stream_equals_offline(traj, trial, true_futures)
     with torch.no_grad():
         paths, logw, log_sigma = traj.trial_modes(_offline_batch(traj, seqs))[-1]
     modes = torch.from_numpy(np.stack([o["modes_mm"] for o in outs]))

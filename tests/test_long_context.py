@@ -218,6 +218,13 @@ def _stream_equals_offline(module, trial, task_inputs):
     return outs, seqs
 
 
+def true_futures(j, seqs):
+    """A trajectory stream's inputs at sample j: the true current gesture and the next second's (10 samples)."""
+    idx = np.minimum(j + 1 + np.arange(10), len(seqs.labels) - 1)
+    return {"gesture": int(seqs.labels[j]), "future": np.where(j + 1 + np.arange(10) < len(seqs.labels),
+                                                                seqs.labels[idx], 0)}
+
+
 def _offline_batch(module, seqs):
     k = ((torch.from_numpy(seqs.feats) - module.feat_mean) / module.feat_std)[None]
     p = ((torch.from_numpy(seqs.pos) - module.pos_mean) / module.pos_std)[None]
@@ -246,13 +253,7 @@ def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, 
 
     traj = make_module("traj_pred", model=cfg, hz=10, arm="psm", relative=True, damped=True).eval()
     traj.damping.fill_(0.8)
-
-    def fut(j, s):
-        idx = np.minimum(j + 1 + np.arange(10), len(s.labels) - 1)
-        return {"gesture": int(s.labels[j]), "future": np.where(j + 1 + np.arange(10) < len(s.labels),
-                                                                 s.labels[idx], 0)}
-
-    outs, seqs = _stream_equals_offline(traj, trial, fut)
+    outs, seqs = _stream_equals_offline(traj, trial, true_futures)
     with torch.no_grad():
         offline = traj.to_mm(traj.trial_paths(_offline_batch(traj, seqs))[-1][0])
     torch.testing.assert_close(torch.from_numpy(np.stack([o["future_positions_mm"] for o in outs])), offline,
