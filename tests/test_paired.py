@@ -107,3 +107,28 @@ def test_coverage_is_better_when_closer_to_its_level_not_higher():
         for f, d in zip("BCD", (0, .01, -.01))]
     text = "\n".join(against_baselines(aggregate(jobs)[0]))
     assert "| test/coverage@90: distance to 0.9 | g |" in text and "better on 3 of 3 folds" in text
+
+
+def test_versus_over_two_sweeps_takes_an_unset_key_from_each_jobs_config(tmp_path):
+    """Today's default in one sweep, data.pool=[Needle_Passing] in another: `report A B --vs data.pool` pairs
+    them fold by fold, the default's value read from its config.yaml."""
+    import json
+
+    from surgformer.report.__main__ import main
+
+    accs = {"alone": {"B": 0.70, "D": 0.75, "G": 0.72}, "pooled": {"B": 0.74, "D": 0.80, "G": 0.75}}
+    for sweep, pool in (("alone", []), ("pooled", ["Needle_Passing"])):
+        for fold, acc in accs[sweep].items():
+            d = tmp_path / sweep / f"cv.fold={fold}"
+            (d / ".hydra").mkdir(parents=True)
+            over = [f"cv.fold={fold}"] + ([f"data.pool=[{','.join(pool)}]"] if pool else [])
+            (d / ".hydra" / "overrides.yaml").write_text("\n".join(f"- {o}" for o in over) + "\n")
+            (d / "config.yaml").write_text(f"data:\n  pool: {json.dumps(pool)}\n")
+            rec = {"task": "gesture_recog", "fold": fold, "seed": 0, "metrics": {"test/acc": acc},
+                   "headline": ["test/acc"], "monitor": "val/acc", "direction": "maximize",
+                   "validation": {"val/acc": acc}, "data_task": "Knot_Tying", "data_root": "/x", "arm": "psm"}
+            (d / "metrics.json").write_text(json.dumps(rec))
+    assert main([str(tmp_path / "alone"), str(tmp_path / "pooled"), "--vs", "data.pool"]) == 0
+    md = (tmp_path / "alone" / "versus_data_pool.md").read_text()
+    assert "data.pool=[]" in md and "data.pool=[Needle_Passing]" in md
+    assert "+0.0400 [" in md and "better on 3 of 3 folds" in md  # the pooled sweep against the default, paired

@@ -17,14 +17,20 @@ def main(argv=None) -> int:
     p.add_argument("--compare", action="store_true", help="print the sweeps' configurations side by side")
     p.add_argument("--folds", help="with --compare: only these folds (e.g. B or BCD)")
     p.add_argument("--vs", metavar="KEY", help="also tabulate and plot the headline metrics against this override "
-                                               "(e.g. model.window_s), into versus_<KEY>.md/.png")
+                                               "(e.g. model.window_s), into versus_<KEY>.md/.png; with several "
+                                               "folders, over all their jobs (a job not setting KEY: its config's)")
     a = p.parse_args(argv)
     try:
         if a.compare:
             print(compare(a.sweep_dir, a.folds))
             return 0
-        if len(a.sweep_dir) > 1:
-            p.error("several folders need --compare")
+        if len(a.sweep_dir) > 1 and not a.vs:
+            p.error("several folders need --compare or --vs KEY")
+        if len(a.sweep_dir) > 1:  # --vs over several sweeps (e.g. today's default beside data.pool=[...])
+            from surgformer.report.versus import write_versus
+
+            print(write_versus(a.sweep_dir, a.vs).read_text())
+            return 0
         if a.paper:
             path = paper_tables(a.sweep_dir[0])
             print(path.read_text())

@@ -21,6 +21,23 @@ def _x(value: str) -> float:
         return math.inf
 
 
+def _configured(dirs: list[Path], job: str, key: str) -> str | None:
+    """`key`'s value in a job's config.yaml, written as an override would be (lists [a,b], null, true)."""
+    from omegaconf import OmegaConf
+
+    for d in dirs:
+        path = d / job / "config.yaml"
+        if path.is_file():
+            value = OmegaConf.select(OmegaConf.load(path), key, default="<missing>")
+            if value == "<missing>":
+                return None
+            value = OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+            if isinstance(value, list):
+                return "[" + ",".join(map(str, value)) + "]"
+            return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
+    return None
+
+
 def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tuple[list[str], object]:
     """(markdown lines, figure): each metric's fold mean against `key`, one line per other configuration."""
     import matplotlib.pyplot as plt
@@ -71,14 +88,21 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     return out + [""], fig
 
 
-def write_versus(sweep_dir: str | Path, key: str) -> Path:
+def write_versus(sweep_dirs, key: str) -> Path:
+    """versus_<key>.md/.png in the first folder, over the jobs of every folder given: a job that does not set
+    `key` (a sweep of today's default beside a sweep of another value) takes its value from its config."""
     from surgformer.report.aggregate import aggregate
     from surgformer.report.collect import collect
 
-    sweep_dir = Path(sweep_dir)
-    lines, fig = versus(aggregate(collect(sweep_dir)), key)
+    dirs = [Path(d) for d in ([sweep_dirs] if isinstance(sweep_dirs, (str, Path)) else sweep_dirs)]
+    jobs = [j for d in dirs for j in collect(d)]
+    if len(dirs) > 1:
+        for j in jobs:
+            if key not in j.overrides and (value := _configured(dirs, j.name, key)) is not None:
+                j.overrides[key] = value
+    lines, fig = versus(aggregate(jobs), key)
     stem = f"versus_{key.replace('.', '_')}"
-    fig.savefig(sweep_dir / f"{stem}.png", dpi=120)
-    md = sweep_dir / f"{stem}.md"
+    fig.savefig(dirs[0] / f"{stem}.png", dpi=120)
+    md = dirs[0] / f"{stem}.md"
     atomic_write_text(md, "\n".join(lines + [f"![against {key}]({stem}.png)", ""]))
     return md
