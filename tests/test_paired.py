@@ -127,8 +127,13 @@ def test_versus_over_two_sweeps_takes_an_unset_key_from_each_jobs_config(tmp_pat
             rec = {"task": "gesture_recog", "fold": fold, "seed": 0, "metrics": {"test/acc": acc},
                    "headline": ["test/acc"], "monitor": "val/acc", "direction": "maximize",
                    "validation": {"val/acc": acc}, "data_task": "Knot_Tying", "data_root": "/x", "arm": "psm"}
+            if pool:
+                rec["pool"] = {"tasks": {"Knot_Tying": 28, "Needle_Passing": 24}, "mode": "joint", "task_input": True}
             (d / "metrics.json").write_text(json.dumps(rec))
     assert main([str(tmp_path / "alone"), str(tmp_path / "pooled"), "--vs", "data.pool"]) == 0
     md = (tmp_path / "alone" / "versus_data_pool.md").read_text()
     assert "data.pool=[]" in md and "data.pool=[Needle_Passing]" in md
     assert "+0.0400 [" in md and "better on 3 of 3 folds" in md  # the pooled sweep against the default, paired
+    assert main([str(tmp_path / "pooled")]) == 0  # its own report says what it learnt from
+    assert ("trained on Knot_Tying 28 trials, Needle_Passing 24 trials (first fold; joint, task input)"
+            in (tmp_path / "pooled" / "report.md").read_text())

@@ -54,7 +54,7 @@ def aggregate(jobs: list[Job]) -> list[dict]:
                "folds": sorted(by_fold), "n_folds": len(by_fold), "n_seeds": max(len(js) for js in by_fold.values()),
                "headline": headline(first), "direction": first.get("direction"), "monitor": first.get("monitor"),
                "mean": {}, "std": {}, "folds_of": {}, "val": None, "val_folds": {},
-               "n_params": first.get("n_params")}
+               "n_params": first.get("n_params"), "pool": first.get("pool"), "ensemble": first.get("ensemble") or 1}
         for m in metrics:
             row["folds_of"][m] = _per_fold(by_fold, lambda j, m=m: j.record["metrics"].get(m))
             if row["folds_of"][m]:

@@ -123,6 +123,18 @@ def plot_by_gesture(sweep_dir: Path, rows: list[dict]) -> None:
         plots.plt.close(fig)
 
 
+def pool_line(row: dict) -> list[str]:
+    """What the run learnt from besides its own task's training trials (data.pool) and how many models."""
+    out = []
+    if row.get("pool"):
+        p = row["pool"]
+        tasks = ", ".join(f"{t} {n} trials" for t, n in p["tasks"].items())
+        out.append(f"trained on {tasks} (first fold; {p['mode']}{', task input' if p.get('task_input') else ''})")
+    if row.get("ensemble", 1) > 1:
+        out.append(f"an ensemble of {row['ensemble']} models (metrics.json `members`: each alone)")
+    return ["", *out] if out else []
+
+
 def markdown(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
     lines = [f"# Sweep report: {sweep_dir}", ""]
     counts = {s: sum(j.status == s for j in jobs) for s in ("done", "failed", "skipped", "missing")}
@@ -133,7 +145,7 @@ def markdown(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
     for i, row in enumerate(rows):
         lines += [f"## {row['config']}", "",
                   f"{row['task']} on {row['data_task']} ({row['arm']}), {row['n_folds']} fold(s): "
-                  f"{', '.join(row['folds'])}", "",
+                  f"{', '.join(row['folds'])}", *pool_line(row), "",
                   "| metric | mean | std | paper (Suturing) |", "|---|---|---|---|"]
         cols = [m for m in row["headline"] if m in row["mean"]]
         for m in cols:
