@@ -251,9 +251,22 @@ def main(argv=None) -> None:
     p.add_argument("--out", default=str(REPO / "bench"))
     p.add_argument("--batches", type=int, default=200, help="training batches per timed epoch (0: a whole epoch)")
     p.add_argument("--sweep-epochs", type=int, default=2, help="epochs per job in the LOUO sweep timing (0: skip)")
+    p.add_argument("--only", choices=("streaming",), help="measure this part alone (written to "
+                                                         "<out>/streaming.json and .md; results.* untouched)")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    if a.only == "streaming":
+        with tempfile.TemporaryDirectory() as cache:
+            part = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "streaming":
+                    bench_streaming(cache)}
+        (out / "streaming.json").write_text(json.dumps(part, indent=2))
+        text = "\n".join(f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} | {v['p50_late_over_early']} |"
+                         for t, v in part["streaming"].items())
+        (out / "streaming.md").write_text(f"streaming, {part['date']}\n\n| model | outputs | p50 ms | p99 ms | "
+                                          f"late / early |\n|---|---|---|---|---|\n{text}\n")
+        print((out / "streaming.md").read_text())
+        return
     with tempfile.TemporaryDirectory() as cache:
         if (SHARED / "Knot_Tying").is_dir():
             data = bench_data(SHARED, "Knot_Tying")
