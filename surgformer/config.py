@@ -84,6 +84,15 @@ def _reference(cfg: DictConfig) -> dict:
             "task": task.get("task", {})}
 
 
+def documented_default(cfg: DictConfig, key: str):
+    """`key`'s documented default (conf/) for the options `cfg` chose: what a run made before the key existed
+    did (e.g. model.lookahead_s of an earlier online run: 0.0). Raises KeyError where conf has no such key."""
+    node = _reference(cfg)
+    for part in key.split("."):
+        node = node[part]
+    return node
+
+
 def check_types(cfg: DictConfig) -> None:
     """Every value a user sets has its documented default's type (a boolean is true or false, a number is a
     number), every enumerated key one of its values, every bounded number in range: else a ConfigError naming
@@ -277,8 +286,8 @@ def register_resolvers() -> None:
             OmegaConf.register_new_resolver(name, fn, use_cache=True)
 
 
-__all__ = ["check_config", "check_root", "code_version", "config_hash", "data_fingerprint", "implied_model",
-           "register_resolvers", "reuse_key"]
+__all__ = ["check_config", "check_root", "code_version", "config_hash", "data_fingerprint", "documented_default",
+           "implied_model", "register_resolvers", "reuse_key"]
 
 
 def _defaults(path: Path) -> list[dict]:

@@ -134,6 +134,13 @@ def test_versus_over_two_sweeps_takes_an_unset_key_from_each_jobs_config(tmp_pat
     md = (tmp_path / "alone" / "versus_data_pool.md").read_text()
     assert "data.pool=[]" in md and "data.pool=[Needle_Passing]" in md
     assert "+0.0400 [" in md and "better on 3 of 3 folds" in md  # the pooled sweep against the default, paired
+    # a run made before a key existed (its config.yaml lacks it) takes the key's documented default
+    for d in (tmp_path / "alone").iterdir():
+        if d.is_dir():
+            (d / "config.yaml").write_text("data:\n  source: synthetic\ntask:\n  name: gesture_recog\nmodel:\n"
+                                           "  name: mstcn\ncv:\n  name: louo\n")
+    assert main([str(tmp_path / "alone"), str(tmp_path / "pooled"), "--vs", "data.pool"]) == 0
+    assert "data.pool=[]" in (tmp_path / "alone" / "versus_data_pool.md").read_text()
     assert main([str(tmp_path / "pooled")]) == 0  # its own report says what it learnt from
     assert ("trained on Knot_Tying 28 trials, Needle_Passing 24 trials (first fold; joint, task input)"
             in (tmp_path / "pooled" / "report.md").read_text())

@@ -22,15 +22,22 @@ def _x(value: str) -> float:
 
 
 def _configured(dirs: list[Path], job: str, key: str) -> str | None:
-    """`key`'s value in a job's config.yaml, written as an override would be (lists [a,b], null, true)."""
+    """`key`'s value in a job's config.yaml (or, where it predates the key, its documented default), written as
+    an override would be (lists [a,b], null, true)."""
     from omegaconf import OmegaConf
+
+    from surgformer.config import documented_default
 
     for d in dirs:
         path = d / job / "config.yaml"
         if path.is_file():
-            value = OmegaConf.select(OmegaConf.load(path), key, default="<missing>")
-            if value == "<missing>":
-                return None
+            cfg = OmegaConf.load(path)
+            value = OmegaConf.select(cfg, key, default="<missing>")
+            if value == "<missing>":  # a run made before the key existed did its documented default
+                try:
+                    value = documented_default(cfg, key)
+                except (KeyError, TypeError):
+                    return None
             value = OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
             if isinstance(value, list):
                 return "[" + ",".join(map(str, value)) + "]"
