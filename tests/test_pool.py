@@ -183,3 +183,14 @@ def test_window_models_name_only_the_allowed_gestures(task, options):
     m.class_bias.fill_(-1e4)
     m.class_bias[allowed] = 0.0
     assert set(labels().flatten().tolist()) <= set(allowed)
+
+
+def test_a_pooled_tasks_defects_are_reported_with_the_targets(tmp_path):
+    for task in ("Suturing", "Knot_Tying"):
+        write_synthetic(tmp_path, seed=0, task=task, users="BCD", trials_per_user=1, max_seconds=8)
+    f = tmp_path / "Knot_Tying" / "kinematics" / "AllGestures" / "Knot_Tying_C001.txt"
+    lines = f.read_text().splitlines()
+    lines[10] = "x " * 76
+    f.write_text("\n".join(lines) + "\n")
+    dm = _dm(TrialDataModule, tmp_path, pool=["Knot_Tying"])
+    assert any("Knot_Tying_C001.txt" in i.path and i.line == 11 for i in dm.data.issues)

@@ -103,6 +103,8 @@ class WindowDataModule(L.LightningDataModule):
         self.data = load_data(self.root, self.task, **self.load_kw)
         check_mapped(self.data, self.arm, self.features)
         self.pooled = {p: load_data(self.root, p, **self.load_kw) for p in self.pool}  # the target's data stays .data
+        for d in self.pooled.values():  # what was repaired or skipped in a pooled task is said with the target's
+            self.data.issues = self.data.issues + d.issues
         trials = self.data.trials + [t for d in self.pooled.values() for t in d.trials]
         self.seqs = Sequences.from_trials(trials, self.arm, self.hz, self.features)
         if self.n_task_cols:  # the task indicator: which task each frame is from (the target's is column 0)
