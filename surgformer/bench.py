@@ -261,10 +261,8 @@ def main(argv=None) -> None:
             part = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "streaming":
                     bench_streaming(cache)}
         (out / "streaming.json").write_text(json.dumps(part, indent=2))
-        text = "\n".join(f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} | {v['p50_late_over_early']} |"
-                         for t, v in part["streaming"].items())
-        (out / "streaming.md").write_text(f"streaming, {part['date']}\n\n| model | outputs | p50 ms | p99 ms | "
-                                          f"late / early |\n|---|---|---|---|---|\n{text}\n")
+        (out / "streaming.md").write_text("\n".join([f"streaming, {part['date']}", "",
+                                                      *streaming_table(part["streaming"]), ""]))
         print((out / "streaming.md").read_text())
         return
     with tempfile.TemporaryDirectory() as cache:
@@ -290,6 +288,12 @@ def main(argv=None) -> None:
     print(render(results))
 
 
+def streaming_table(streaming: dict) -> list[str]:
+    return ["| model | outputs | p50 ms | p99 ms | late / early |", "|---|---|---|---|---|"] + [
+        f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} | {v.get('p50_late_over_early', '')} |"
+        for t, v in streaming.items()]
+
+
 def render(r: dict) -> str:
     d = r["data"]
     lines = [f"# surgformer benchmarks ({r['date']}; {r['machine']})", "",
@@ -310,9 +314,7 @@ def render(r: dict) -> str:
               "Streaming, batch 1, one thread (Streamer.step per frame that gives an output; 30 Hz frame period "
               "33 ms; target p99 < 2 ms for recognition); the last column is the median latency of the trial's "
               "second half over its first (about 1: the work per frame does not grow with the trial):", "",
-              "| model | outputs | p50 ms | p99 ms | late / early |", "|---|---|---|---|---|"]
-    lines += [f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} | {v.get('p50_late_over_early', '')} |"
-              for t, v in r["streaming"].items()]
+              *streaming_table(r["streaming"])]
     lines += ["", "Recognition inference, greedy autoregressive decoding of T_obs steps, cached keys/values versus "
               "recomputing every prefix (target >= 3x, identical labels):", "",
               "| T_obs | batch | windows | cached windows/s | recompute windows/s | speedup | identical labels |",

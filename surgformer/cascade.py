@@ -122,12 +122,8 @@ def forecast_rows(pred, dm, current: dict[int, np.ndarray], est_w: list, gt_w: l
     """What comes next and when (surgformer/forecasts.py) on the windows every estimate exists for, fed ground
     truth and fed the recogniser's labels, each beside its baselines fed the same: pred/<fed>/<metric> and
     pred/<fed>/baseline/<name>/<metric>."""
-    starts = est_w[0]
-    keep = np.isin(gt_w[0], starts)
-    order = np.argsort(gt_w[0][keep])  # both sorted by start, so row i is the same window in both
-    gt_w = [x[keep][order] for x in gt_w]
-    est_order = np.argsort(starts)
-    est_w = [x[est_order] for x in est_w]
+    keep = np.isin(gt_w[0], est_w[0])  # the same test loader in the same order: est's windows, a subset of gt's
+    gt_w = [x[keep] for x in gt_w]
     labels = dm.seqs.labels.copy()  # the estimated labels in place of the truth, for what the model was fed
     for t, v in current.items():
         labels[dm.seqs.offsets[t]: dm.seqs.offsets[t + 1]] = v
@@ -136,7 +132,7 @@ def forecast_rows(pred, dm, current: dict[int, np.ndarray], est_w: list, gt_w: l
     out = {}
     for fed, windows, view in (("gt_fed", gt_w, None), ("estimate_fed", est_w, (labels[ends], since[ends]))):
         w = pred.test_windows(dm, windows[0])
-        scores, _ = pred.forecast_scores(dm, *windows, view=view)
+        scores, _ = pred.forecast_scores(dm, w, *windows[1:], view=view)
         cur, el = (w["current"], w["elapsed"]) if view is None else view
         scores |= pred.baseline_forecasts(dm, w, cur, el)
         out.update({f"pred/{fed}/{k.removeprefix('test/')}": v for k, v in scores.items()})

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from surgformer.data.datamodule import input_width, load_data
+from surgformer.data.datamodule import input_width, load_data, pool_list
 from surgformer.data.jigsaws import DataError, default_cache_dir, feature_width
 from surgformer.data.synthetic import ensure_synthetic
 from surgformer.data.windows import rate_step, samples
@@ -188,7 +188,7 @@ def data_fingerprint(data: DictConfig | dict) -> str:
     file, changes it."""
     d = OmegaConf.to_container(data, resolve=True) if isinstance(data, DictConfig) else dict(data)
     check_root(d)
-    pool = [d["pool"]] if isinstance(d.get("pool"), str) else list(d.get("pool") or [])
+    pool = pool_list(d.get("pool"))
     if d.get("root"):
         root = Path(d["root"]).expanduser()
         folders = [root] if d.get("source") == "table" else [root / t for t in [d["task"], *pool]]

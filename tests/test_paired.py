@@ -141,6 +141,9 @@ def test_versus_over_two_sweeps_takes_an_unset_key_from_each_jobs_config(tmp_pat
                                            "  name: mstcn\ncv:\n  name: louo\n")
     assert main([str(tmp_path / "alone"), str(tmp_path / "pooled"), "--vs", "data.pool"]) == 0
     assert "data.pool=[]" in (tmp_path / "alone" / "versus_data_pool.md").read_text()
+    # the same job names in both folders: each job's config is read in its own folder, whatever the order
+    assert main([str(tmp_path / "pooled"), str(tmp_path / "alone"), "--vs", "data.pool"]) == 0
+    assert "data.pool=[]" in (tmp_path / "pooled" / "versus_data_pool.md").read_text()
     assert main([str(tmp_path / "pooled")]) == 0  # its own report says what it learnt from
     assert ("trained on Knot_Tying 28 trials, Needle_Passing 24 trials (first fold; joint, task input)"
             in (tmp_path / "pooled" / "report.md").read_text())

@@ -39,20 +39,17 @@ def task_columns(pool, task_input: bool) -> int:
     return 1 + len(pool) if task_input and pool else 0
 
 
-def input_width(arm: str, features: str = "group", pool=(), task_input: bool = False) -> int:
-    """What a model reads per frame: the kinematics columns plus the task indicator."""
-    return feature_width(arm, features) + task_columns(pool or (), task_input)
-
-
-def _pool_list(pool, task: str) -> list[str]:
-    if pool is None:
-        return []
-    pool = [pool] if isinstance(pool, str) else list(pool)
+def pool_list(pool) -> list[str]:
+    """data.pool as a list of task names (null: none; one name on the command line: that one)."""
+    pool = [] if pool is None else [pool] if isinstance(pool, str) else list(pool)
     if not all(isinstance(p, str) and p for p in pool):
         raise DataError(f"data.pool must be a list of task names (e.g. [Needle_Passing]), got {pool!r}")
-    if task in pool or len(set(pool)) < len(pool):
-        raise DataError(f"data.pool={pool}: each pooled task once, none the target task data.task={task}")
     return pool
+
+
+def input_width(arm: str, features: str = "group", pool=(), task_input: bool = False) -> int:
+    """What a model reads per frame: the kinematics columns plus the task indicator."""
+    return feature_width(arm, features) + task_columns(pool_list(pool), task_input)
 
 
 def load_data(root: str | None, task: str, cache_dir: str | None = None, use_cache: bool = True,
@@ -80,7 +77,9 @@ class WindowDataModule(L.LightningDataModule):
         super().__init__()
         # data.pool: other tasks' trials join training (the test user's never); pool_mode=finetune trains the last
         # finetune_frac of the epochs on the target task alone; task_input adds a task indicator per frame
-        self.pool = _pool_list(pool, task)
+        self.pool = pool_list(pool)
+        if task in self.pool or len(set(self.pool)) < len(self.pool):
+            raise DataError(f"data.pool={self.pool}: each pooled task once, none the target task data.task={task}")
         if pool_mode not in POOL_MODES:
             raise DataError(f"data.pool_mode must be one of {', '.join(POOL_MODES)}, got {pool_mode!r}")
         if self.pool and source == "table":
@@ -105,12 +104,12 @@ class WindowDataModule(L.LightningDataModule):
         self.pooled = {p: load_data(self.root, p, **self.load_kw) for p in self.pool}  # the target's data stays .data
         for d in self.pooled.values():  # what was repaired or skipped in a pooled task is said with the target's
             self.data.issues = self.data.issues + d.issues
-        trials = self.data.trials + [t for d in self.pooled.values() for t in d.trials]
-        self.seqs = Sequences.from_trials(trials, self.arm, self.hz, self.features)
+        tasks = [self.data, *self.pooled.values()]
+        self.task_of = np.concatenate([np.full(len(d.trials), j) for j, d in enumerate(tasks)]).astype(int)  # per trial
+        self.seqs = Sequences.from_trials([t for d in tasks for t in d.trials], self.arm, self.hz, self.features)
         if self.n_task_cols:  # the task indicator: which task each frame is from (the target's is column 0)
-            task_of = np.repeat([0] * len(self.data.trials) + [j + 1 for j, d in enumerate(self.pooled.values())
-                                                              for _ in d.trials], np.diff(self.seqs.offsets))
-            self.seqs.feats = np.concatenate([self.seqs.feats, np.eye(self.n_task_cols, dtype=np.float32)[task_of]], 1)
+            frames = np.repeat(self.task_of, np.diff(self.seqs.offsets))
+            self.seqs.feats = np.concatenate([self.seqs.feats, np.eye(self.n_task_cols, dtype=np.float32)[frames]], 1)
         self.trial_split, self.split = self.make_split()
         for part in ("train", "test") if self.has_test else ("train",):
             if len(getattr(self.split, part)) == 0:
@@ -123,7 +122,8 @@ class WindowDataModule(L.LightningDataModule):
         if cv["name"] in ("louo", "loso", "all"):
             t = trial_split(seqs, {"louo": "user", "loso": "trial"}.get(cv["name"], "all"), str(cv.get("fold")),
                             cv.get("val_frac", 0.0), self.seed, n=len(self.data.trials))
-            t.description += self.pool_description(t.pool)
+            if self.pool:
+                t.description += f"; pooled: {self.pool_description(t)}"
             split = Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description,
                           pool=seqs.starts(self.spec.span, t.pool))
             return t, split
@@ -134,20 +134,23 @@ class WindowDataModule(L.LightningDataModule):
             return None, holdout_split(seqs, self.spec, cv.get("train_frac", 0.7), cv.get("val_frac", 0.0), self.seed)
         raise DataError(f"cv.name must be 'louo', 'loso', 'holdout' or 'all', got {cv['name']!r}")
 
-    def pool_description(self, pool: list[int]) -> str:
-        if not self.pool:
-            return ""
-        self.pool_trials = {p: sum(1 for i in pool if self.seqs.names[i].startswith(p + "_")) for p in self.pool}
+    def pool_trials(self, t: TrialSplit) -> dict[str, int]:
+        """The training trials each task gives: the target's and, after it, each pooled task's."""
+        counts = np.bincount(self.task_of[np.asarray(t.pool, dtype=int)], minlength=len(self.pool) + 1)
+        return {self.task: len(t.train)} | {p: int(n) for p, n in zip(self.pool, counts[1:])}
+
+    def pool_description(self, t: TrialSplit) -> str:
         how = self.pool_mode + (f" (last {self.finetune_frac:.0%} of the epochs on {self.task} alone)"
                                 if self.pool_mode == "finetune" else "") + (", task input" if self.n_task_cols else "")
-        return "; pooled: " + ", ".join(f"{p} {n} trials" for p, n in self.pool_trials.items()) + f", {how}"
+        pooled = list(self.pool_trials(t).items())[1:]
+        return ", ".join(f"{p} {n} trials" for p, n in pooled) + f", {how}"
 
     @property
     def pool_record(self) -> dict | None:
         """What metrics.json says of the pooling: the tasks, the trials each gave, how."""
         if not self.pool:
             return None
-        return {"tasks": {self.task: len(self.trial_split.train), **self.pool_trials}, "mode": self.pool_mode,
+        return {"tasks": self.pool_trials(self.trial_split), "mode": self.pool_mode,
                 "finetune_frac": self.finetune_frac if self.pool_mode == "finetune" else None,
                 "task_input": bool(self.n_task_cols)}
 
@@ -269,4 +272,4 @@ class TrialDataModule(WindowDataModule):
         return {part: len(ds) for part, ds in self.sets.items()} | {"test_windows": len(self.split.test)}
 
 
-__all__ = ["TrialDataModule", "WindowDataModule", "input_width", "load_data", "task_columns"]
+__all__ = ["TrialDataModule", "WindowDataModule", "input_width", "load_data", "pool_list", "task_columns"]

@@ -39,15 +39,12 @@ class TrialRegime:
         """Input and output width per frame."""
         raise NotImplementedError
 
-    @property
-    def lookahead(self) -> int:
-        """Samples each label comes late (model.lookahead_s; 0 online or offline)."""
-        return lookahead_samples(self.model_cfg, self.hz) or 0
-
     def build_net(self):
-        if self.ONLINE_ONLY and (not self.model_cfg.get("causal", True) or self.model_cfg.get("lookahead_s", 0) != 0):
+        ahead = lookahead_samples(self.model_cfg, self.hz)  # None: offline
+        if self.ONLINE_ONLY and ahead != 0:
             raise ConfigError(f"{self.NAME} forecasts frames it has not seen: its whole-trial model must be "
                               "causal (model.causal=true, model.lookahead_s=0)")
+        self.lookahead = ahead or 0  # samples each label comes late (model.lookahead_s; 0 online or offline)
         d_in, d_out = self.trial_dims()
         nets = [build_trial_model(self.model_cfg, d_in, d_out, self.hz, self.REFINE) for _ in range(self.ensemble)]
         return nets[0] if len(nets) == 1 else Ensemble(nets, self.combine_members)
@@ -97,7 +94,7 @@ class TrialAdapter:
     """Streaming a whole-trial online model: its streaming state; one step per sample, from the trial's first."""
 
     def __init__(self, module):
-        self.m = module
+        self.m, self.late = module, module.lookahead
         self.reset()
 
     def reset(self) -> None:
@@ -107,11 +104,10 @@ class TrialAdapter:
         """This sample's output; with model.lookahead_s, the label of the sample L before (None for the first L)."""
         x = self.m.stream_frame_input(self.task_state, k, p, gesture, future)
         out = self.m.stream_output(self.m.net.stream_step(x, self.state), self.task_state)
-        self.samples += 1
-        late = self.m.lookahead
-        if not late:
+        if not self.late:
             return out
-        return None if self.samples <= late else {**out, "late_s": late / self.m.hz}
+        self.samples += 1
+        return None if self.samples <= self.late else {**out, "late_s": self.late / self.m.hz}
 
 
 class TrialRecognition(TrialRegime, GestureRecognition):

@@ -21,28 +21,27 @@ def _x(value: str) -> float:
         return math.inf
 
 
-def _configured(dirs: list[Path], job: str, key: str) -> str | None:
+def _configured(job_dir: Path, key: str) -> str | None:
     """`key`'s value in a job's config.yaml (or, where it predates the key, its documented default), written as
     an override would be (lists [a,b], null, true)."""
     from omegaconf import OmegaConf
 
     from surgformer.config import documented_default
 
-    for d in dirs:
-        path = d / job / "config.yaml"
-        if path.is_file():
-            cfg = OmegaConf.load(path)
-            value = OmegaConf.select(cfg, key, default="<missing>")
-            if value == "<missing>":  # a run made before the key existed did its documented default
-                try:
-                    value = documented_default(cfg, key)
-                except (KeyError, TypeError):
-                    return None
-            value = OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
-            if isinstance(value, list):
-                return "[" + ",".join(map(str, value)) + "]"
-            return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
-    return None
+    path = job_dir / "config.yaml"
+    if not path.is_file():
+        return None
+    cfg = OmegaConf.load(path)
+    value = OmegaConf.select(cfg, key, default="<missing>")
+    if value == "<missing>":  # a run made before the key existed did its documented default
+        try:
+            value = documented_default(cfg, key)
+        except (KeyError, TypeError):
+            return None
+    value = OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+    if isinstance(value, list):
+        return "[" + ",".join(map(str, value)) + "]"
+    return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tuple[list[str], object]:
@@ -102,11 +101,12 @@ def write_versus(sweep_dirs, key: str) -> Path:
     from surgformer.report.collect import collect
 
     dirs = [Path(d) for d in ([sweep_dirs] if isinstance(sweep_dirs, (str, Path)) else sweep_dirs)]
-    jobs = [j for d in dirs for j in collect(d)]
-    if len(dirs) > 1:
-        for j in jobs:
-            if key not in j.overrides and (value := _configured(dirs, j.name, key)) is not None:
+    jobs = []
+    for d in dirs:  # two sweeps may hold jobs of the same name: each job's config is read in its own folder
+        for j in collect(d):
+            if len(dirs) > 1 and key not in j.overrides and (value := _configured(d / j.name, key)) is not None:
                 j.overrides[key] = value
+            jobs.append(j)
     lines, fig = versus(aggregate(jobs), key)
     stem = f"versus_{key.replace('.', '_')}"
     fig.savefig(dirs[0] / f"{stem}.png", dpi=120)

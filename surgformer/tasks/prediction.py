@@ -181,19 +181,20 @@ class GesturePrediction(GestureTask):
 
     def forecast_metrics(self, dm) -> tuple[dict, object]:
         """The model's forecast metrics on the test windows (beside the baselines'), and its reliability diagram."""
-        out, points = self.forecast_scores(dm, *self.window_probs(dm))
+        starts, decided, raw = self.window_probs(dm)
+        out, points = self.forecast_scores(dm, self.test_windows(dm, starts), decided, raw)
         P = dm.spec.pred
         return out, plots.reliability(points, f"chance of a change within {P / self.hz:g} s "
                                               f"(ECE {out['test/change_prob/ece']:.3f})")
 
-    def forecast_scores(self, dm, starts, decided, raw, view: tuple | None = None) -> tuple[dict, list]:
-        """Forecast metrics of the windows starting at `starts` from their forecast distributions [N, T_pred, C]
+    def forecast_scores(self, dm, w: dict, decided, raw, view: tuple | None = None) -> tuple[dict, list]:
+        """Forecast metrics of windows `w` (test_windows) from their forecast distributions [N, T_pred, C]
         (`decided`: what labels are read from; `raw`: the model's own), and the reliability diagram's points.
         `view` (current gestures, samples each has lasted) is what the model was fed: the truth by default, a
         recogniser's estimates in the cascade; the targets are the truth. Time to change needs a survival
         curve: the duration head gives it (over its horizon; past it, the training users' survival curve), a
         classifier head does not (its per-step marginals may leave and return to the current gesture)."""
-        w, P = self.test_windows(dm, starts), dm.spec.pred
+        P = dm.spec.pred
         cur, since = (w["current"], w["elapsed"]) if view is None else view
         idx = np.arange(len(cur))
         out = {}
