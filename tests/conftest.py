@@ -2,8 +2,17 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import runpy
 import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+import warnings
 from pathlib import Path
 
 import pytest
@@ -44,10 +53,24 @@ def shared_root() -> Path:
 
 
 @pytest.fixture(scope="session")
-def synthetic_root(tmp_path_factory) -> Path:
-    from surgformer.data.synthetic import write_synthetic
+def synthetic_root(_cache) -> Path:
+    """The embedded synthetic Suturing (8 users x 5 trials), in this run's cache: the very folder a data module with
+    no data.root reads, so it is generated once per worker. Tests read it; a test that edits files copies them."""
+    from surgformer.data.synthetic import ensure_synthetic
 
-    return write_synthetic(tmp_path_factory.mktemp("synthetic"), seed=0)
+    return ensure_synthetic(os.environ["SURGFORMER_CACHE"], task="Suturing")
+
+
+def first_trial(synthetic_root: Path, seconds: float = 40.0):
+    """The first synthetic trial (Suturing_B001, 110 s) cut to its first `seconds`: 8 gesture changes, many times
+    the receptive field of every test model; a streaming test steps through it frame by frame in Python."""
+    import dataclasses
+
+    from surgformer.data.jigsaws import load_task
+
+    t = load_task(synthetic_root, "Suturing").trials[0]
+    n = int(seconds * 30)
+    return dataclasses.replace(t, kinematics=t.kinematics[:n], labels=t.labels[:n])
 
 
 @pytest.fixture
@@ -74,6 +97,77 @@ def compose_cfg(*overrides: str, output_dir: Path | None = None):
     if output_dir is not None:
         cfg.paths.output_dir = str(output_dir)
     return cfg
+
+
+def run_python(args, cwd=REPO, env=None, timeout=900) -> subprocess.CompletedProcess:
+    """`python SCRIPT ARGS` (`args[0]` a script path, relative to `cwd`) as `subprocess.run(..., capture_output=True)`
+    does it: its own process, exit status, stdout and stderr; but forked from this test process, whose torch,
+    Lightning and Hydra are imported already (5 of the 6 seconds a fresh interpreter takes for a tiny training).
+    Launchers that start interpreters of their own (joblib, submitit, DDP) still do. Where this process runs torch
+    on several threads a fork is not safe: then it is a plain subprocess. Two tests keep a fresh interpreter on
+    purpose (test_train.py's CLI test, test_faults.py's SIGTERM), so train.py's own imports stay checked."""
+    import torch
+
+    env = {**os.environ, **(env or {})}
+    if torch.get_num_threads() > 1:
+        return subprocess.run([sys.executable, *map(str, args)], cwd=cwd, env=env, capture_output=True, text=True,
+                              timeout=timeout)
+    script = str(Path(cwd, args[0]))
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # Python 3.12+: forking a process with threads
+            pid = os.fork()
+        if pid == 0:  # the child: runs the script as __main__ and never returns into pytest
+            code = 1
+            try:
+                os.dup2(out.fileno(), 1)
+                os.dup2(err.fileno(), 2)
+                sys.stdout, sys.stderr = open(1, "w", closefd=False), open(2, "w", closefd=False)
+                sys.stdin = open(os.devnull)
+                os.chdir(cwd)
+                os.environ.clear()
+                os.environ.update(env)
+                sys.argv = [script, *map(str, args[1:])]
+                sys.path[0:0] = [str(Path(script).parent)]
+                atexit._clear()  # pytest's exit handlers are not the script's
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a fresh interpreter's handlers
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                import logging
+
+                from hydra.core.global_hydra import GlobalHydra
+
+                GlobalHydra.instance().clear()
+                root = logging.getLogger()
+                for h in root.handlers[:]:  # pytest's capture handlers: a fresh interpreter has none
+                    root.removeHandler(h)
+                runpy.run_path(script, run_name="__main__")
+                code = 0
+            except SystemExit as e:
+                if isinstance(e.code, str):
+                    print(e.code, file=sys.stderr)
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+            except BaseException:
+                traceback.print_exc()
+            finally:
+                try:
+                    atexit._run_exitfuncs()
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                finally:
+                    os._exit(code)
+        deadline = time.monotonic() + timeout
+        while not (done := os.waitpid(pid, os.WNOHANG))[0]:
+            if time.monotonic() > deadline:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                raise subprocess.TimeoutExpired(args, timeout)
+            time.sleep(0.05)
+        out.seek(0)
+        err.seek(0)
+        return subprocess.CompletedProcess(args, os.waitstatus_to_exitcode(done[1]),
+                                           out.read().decode(errors="replace"), err.read().decode(errors="replace"))
 
 
 def pytest_collection_modifyitems(items):

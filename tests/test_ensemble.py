@@ -8,11 +8,10 @@ import pytest
 import torch
 
 import surgformer.run as training
-from surgformer.data.jigsaws import load_task
 from surgformer.data.windows import Sequences
 from surgformer.errors import ConfigError
 from surgformer.regimes import make_module
-from tests.conftest import TINY, compose_cfg
+from tests.conftest import TINY, compose_cfg, first_trial
 
 MSTCN = {"name": "mstcn", "causal": True, "stages": 2, "layers": 3, "width": 8, "dropout": 0.0}
 TASKS = {"gesture_recog": {}, "gesture_pred": {"head": "duration", "hold_prior": True},
@@ -97,7 +96,7 @@ def test_an_ensemble_streams_as_it_scores_offline(synthetic_root):
 
     torch.manual_seed(0)
     m = make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=3).eval()
-    trial = load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+    trial = first_trial(synthetic_root)
     seqs = Sequences.from_trials([trial], "psm", 10)
     s = Streamer(m)
     outs = [s.step(f) for f in trial.kinematics[: 3 * len(seqs.labels)]][::3]

@@ -14,7 +14,7 @@ from surgformer.data.windows import Sequences
 from surgformer.models import build_trial_model
 from surgformer.regimes import make_module
 from surgformer.tasks.gestures import hold
-from tests.conftest import TINY, compose_cfg
+from tests.conftest import TINY, compose_cfg, first_trial
 
 MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
           "mstcn++": {"name": "mstcn", "dual_dilated": True, "stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
@@ -86,7 +86,7 @@ def test_trials_longer_than_any_in_training_need_nothing_new():
 
 
 def _trial(synthetic_root):
-    return load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+    return first_trial(synthetic_root)
 
 
 def test_augmentation_keeps_labels_with_their_frames(synthetic_root):
@@ -143,7 +143,7 @@ def test_rate_conversion_keeps_labels_with_their_frames(synthetic_root):
 def test_synthetic_trials_have_realistic_length_and_a_phase(synthetic_root):
     from surgformer.segmental import segments
 
-    trials = load_task(synthetic_root, "Suturing", use_cache=False).trials
+    trials = load_task(synthetic_root, "Suturing").trials
     seconds = [len(t) / 30 for t in trials]
     assert 60 <= min(seconds) and max(seconds) <= 180
     for t in trials:  # what follows G6 depends on how many stitches came before: G4 three times, then G11

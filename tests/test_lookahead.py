@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from surgformer.data.jigsaws import load_task
 from surgformer.data.windows import Sequences
 from surgformer.errors import ConfigError
 from surgformer.models import build_trial_model
 from surgformer.regimes import make_module
+from tests.conftest import first_trial
 
 MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
           "long_transformer": {"N": 2, "heads": 2, "d_model": 16, "d_ff": 32, "dropout": 0.0, "window_s": 1.0},
@@ -58,7 +58,7 @@ def test_a_late_recogniser_streams_each_label_l_late(synthetic_root):
     m = make_module("gesture_recog", model={"name": "mstcn", "causal": True, "lookahead_s": 1.0,
                                             **MODELS["mstcn"]}, hz=10, arm="psm").eval()
     assert m.lookahead == 10
-    trial = load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+    trial = first_trial(synthetic_root)
     seqs = Sequences.from_trials([trial], "psm", 10)
     s = Streamer(m)
     outs = [s.step(f) for f in trial.kinematics[: 3 * len(seqs.labels)]][::3]

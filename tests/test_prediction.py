@@ -125,7 +125,7 @@ def _trial_batch(module, k, p, g):
 def test_translating_a_trial_changes_no_relative_trajectory_prediction(synthetic_root, model):
     from surgformer.data.jigsaws import load_task
 
-    trial = load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+    trial = load_task(synthetic_root, "Suturing").trials[0]
     torch.manual_seed(0)
     m = make_module("traj_pred", model=model, hz=10, arm="psm", relative=True, damped=True).eval()
     m.damping.fill_(0.7)

@@ -18,7 +18,7 @@ from surgformer.config import check_types, reuse_key, run_cli
 from surgformer.data.jigsaws import load_task
 from surgformer.errors import ConfigError
 from surgformer.sweep import find_done
-from tests.conftest import CONF, REPO, TINY, compose_cfg
+from tests.conftest import CONF, TINY, compose_cfg, run_python
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
 ONE = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
@@ -191,8 +191,7 @@ def test_a_training_run_reports_its_data_repairs(task_copy, tmp_path, caplog):
     (["model.dropuot=0.1"], "dropuot"),
 ])
 def test_train_py_says_one_line_and_exits_2(tmp_path, args, said):
-    r = subprocess.run([sys.executable, "train.py", *args, f"hydra.run.dir={tmp_path}/run"], cwd=REPO,
-                       capture_output=True, text=True)
+    r = run_python(["train.py", *args, f"hydra.run.dir={tmp_path}/run"])
     assert r.returncode == 2 and said in r.stderr and "Traceback" not in r.stderr, r.stderr[-1500:]
 
 

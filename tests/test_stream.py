@@ -36,7 +36,7 @@ def ckpts(tmp_path_factory):
 
 
 def _trial(synthetic_root):
-    return load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+    return load_task(synthetic_root, "Suturing").trials[0]
 
 
 def _offline(module, trial, hz):

@@ -2,8 +2,6 @@
 keys, regimes in one place, and the design card's depth sweep building three different Transformers."""
 
 import ast
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,7 +11,7 @@ from surgformer.config import implied_model
 from surgformer.errors import ConfigError
 from surgformer.models import MODELS, model_kwargs
 from surgformer.run import build
-from tests.conftest import CONF, REPO, TINY, compose_cfg
+from tests.conftest import CONF, REPO, TINY, compose_cfg, run_python
 
 PKG = REPO / "surgformer"
 # lower layers first: a module may import its own layer and the layers before it, never one after it
@@ -117,8 +115,7 @@ def test_a_models_own_sizes_are_what_it_builds():
 
 @pytest.mark.slow
 def test_an_unknown_model_key_exits_2_naming_it(tmp_path):
-    r = subprocess.run([sys.executable, "train.py", "+model.foo=1", f"hydra.run.dir={tmp_path}"], cwd=REPO,
-                       capture_output=True, text=True)
+    r = run_python(["train.py", "+model.foo=1", f"hydra.run.dir={tmp_path}"])
     assert r.returncode == 2 and "model.foo is not a key of model mstcn" in r.stderr
     assert not (tmp_path / "checkpoints").exists()
     with pytest.raises(ConfigError, match="model.N is not a key of model mstcn"):  # another model's key

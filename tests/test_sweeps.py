@@ -3,8 +3,6 @@
 import csv
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,7 +11,7 @@ from omegaconf import OmegaConf
 from surgformer.checkpoints import finished_runs, load_run
 from surgformer.config import job_dir, unique_dir
 from surgformer.report import Job, aggregate, collect, write_report
-from tests.conftest import REPO, compose_cfg
+from tests.conftest import REPO, compose_cfg, run_python
 
 TINY = ["data.synthetic.users=BCD", "data.synthetic.trials_per_user=2", "data.synthetic.max_seconds=6",
         "task=gesture_pred", "model=transformer", "data.features=group", "model.N=1", "trainer.max_epochs=1",
@@ -23,8 +21,7 @@ TINY = ["data.synthetic.users=BCD", "data.synthetic.trials_per_user=2", "data.sy
 
 def _sweep(tmp_path: Path, *args: str, name: str = "sweep", rc: int = 0) -> Path:
     sweep = tmp_path / name
-    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, *args, f"hydra.sweep.dir={sweep}"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    r = run_python([REPO / "train.py", "-m", *TINY, *args, f"hydra.sweep.dir={sweep}"], cwd=tmp_path)
     assert r.returncode == rc, r.stderr[-4000:]
     return sweep
 
@@ -36,9 +33,8 @@ def _records(sweep: Path) -> dict[str, dict]:
 @pytest.mark.slow
 def test_louo_multirun_report_means_equal_fold_means_and_reruns_train_nothing(tmp_path):
     sweep = tmp_path / "sweep"  # two jobs at a time, as a user runs a LOUO on two cores
-    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "sweep=louo", "model.d_ff=16,32",
-                        "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}"], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=900)
+    r = run_python([REPO / "train.py", "-m", *TINY, "sweep=louo", "model.d_ff=16,32", "hydra/launcher=joblib",
+                    "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}"], cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     _a_console_a_person_can_follow(r, sweep)
     records = _records(sweep)
@@ -170,9 +166,8 @@ def test_optuna_sweeper_runs(tmp_path):
 def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
     """Each job runs 2 DDP ranks; rank 1 must run that job in its folder, not the sweep again elsewhere (one job
     shows it: a second sweep would launch again and write a second folder)."""
-    r = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", *TINY, "cv.fold=B", "trainer.accelerator=cpu",
-                        "trainer.devices=2", "trainer.strategy=ddp"], cwd=tmp_path, capture_output=True, text=True,
-                       timeout=900)
+    r = run_python([REPO / "train.py", "-m", *TINY, "cv.fold=B", "trainer.accelerator=cpu", "trainer.devices=2",
+                    "trainer.strategy=ddp"], cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-4000:]
     assert (r.stdout + r.stderr).count("Launching 1 jobs") == 1
     (sweep,) = (tmp_path / "multirun").iterdir()

@@ -9,7 +9,7 @@ SUTURING = {0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11}
 
 
 def test_layout_is_read_by_the_same_reader(synthetic_root):
-    data = load_task(synthetic_root, "Suturing", use_cache=False)
+    data = load_task(synthetic_root, "Suturing", use_cache=False)  # parsed here, not read from the cache
     assert len(data.trials) == 40 and data.users == list("BCDEFGHI")
     assert not [i for i in data.issues if i.action != "note"] and not data.issues
     assert set(data.official_folds) == {t.name for t in data.trials}
@@ -31,7 +31,7 @@ def test_deterministic_by_seed(tmp_path):
 
 
 def test_physically_consistent(synthetic_root):
-    trial = load_task(synthetic_root, "Suturing", use_cache=False).trials[0]
+    trial = load_task(synthetic_root, "Suturing").trials[0]
     k = trial.kinematics.astype(np.float64)
     for c in range(0, 76, 19):  # each of the four manipulators
         pos, rot, vel = k[:, c:c + 3], k[:, c + 3:c + 12].reshape(-1, 3, 3), k[:, c + 12:c + 15]
@@ -49,7 +49,7 @@ def test_physically_consistent(synthetic_root):
 def test_users_differ_and_gestures_differ(synthetic_root):
     """Gesture-dependent motion and per-user style: mean tooltip speed differs between users, and the
     position a gesture goes to differs between gestures."""
-    data = load_task(synthetic_root, "Suturing", use_cache=False)
+    data = load_task(synthetic_root, "Suturing")
     speed = {u: np.mean([np.linalg.norm(t.kinematics[:, 12:15], axis=1).mean() for t in data.trials if t.user == u])
              for u in data.users}
     assert max(speed.values()) / min(speed.values()) > 1.2

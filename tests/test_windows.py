@@ -12,7 +12,7 @@ from surgformer.data.windows import Sequences, WindowSpec, holdout_split, leave_
 
 @pytest.fixture(scope="module")
 def data(synthetic_root):
-    return load_task(synthetic_root, "Suturing", use_cache=False)
+    return load_task(synthetic_root, "Suturing")
 
 
 def test_downsampling_keeps_every_third_frame(data):

@@ -192,10 +192,11 @@ def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> 
 def _parse_fast(body: bytes, n_rows: int) -> np.ndarray | None:
     """Vectorised parse; None whenever anything is off, so the slow path can say exactly what."""
     u = np.frombuffer(body, dtype=np.uint8)
-    space = (u == 32) | (u == 9) | (u == 13) | (u == 10) | (u == 11) | (u == 12)
-    starts = ~space & np.concatenate(([True], space[:-1]))
-    line_of = np.concatenate(([0], np.cumsum(u == 10)[:-1]))
-    counts = np.bincount(line_of[starts], minlength=n_rows)
+    space = (u == 32) | ((u >= 9) & (u <= 13))  # what bytes.split() splits on
+    starts = np.flatnonzero(~space & np.concatenate(([True], space[:-1])))  # where each token begins
+    # tokens per row: those starting before each newline, less those before the previous one (a cumulative sum
+    # over every byte took 2/3 of a trial's parse)
+    counts = np.diff(np.searchsorted(starts, np.flatnonzero(u == 10)), prepend=0, append=len(starts))
     if len(counts) != n_rows or (counts != N_COLS).any():
         return None
     with warnings.catch_warnings():
