@@ -274,3 +274,32 @@ def test_a_k_mode_trajectory_run_records_its_uncertainty_beside_the_baselines(tm
               "baseline/damped_velocity_gaussian/coverage@90"):
         assert k in m and k in rec["headline"]
     assert (tmp_path / "plots" / "traj_pred_modes.png").stat().st_size > 0
+
+
+def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
+    from surgformer.tasks.prediction import next_gestures
+
+    g = torch.tensor([[1, 1, 2, 2, 2, 3, 0, 0], [4, 4, 4, 5, 5, 5, 5, 5]])
+    length = torch.tensor([6, 8])
+    # by hand: the gesture after each frame's own, -1 where the row ends first (frame 6 of row 0 is padding)
+    assert next_gestures(g, length).tolist() == [[2, 2, 3, 3, 3, -1, -1, -1], [5, 5, 5, -1, -1, -1, -1, -1]]
+    small = {"name": "mstcn", "stages": 2, "layers": 2, "width": 8, "dropout": 0.0}
+    torch.manual_seed(0)
+    base = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration")
+    torch.manual_seed(0)
+    weighted = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
+                           next_weight=0.5)
+    B, T = g.shape
+    batch = {"k": torch.randn(B, T, base.n_feat), "g": g, "mask": torch.arange(T)[None] < length[:, None],
+             "length": length, "start": torch.zeros(B, dtype=torch.long)}
+    ys = weighted.trial_outputs(batch)
+    expected = 0.0
+    for y in ys:  # -log q(next) at the 8 frames with a next gesture, q: softmax over the gestures but the current
+        q = y[..., 3:].clone()
+        q[torch.arange(B)[:, None], torch.arange(T)[None], g] = float("-inf")
+        lq = q.log_softmax(-1)
+        terms = [-lq[b, t, n] for b in range(B) for t, n in enumerate(next_gestures(g, length)[b].tolist()) if n >= 0]
+        expected = expected + torch.stack(terms).mean()
+    assert torch.allclose(weighted.loss(batch), base.loss(batch) + 0.5 * expected, atol=1e-5)
+    with pytest.raises(ConfigError, match="next_weight"):
+        make_module("gesture_pred", model={"name": "transformer"}, hz=10, arm="psm", next_weight=1.0)

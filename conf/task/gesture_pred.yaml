@@ -26,6 +26,8 @@ task:
                              # gesture's by this much (0: argmax; 1 would hold always). A test-time option
                              # (surgformer.evaluate switch_margin=...); 0.95 was the best on the validation trials
                              # of Knot_Tying LOUO (docs/results.md)
+    next_weight: 0.0         # duration head: also learn at every frame which gesture comes next in the training
+                             # trial, however far off, with this weight (0: only from changes inside the horizon)
 data:
   hz: 10
   features: dipietro

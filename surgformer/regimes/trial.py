@@ -23,6 +23,7 @@ from surgformer.errors import ConfigError
 from surgformer.metrics import trajectory_errors
 from surgformer.models import build_trial_model, lookahead_samples
 from surgformer.models.ensemble import Ensemble, mean_output, mean_posterior
+from surgformer.tasks import prediction as pred
 from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
 from surgformer.tasks.prediction import ContextState, GesturePrediction, futures, gesture_context, mixture_logprobs, pad
 from surgformer.tasks.recognition import GestureRecognition
@@ -253,11 +254,16 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         hazard = torch.log(-torch.expm1(log_stay)) - log_stay + shift  # its logit, before the hold prior
         return torch.cat([hazard, mean_posterior([o[..., P:] for o in outs])], -1)
 
+    def trial_outputs(self, batch, g: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """Every stage's outputs [B,T,...] from current gestures g (default: the batch's)."""
+        g = batch["g"] if g is None else g
+        x = torch.cat([batch["k"], gesture_context(g, batch["start"], self.hz, self.n_classes)], -1)
+        return self.net(x, batch["mask"])
+
     def trial_logprobs(self, batch, g: torch.Tensor | None = None) -> list[torch.Tensor]:
         """log-probabilities [B,T,T_pred,C] of every stage, from current gestures g (default: the batch's)."""
         g = batch["g"] if g is None else g
-        x = torch.cat([batch["k"], gesture_context(g, batch["start"], self.hz, self.n_classes)], -1)
-        return [self.logprobs(y, g) for y in self.net(x, batch["mask"])]
+        return [self.logprobs(y, g) for y in self.trial_outputs(batch, g)]
 
     def logprobs(self, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         P = self.spec.pred
@@ -274,10 +280,21 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         T = batch["g"].shape[1]
         return torch.arange(T, device=batch["g"].device)[None] + self.spec.pred < batch["length"][:, None]
 
-    def loss(self, batch, logps=None):
-        logps = logps if logps is not None else self.trial_logprobs(batch)
-        target, ok = futures(batch["g"], self.spec.pred), self.scored(batch)
-        return sum(-lp.gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for lp in logps)
+    def loss(self, batch, outputs=None):
+        """The negative log-likelihood of each frame's T_pred future labels, every stage; with next_weight, plus
+        that weight times the next gesture's (every frame whose next gesture lies in the row)."""
+        g = batch["g"]
+        ys = outputs if outputs is not None else self.trial_outputs(batch)
+        target, ok = futures(g, self.spec.pred), self.scored(batch)
+        loss = sum(-self.logprobs(y, g).gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for y in ys)
+        if self.next_weight:
+            nxt = pred.next_gestures(g, batch["length"])
+            has, P = nxt >= 0, self.spec.pred
+            if has.any():
+                lq = [pred.next_logprobs(self.restrict(y[..., P:]), g) for y in ys]
+                loss = loss + self.next_weight * sum(-q.gather(-1, nxt.clamp(min=0)[..., None])[..., 0][has].mean()
+                                                     for q in lq)
+        return loss
 
     def set_test_option(self, key: str, value: str) -> None:
         value = self.TEST_TIME[key](value)
@@ -296,7 +313,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         return (p / p.sum(-1, keepdim=True)).log()
 
     def evaluate(self, batch, stage, batch_idx):
-        logps = self.trial_logprobs(batch)
+        ys = self.trial_outputs(batch)
+        logps = [self.logprobs(ys[-1], batch["g"])]
         decided = self.decide(logps[-1], batch["g"])
         labels, target = decided.argmax(-1), futures(batch["g"], self.spec.pred)
         for j, n in enumerate(batch["length"].tolist()):
@@ -304,7 +322,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             if len(t):
                 self.metrics[stage]["acc"].update((labels[j, t] == target[j, t]).float().mean(), len(t))
         self.keep_trials(stage, batch, probs=decided.exp(), raw=logps[-1].exp())
-        return self.loss(batch, logps)
+        return self.loss(batch, ys)
 
     def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C]: the

@@ -58,15 +58,30 @@ def futures(x: torch.Tensor, steps: int) -> torch.Tensor:
     return torch.stack([x[:, j + 1: j + 1 + x.shape[1] - steps] for j in range(steps)], 2)
 
 
+def next_logprobs(logits: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """The duration head's next-gesture logits [..., C] -> log q(c): the next gesture differs from the current."""
+    return logits.masked_fill(F.one_hot(current, logits.shape[-1]).bool(), float("-inf")).log_softmax(-1)
+
+
+def next_gestures(g: torch.Tensor, length: torch.Tensor) -> torch.Tensor:
+    """[B,T] labels -> [B,T] the gesture after each frame's own, wherever it starts in the row; -1 where the row
+    (its first `length` frames) ends first."""
+    B, T = g.shape
+    t = torch.arange(T, device=g.device).expand(B, T)
+    starts = torch.where(F.pad(g[:, 1:] != g[:, :-1], (1, 0), value=False), t, T)  # a segment's first frame
+    after = F.pad(starts.flip(1).cummin(1).values.flip(1)[:, 1:], (0, 1), value=T)  # the first one after t
+    return torch.where(after < length[:, None], g.gather(1, after.clamp(max=T - 1)), -1)
+
+
 def mixture_logprobs(out: torch.Tensor, current: torch.Tensor, steps: int) -> torch.Tensor:
     """The duration-aware head: out [...,steps + C] = per-step logits that the current gesture ends at that step
     (a hazard) and the logits of the gesture that comes next. log P(g_{t+j} = c) for c = current is log S_j (the
     chance it has not ended by step j); for any other c it is log(1 - S_j) + log q(c). -> [..., steps, C]."""
-    hazard, nxt = out[..., :steps], out[..., steps:]
+    hazard = out[..., :steps]
     log_survive = F.logsigmoid(-hazard).cumsum(-1)  # [..., steps]
     log_ended = torch.log((-torch.expm1(log_survive)).clamp(min=1e-12))
-    cur = F.one_hot(current, nxt.shape[-1]).bool()
-    log_q = nxt.masked_fill(cur, float("-inf")).log_softmax(-1)  # the next gesture differs from the current
+    cur = F.one_hot(current, out.shape[-1] - steps).bool()
+    log_q = next_logprobs(out[..., steps:], current)
     mix = log_ended[..., None] + log_q[..., None, :]
     return torch.where(cur[..., None, :], log_survive[..., None].expand_as(mix), mix)
 
@@ -76,18 +91,25 @@ class GesturePrediction(GestureTask):
     are ground truth here (the paper's row); the cascade feeds the recogniser's estimates. `head`: classifier
     (each future step's gesture; the paper's) or duration (per future step the chance the current gesture has
     ended, and which gesture comes next; whole-trial models); `hold_prior`: start from "the current gesture
-    goes on"; `switch_margin`: predict a change only where the model is that much surer of it (test time)."""
+    goes on"; `switch_margin`: predict a change only where the model is that much surer of it (test time);
+    `next_weight`: the duration head's next-gesture distribution also learns, at every frame, the gesture that
+    comes next in the training trial, however far off (0: only from the changes inside the horizon)."""
 
     NAME = "gesture_pred"
     STREAM_INPUTS = ("gesture",)
 
-    def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0, **kw):
+    def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0,
+                 next_weight: float = 0.0, **kw):
         if head not in HEADS:
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
         if not 0.0 <= switch_margin < 1.0:
             raise ConfigError(f"task.options.switch_margin must be in [0, 1), got {switch_margin}")
-        self.head, self.switch_margin = head, float(switch_margin)
-        super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, **kw)
+        if next_weight < 0 or (next_weight and head != "duration"):
+            raise ConfigError(f"task.options.next_weight (got {next_weight}) is a weight >= 0 of the duration "
+                              "head's next-gesture loss: it needs a whole-trial model with head=duration")
+        self.head, self.switch_margin, self.next_weight = head, float(switch_margin), float(next_weight)
+        super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, next_weight=next_weight,
+                         **kw)
         self.hparams["head"] = head  # what was built (a regime resolves "auto"), not what was asked
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
         # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
