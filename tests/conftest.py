@@ -142,6 +142,10 @@ def run_python(args, cwd=REPO, env=None, timeout=900) -> subprocess.CompletedPro
                 root = logging.getLogger()
                 for h in root.handlers[:]:  # pytest's capture handlers: a fresh interpreter has none
                     root.removeHandler(h)
+                for lg in [root, *logging.Logger.manager.loggerDict.values()]:  # libraries' own console handlers
+                    for h in getattr(lg, "handlers", []):  # (Lightning's), made on import: onto the new stderr
+                        if type(h) is logging.StreamHandler:
+                            h.setStream(sys.stderr)
                 runpy.run_path(script, run_name="__main__")
                 code = 0
             except SystemExit as e:
