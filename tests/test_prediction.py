@@ -277,7 +277,7 @@ def test_a_k_mode_trajectory_run_records_its_uncertainty_beside_the_baselines(tm
 
 
 def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
-    from surgformer.tasks.prediction import next_gestures
+    from surgformer.regimes.trial import next_gestures
 
     g = torch.tensor([[1, 1, 2, 2, 2, 3, 0, 0], [4, 4, 4, 5, 5, 5, 5, 5]])
     length = torch.tensor([6, 8])
@@ -302,4 +302,8 @@ def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
         expected = expected + torch.stack(terms).mean()
     assert torch.allclose(weighted.loss(batch), base.loss(batch) + 0.5 * expected, atol=1e-5)
     with pytest.raises(ConfigError, match="next_weight"):
-        make_module("gesture_pred", model={"name": "transformer"}, hz=10, arm="psm", next_weight=1.0)
+        make_module("gesture_pred", model=small, hz=10, arm="psm", head="duration", next_weight=-1.0)
+    # the task's default (1) on a model without the duration head: nothing to train, left off, not an error
+    window = make_module("gesture_pred", model={"name": "transformer"}, hz=10, arm="psm", next_weight=1.0)
+    classifier = make_module("gesture_pred", model=small, hz=10, arm="psm", head="classifier", next_weight=1.0)
+    assert window.next_weight == classifier.next_weight == 0.0 and weighted.next_weight == 0.5

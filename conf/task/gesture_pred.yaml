@@ -26,8 +26,10 @@ task:
                              # gesture's by this much (0: argmax; 1 would hold always). A test-time option
                              # (surgformer.evaluate switch_margin=...); 0.95 was the best on the validation trials
                              # of Knot_Tying LOUO (docs/results.md)
-    next_weight: 0.0         # duration head: also learn at every frame which gesture comes next in the training
-                             # trial, however far off, with this weight (0: only from changes inside the horizon)
+    next_weight: 1.0         # duration head: also learn at every frame which gesture comes next in the training
+                             # trial, however far off, with this weight (0: only from changes inside the horizon,
+                             # the default before 2026-12-16); 1 was chosen on Knot_Tying LOUO's validation trials
+                             # (next gesture +13.3 points, all-steps accuracy a tie; docs/results.md)
 data:
   hz: 10
   features: dipietro

@@ -25,7 +25,7 @@ from surgformer.models import build_trial_model, lookahead_samples
 from surgformer.models.ensemble import Ensemble, mean_output, mean_posterior
 from surgformer.tasks import prediction as pred
 from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
-from surgformer.tasks.prediction import ContextState, GesturePrediction, futures, gesture_context, mixture_logprobs, pad
+from surgformer.tasks.prediction import ContextState, GesturePrediction, futures, gesture_context, mixture_logprobs
 from surgformer.tasks.recognition import GestureRecognition
 from surgformer.tasks.trajectory import TrajectoryPrediction, diff
 
@@ -225,6 +225,24 @@ class TrialRecognition(TrialRegime, GestureRecognition):
         return {"gesture": int(probs.argmax()), "probs": probs.numpy()}
 
 
+def pad(rows: list[np.ndarray], value: int) -> torch.Tensor:
+    """Label arrays of different lengths -> [B, longest] int64, padded with `value`."""
+    out = torch.full((len(rows), max(len(r) for r in rows)), value, dtype=torch.long)
+    for j, r in enumerate(rows):
+        out[j, : len(r)] = torch.from_numpy(np.asarray(r, dtype=np.int64))
+    return out
+
+
+def next_gestures(g: torch.Tensor, length: torch.Tensor) -> torch.Tensor:
+    """[B,T] labels -> [B,T] the gesture after each frame's own, wherever it starts in the row; -1 where the row
+    (its first `length` frames) ends first."""
+    B, T = g.shape
+    t = torch.arange(T, device=g.device).expand(B, T)
+    starts = torch.where(F.pad(g[:, 1:] != g[:, :-1], (1, 0), value=False), t, T)  # a segment's first frame
+    after = F.pad(starts.flip(1).cummin(1).values.flip(1)[:, 1:], (0, 1), value=T)  # the first one after t
+    return torch.where(after < length[:, None], g.gather(1, after.clamp(max=T - 1)), -1)
+
+
 class TrialPrediction(TrialRegime, GesturePrediction):
     """At every frame t, from the kinematics and the gestures of the trial so far (with how long the current
     one has lasted, the one before it and the trial's progress), G[t+1..t+T_pred]; `head=auto` is the duration
@@ -288,7 +306,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         target, ok = futures(g, self.spec.pred), self.scored(batch)
         loss = sum(-self.logprobs(y, g).gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for y in ys)
         if self.next_weight:
-            nxt = pred.next_gestures(g, batch["length"])
+            nxt = next_gestures(g, batch["length"])
             has, P = nxt >= 0, self.spec.pred
             if has.any():
                 lq = [pred.next_logprobs(self.restrict(y[..., P:]), g) for y in ys]

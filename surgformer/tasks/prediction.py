@@ -6,6 +6,8 @@ surgformer/regimes/window.py and trial.py."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -15,6 +17,7 @@ from surgformer import forecasts, plots, segmental
 from surgformer.errors import ConfigError
 from surgformer.tasks.gestures import GestureTask
 
+log = logging.getLogger("surgformer")
 HEADS = ("auto", "classifier", "duration")  # auto: the regime's (duration for whole-trial models)
 TIME_CAP_S = 10  # time to change is scored up to this many seconds (a longer gesture counts as 10 s)
 
@@ -63,16 +66,6 @@ def next_logprobs(logits: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
     return logits.masked_fill(F.one_hot(current, logits.shape[-1]).bool(), float("-inf")).log_softmax(-1)
 
 
-def next_gestures(g: torch.Tensor, length: torch.Tensor) -> torch.Tensor:
-    """[B,T] labels -> [B,T] the gesture after each frame's own, wherever it starts in the row; -1 where the row
-    (its first `length` frames) ends first."""
-    B, T = g.shape
-    t = torch.arange(T, device=g.device).expand(B, T)
-    starts = torch.where(F.pad(g[:, 1:] != g[:, :-1], (1, 0), value=False), t, T)  # a segment's first frame
-    after = F.pad(starts.flip(1).cummin(1).values.flip(1)[:, 1:], (0, 1), value=T)  # the first one after t
-    return torch.where(after < length[:, None], g.gather(1, after.clamp(max=T - 1)), -1)
-
-
 def mixture_logprobs(out: torch.Tensor, current: torch.Tensor, steps: int) -> torch.Tensor:
     """The duration-aware head: out [...,steps + C] = per-step logits that the current gesture ends at that step
     (a hazard) and the logits of the gesture that comes next. log P(g_{t+j} = c) for c = current is log S_j (the
@@ -104,9 +97,11 @@ class GesturePrediction(GestureTask):
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
         if not 0.0 <= switch_margin < 1.0:
             raise ConfigError(f"task.options.switch_margin must be in [0, 1), got {switch_margin}")
-        if next_weight < 0 or (next_weight and head != "duration"):
-            raise ConfigError(f"task.options.next_weight (got {next_weight}) is a weight >= 0 of the duration "
-                              "head's next-gesture loss: it needs a whole-trial model with head=duration")
+        if next_weight < 0:
+            raise ConfigError(f"task.options.next_weight must be >= 0, got {next_weight}")
+        if next_weight and head != "duration":  # the task's default: a classifier head has no next gesture to learn
+            log.info("task.options.next_weight left off: it trains the duration head's next gesture")
+            next_weight = 0.0
         self.head, self.switch_margin, self.next_weight = head, float(switch_margin), float(next_weight)
         super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, next_weight=next_weight,
                          **kw)
@@ -245,14 +240,6 @@ class GesturePrediction(GestureTask):
         more, fig = self.forecast_metrics(dm)
         figures["test/change_reliability"] = fig
         return {**metrics, **more}, figures
-
-
-def pad(rows: list[np.ndarray], value: int) -> torch.Tensor:
-    """Label arrays of different lengths -> [B, longest] int64, padded with `value`."""
-    out = torch.full((len(rows), max(len(r) for r in rows)), value, dtype=torch.long)
-    for j, r in enumerate(rows):
-        out[j, : len(r)] = torch.from_numpy(np.asarray(r, dtype=np.int64))
-    return out
 
 
 def elapsed(labels: np.ndarray, offsets: np.ndarray) -> np.ndarray:
