@@ -22,6 +22,7 @@ FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
 ONE = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
        "trainer.limit_train_batches=3", "trainer.limit_test_batches=2"]
 
+
 def _cli(module: str, args, capsys):
     """`python -m surgformer.<module> ARGS` in this process: (exit code, stdout, stderr)."""
     import importlib
@@ -35,8 +36,10 @@ def _cli(module: str, args, capsys):
     out = capsys.readouterr()
     return rc, out.out, out.err
 
+
 def _kin(root, task, name):
     return root / task / "kinematics" / "AllGestures" / f"{name}.txt"
+
 
 # 1 ------------------------------------------------------------------------------------------------------------
 @pytest.mark.slow
@@ -54,6 +57,7 @@ def test_a_nan_row_is_repaired_with_the_parse_cache_on_and_on_every_rerun(task_c
         assert f"labelled trials used: {len(names)}" in out
     assert len(list((tmp_path / "cache").rglob("*.npy"))) == len(names)
 
+
 # 2 ------------------------------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_data_jigsaws_without_a_root_stops_naming_data_root(tmp_path):
@@ -61,6 +65,7 @@ def test_data_jigsaws_without_a_root_stops_naming_data_root(tmp_path):
         training.train(compose_cfg("data=jigsaws", "data.task=Knot_Tying", output_dir=tmp_path))
     assert not (tmp_path / "metrics.json").exists() and not (tmp_path / "checkpoints").exists()
     # (train.py exits 2 with one line for a ConfigError: test_structure)
+
 
 # 3 ------------------------------------------------------------------------------------------------------------
 def test_a_value_beyond_float32_is_a_bad_row_and_a_bad_frame(task_copy):
@@ -81,6 +86,7 @@ def test_a_value_beyond_float32_is_a_bad_row_and_a_bad_frame(task_copy):
     with pytest.raises(FrameError, match="float32 range in column 4"):
         check_frame([float(v) for v in row])
 
+
 @pytest.mark.slow
 def test_a_training_loss_that_becomes_nan_stops_the_run(tmp_path, monkeypatch):
     build = training.build
@@ -95,6 +101,7 @@ def test_a_training_loss_that_becomes_nan_stops_the_run(tmp_path, monkeypatch):
         training.train(compose_cfg(*ONE, output_dir=tmp_path))
     assert not (tmp_path / "metrics.json").exists()
 
+
 # 4 ------------------------------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path):
@@ -108,6 +115,7 @@ def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path
         pids = {p.name.split(".")[5] for p in (job / "tb").glob("events.out.tfevents.*")}
         assert len(pids) == 1
         assert "reused_from" not in json.loads((job / "metrics.json").read_text())
+
 
 # 5 ------------------------------------------------------------------------------------------------------------
 @pytest.mark.slow
@@ -139,12 +147,14 @@ def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path, c
     assert resumed["epochs"] == expected["epochs"] == 2
     assert resumed["metrics"] == pytest.approx(expected["metrics"], abs=1e-6)
 
+
 # 6 ------------------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def pred_ckpt(tmp_path_factory):
     d = tmp_path_factory.mktemp("pred")
     training.train(compose_cfg(*ONE, "data.arm=psm", output_dir=d))
     return d / "checkpoints" / "last.ckpt"
+
 
 @pytest.mark.slow
 def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_path, capsys):
@@ -174,6 +184,7 @@ def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_
     assert strip == [row.rsplit(",", 1)[0] for row in outs["held"] if row.split(",")[1] != "60"]
     assert len(frames) > 5 and all(f % 3 == 0 for f in frames)  # the 10 Hz samples stay on the file's clock
 
+
 @pytest.mark.slow
 def test_a_replay_with_no_usable_frame_exits_non_zero(pred_ckpt, tmp_path, capsys):
     f = tmp_path / "junk.txt"
@@ -182,6 +193,7 @@ def test_a_replay_with_no_usable_frame_exits_non_zero(pred_ckpt, tmp_path, capsy
     tr.write_text("1 3 G1\n")
     rc, _, err = _cli("stream", ["--ckpt", pred_ckpt, "--replay", f, "--transcription", tr], capsys)
     assert rc == 1 and "no usable frame" in err
+
 
 # 7, 10 ---------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("override, key", [
@@ -196,11 +208,13 @@ def test_bad_config_values_fail_before_any_data_is_read(tmp_path, monkeypatch, o
     with pytest.raises(ValueError, match=key.split(".")[-1]):
         training.train(compose_cfg(*ONE, override, output_dir=tmp_path))
 
+
 @pytest.mark.slow
 def test_a_run_that_trained_no_step_records_nothing(tmp_path):
     with pytest.raises(ConfigError, match="trained no step"):
         training.train(compose_cfg(*ONE, "trainer.limit_train_batches=0", output_dir=tmp_path))
     assert not (tmp_path / "metrics.json").exists()
+
 
 # 8 ------------------------------------------------------------------------------------------------------------
 def _job(sweep, name, text):
@@ -209,6 +223,7 @@ def _job(sweep, name, text):
     (d / ".hydra" / "overrides.yaml").write_text(f"- cv.fold={name[-1]}\n")
     (d / "metrics.json").write_text(text)
     return d
+
 
 @pytest.mark.slow
 def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path, capsys):
@@ -226,6 +241,7 @@ def test_the_report_lists_corrupt_records_as_failed_and_goes_on(tmp_path, capsys
     for name in ("cv.fold=C", "cv.fold=D", "cv.fold=E"):
         assert f"{sweep / name / 'metrics.json'}" in report
 
+
 @pytest.mark.slow
 def test_the_report_refuses_a_folder_that_holds_no_sweep(tmp_path, pred_ckpt, synthetic_root, capsys):
     empty = tmp_path / "empty"
@@ -238,6 +254,7 @@ def test_the_report_refuses_a_folder_that_holds_no_sweep(tmp_path, pred_ckpt, sy
         assert sorted(p.name for p in folder.iterdir()) == before  # nothing written
     rc, _, err = _cli("report", [tmp_path / "missing"], capsys)
     assert rc == 2 and err.strip() == f"error: {tmp_path / 'missing'}: no such folder"
+
 
 # 9 ------------------------------------------------------------------------------------------------------------
 def _corrupt(kind, good, path):
@@ -252,8 +269,10 @@ def _corrupt(kind, good, path):
         ckpt["extra"] = zipfile.ZipInfo("x")  # any object that is not a tensor or plain data
         torch.save(ckpt, path)
 
+
 MESSAGES = {"empty": "empty file", "random": "not a checkpoint", "truncated": "truncated or damaged",
             "object": "holds objects other than tensors"}
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", list(MESSAGES))
@@ -277,6 +296,7 @@ def test_corrupt_checkpoints_get_one_clear_message(kind, pred_ckpt, tmp_path, ca
     err = capsys.readouterr().err
     assert MESSAGES[kind] in err and "weights_only=False" not in err
 
+
 # 11 -----------------------------------------------------------------------------------------------------------
 def test_a_skipped_trial_names_its_reason_with_one_tag(task_copy):
     root, task, names = task_copy
@@ -289,10 +309,12 @@ def test_a_skipped_trial_names_its_reason_with_one_tag(task_copy):
     (msg,) = [str(i) for i in data.issues if i.path.endswith(f"{names[0]}.txt")]
     assert msg.count("[") == 1 and msg.endswith("[skipped]") and "first at line 1" in msg
 
+
 def test_an_overlap_names_every_line_it_overlaps():
     labels, issues = parse_transcription("t.txt", "1 10 G1\n11 20 G2\n5 15 G3\n", 30)
     (issue,) = issues
     assert issue.line == 3 and "overlaps lines 1, 2 on 11 frames" in issue.message
+
 
 def test_a_binary_transcription_is_summarised():
     text = bytes(range(256)).decode("latin-1") * 4 + "\n" + "\n".join("\x00\x01\x02 junk" for _ in range(30))

@@ -298,13 +298,15 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         T = batch["g"].shape[1]
         return torch.arange(T, device=batch["g"].device)[None] + self.spec.pred < batch["length"][:, None]
 
-    def loss(self, batch, outputs=None):
+    def loss(self, batch, outputs=None, logps=None):
         """The negative log-likelihood of each frame's T_pred future labels, every stage; with next_weight, plus
-        that weight times the next gesture's (every frame whose next gesture lies in the row)."""
+        that weight times the next gesture's (every frame whose next gesture lies in the row). `outputs` / `logps`:
+        the stages' outputs and log-probabilities where the caller has them already."""
         g = batch["g"]
         ys = outputs if outputs is not None else self.trial_outputs(batch)
+        logps = logps if logps is not None else [self.logprobs(y, g) for y in ys]
         target, ok = futures(g, self.spec.pred), self.scored(batch)
-        loss = sum(-self.logprobs(y, g).gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for y in ys)
+        loss = sum(-lp.gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for lp in logps)
         if self.next_weight:
             nxt = next_gestures(g, batch["length"])
             has, P = nxt >= 0, self.spec.pred
@@ -332,7 +334,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def evaluate(self, batch, stage, batch_idx):
         ys = self.trial_outputs(batch)
-        logps = [self.logprobs(ys[-1], batch["g"])]
+        logps = [self.logprobs(y, batch["g"]) for y in ys]
         decided = self.decide(logps[-1], batch["g"])
         labels, target = decided.argmax(-1), futures(batch["g"], self.spec.pred)
         for j, n in enumerate(batch["length"].tolist()):
@@ -340,7 +342,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             if len(t):
                 self.metrics[stage]["acc"].update((labels[j, t] == target[j, t]).float().mean(), len(t))
         self.keep_trials(stage, batch, probs=decided.exp(), raw=logps[-1].exp())
-        return self.loss(batch, ys)
+        return self.loss(batch, ys, logps)
 
     def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C]: the
