@@ -102,8 +102,10 @@ def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
 
 def forecasts(labels: np.ndarray, kin: np.ndarray, pipe: Pipeline) -> list[dict]:
     """Per frame the predictor samples: the current gesture (the recogniser's label), the first predicted gesture
-    that differs from it and when (seconds), and with a trajectory model the tooltips' positions at the horizon:
-    the stream's pipeline, fed these labels instead of a streaming recogniser."""
+    that differs from it and when (seconds), the gesture after the current one however far off and the seconds
+    until the current one ends (a duration head; the latter with task.options.remaining_weight), and with a
+    trajectory model the tooltips' positions at the horizon: the stream's pipeline, fed these labels instead of
+    a streaming recogniser."""
     pipe.reset()
     rows = []
     for t, frame in enumerate(kin):
@@ -113,7 +115,9 @@ def forecasts(labels: np.ndarray, kin: np.ndarray, pipe: Pipeline) -> list[dict]
             continue
         row = {"frame": t + 1, "current": f"G{labels[t]}",
                "next": "" if p["next_gesture"] is None else f"G{p['next_gesture']}",
-               "change_in_s": "" if p["change_in_s"] is None else p["change_in_s"]}
+               "change_in_s": "" if p["change_in_s"] is None else p["change_in_s"],
+               "after": f"G{p['gesture_after']}" if "gesture_after" in p else "",
+               "time_to_change_s": p.get("time_to_change_s", "")}
         if "trajectory" in out:
             end = out["trajectory"]["future_positions_mm"][-1] if out["trajectory"] else [""] * 6
             row |= {f"{side}_{a}_mm": v if v == "" else round(float(v), 2)

@@ -93,8 +93,8 @@ def test_forecasts_say_what_comes_next_and_when_from_past_frames_only(synthetic_
         with open(tmp_path / f"out_{name}" / "rec.forecast.csv") as f:
             out[name] = list(csv.DictReader(f))
     rows = out["orig"]
-    assert list(rows[0]) == ["frame", "current", "next", "change_in_s", *(f"{s}_{a}_mm" for s in ("left", "right")
-                                                                          for a in "xyz")]
+    assert list(rows[0]) == ["frame", "current", "next", "change_in_s", "after", "time_to_change_s",
+                             *(f"{s}_{a}_mm" for s in ("left", "right") for a in "xyz")]
     frames = [int(r["frame"]) for r in rows]
     assert frames == sorted(frames) and frames[-1] <= 240 and len(frames) > 30
     true = parse_transcription("rec", (tmp_path / "out_orig" / "rec.txt").read_text(), 240)[0]
@@ -104,6 +104,7 @@ def test_forecasts_say_what_comes_next_and_when_from_past_frames_only(synthetic_
             assert r["next"] != r["current"] and 0 < float(r["change_in_s"]) <= 1.0  # within the 1 s horizon
         else:
             assert r["change_in_s"] == ""
+        assert r["after"] == r["time_to_change_s"] == ""  # a window model has no duration head
     assert {r["frame"] for r in rows if r["left_x_mm"] != ""}  # trajectories came out
     # no forecast made at a frame before 150 reads the frames after it
     before = [r for r in out["orig"] if int(r["frame"]) <= 150]

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import torch
 
+from surgformer import forecasts
 from surgformer.data.windows import Sequences, Split, WindowSpec
 from surgformer.errors import ConfigError
 from surgformer.metrics import trajectory_errors
 from surgformer.regimes import make_module
-from surgformer.tasks.prediction import ContextState, elapsed, gesture_context, mixture_logprobs
+from surgformer.tasks.prediction import ContextState, gesture_context, mixture_logprobs
 from surgformer.tasks.trajectory import baseline_paths, damped_sum, fit_damping
 
 
@@ -77,7 +78,7 @@ def test_gesture_baselines_equal_their_definitions():
     last = labels[starts + 2]
     fut = labels[starts[:, None] + 3 + np.arange(3)]
     assert b["baseline/previous_gesture/acc"] == pytest.approx((fut == last[:, None]).mean())
-    since = elapsed(labels, dm.seqs.offsets)[starts + 2]
+    since = forecasts.segments_of(labels, dm.seqs.offsets)[0][starts + 2]
     want = np.where(since[:, None] + 1 + np.arange(1, 4) > mean_dur[last][:, None], nxt[last][:, None],
                     last[:, None])
     assert b["baseline/grammar/acc"] == pytest.approx((want == fut).mean())
@@ -186,18 +187,22 @@ def test_auto_head_is_the_duration_head_for_whole_trial_models_and_the_classifie
         make_module("gesture_pred", model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="duration")
 
 
-def test_forecast_baselines_read_the_training_users_only_and_score_by_hand():
-    """The survival and grammar baselines fitted on the training trial (G1 lasts 3 samples there) and scored on
-    a test trial of another user (G1 lasts 5): hand-computed (surgformer/forecasts.py has the definitions)."""
-    train, test = np.array([1, 1, 1, 2, 2] * 2), np.array([1] * 5 + [2] * 5)
-    labels = np.r_[train, test]
+def two_user_dm():
+    """A training trial of user B (G1 lasts 3 samples, then G2 2, twice) and a test trial of user C (G1 5, G2 5),
+    3-sample windows with a 3-sample horizon, 10 Hz."""
+    labels = np.r_[np.array([1, 1, 1, 2, 2] * 2), np.array([1] * 5 + [2] * 5)]
     seqs = Sequences(feats=np.zeros((20, 1), np.float32), pos=np.zeros((20, 6), np.float32), labels=labels,
                      offsets=np.array([0, 10, 20]), names=["T_B001", "T_C001"], users=["B", "C"], numbers=[1, 1])
     spec = WindowSpec(0, 3, 3)
     split = Split(seqs.starts(spec.span, [0]), np.zeros(0, int), seqs.starts(spec.span, [1]), "B / C")
-    dm = SimpleNamespace(seqs=seqs, spec=spec, split=split, trial_split=SimpleNamespace(train=[0], val=[], test=[1]),
-                         split_frames=lambda part: seqs.covered(getattr(split, part), spec.span))
-    b = make_module("gesture_pred", model={}, hz=10, t_obs=0.3, t_pred=0.3).baselines(dm)
+    return SimpleNamespace(seqs=seqs, spec=spec, split=split, trial_split=SimpleNamespace(train=[0], val=[], test=[1]),
+                           split_frames=lambda part: seqs.covered(getattr(split, part), spec.span))
+
+
+def test_forecast_baselines_read_the_training_users_only_and_score_by_hand():
+    """The survival and grammar baselines fitted on the training trial (G1 lasts 3 samples there) and scored on
+    a test trial of another user (G1 lasts 5): hand-computed (surgformer/forecasts.py has the definitions)."""
+    b = make_module("gesture_pred", model={}, hz=10, t_obs=0.3, t_pred=0.3).baselines(two_user_dm())
     # last observed samples t = 2..6 of the test trial; remaining 3 2 1 5 4; the training users' G1 and G2
     # remain 1 1 1 2 1 (G1 at 3 and 4 samples outlasts every training G1: ends at the next sample)
     assert b["baseline/survival/time_to_change/mae_s"] == pytest.approx((2 + 1 + 0 + 3 + 3) / 5 / 10)
@@ -282,7 +287,10 @@ def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
     g = torch.tensor([[1, 1, 2, 2, 2, 3, 0, 0], [4, 4, 4, 5, 5, 5, 5, 5]])
     length = torch.tensor([6, 8])
     # by hand: the gesture after each frame's own, -1 where the row ends first (frame 6 of row 0 is padding)
-    assert next_gestures(g, length).tolist() == [[2, 2, 3, 3, 3, -1, -1, -1], [5, 5, 5, -1, -1, -1, -1, -1]]
+    nxt, remaining = next_gestures(g, length)
+    assert nxt.tolist() == [[2, 2, 3, 3, 3, -1, -1, -1], [5, 5, 5, -1, -1, -1, -1, -1]]
+    # samples until the next gesture starts, to the row's end for its last segment (as forecasts.segments_of)
+    assert remaining.tolist() == [[2, 1, 3, 2, 1, 1, 0, -1], [3, 2, 1, 5, 4, 3, 2, 1]]
     small = {"name": "mstcn", "stages": 2, "layers": 2, "width": 8, "dropout": 0.0}
     torch.manual_seed(0)
     base = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration")
@@ -298,7 +306,7 @@ def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
         q = y[..., 3:].clone()
         q[torch.arange(B)[:, None], torch.arange(T)[None], g] = float("-inf")
         lq = q.log_softmax(-1)
-        terms = [-lq[b, t, n] for b in range(B) for t, n in enumerate(next_gestures(g, length)[b].tolist()) if n >= 0]
+        terms = [-lq[b, t, n] for b in range(B) for t, n in enumerate(nxt[b].tolist()) if n >= 0]
         expected = expected + torch.stack(terms).mean()
     assert torch.allclose(weighted.loss(batch), base.loss(batch) + 0.5 * expected, atol=1e-5)
     with pytest.raises(ConfigError, match="next_weight"):
@@ -307,3 +315,51 @@ def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
     window = make_module("gesture_pred", model={"name": "transformer"}, hz=10, arm="psm", next_weight=1.0)
     classifier = make_module("gesture_pred", model=small, hz=10, arm="psm", head="classifier", next_weight=1.0)
     assert window.next_weight == classifier.next_weight == 0.0 and weighted.next_weight == 0.5
+
+
+def test_remaining_weight_learns_the_time_to_change_and_the_forecast_metrics_use_it():
+    """task.options.remaining_weight: one more output, seconds until the current gesture ends; the loss adds W
+    times its absolute error (capped at 10 s) over the real frames, the forecast metrics and the stream read it."""
+    from surgformer.tasks.prediction import TIME_CAP_S
+
+    g = torch.tensor([[1] * 150 + [2] * 10, [4, 4, 5, 5, 5] + [0] * 155])
+    length = torch.tensor([160, 5])
+    small = {"name": "mstcn", "stages": 2, "layers": 2, "width": 8, "dropout": 0.0}
+    torch.manual_seed(0)
+    m = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
+                    next_weight=0.0, remaining_weight=0.5)
+    P, C = 3, m.n_classes
+    B, T = g.shape
+    batch = {"k": torch.randn(B, T, m.n_feat), "g": g, "mask": torch.arange(T)[None] < length[:, None],
+             "length": length, "start": torch.zeros(B, dtype=torch.long)}
+    ys = m.trial_outputs(batch)
+    assert ys[-1].shape == (B, T, P + C + 1)
+    # by hand, in seconds: row 0's G1 ends after 150 samples (15 s, capped at 10), then G2 runs to the row's end
+    true = torch.zeros(B, T)
+    true[0, :150] = torch.minimum(150 - torch.arange(150.0), torch.tensor(TIME_CAP_S * 10.0)) / 10
+    true[0, 150:] = (160 - torch.arange(150.0, 160)) / 10
+    true[1, :5] = torch.tensor([2, 1, 3, 2, 1]) / 10
+    expected = sum((4 * torch.nn.functional.softplus(y[..., P + C]) - true).abs()[batch["mask"]].mean() for y in ys)
+    loss = m.loss(batch)
+    m.remaining_weight = 0.0  # the same outputs without the remaining term
+    assert torch.allclose(loss, m.loss(batch, ys) + 0.5 * expected, atol=1e-5)
+    m.remaining_weight = 0.5
+    # the stream names the gesture after the current one and the head's time to change, frame by frame
+    m.eval()
+    with torch.no_grad():
+        y = m.trial_outputs(batch)[-1][0, 40]
+        out = m.stream_output(y[None], {"g": [1]})
+    q = y[P: P + C].clone()
+    q[1] = float("-inf")
+    assert out["gesture_after"] == int(q.argmax()) != 1
+    assert out["time_to_change_s"] == pytest.approx(float(4 * torch.nn.functional.softplus(y[P + C])), abs=1e-3)
+    # time to change is the head's (clipped to [1, cap] samples) where it has one, the survival curve where NaN
+    dm = two_user_dm()
+    w = m.test_windows(dm)  # test windows end at t = 2..6; remaining 3 2 1 5 4 samples
+    probs = np.zeros((5, P, C))
+    probs[np.arange(5), :, w["current"]] = 1.0  # certain the gesture goes on over the horizon
+    head = np.array([3.0, 0.2, 1.0, 100.0, 4.0])  # exact, below one sample, exact, past the cap, exact
+    scores, _ = m.forecast_scores(dm, w, probs, probs, head)
+    assert scores["test/time_to_change/mae_s"] == pytest.approx((0 + 1 + 0 + 95 + 0) / 5 / 10)
+    survival, _ = m.forecast_scores(dm, w, probs, probs, np.full(5, np.nan))
+    assert survival["test/time_to_change/mae_s"] != scores["test/time_to_change/mae_s"]

@@ -30,6 +30,10 @@ task:
                              # trial, however far off, with this weight (0: only from changes inside the horizon,
                              # the default before 2026-12-16); 1 was chosen on Knot_Tying LOUO's validation trials
                              # (next gesture +13.3 points, all-steps accuracy a tie; docs/results.md)
+    remaining_weight: 0.0    # duration head: one more output, the seconds until the current gesture ends (capped at
+                             # 10 s), learnt at every frame by its absolute error with this weight; the time to
+                             # change is then read from it (0: from the survival curve, beyond the horizon the
+                             # training users' mean)
 data:
   hz: 10
   features: dipietro

@@ -233,14 +233,16 @@ def pad(rows: list[np.ndarray], value: int) -> torch.Tensor:
     return out
 
 
-def next_gestures(g: torch.Tensor, length: torch.Tensor) -> torch.Tensor:
-    """[B,T] labels -> [B,T] the gesture after each frame's own, wherever it starts in the row; -1 where the row
-    (its first `length` frames) ends first."""
+def next_gestures(g: torch.Tensor, length: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """[B,T] labels -> [B,T] the gesture after each frame's own, wherever it starts in the row (-1 where the row,
+    its first `length` frames, ends first), and [B,T] the samples until it starts (to the row's end for its
+    last segment, as forecasts.segments_of counts them)."""
     B, T = g.shape
     t = torch.arange(T, device=g.device).expand(B, T)
     starts = torch.where(F.pad(g[:, 1:] != g[:, :-1], (1, 0), value=False), t, T)  # a segment's first frame
     after = F.pad(starts.flip(1).cummin(1).values.flip(1)[:, 1:], (0, 1), value=T)  # the first one after t
-    return torch.where(after < length[:, None], g.gather(1, after.clamp(max=T - 1)), -1)
+    nxt = torch.where(after < length[:, None], g.gather(1, after.clamp(max=T - 1)), -1)
+    return nxt, torch.minimum(after, length[:, None]) - t
 
 
 class TrialPrediction(TrialRegime, GesturePrediction):
@@ -257,7 +259,13 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def trial_dims(self):
         P, C = self.spec.pred, self.n_classes
-        return self.n_feat + 2 * C + 2, (P + C if self.head == "duration" else P * C)
+        return self.n_feat + 2 * C + 2, (P + C + bool(self.remaining_weight) if self.head == "duration" else P * C)
+
+    def remaining_s(self, y: torch.Tensor) -> torch.Tensor | None:
+        """The remaining head's seconds until the current gesture ends [...] (None without one): softplus x 4
+        starts near the training users' mean (~2.8 s) and stays positive."""
+        P, C = self.spec.pred, self.n_classes
+        return 4 * F.softplus(y[..., P + C]) if self.remaining_weight else None
 
     def make_metrics(self):
         return {"acc": MeanMetric()}
@@ -270,7 +278,9 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         log_s = torch.logsumexp(F.logsigmoid(-h).cumsum(-1), 0) - math.log(len(outs))  # mean survival, log
         log_stay = (log_s - F.pad(log_s[..., :-1], (1, 0))).clamp(max=-1e-7)  # log(1 - hazard) of each step
         hazard = torch.log(-torch.expm1(log_stay)) - log_stay + shift  # its logit, before the hold prior
-        return torch.cat([hazard, mean_posterior([o[..., P:] for o in outs])], -1)
+        C = self.n_classes  # and the remaining head's outputs (if any), averaged
+        rest = [torch.stack([o[..., P + C:] for o in outs]).mean(0)]
+        return torch.cat([hazard, mean_posterior([o[..., P: P + C] for o in outs]), *rest], -1)
 
     def trial_outputs(self, batch, g: torch.Tensor | None = None) -> list[torch.Tensor]:
         """Every stage's outputs [B,T,...] from current gestures g (default: the batch's)."""
@@ -287,7 +297,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         P = self.spec.pred
         if self.head == "duration":  # hold_prior: a learned offset that makes "the gesture goes on" the start
             hazard = y[..., :P] if self.hold is None else y[..., :P] - self.hold
-            return mixture_logprobs(torch.cat([hazard, self.restrict(y[..., P:])], -1), g, P)
+            return mixture_logprobs(torch.cat([hazard, self.restrict(y[..., P: P + self.n_classes])], -1), g, P)
         logits = self.restrict(y.unflatten(-1, (P, self.n_classes)))
         if self.hold is not None:
             logits = logits + self.hold * self.onehot(g)[..., None, :]
@@ -300,20 +310,25 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def loss(self, batch, outputs=None, logps=None):
         """The negative log-likelihood of each frame's T_pred future labels, every stage; with next_weight, plus
-        that weight times the next gesture's (every frame whose next gesture lies in the row). `outputs` / `logps`:
-        the stages' outputs and log-probabilities where the caller has them already."""
+        that weight times the next gesture's (every frame whose next gesture lies in the row); with
+        remaining_weight, plus that weight times the absolute error (s) of the time until the current gesture
+        ends, capped (every real frame; with data.crop_s a crop's last segment counts to the crop's end).
+        `outputs` / `logps`: the stages' outputs and log-probabilities where the caller has them already."""
         g = batch["g"]
         ys = outputs if outputs is not None else self.trial_outputs(batch)
         logps = logps if logps is not None else [self.logprobs(y, g) for y in ys]
         target, ok = futures(g, self.spec.pred), self.scored(batch)
         loss = sum(-lp.gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for lp in logps)
-        if self.next_weight:
-            nxt = next_gestures(g, batch["length"])
-            has, P = nxt >= 0, self.spec.pred
-            if has.any():
-                lq = [pred.next_logprobs(self.restrict(y[..., P:]), g) for y in ys]
-                loss = loss + self.next_weight * sum(-q.gather(-1, nxt.clamp(min=0)[..., None])[..., 0][has].mean()
-                                                     for q in lq)
+        nxt, remaining = next_gestures(g, batch["length"])
+        has, P, C = nxt >= 0, self.spec.pred, self.n_classes
+        if self.next_weight and has.any():
+            lq = [pred.next_logprobs(self.restrict(y[..., P: P + C]), g) for y in ys]
+            loss = loss + self.next_weight * sum(-q.gather(-1, nxt.clamp(min=0)[..., None])[..., 0][has].mean()
+                                                 for q in lq)
+        if self.remaining_weight:
+            true_s = remaining.clamp(max=pred.TIME_CAP_S * self.hz) / self.hz
+            loss = loss + self.remaining_weight * sum((self.remaining_s(y) - true_s).abs()[batch["mask"]].mean()
+                                                      for y in ys)
         return loss
 
     def set_test_option(self, key: str, value: str) -> None:
@@ -341,16 +356,22 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             t = self.trial_windows(n)
             if len(t):
                 self.metrics[stage]["acc"].update((labels[j, t] == target[j, t]).float().mean(), len(t))
-        self.keep_trials(stage, batch, probs=decided.exp(), raw=logps[-1].exp())
+        self.keep_trials(stage, batch, probs=decided.exp(), raw=logps[-1].exp(), remaining=self.remaining(ys[-1]))
         return self.loss(batch, ys, logps)
 
-    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C]: the
-        ones its labels are read from (after switch_margin) and the model's own."""
+    def remaining(self, y: torch.Tensor) -> torch.Tensor:
+        """[B,T] predicted samples until the current gesture ends (NaN without the remaining head)."""
+        r = self.remaining_s(y)
+        return torch.full(y.shape[:-1], float("nan")) if r is None else r * self.hz
+
+    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The tested windows' starts (global sample index), their forecast distributions [N, T_pred, C] (the
+        ones its labels are read from, after switch_margin, and the model's own) and predicted samples until
+        the current gesture ends [N] (NaN without the remaining head)."""
         rows = [(i, v, self.trial_windows(len(v["probs"]))) for i, v in sorted(self.test_outputs().items())]
         back = self.spec.past + self.spec.obs - 1  # a window's start, from its last observed sample
         starts = np.concatenate([dm.seqs.offsets[i] + t - back for i, _, t in rows])
-        return (starts, *(np.concatenate([v[k][t] for _, v, t in rows]) for k in ("probs", "raw")))
+        return (starts, *(np.concatenate([v[k][t] for _, v, t in rows]) for k in ("probs", "raw", "remaining")))
 
     def trial_labels(self, dm):
         out = {}
@@ -375,15 +396,17 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     @torch.no_grad()
     def forecast_windows(self, dm, current: dict[int, np.ndarray] | None = None):
         """forecast()'s labels per trial, and the forecast windows' starts (global sample index) with their
-        distributions [N, T_pred, C] (after switch_margin, and the model's own), as window_probs gives them."""
+        distributions [N, T_pred, C] (after switch_margin, and the model's own) and remaining samples [N], as
+        window_probs gives them."""
         P, obs, none = self.spec.pred, self.spec.obs, segmental.NONE
         out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), none) for i in dm.trial_split.test}
-        starts, decided, raw = [], [], []
+        starts, decided, raw, remaining = [], [], [], []
         back = self.spec.past + obs - 1  # a window's start, from its last observed sample
         for batch in dm.test_dataloader():
             g = batch["g"] if current is None else pad([current[int(tr)] for tr in batch["trial"]], none)
-            logp = self.trial_logprobs(batch, g.clamp(min=0))[-1]
-            probs = self.decide(logp, g.clamp(min=0)).exp()
+            y = self.trial_outputs(batch, g.clamp(min=0))[-1]
+            logp = self.logprobs(y, g.clamp(min=0))
+            probs, left = self.decide(logp, g.clamp(min=0)).exp(), self.remaining(y)
             labels = probs.argmax(-1).numpy()
             for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
                 known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs  # window all estimated
@@ -393,7 +416,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
                 starts.append(dm.seqs.offsets[tr] + t - back)
                 decided.append(probs[j, t].numpy())
                 raw.append(logp[j, t].exp().numpy())
-        return out, np.concatenate(starts), np.concatenate(decided), np.concatenate(raw)
+                remaining.append(left[j, t].numpy())
+        return out, *(np.concatenate(x) for x in (starts, decided, raw, remaining))
 
     def export_inputs(self, batch=2):
         return (torch.randn(batch, self.spec.obs, self.n_feat),
@@ -414,8 +438,13 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def stream_output(self, y, state):
         g = torch.tensor(state["g"])
-        lp = self.decide(self.logprobs(y, g), g)[0]
-        return {"future_gestures": lp.argmax(-1).numpy(), "probs": lp.exp().numpy()}
+        lp, P, C = self.decide(self.logprobs(y, g), g)[0], self.spec.pred, self.n_classes
+        out = {"future_gestures": lp.argmax(-1).numpy(), "probs": lp.exp().numpy()}
+        if self.head == "duration":  # what comes next however far off, and (with the remaining head) when
+            out["gesture_after"] = int(pred.next_logprobs(self.restrict(y[..., P: P + C]), g)[0].argmax())
+            if self.remaining_weight:
+                out["time_to_change_s"] = round(float(self.remaining_s(y)[0]), 3)
+        return out
 
 
 class TrialTrajectory(TrialRegime, TrajectoryPrediction):

@@ -318,7 +318,7 @@ class WindowPrediction(WindowRegime, GesturePrediction):
     @torch.no_grad()
     def forecast_windows(self, dm, current: dict[int, np.ndarray] | None = None):
         """forecast()'s labels per trial, and the forecast windows' starts with their distributions [N, T_pred, C]
-        (twice, as window_probs gives them: no test-time option changes them here)."""
+        (twice, as window_probs gives them: no test-time option changes them here) and no remaining time (NaN)."""
         P, obs = self.spec.pred, self.spec.obs
         out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), segmental.NONE)
                for i in dm.trial_split.test}
@@ -335,14 +335,15 @@ class WindowPrediction(WindowRegime, GesturePrediction):
                     starts.append(dm.seqs.offsets[tr] + t - dm.spec.past)
                     probs.append(p[j].numpy())
         probs = np.stack(probs) if probs else np.zeros((0, P, self.n_classes), dtype=np.float32)
-        return out, np.asarray(starts, dtype=np.int64), probs, probs
+        return out, np.asarray(starts, dtype=np.int64), probs, probs, np.full(len(probs), np.nan)
 
-    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C]: the
-        ones its labels are read from, and the model's own (the same here: no test-time option changes them)."""
+        ones its labels are read from, and the model's own (the same here: no test-time option changes them);
+        a window model predicts no remaining time (NaN)."""
         out = self.test_outputs()
         starts = dm.seqs.offsets[out["trial"]] + out["t"] - dm.spec.past
-        return starts, out["probs"], out["probs"]
+        return starts, out["probs"], out["probs"], np.full(len(starts), np.nan)
 
     def export_inputs(self, batch=2):
         return (torch.randn(batch, self.spec.obs, self.n_feat),

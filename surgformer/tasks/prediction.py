@@ -86,25 +86,29 @@ class GesturePrediction(GestureTask):
     ended, and which gesture comes next; whole-trial models); `hold_prior`: start from "the current gesture
     goes on"; `switch_margin`: predict a change only where the model is that much surer of it (test time);
     `next_weight`: the duration head's next-gesture distribution also learns, at every frame, the gesture that
-    comes next in the training trial, however far off (0: only from the changes inside the horizon)."""
+    comes next in the training trial, however far off (0: only from the changes inside the horizon);
+    `remaining_weight`: the duration head gains an output, the seconds until the current gesture ends (capped at
+    TIME_CAP_S), learnt at every frame with an absolute error of this weight (its median: 0 leaves it out)."""
 
     NAME = "gesture_pred"
     STREAM_INPUTS = ("gesture",)
 
     def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0,
-                 next_weight: float = 0.0, **kw):
+                 next_weight: float = 0.0, remaining_weight: float = 0.0, **kw):
         if head not in HEADS:
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
         if not 0.0 <= switch_margin < 1.0:
             raise ConfigError(f"task.options.switch_margin must be in [0, 1), got {switch_margin}")
-        if next_weight < 0:
-            raise ConfigError(f"task.options.next_weight must be >= 0, got {next_weight}")
-        if next_weight and head != "duration":  # the task's default: a classifier head has no next gesture to learn
-            log.info("task.options.next_weight left off: it trains the duration head's next gesture")
-            next_weight = 0.0
-        self.head, self.switch_margin, self.next_weight = head, float(switch_margin), float(next_weight)
-        super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, next_weight=next_weight,
-                         **kw)
+        weights = {"next_weight": next_weight, "remaining_weight": remaining_weight}
+        for key, w in weights.items():
+            if w < 0:
+                raise ConfigError(f"task.options.{key} must be >= 0, got {w}")
+            if w and head != "duration":  # the task's default: a classifier head has neither output to learn
+                log.info(f"task.options.{key} left off: it trains the duration head")
+                weights[key] = 0.0
+        self.head, self.switch_margin = head, float(switch_margin)
+        self.next_weight, self.remaining_weight = float(weights["next_weight"]), float(weights["remaining_weight"])
+        super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, **weights, **kw)
         self.hparams["head"] = head  # what was built (a regime resolves "auto"), not what was asked
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
         # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
@@ -149,10 +153,7 @@ class GesturePrediction(GestureTask):
         return nxt, self.mean_durations(durations)
 
     def mean_durations(self, durations: dict[int, np.ndarray]) -> np.ndarray:
-        mean = np.full(self.n_classes, np.inf)
-        for g, d in durations.items():
-            mean[g] = d.mean()
-        return mean
+        return np.array([durations[g].mean() if g in durations else np.inf for g in range(self.n_classes)])
 
     def test_windows(self, dm, starts: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Each test window's (or these windows') last observed sample, its current gesture, its T_pred future
@@ -198,19 +199,21 @@ class GesturePrediction(GestureTask):
 
     def forecast_metrics(self, dm) -> tuple[dict, object]:
         """The model's forecast metrics on the test windows (beside the baselines'), and its reliability diagram."""
-        starts, decided, raw = self.window_probs(dm)
-        out, points = self.forecast_scores(dm, self.test_windows(dm, starts), decided, raw)
+        starts, *forecast = self.window_probs(dm)
+        out, points = self.forecast_scores(dm, self.test_windows(dm, starts), *forecast)
         P = dm.spec.pred
         return out, plots.reliability(points, f"chance of a change within {P / self.hz:g} s "
                                               f"(ECE {out['test/change_prob/ece']:.3f})")
 
-    def forecast_scores(self, dm, w: dict, decided, raw, view: tuple | None = None) -> tuple[dict, list]:
+    def forecast_scores(self, dm, w: dict, decided, raw, remaining, view: tuple | None = None) -> tuple[dict, list]:
         """Forecast metrics of windows `w` (test_windows) from their forecast distributions [N, T_pred, C]
-        (`decided`: what labels are read from; `raw`: the model's own), and the reliability diagram's points.
-        `view` (current gestures, samples each has lasted) is what the model was fed: the truth by default, a
+        (`decided`: what labels are read from; `raw`: the model's own) and predicted samples until the current
+        gesture ends [N] (NaN: the model has no such output), and the reliability diagram's points. `view`
+        (current gestures, samples each has lasted) is what the model was fed: the truth by default, a
         recogniser's estimates in the cascade; the targets are the truth. Time to change needs a survival
-        curve: the duration head gives it (over its horizon; past it, the training users' survival curve), a
-        classifier head does not (its per-step marginals may leave and return to the current gesture)."""
+        curve or that output: the duration head gives the curve (over its horizon; past it, the training users'
+        survival curve), a classifier head does not (its per-step marginals may leave and return to the current
+        gesture)."""
         P = dm.spec.pred
         cur, since = (w["current"], w["elapsed"]) if view is None else view
         idx = np.arange(len(cur))
@@ -228,6 +231,7 @@ class GesturePrediction(GestureTask):
             tail, _ = forecasts.survival_baseline(durations, cur, since + P, cap, P)
             inside = (stay <= 0.5).any(1)
             rem = np.minimum(np.where(inside, forecasts.median_remaining(stay), P + tail), cap)
+            rem = np.where(np.isnan(remaining), rem, np.clip(remaining, 1, cap))  # the remaining head, if any
             out["test/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
             p_change = 1 - stay[:, -1]
         else:  # a lower bound: the largest per-step chance of another gesture
@@ -241,8 +245,3 @@ class GesturePrediction(GestureTask):
         figures["test/change_reliability"] = fig
         return {**metrics, **more}, figures
 
-
-def elapsed(labels: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """For every frame, how many samples earlier its gesture began (0 on a segment's first frame), within its
-    trial: uses no later frame."""
-    return forecasts.segments_of(labels, offsets)[0]
