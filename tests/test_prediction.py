@@ -246,6 +246,14 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
     before = torch.cat([batch["p"][:, :1], batch["p"][:, :-1]], 1)
     today = batch["p"][:, :, None] + one.guess(batch["p"], before) + y.unflatten(-1, (3, 6))
     assert one.trial_dims()[1] == 18 and torch.allclose(one.trial_paths(batch)[-1], today)
+    # correction_scale (test time) shrinks the learnt correction toward the damped guess: 0 is the guess itself
+    one.set_test_option("correction_scale", "0.25")
+    guess = batch["p"][:, :, None] + one.guess(batch["p"], before)
+    assert torch.allclose(one.trial_paths(batch)[-1], guess + 0.25 * y.unflatten(-1, (3, 6)))
+    one.set_test_option("correction_scale", "0")
+    assert torch.equal(one.trial_paths(batch)[-1], guess)
+    with pytest.raises(ConfigError, match="correction_scale"):
+        one.set_test_option("correction_scale", "1.5")
     k3 = make_module("traj_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, modes=3)
     assert k3.trial_dims()[1] == 3 * (3 * 6 + 1 + 3)
     paths, logw, log_sigma = k3.trial_modes(batch)[-1]

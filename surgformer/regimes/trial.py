@@ -449,7 +449,19 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
 class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     """At every frame t, from the trial so far and the future gestures, the displacement over the next T_pred
-    samples. `relative`: positions (in the kinematics too) as per-frame displacements."""
+    samples. `relative`: positions (in the kinematics too) as per-frame displacements. `correction_scale` (test
+    time): the learnt correction to the guess (damped constant velocity) times s, 1 the model's own, 0 the guess:
+    shrinking toward the baseline, s chosen on the validation trials (surgformer.evaluate ... --split val)."""
+
+    TEST_TIME = {"correction_scale": float}
+    correction_scale = 1.0
+
+    def set_test_option(self, key: str, value: str) -> None:
+        value = self.TEST_TIME[key](value)
+        if not 0.0 <= value <= 1.0:
+            raise ConfigError(f"correction_scale must be in [0, 1], got {value}")
+        self.correction_scale = value
+        self.hparams[key] = value
 
     def trial_dims(self):
         P, C, K = self.spec.pred, self.n_classes, self.modes
@@ -466,10 +478,10 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     def read_modes(self, y: torch.Tensor, base: torch.Tensor):
         """The net's output [..., d_out] and the guess [..., T_pred, 6] -> paths [..., K, T_pred, 6] (normalised),
         log weights [..., K] and log spreads [..., K, T_pred] (None for one path: K = 1 is today's model)."""
-        P, K = self.spec.pred, self.modes
+        P, K, s = self.spec.pred, self.modes, self.correction_scale
         if K == 1:
-            return (base + y.unflatten(-1, (P, 6)))[..., None, :, :], torch.zeros_like(y[..., :1]), None
-        mu = y[..., :K * P * 6].unflatten(-1, (K, P, 6))
+            return (base + s * y.unflatten(-1, (P, 6)))[..., None, :, :], torch.zeros_like(y[..., :1]), None
+        mu = s * y[..., :K * P * 6].unflatten(-1, (K, P, 6))
         logw = y[..., K * P * 6:K * P * 6 + K].log_softmax(-1)
         log_sigma = y[..., K * P * 6 + K:].unflatten(-1, (K, P)).clamp(-6.0, 3.0)
         return base[..., None, :, :] + mu, logw, log_sigma
