@@ -14,6 +14,8 @@ predictor's. Per fold, on that fold's test trials:
                change's ECE) fed ground truth and fed the recogniser's labels, each beside its baselines fed
                the same (holding the current gesture, the grammar, the survival baseline);
   trajectory   the current gestures are those labels and the future gestures the predictor's forecasts.
+               A K-mode model (task.options.modes=K) also gives best-of-K, the true endpoint's NLL and the 50/90%
+               coverage of its mixture, fed either way, beside the uncertain damped constant-velocity baselines.
 Ground-truth-fed and estimate-fed figures are computed on the same windows (those whose every observed sample
 has a recogniser estimate), each beside its trivial baseline: holding the true current gesture and holding
 the recogniser's estimate; the tooltip staying put. Each fold writes DIR/cv.fold=<user>/metrics.json; DIR/report.md
@@ -38,7 +40,7 @@ from surgformer.evaluate import apply_options, key_values, run_test
 from surgformer.files import atomic_write_text
 from surgformer.metrics import trajectory_errors
 from surgformer.tasks.gestures import hold
-from surgformer.tasks.trajectory import trivial_guesses
+from surgformer.tasks.trajectory import trivial_guesses, uncertain_baselines
 
 TRAJ = ("fde", "ade", "mae_d")
 
@@ -92,14 +94,22 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
         if traj.hz != pred.hz or traj.spec != pred.spec:
             raise ValueError("the trajectory and prediction runs must share the rate and window (data.hz, t_obs, "
                              "t_pred) for the forecasts to feed the trajectory model")
-        est_paths = traj.paths(dm_traj, at_rate(online, traj), est)
-        gt_paths = traj.paths(dm_traj)
+        K = getattr(traj, "modes", 1)  # K > 1: the mixtures too (best-of-K, likelihood, coverage)
+        (est_paths, est_mix), (gt_paths, gt_mix) = (
+            traj.paths(dm_traj, at_rate(online, traj), est, modes=True) if K > 1 else (
+                traj.paths(dm_traj, at_rate(online, traj), est), {}),
+            traj.paths(dm_traj, modes=True) if K > 1 else (traj.paths(dm_traj), {}))
         paths = {"gt_fed": [], "estimate_fed": [], "true": [], **{name: [] for name in BASELINES}}
+        mixtures = {"gt_fed": [], "estimate_fed": []}
         for t, path in est_paths.items():
             ends = np.flatnonzero(~np.isnan(path).any((1, 2)))
             pos = dm_traj.seqs.pos[dm_traj.seqs.offsets[t]: dm_traj.seqs.offsets[t + 1]]
             paths["estimate_fed"].append(path[ends])
             paths["gt_fed"].append(gt_paths[t][ends])
+            for name, mix in (("gt_fed", gt_mix), ("estimate_fed", est_mix)):
+                if t in mix:  # the rows of these windows (each mixture's t ascending, a superset of ends)
+                    rows = np.searchsorted(mix[t][0], ends)
+                    mixtures[name].append([m[rows] for m in mix[t][1]])
             paths["true"].append(pos[ends[:, None] + 1 + np.arange(traj.spec.pred)])
             guesses = trivial_guesses(torch.from_numpy(pos[ends]).double(), torch.from_numpy(pos[ends - 1]).double(),
                                       float(traj.damping), traj.spec.pred)
@@ -114,8 +124,28 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
             base = trajectory_errors(p[name], p["true"], "") if len(p["true"]) else {}
             metrics.update({f"traj/baseline/{name}/{k}": base.get(k, float("nan")) for k in TRAJ})
         metrics["traj/windows"] = len(p["true"])
+        if K > 1 and len(p["true"]):
+            metrics.update(mixture_rows(traj, dm_traj, mixtures, p, K))
         out["traj"] = p["estimate_fed"].float()
     return metrics, out
+
+
+def mixture_rows(traj, dm, mixtures: dict[str, list], p: dict[str, torch.Tensor], K: int) -> dict[str, float]:
+    """A K-mode trajectory model's own metrics (best-of-K, the true endpoint's NLL, 50/90% coverage) fed ground
+    truth and fed estimates, beside the uncertain damped constant-velocity baselines on the same windows (fitted
+    on the training users; kinematics only, so the same however the earlier stages were fed)."""
+    true = p["true"].numpy()
+    out = {}
+    for name, parts in mixtures.items():
+        modes, logw, sigma = (np.concatenate([m[i] for m in parts]) for i in range(3))
+        ade, fde = forecasts.min_of_k(modes, true)
+        args = (true[:, -1], modes[:, :, -1], sigma, logw)
+        out |= {f"traj/{name}/min_ade@{K}": float(ade.mean()), f"traj/{name}/min_fde@{K}": float(fde.mean()),
+                f"traj/{name}/endpoint_nll": float(forecasts.endpoint_nll(*args).mean()),
+                **{f"traj/{name}/coverage@{round(100 * lv)}": c for lv, c in forecasts.coverage(*args).items()}}
+    guesses = {k: p[k].double() for k in BASELINES}
+    base = uncertain_baselines(dm, float(traj.damping), K, (p["true"].double(), guesses))
+    return out | {f"traj/{k}": v for k, v in base.items()}
 
 
 def forecast_rows(pred, dm, current: dict[int, np.ndarray], est_w: list, gt_w: list) -> dict[str, float]:
@@ -148,7 +178,10 @@ HEADLINE = ["recog/end_to_end/acc", "recog/teacher_forced/acc", "pred/gt_fed/acc
             "traj/gt_fed/fde", "traj/estimate_fed/fde",
             "traj/baseline/constant_position/fde", "traj/baseline/damped_velocity/fde", "traj/gt_fed/mae_d",
             "traj/estimate_fed/mae_d", "traj/baseline/constant_position/mae_d", "traj/baseline/damped_velocity/mae_d",
-            "traj/gt_fed/ade", "traj/estimate_fed/ade", "pred/windows", "traj/windows"]
+            "traj/gt_fed/ade", "traj/estimate_fed/ade", "traj/gt_fed/endpoint_nll", "traj/estimate_fed/endpoint_nll",
+            "traj/baseline/damped_velocity_gaussian/endpoint_nll", "traj/gt_fed/coverage@90",
+            "traj/estimate_fed/coverage@90", "traj/baseline/damped_velocity_gaussian/coverage@90", "pred/windows",
+            "traj/windows"]
 
 
 def stage_table(records: list[dict]) -> str:
@@ -186,6 +219,17 @@ def stage_table(records: list[dict]) -> str:
                      f"{cell(f'traj/estimate_fed/{k}')} | constant position: "
                      f"{cell(f'traj/baseline/constant_position/{k}')}; damped constant velocity: "
                      f"{cell(f'traj/baseline/damped_velocity/{k}')} |")
+    best = sorted({k.split("/")[-1] for r in records for k in r["metrics"] if k.startswith("traj/gt_fed/min_fde@")})
+    if best:  # a K-mode trajectory model: its own metrics beside the uncertain baselines'
+        k, gauss = best[0].split("@")[-1], ("damped_velocity_gaussian", "damped constant velocity + Gaussian")
+        for key, what, (base, name) in (
+                (best[0], "best of K, FDE (mm)", (f"damped_velocity_{k}", f"{k} scaled damped constant velocities")),
+                ("endpoint_nll", "NLL of the true endpoint (nats)", gauss),
+                ("coverage@50", "share of endpoints in the 50% region", gauss),
+                ("coverage@90", "share of endpoints in the 90% region", gauss)):
+            lines.append(f"| trajectory, {what} | {cell(f'traj/gt_fed/{key}', None)} | "
+                         f"{cell(f'traj/estimate_fed/{key}', None)} | "
+                         f"{name}: {cell(f'traj/baseline/{base}/{key}', None)} |")
     return "\n".join(lines) + "\n"
 
 

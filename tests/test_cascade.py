@@ -84,7 +84,8 @@ def test_cascade_cli_from_louo_sweeps(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth():
+@pytest.mark.parametrize("modes", [1, 3])
+def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth(modes):
     from surgformer.data.datamodule import TrialDataModule
 
     small = {"name": "mstcn", "stages": 2, "layers": 4, "width": 16, "dropout": 0.0}
@@ -99,7 +100,7 @@ def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth():
         return m, dm
 
     (recog, dm_r), (pred, dm_p) = stage("gesture_recog"), stage("gesture_pred", head="duration")
-    traj, dm_t = stage("traj_pred", relative=True, damped=True)
+    traj, dm_t = stage("traj_pred", relative=True, damped=True, modes=modes)
     metrics, out = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
     # an online whole-trial recogniser labels every frame: every test window has estimates
     assert metrics["pred/windows"] == len(dm_p.split.test) == metrics["traj/windows"]
@@ -108,6 +109,17 @@ def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth():
     for name in ("constant_position", "damped_velocity"):
         for k in ("fde", "mae_d"):
             assert metrics[f"traj/baseline/{name}/{k}"] == pytest.approx(base[f"baseline/{name}/{k}"], rel=1e-5)
+    mixture = [f"traj/{fed}/{k}" for fed in ("gt_fed", "estimate_fed")
+               for k in ("min_fde@3", "min_ade@3", "endpoint_nll", "coverage@50", "coverage@90")]
+    if modes == 3:  # the mixtures end to end, beside the uncertain baselines of the run's own test windows
+        for k in ("damped_velocity_3/min_fde@3", "damped_velocity_gaussian/endpoint_nll",
+                  "damped_velocity_gaussian/coverage@90"):
+            assert metrics[f"traj/baseline/{k}"] == pytest.approx(base[f"baseline/{k}"], rel=1e-4)
+        for fed in ("gt_fed", "estimate_fed"):
+            assert metrics[f"traj/{fed}/min_fde@3"] <= metrics[f"traj/{fed}/fde"] + 1e-6
+            assert 0 <= metrics[f"traj/{fed}/coverage@50"] <= metrics[f"traj/{fed}/coverage@90"] <= 1
+    else:
+        assert not set(mixture) & set(metrics)
     for dm in (dm_r, dm_p, dm_t):
         dm.seqs.labels[:] = (dm.seqs.labels + 5) % 16  # every trial's ground truth changed
         for tr in dm.data.trials:
@@ -115,6 +127,10 @@ def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth():
     metrics2, out2 = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
     assert torch.equal(out2["pred"], out["pred"]) and torch.equal(out2["traj"], out["traj"])
     assert metrics2["traj/gt_fed/fde"] != metrics["traj/gt_fed/fde"]  # the ground-truth-fed row did change
+    for k in mixture[5:] if modes == 3 else ():  # the positions scored are the same; the labels fed are not
+        assert metrics2[k] == metrics[k], k
+    if modes == 3:
+        assert metrics2["traj/gt_fed/endpoint_nll"] != metrics["traj/gt_fed/endpoint_nll"]
 
 
 def test_forecast_rows_fed_a_perfect_recogniser_equal_the_ground_truth_fed_ones(monkeypatch):

@@ -581,24 +581,30 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     @torch.no_grad()
     def paths(self, dm, current: dict[int, np.ndarray] | None = None,
-              future: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
-        """TrajectoryPrediction.paths, from this regime's batches."""
-        obs, out = self.spec.obs, self.no_paths(dm)
+              future: dict[int, np.ndarray] | None = None, modes: bool = False):
+        """TrajectoryPrediction.paths, from this regime's batches; modes=True (task.options.modes > 1): also,
+        per test trial, its windows' last observed samples t and their mixtures at the horizon in mm (paths
+        [len(t), K, T_pred, 6], log weights [len(t), K], endpoint spreads [len(t), K, 6]), as the test keeps them."""
+        obs, out, mixtures = self.spec.obs, self.no_paths(dm), {}
         for batch in dm.test_dataloader():
             g, g_fut = batch["g"], None
             if current is not None:
                 g = pad([current[int(tr)] for tr in batch["trial"]], segmental.NONE)
                 g_fut = torch.nn.utils.rnn.pad_sequence([torch.from_numpy(future[int(tr)]) for tr in batch["trial"]],
                                                         batch_first=True, padding_value=segmental.NONE)
-            mm = self.to_mm(self.trial_paths(dict(batch, g=g.clamp(min=0)), None if g_fut is None else
-                                             g_fut.clamp(min=0))[-1]).numpy()
+            paths_k, logw, log_sigma = self.trial_modes(dict(batch, g=g.clamp(min=0)), None if g_fut is None else
+                                                        g_fut.clamp(min=0))[-1]
+            mm = self.to_mm(self.most_likely(paths_k, logw)).numpy()
             for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
                 t = self.trial_windows(n)
                 if g_fut is not None:
                     known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs
                     t = t[known[t] & (g_fut[j, t] >= 0).all(-1).numpy()]
                 out[tr][t] = mm[j, t]
-        return out
+                if modes and log_sigma is not None:
+                    mixtures[tr] = t, (self.to_mm(paths_k[j, t]).numpy(), logw[j, t].numpy(),
+                                       (torch.exp(log_sigma[j, t][..., -1:]) * self.pos_std).numpy())
+        return (out, mixtures) if modes else out
 
     def export_inputs(self, batch=2):
         s, c = self.spec, self.n_classes
