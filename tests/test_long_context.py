@@ -156,7 +156,7 @@ def test_synthetic_trials_have_realistic_length_and_a_phase(synthetic_root):
     ("gesture_recog", "mstcn", []),
     ("gesture_recog", "long_transformer", ["model.causal=false"]),
     ("gesture_recog", "trial_lstm", ["data.hz=5"]),
-    ("gesture_pred", "mstcn", ["task.options.head=duration"]),
+    ("gesture_pred", "mstcn", ["task.options.head=duration", "task.options.remaining_weight=1"]),
     ("gesture_pred", "long_transformer", []),
     ("traj_pred", "mstcn", ["task.options.relative=true", "task.options.damped=true"]),
 ])
@@ -176,6 +176,9 @@ def test_whole_trial_models_train_through_the_same_tasks(tmp_path, task, model, 
         assert value == m["test/acc"] and 0 <= m["test/acc"] <= 1
         mode = "offline" if "model.causal=false" in extra else "online"
         assert f"test/trial/{mode}/edit" in m and (tmp_path / "trials.json").is_file()
+    if "task.options.remaining_weight=1" in extra:  # time to change read from the remaining head, capped at 10 s
+        from surgformer.checkpoints import load_run
+        assert 0 <= m["test/time_to_change/mae_s"] <= 10 and load_run(tmp_path)[0].remaining_weight == 1
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
 
 
@@ -245,11 +248,13 @@ def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, 
     offline = recog.net(b["k"], b["mask"])[-1][0].softmax(-1)
     torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
 
-    pred = make_module("gesture_pred", model=cfg, hz=10, arm="psm", head="duration").eval()
+    pred = make_module("gesture_pred", model=cfg, hz=10, arm="psm", head="duration", remaining_weight=1.0).eval()
     outs, seqs = _stream_equals_offline(pred, trial, lambda j, s: {"gesture": int(s.labels[j])})
     with torch.no_grad():
-        offline = pred.trial_logprobs(_offline_batch(pred, seqs))[-1][0].exp()
+        y = pred.trial_outputs(_offline_batch(pred, seqs))[-1]
+        offline = pred.logprobs(y, _offline_batch(pred, seqs)["g"])[0].exp()
     torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
+    np.testing.assert_allclose([o["time_to_change_s"] for o in outs], pred.remaining_s(y)[0].numpy(), atol=2e-3)
 
     traj = make_module("traj_pred", model=cfg, hz=10, arm="psm", relative=True, damped=True).eval()
     traj.damping.fill_(0.8)
