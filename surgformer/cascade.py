@@ -157,14 +157,12 @@ def forecast_rows(pred, dm, current: dict[int, np.ndarray], est_w: list, gt_w: l
     labels = dm.seqs.labels.copy()  # the estimated labels in place of the truth, for what the model was fed
     for t, v in current.items():
         labels[dm.seqs.offsets[t]: dm.seqs.offsets[t + 1]] = v
-    since = forecasts.segments_of(labels, dm.seqs.offsets)[0]
     ends = est_w[0] + dm.spec.past + dm.spec.obs - 1
     out = {}
-    for fed, windows, view in (("gt_fed", gt_w, None), ("estimate_fed", est_w, (labels[ends], since[ends]))):
+    for fed, windows, view in (("gt_fed", gt_w, None), ("estimate_fed", est_w, pred.view(dm, labels, ends))):
         w = pred.test_windows(dm, windows[0])
         scores, _ = pred.forecast_scores(dm, w, *windows[1:], view=view)
-        cur, el = (w["current"], w["elapsed"]) if view is None else view
-        scores |= pred.baseline_forecasts(dm, w, cur, el)
+        scores |= pred.baseline_forecasts(dm, w, view or (w["current"], w["elapsed"], w["pace"]))
         out.update({f"pred/{fed}/{k.removeprefix('test/')}": v for k, v in scores.items()})
     return out
 

@@ -7,7 +7,8 @@ T_pred future samples), at the model's rate:
   the model's most likely next gesture and the grammar's most frequent successor;
 - time to change: samples until the current gesture ends (capped), against the median remaining duration a
   model's survival curve gives and the training users' mean remaining duration given the gesture and the time
-  already spent in it (a survival baseline);
+  already spent in it (a survival baseline), also with the training durations stretched to the surgeon's pace
+  so far in the trial (the pace baseline);
 - the calibration of the predicted chance of a change within the horizon (reliability bins, ECE).
 
 Every function reads labels up to t only for what is predicted, and the truth after t only for scoring.
@@ -79,12 +80,20 @@ def median_remaining(survive: np.ndarray) -> np.ndarray:
 
 
 def survival_baseline(durations: dict[int, np.ndarray], current: np.ndarray, elapsed: np.ndarray, cap: int,
-                      horizon: int) -> tuple[np.ndarray, np.ndarray]:
+                      horizon: int, pace: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """From the training segments' durations per gesture (samples): for each window, the mean remaining
     duration min(D - e, cap) over the segments of its gesture that lasted longer than the e samples already
     spent (e + 1 counting t), and the fraction of those that end within the horizon (its chance of a change).
-    A gesture or elapsed time the training users never reached: ends at the next sample, change certain."""
+    A gesture or elapsed time the training users never reached: ends at the next sample, change certain.
+    `pace` [N] (see pace()): the training durations stretched by each window's factor r (D -> r D) first."""
     rem, p = np.ones(len(current)), np.ones(len(current))
+    if pace is not None:  # one window at a time: r D differs per window
+        for i, (g, e, r) in enumerate(zip(current, elapsed, pace)):
+            d = r * durations.get(int(g), np.zeros(0))
+            longer = d[d > e] - e
+            if len(longer):
+                rem[i], p[i] = np.minimum(longer, cap).mean(), (longer <= horizon).mean()
+        return rem, p
     for g in np.unique(current):
         d = np.sort(durations.get(int(g), np.zeros(0)))
         for e in np.unique(elapsed[current == g]):
@@ -94,6 +103,26 @@ def survival_baseline(durations: dict[int, np.ndarray], current: np.ndarray, ela
                 rem[at] = np.minimum(longer, cap).mean()
                 p[at] = (longer <= horizon).mean()
     return rem, p
+
+
+def pace(labels: np.ndarray, offsets: np.ndarray, mean_duration: np.ndarray, prior: float) -> np.ndarray:
+    """Per sample, the surgeon's pace so far in its trial: (samples its finished segments lasted + prior) /
+    (the training users' mean durations of those gestures + prior), over the segments before the current one
+    whose gesture the training users performed (mean_duration finite; NONE skipped); 1 in a trial's first
+    segment. `prior` (samples) pulls the factor toward 1 while little has been seen (inf: always 1). Reads no
+    later sample."""
+    r = np.ones(len(labels))
+    if not np.isfinite(prior):
+        return r
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        seg = labels[a:b]
+        cuts = np.flatnonzero(np.diff(seg) != 0) + 1
+        lasted, expected = 0.0, 0.0
+        for s, e in zip(np.r_[0, cuts], np.r_[cuts, len(seg)]):
+            r[a + s:a + e] = (lasted + prior) / (expected + prior) if expected + prior > 0 else 1.0
+            if seg[s] >= 0 and np.isfinite(mean_duration[seg[s]]):  # NONE: no label (a recogniser warming up)
+                lasted, expected = lasted + e - s, expected + mean_duration[seg[s]]
+    return r
 
 
 def ece(prob: np.ndarray, outcome: np.ndarray, bins: int = 10) -> tuple[float, list[tuple[float, float, int]]]:

@@ -13,6 +13,7 @@ from surgformer.forecasts import (
     median_remaining,
     min_of_k,
     next_from_probs,
+    pace,
     segments_of,
     survival_baseline,
 )
@@ -69,6 +70,33 @@ def test_survival_baseline_uses_the_segments_that_outlast_the_time_spent():
     assert rem[1] == pytest.approx((2 + 6) / 2) and p[1] == pytest.approx(1 / 2)  # 5-3=2, 10-3=7 -> cap 6
     assert rem[2] == 1 and p[2] == 1  # past every G4 seen: ends at the next sample
     assert rem[3] == 1 and rem[4] == 1  # G6 longer than any seen; G9 never seen
+    # pace 1 is the plain baseline; pace 2 stretches every G4 to 4, 10, 20 samples
+    same = survival_baseline(durations, current, elapsed, cap=6, horizon=2, pace=np.ones(5))
+    assert np.allclose(same[0], rem) and np.allclose(same[1], p)
+    slow, p2 = survival_baseline(durations, current[:2], elapsed[:2], cap=6, horizon=2, pace=np.array([2.0, 2.0]))
+    assert slow[0] == pytest.approx((4 + 6 + 6) / 3) and p2[0] == 0  # nothing ends within 2 samples now
+    assert slow[1] == pytest.approx((1 + 6 + 6) / 3) and p2[1] == pytest.approx(1 / 3)  # 4-3, 10-3, 20-3
+
+
+def test_pace_is_the_surgeons_speed_over_the_finished_segments_so_far():
+    mean = np.array([np.inf, 4.0, 2.0, np.inf])  # G1 takes 4 samples, G2 2 on the training users; G3 never seen
+    labels = np.array([1] * 8 + [2] * 4 + [3] * 2 + [1, 1] + [2] * 3)
+    r = pace(labels, np.array([0, 16, 19]), mean, prior=4.0)
+    # trial 1: G1 (8 samples, expected 4), then G2 (4, expected 2), then G3 (unseen: not counted), then G1
+    assert np.allclose(r[:8], 1.0)  # nothing finished yet
+    assert np.allclose(r[8:12], (8 + 4) / (4 + 4))
+    assert np.allclose(r[12:14], (12 + 4) / (6 + 4))
+    assert np.allclose(r[14:16], (12 + 4) / (6 + 4))  # G3 is not counted
+    assert np.allclose(r[16:], 1.0)  # a new trial starts afresh
+    unlabelled = labels.copy()
+    unlabelled[:8] = NONE  # no estimate yet: not counted
+    assert np.allclose(pace(unlabelled, np.array([0, 16, 19]), mean, 4.0)[8:12], 1.0)
+    assert np.array_equal(pace(labels, np.array([0, 19]), mean, prior=np.inf), np.ones(19))
+    # no later sample changes a sample's pace
+    later = labels.copy()
+    later[10:] = 2
+    one = np.array([0, 19])
+    assert np.array_equal(pace(later, one, mean, 4.0)[:10], pace(labels, one, mean, 4.0)[:10])
 
 
 def test_ece_of_a_calibrated_and_an_overconfident_forecast():

@@ -13,7 +13,8 @@ from surgformer.data.windows import Sequences, Split, WindowSpec
 from surgformer.errors import ConfigError
 from surgformer.metrics import trajectory_errors
 from surgformer.regimes import make_module
-from surgformer.tasks.prediction import ContextState, gesture_context, mixture_logprobs
+from surgformer.tasks.context import ContextState, gesture_context
+from surgformer.tasks.prediction import mixture_logprobs
 from surgformer.tasks.trajectory import baseline_paths, damped_sum, fit_damping
 
 
@@ -71,7 +72,8 @@ def test_gesture_baselines_equal_their_definitions():
     labels = np.array([1, 1, 1, 2, 2] * 4)
     dm = _dm(np.zeros((20, 6)), labels, obs=3, pred=3)
     m = make_module("gesture_pred", model={}, hz=10, t_obs=0.3, t_pred=0.3)
-    nxt, mean_dur = m.grammar(dm)
+    nxt, durations = m.training_segments(dm)
+    mean_dur = m.mean_durations(durations)
     assert nxt[1] == 2 and nxt[2] == 1 and mean_dur[1] == 3 and mean_dur[2] == 2
     b = m.baselines(dm)
     starts = dm.split.test
@@ -369,5 +371,17 @@ def test_remaining_weight_learns_the_time_to_change_and_the_forecast_metrics_use
     head = np.array([3.0, 0.2, 1.0, 100.0, 4.0])  # exact, below one sample, exact, past the cap, exact
     scores, _ = m.forecast_scores(dm, w, probs, probs, head)
     assert scores["test/time_to_change/mae_s"] == pytest.approx((0 + 1 + 0 + 95 + 0) / 5 / 10)
-    survival, _ = m.forecast_scores(dm, w, probs, probs, np.full(5, np.nan))
-    assert survival["test/time_to_change/mae_s"] != scores["test/time_to_change/mae_s"]
+    # without the head: the horizon (3) plus the training users' mean remaining duration past it; training G1
+    # lasts 3, G2 2 samples, so past 3 samples every one has ended (1 more sample): 4 at every window
+    m.pace_prior_s = float("inf")
+    survival, _ = m.forecast_scores(dm, m.test_windows(dm), probs, probs, np.full(5, np.nan))
+    assert survival["test/time_to_change/mae_s"] == pytest.approx((1 + 2 + 3 + 1 + 0) / 5 / 10)
+    # with the pace (no prior): after G1 took 5 samples against 3, G2's training durations stretch to 10/3, so
+    # at t = 5 (G2 just begun) 1/3 sample remains past the horizon: 3.33 against the true 5
+    m.pace_prior_s = 0.0
+    w = m.test_windows(dm)
+    assert np.allclose(w["pace"], [1, 1, 1, 5 / 3, 5 / 3])
+    paced, _ = m.forecast_scores(dm, w, probs, probs, np.full(5, np.nan))
+    assert paced["test/time_to_change/mae_s"] == pytest.approx((1 + 2 + 3 + 5 / 3 + 0) / 5 / 10)
+    with pytest.raises(ConfigError, match="pace_prior_s"):
+        m.set_test_option("pace_prior_s", "-1")

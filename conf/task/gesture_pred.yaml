@@ -34,6 +34,11 @@ task:
                              # 10 s), learnt at every frame by its absolute error with this weight; the time to
                              # change is then read from it (0: from the survival curve, beyond the horizon the
                              # training users' mean)
+    pace_prior_s: 16.0       # time to change past the horizon (duration head) and the pace baseline: the training
+                             # users' durations stretched by the surgeon's pace so far in the trial (seconds its
+                             # finished gestures took against the training users' means, with this many seconds of
+                             # prior at pace 1; inf: no stretch); a test-time option too (surgformer.evaluate
+                             # pace_prior_s=...), 16 chosen on Knot_Tying LOUO's validation trials
 data:
   hz: 10
   features: dipietro

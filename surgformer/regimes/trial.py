@@ -24,8 +24,9 @@ from surgformer.metrics import trajectory_errors
 from surgformer.models import build_trial_model, lookahead_samples
 from surgformer.models.ensemble import Ensemble, mean_output, mean_posterior
 from surgformer.tasks import prediction as pred
+from surgformer.tasks.context import ContextState, gesture_context
 from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
-from surgformer.tasks.prediction import ContextState, GesturePrediction, futures, gesture_context, mixture_logprobs
+from surgformer.tasks.prediction import GesturePrediction, futures, mixture_logprobs
 from surgformer.tasks.recognition import GestureRecognition
 from surgformer.tasks.trajectory import TrajectoryPrediction, diff
 
@@ -250,7 +251,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     one has lasted, the one before it and the trial's progress), G[t+1..t+T_pred]; `head=auto` is the duration
     head: for each future step, the chance that the current gesture has ended and which gesture comes next."""
 
-    TEST_TIME = {"switch_margin": float}
+    TEST_TIME = {"switch_margin": float, "pace_prior_s": float}
 
     def __init__(self, head: str = "duration", **kw):
         super().__init__(head="duration" if head == "auto" else head, **kw)
@@ -333,9 +334,11 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def set_test_option(self, key: str, value: str) -> None:
         value = self.TEST_TIME[key](value)
-        if not 0.0 <= value < 1.0:
+        if key == "switch_margin" and not 0.0 <= value < 1.0:
             raise ConfigError(f"switch_margin must be in [0, 1), got {value}")
-        self.switch_margin = value
+        if key == "pace_prior_s" and not value >= 0:
+            raise ConfigError(f"pace_prior_s must be >= 0 seconds (inf: no pace), got {value}")
+        setattr(self, key, value)
         self.hparams[key] = value
 
     def decide(self, logp: torch.Tensor, g: torch.Tensor) -> torch.Tensor:

@@ -1,8 +1,8 @@
 """Gesture prediction: the next T_pred samples of gestures, from the kinematics and the current gestures.
 
-The task's own: the gesture context a whole-trial model reads, the duration-aware output, the hold prior, the
-switch margin, the grammar and its baselines. How each regime reads, decodes and streams lives in
-surgformer/regimes/window.py and trial.py."""
+The task's own: the duration-aware output, the hold prior, the switch margin, the grammar and its baselines,
+the forecast metrics; the gesture context a whole-trial model reads is in surgformer/tasks/context.py. How each
+regime reads, decodes and streams lives in surgformer/regimes/window.py and trial.py."""
 
 from __future__ import annotations
 
@@ -20,38 +20,6 @@ from surgformer.tasks.gestures import GestureTask
 log = logging.getLogger("surgformer")
 HEADS = ("auto", "classifier", "duration")  # auto: the regime's (duration for whole-trial models)
 TIME_CAP_S = 10  # time to change is scored up to this many seconds (a longer gesture counts as 10 s)
-
-
-def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: int) -> torch.Tensor:
-    """What makes durations learnable, from the labels up to each frame only: [B,T] -> [B,T,2C+2] = onehot of
-    the current gesture, onehot of the gesture before it (zeros before the second segment), seconds the current
-    gesture has lasted / 10, seconds since the trial started / 100. `start`: each row's first frame in its trial."""
-    B, T = g.shape
-    t = torch.arange(T, device=g.device).expand(B, T)
-    change = torch.ones_like(g, dtype=torch.bool)
-    change[:, 1:] = g[:, 1:] != g[:, :-1]
-    seg_start = torch.where(change, t, torch.zeros_like(t)).cummax(1).values
-    has_prev = seg_start > 0
-    prev = g.gather(1, (seg_start - 1).clamp(min=0))
-    eye = torch.eye(n_classes, device=g.device)
-    return torch.cat([eye[g], eye[prev] * has_prev[..., None], ((t - seg_start)[..., None] / (10.0 * hz)),
-                      ((t + start[:, None])[..., None] / (100.0 * hz))], -1)
-
-
-class ContextState:
-    """gesture_context one frame at a time (streaming): equal to the offline features of the same labels."""
-
-    def __init__(self, hz: int, n_classes: int):
-        self.hz, self.eye, self.t, self.cur, self.prev, self.since = hz, torch.eye(n_classes), 0, None, None, 0
-
-    def step(self, g: int) -> torch.Tensor:
-        if self.cur is None or g != self.cur:
-            self.prev, self.cur, self.since = self.cur, g, self.t
-        prev = self.eye[self.prev] if self.prev is not None else torch.zeros(len(self.eye))
-        x = torch.cat([self.eye[g], prev, torch.tensor([(self.t - self.since) / (10.0 * self.hz),
-                                                        self.t / (100.0 * self.hz)])])
-        self.t += 1
-        return x
 
 
 def futures(x: torch.Tensor, steps: int) -> torch.Tensor:
@@ -94,7 +62,7 @@ class GesturePrediction(GestureTask):
     STREAM_INPUTS = ("gesture",)
 
     def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0,
-                 next_weight: float = 0.0, remaining_weight: float = 0.0, **kw):
+                 next_weight: float = 0.0, remaining_weight: float = 0.0, pace_prior_s: float = float("inf"), **kw):
         if head not in HEADS:
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
         if not 0.0 <= switch_margin < 1.0:
@@ -106,9 +74,12 @@ class GesturePrediction(GestureTask):
             if w and head != "duration":  # the task's default: a classifier head has neither output to learn
                 log.info(f"task.options.{key} left off: it trains the duration head")
                 weights[key] = 0.0
-        self.head, self.switch_margin = head, float(switch_margin)
+        if not pace_prior_s >= 0:
+            raise ConfigError(f"task.options.pace_prior_s must be >= 0 seconds (inf: no pace), got {pace_prior_s}")
+        self.head, self.switch_margin, self.pace_prior_s = head, float(switch_margin), float(pace_prior_s)
         self.next_weight, self.remaining_weight = float(weights["next_weight"]), float(weights["remaining_weight"])
-        super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, **weights, **kw)
+        super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, pace_prior_s=pace_prior_s,
+                         **weights, **kw)
         self.hparams["head"] = head  # what was built (a regime resolves "auto"), not what was asked
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
         # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
@@ -118,8 +89,8 @@ class GesturePrediction(GestureTask):
         return ["test/acc", "baseline/previous_gesture/acc", "baseline/grammar/acc", "baseline/majority/acc",
                 "test/change/acc", "baseline/previous_gesture/change/acc", "baseline/grammar/change/acc",
                 "test/next/acc", "baseline/grammar/next/acc", "test/time_to_change/mae_s",
-                "baseline/survival/time_to_change/mae_s", "test/change_prob/ece", "baseline/survival/change_prob/ece",
-                *self.segmental_headline()]
+                "baseline/survival/time_to_change/mae_s", "baseline/pace/time_to_change/mae_s", "test/change_prob/ece",
+                "baseline/survival/change_prob/ece", *self.segmental_headline()]
 
     def timeline_title(self) -> str:
         return (f"prediction {self.spec.pred / self.hz:g} s ahead, online (latest forecast of each frame) and "
@@ -146,39 +117,44 @@ class GesturePrediction(GestureTask):
         nxt = np.where(follow.sum(1) > 0, follow.argmax(1), np.arange(C))
         return nxt, {g: np.array(d) for g, d in durations.items()}
 
-    def grammar(self, dm) -> tuple[np.ndarray, np.ndarray]:
-        """The most frequent gesture after each one, and each gesture's mean duration in samples on the training
-        users (a gesture never seen gets itself and an infinite duration)."""
-        nxt, durations = self.training_segments(dm)
-        return nxt, self.mean_durations(durations)
-
     def mean_durations(self, durations: dict[int, np.ndarray]) -> np.ndarray:
+        """Each gesture's mean duration in samples on the training users (inf for a gesture never seen)."""
         return np.array([durations[g].mean() if g in durations else np.inf for g in range(self.n_classes)])
+
+    def view(self, dm, labels: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a forecast at samples t is fed, from these labels (the truth, or a recogniser's estimates) up to
+        t: the current gesture, the samples it has lasted, and the surgeon's pace so far (forecasts.pace)."""
+        mean = self.mean_durations(self.training_segments(dm)[1])
+        r = forecasts.pace(labels, dm.seqs.offsets, mean, self.pace_prior_s * self.hz)
+        return labels[t], forecasts.segments_of(labels, dm.seqs.offsets)[0][t], r[t]
 
     def test_windows(self, dm, starts: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Each test window's (or these windows') last observed sample, its current gesture, its T_pred future
         labels, and what the forecast metrics score: how long the current gesture has lasted, how long it still
-        lasts and the gesture after it (NONE where the trial ends first)."""
+        lasts and the gesture after it (NONE where the trial ends first), and the surgeon's pace so far."""
         s = dm.spec
         t = (dm.split.test if starts is None else starts) + s.past + s.obs - 1
-        elapsed_, remaining, nxt = forecasts.segments_of(dm.seqs.labels, dm.seqs.offsets)
-        return {"t": t, "current": dm.seqs.labels[t], "target": dm.seqs.labels[t[:, None] + 1 + np.arange(s.pred)],
-                "elapsed": elapsed_[t], "remaining": remaining[t], "next": nxt[t]}
+        _, remaining, nxt = forecasts.segments_of(dm.seqs.labels, dm.seqs.offsets)
+        cur, elapsed, pace = self.view(dm, dm.seqs.labels, t)
+        return {"t": t, "current": cur, "target": dm.seqs.labels[t[:, None] + 1 + np.arange(s.pred)],
+                "elapsed": elapsed, "remaining": remaining[t], "next": nxt[t], "pace": pace}
 
     def baselines(self, dm):
         """On the test windows: majority class; the current gesture held (previous_gesture); the transcription
         grammar: the current gesture until its mean duration on the training users has passed, then the most
         frequent gesture after it; the survival baseline: the training users' mean remaining duration of the
         gesture given the time already spent in it, and the share of those segments that end within the
-        horizon (its chance of a change). Forecast metrics (surgformer/forecasts.py) for each."""
+        horizon (its chance of a change); the pace baseline: the same with the training durations stretched to
+        the surgeon's pace so far. Forecast metrics (surgformer/forecasts.py) for each."""
         w = self.test_windows(dm)
         out = {"baseline/majority/acc": float((w["target"] == self.majority(dm)).mean())}
-        return out | self.baseline_forecasts(dm, w, w["current"], w["elapsed"])
+        return out | self.baseline_forecasts(dm, w, (w["current"], w["elapsed"], w["pace"]))
 
-    def baseline_forecasts(self, dm, w: dict, cur: np.ndarray, since: np.ndarray) -> dict[str, float]:
-        """The baselines of windows `w` given the current gesture `cur` and the samples it has lasted `since`
-        (the truth, or a recogniser's estimates in the cascade); scored against the truth."""
-        target, last, P = w["target"], cur[:, None], dm.spec.pred
+    def baseline_forecasts(self, dm, w: dict, view: tuple) -> dict[str, float]:
+        """The baselines of windows `w` given what they are fed, `view` (current gesture, samples it has lasted,
+        pace: the truth, or from a recogniser's estimates in the cascade); scored against the truth."""
+        (cur, since, pace), target, P = view, w["target"], dm.spec.pred
+        last = cur[:, None]
         nxt, durations = self.training_segments(dm)  # read once for the grammar and the survival baseline
         mean_dur = self.mean_durations(durations)
         # frame t+j would be the gesture's (since + 1 + j)-th sample
@@ -195,6 +171,9 @@ class GesturePrediction(GestureTask):
         out["baseline/survival/time_to_change/mae_s"] = float(
             np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
         out["baseline/survival/change_prob/ece"] = forecasts.ece(p_change, w["remaining"] <= P)[0]
+        rem = forecasts.survival_baseline(durations, cur, since, cap, P, pace)[0]
+        out["baseline/pace/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean()
+                                                          / self.hz)
         return out
 
     def forecast_metrics(self, dm) -> tuple[dict, object]:
@@ -209,13 +188,13 @@ class GesturePrediction(GestureTask):
         """Forecast metrics of windows `w` (test_windows) from their forecast distributions [N, T_pred, C]
         (`decided`: what labels are read from; `raw`: the model's own) and predicted samples until the current
         gesture ends [N] (NaN: the model has no such output), and the reliability diagram's points. `view`
-        (current gestures, samples each has lasted) is what the model was fed: the truth by default, a
+        (current gestures, samples each has lasted, pace) is what the model was fed: the truth by default, a
         recogniser's estimates in the cascade; the targets are the truth. Time to change needs a survival
         curve or that output: the duration head gives the curve (over its horizon; past it, the training users'
-        survival curve), a classifier head does not (its per-step marginals may leave and return to the current
-        gesture)."""
+        survival curve stretched to the surgeon's pace), a classifier head does not (its per-step marginals may
+        leave and return to the current gesture)."""
         P = dm.spec.pred
-        cur, since = (w["current"], w["elapsed"]) if view is None else view
+        cur, since, pace = (w["current"], w["elapsed"], w["pace"]) if view is None else view
         idx = np.arange(len(cur))
         out = {}
         out["test/change/acc"], out["test/change/windows"] = forecasts.change_accuracy(decided.argmax(-1), w["target"],
@@ -226,9 +205,10 @@ class GesturePrediction(GestureTask):
         if self.head == "duration":  # S_j: the chance it has not ended by step j
             cap = TIME_CAP_S * self.hz
             # within the horizon the model's median; where it expects the gesture to outlast the horizon, the
-            # horizon plus the training users' mean remaining duration after it (the model sees only T_pred)
+            # horizon plus the training users' mean remaining duration after it, stretched to the surgeon's pace
+            # so far (the model sees only T_pred)
             _, durations = self.training_segments(dm)
-            tail, _ = forecasts.survival_baseline(durations, cur, since + P, cap, P)
+            tail, _ = forecasts.survival_baseline(durations, cur, since + P, cap, P, pace)
             inside = (stay <= 0.5).any(1)
             rem = np.minimum(np.where(inside, forecasts.median_remaining(stay), P + tail), cap)
             rem = np.where(np.isnan(remaining), rem, np.clip(remaining, 1, cap))  # the remaining head, if any
