@@ -103,7 +103,7 @@ def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
 def forecasts(labels: np.ndarray, kin: np.ndarray, pipe: Pipeline) -> list[dict]:
     """Per frame the predictor samples: the current gesture (the recogniser's label), the first predicted gesture
     that differs from it and when (seconds), the gesture after the current one however far off and the seconds
-    until the current one ends (a duration head; the latter with task.options.remaining_weight), and with a
+    until the current one ends (a duration head: docs/streaming.md), and with a
     trajectory model the tooltips' positions at the horizon: the stream's pipeline, fed these labels instead of
     a streaming recogniser."""
     pipe.reset()

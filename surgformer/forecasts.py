@@ -105,6 +105,11 @@ def survival_baseline(durations: dict[int, np.ndarray], current: np.ndarray, ela
     return rem, p
 
 
+def pace_ratio(lasted: float, expected: float, prior: float) -> float:
+    """(lasted + prior) / (expected + prior): 1 with nothing seen, or with an infinite prior."""
+    return (lasted + prior) / (expected + prior) if np.isfinite(prior) and expected + prior > 0 else 1.0
+
+
 def pace(labels: np.ndarray, offsets: np.ndarray, mean_duration: np.ndarray, prior: float) -> np.ndarray:
     """Per sample, the surgeon's pace so far in its trial: (samples its finished segments lasted + prior) /
     (the training users' mean durations of those gestures + prior), over the segments before the current one
@@ -119,7 +124,7 @@ def pace(labels: np.ndarray, offsets: np.ndarray, mean_duration: np.ndarray, pri
         cuts = np.flatnonzero(np.diff(seg) != 0) + 1
         lasted, expected = 0.0, 0.0
         for s, e in zip(np.r_[0, cuts], np.r_[cuts, len(seg)]):
-            r[a + s:a + e] = (lasted + prior) / (expected + prior) if expected + prior > 0 else 1.0
+            r[a + s:a + e] = pace_ratio(lasted, expected, prior)
             if seg[s] >= 0 and np.isfinite(mean_duration[seg[s]]):  # NONE: no label (a recogniser warming up)
                 lasted, expected = lasted + e - s, expected + mean_duration[seg[s]]
     return r

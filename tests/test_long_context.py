@@ -8,12 +8,14 @@ import pytest
 import torch
 
 import surgformer.run as training
+from surgformer import forecasts
 from surgformer.data.jigsaws import feature_columns, load_task
 from surgformer.data.trials import Augment, Columns, augment
 from surgformer.data.windows import Sequences
 from surgformer.models import build_trial_model
 from surgformer.regimes import make_module
 from surgformer.tasks.gestures import hold
+from surgformer.tasks.prediction import TIME_CAP_S, time_to_change
 from tests.conftest import TINY, compose_cfg, first_trial
 
 MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
@@ -255,6 +257,19 @@ def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, 
         offline = pred.logprobs(y, _offline_batch(pred, seqs)["g"])[0].exp()
     torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
     np.testing.assert_allclose([o["time_to_change_s"] for o in outs], pred.remaining_s(y)[0].numpy(), atol=2e-3)
+    # without the remaining head: the curve's median in the horizon, past it the kept training durations
+    # stretched to the pace so far, tracked frame by frame as forecasts.pace and segments_of compute them offline
+    pred.remaining_weight, pred.pace_prior_s = 0.0, 2.0
+    pred.durations[:, :3] = torch.tensor([5.0, 20.0, 60.0])  # every gesture: 0.5, 2 and 6 s on the training users
+    outs, _ = _stream_equals_offline(pred, trial, lambda j, s: {"gesture": int(s.labels[j])})
+    kept = pred.kept_durations()
+    labels, offsets = seqs.labels, np.array([0, len(seqs.labels)])
+    r = forecasts.pace(labels, offsets, pred.mean_durations(kept), 2.0 * 10)
+    since = forecasts.segments_of(labels, offsets)[0]
+    stay = offline.numpy()[np.arange(len(labels)), :, labels]
+    want = time_to_change(stay, labels, since, r, kept, TIME_CAP_S * 10) / 10
+    assert len(set(np.round(r, 3))) > 2  # the pace moved
+    np.testing.assert_allclose([o["time_to_change_s"] for o in outs], want, atol=2e-3)
 
     traj = make_module("traj_pred", model=cfg, hz=10, arm="psm", relative=True, damped=True).eval()
     traj.damping.fill_(0.8)

@@ -385,3 +385,14 @@ def test_remaining_weight_learns_the_time_to_change_and_the_forecast_metrics_use
     assert paced["test/time_to_change/mae_s"] == pytest.approx((1 + 2 + 3 + 5 / 3 + 0) / 5 / 10)
     with pytest.raises(ConfigError, match="pace_prior_s"):
         m.set_test_option("pace_prior_s", "-1")
+    # the checkpoint keeps the training users' segment durations (B's: G1 3 samples twice, G2 2), not the test
+    # user's, for the stream; a restored module has them without the data
+    dm.feat_norm = SimpleNamespace(mean=np.zeros(m.n_feat), std=np.ones(m.n_feat))
+    dm.pos_norm = SimpleNamespace(mean=np.zeros(6), std=np.ones(6))
+    m.fit_to(dm)
+    kept = m.kept_durations()
+    assert sorted(kept) == [1, 2] and kept[1].tolist() == [3, 3] and kept[2].tolist() == [2, 2]
+    restored = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
+                           remaining_weight=0.5)
+    restored.load_state_dict(m.state_dict())
+    assert {g: d.tolist() for g, d in restored.kept_durations().items()} == {1: [3, 3], 2: [2, 2]}

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torchmetrics import MeanMetric
 
-from surgformer import segmental
+from surgformer import forecasts, segmental
 from surgformer.data.datamodule import TrialDataModule
 from surgformer.errors import ConfigError
 from surgformer.metrics import trajectory_errors
@@ -434,19 +434,34 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         return self.trial_logprobs(batch, g)[-1]
 
     def stream_frame_input(self, state, k, p, gesture=None, future=None):
-        if "context" not in state:
-            state["context"] = ContextState(self.hz, self.n_classes)
-        state["g"] = [int(gesture)]
-        return torch.cat([k, state["context"].step(int(gesture))])[None]
+        if "context" not in state:  # the gesture context, and the pace: finished segments' samples, their means
+            state |= {"context": ContextState(self.hz, self.n_classes), "lasted": [0.0, 0.0],
+                      "kept": self.kept_durations()}
+            state["mean"] = self.mean_durations(state["kept"])
+        ctx, g = state["context"], int(gesture)
+        if ctx.cur is not None and g != ctx.cur and np.isfinite(state["mean"][ctx.cur]):
+            state["lasted"] = [state["lasted"][0] + ctx.t - ctx.since, state["lasted"][1] + state["mean"][ctx.cur]]
+        x = ctx.step(g)
+        state["g"], state["since"] = [g], ctx.t - 1 - ctx.since
+        return torch.cat([k, x])[None]
 
     def stream_output(self, y, state):
         g = torch.tensor(state["g"])
-        lp, P, C = self.decide(self.logprobs(y, g), g)[0], self.spec.pred, self.n_classes
+        logp, P, C = self.logprobs(y, g), self.spec.pred, self.n_classes
+        lp = self.decide(logp, g)[0]
         out = {"future_gestures": lp.argmax(-1).numpy(), "probs": lp.exp().numpy()}
-        if self.head == "duration":  # what comes next however far off, and (with the remaining head) when
-            out["gesture_after"] = int(pred.next_logprobs(self.restrict(y[..., P: P + C]), g)[0].argmax())
-            if self.remaining_weight:
-                out["time_to_change_s"] = round(float(self.remaining_s(y)[0]), 3)
+        if self.head != "duration":
+            return out
+        # what comes next however far off, and when: the remaining head's, or as forecast_scores reads the curve
+        out["gesture_after"] = int(pred.next_logprobs(self.restrict(y[..., P: P + C]), g)[0].argmax())
+        if self.remaining_weight:
+            out["time_to_change_s"] = round(float(self.remaining_s(y)[0]), 3)
+        elif state["kept"]:  # (an older checkpoint kept no training durations)
+            r = forecasts.pace_ratio(*state["lasted"], self.pace_prior_s * self.hz)
+            stay = logp[0, :, state["g"][0]].exp().numpy()[None]
+            rem = pred.time_to_change(stay, np.array(state["g"]), np.array([state["since"]]), np.array([r]),
+                                      state["kept"], pred.TIME_CAP_S * self.hz)[0]
+            out["time_to_change_s"] = round(float(rem) / self.hz, 3)
         return out
 
 

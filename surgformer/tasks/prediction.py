@@ -20,6 +20,18 @@ from surgformer.tasks.gestures import GestureTask
 log = logging.getLogger("surgformer")
 HEADS = ("auto", "classifier", "duration")  # auto: the regime's (duration for whole-trial models)
 TIME_CAP_S = 10  # time to change is scored up to this many seconds (a longer gesture counts as 10 s)
+KEPT_DURATIONS = 512  # training segments' durations kept per gesture in the checkpoint (more: as many quantiles)
+
+
+def time_to_change(stay: np.ndarray, cur: np.ndarray, since: np.ndarray, pace: np.ndarray,
+                   durations: dict[int, np.ndarray], cap: int) -> np.ndarray:
+    """A duration head's samples until the current gesture ends [N], from S_j = P(it goes on to step j) [N, P]:
+    the median within the horizon where the head expects the change there; elsewhere the horizon plus the
+    mean remaining duration past it of the training `durations` stretched by `pace` (forecasts.pace); capped."""
+    P = stay.shape[1]
+    tail, _ = forecasts.survival_baseline(durations, cur, since + P, cap, P, pace)
+    inside = (stay <= 0.5).any(1)
+    return np.minimum(np.where(inside, forecasts.median_remaining(stay), P + tail), cap)
 
 
 def futures(x: torch.Tensor, steps: int) -> torch.Tensor:
@@ -60,6 +72,7 @@ class GesturePrediction(GestureTask):
 
     NAME = "gesture_pred"
     STREAM_INPUTS = ("gesture",)
+    REFIT_STATE = GestureTask.REFIT_STATE + ("durations",)
 
     def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0,
                  next_weight: float = 0.0, remaining_weight: float = 0.0, pace_prior_s: float = float("inf"), **kw):
@@ -84,6 +97,21 @@ class GesturePrediction(GestureTask):
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
         # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
         self.hold = nn.Parameter(torch.tensor(4.0)) if hold_prior else None
+        # the training users' segment durations per gesture (samples, NaN-padded): the stream's time to change
+        self.register_buffer("durations", torch.full((self.n_classes, KEPT_DURATIONS), float("nan")))
+
+    def fit_to(self, dm):
+        super().fit_to(dm)
+        self.durations.fill_(float("nan"))
+        for g, d in self.training_segments(dm)[1].items():
+            if len(d) > KEPT_DURATIONS:
+                d = np.quantile(d, (np.arange(KEPT_DURATIONS) + 0.5) / KEPT_DURATIONS)
+            self.durations[g, : len(d)] = torch.from_numpy(np.sort(d).astype(np.float32))
+
+    def kept_durations(self) -> dict[int, np.ndarray]:
+        """fit_to's durations per gesture the training users performed (empty for an older checkpoint)."""
+        rows = self.durations.cpu().numpy()
+        return {g: r[~np.isnan(r)] for g, r in enumerate(rows) if not np.isnan(r).all()}
 
     def headline(self):
         return ["test/acc", "baseline/previous_gesture/acc", "baseline/grammar/acc", "baseline/majority/acc",
@@ -203,14 +231,8 @@ class GesturePrediction(GestureTask):
         out["test/next/acc"] = float((forecasts.next_from_probs(raw, cur) == w["next"])[has_next].mean())
         stay = raw[idx, :, cur]  # [N, P] P(g_{t+j} = current)
         if self.head == "duration":  # S_j: the chance it has not ended by step j
-            cap = TIME_CAP_S * self.hz
-            # within the horizon the model's median; where it expects the gesture to outlast the horizon, the
-            # horizon plus the training users' mean remaining duration after it, stretched to the surgeon's pace
-            # so far (the model sees only T_pred)
-            _, durations = self.training_segments(dm)
-            tail, _ = forecasts.survival_baseline(durations, cur, since + P, cap, P, pace)
-            inside = (stay <= 0.5).any(1)
-            rem = np.minimum(np.where(inside, forecasts.median_remaining(stay), P + tail), cap)
+            cap = TIME_CAP_S * self.hz  # the model sees only T_pred: past it, the stretched training durations
+            rem = time_to_change(stay, cur, since, pace, self.training_segments(dm)[1], cap)
             rem = np.where(np.isnan(remaining), rem, np.clip(remaining, 1, cap))  # the remaining head, if any
             out["test/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
             p_change = 1 - stay[:, -1]
