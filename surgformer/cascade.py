@@ -94,11 +94,8 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
         if traj.hz != pred.hz or traj.spec != pred.spec:
             raise ValueError("the trajectory and prediction runs must share the rate and window (data.hz, t_obs, "
                              "t_pred) for the forecasts to feed the trajectory model")
-        K = getattr(traj, "modes", 1)  # K > 1: the mixtures too (best-of-K, likelihood, coverage)
-        (est_paths, est_mix), (gt_paths, gt_mix) = (
-            traj.paths(dm_traj, at_rate(online, traj), est, modes=True) if K > 1 else (
-                traj.paths(dm_traj, at_rate(online, traj), est), {}),
-            traj.paths(dm_traj, modes=True) if K > 1 else (traj.paths(dm_traj), {}))
+        # with K modes, the mixtures too (best-of-K, likelihood, coverage)
+        (est_paths, est_mix), (gt_paths, gt_mix) = traj.paths(dm_traj, at_rate(online, traj), est), traj.paths(dm_traj)
         paths = {"gt_fed": [], "estimate_fed": [], "true": [], **{name: [] for name in BASELINES}}
         mixtures = {"gt_fed": [], "estimate_fed": []}
         for t, path in est_paths.items():
@@ -124,8 +121,8 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
             base = trajectory_errors(p[name], p["true"], "") if len(p["true"]) else {}
             metrics.update({f"traj/baseline/{name}/{k}": base.get(k, float("nan")) for k in TRAJ})
         metrics["traj/windows"] = len(p["true"])
-        if K > 1 and len(p["true"]):
-            metrics.update(mixture_rows(traj, dm_traj, mixtures, p, K))
+        if gt_mix and len(p["true"]):
+            metrics.update(mixture_rows(traj, dm_traj, mixtures, p, traj.modes))
         out["traj"] = p["estimate_fed"].float()
     return metrics, out
 

@@ -87,46 +87,43 @@ def survival_baseline(durations: dict[int, np.ndarray], current: np.ndarray, ela
     A gesture or elapsed time the training users never reached: ends at the next sample, change certain.
     `pace` [N] (see pace()): the training durations stretched by each window's factor r (D -> r D) first."""
     rem, p = np.ones(len(current)), np.ones(len(current))
-    if pace is not None:  # one window at a time: r D differs per window
-        for i, (g, e, r) in enumerate(zip(current, elapsed, pace)):
-            d = r * durations.get(int(g), np.zeros(0))
-            longer = d[d > e] - e
-            if len(longer):
-                rem[i], p[i] = np.minimum(longer, cap).mean(), (longer <= horizon).mean()
-        return rem, p
-    for g in np.unique(current):
-        d = np.sort(durations.get(int(g), np.zeros(0)))
-        for e in np.unique(elapsed[current == g]):
-            longer = d[d > e] - e  # a segment of D samples, e of them before t: D - e until the next gesture
-            if len(longer):
-                at = (current == g) & (elapsed == e)
-                rem[at] = np.minimum(longer, cap).mean()
-                p[at] = (longer <= horizon).mean()
+    pace = np.ones(len(current)) if pace is None else pace
+    for i, (g, e, r) in enumerate(zip(current, elapsed, pace)):
+        d = r * durations.get(int(g), np.zeros(0))
+        longer = d[d > e] - e  # a segment of D samples, e of them before t: D - e until the next gesture
+        if len(longer):
+            rem[i], p[i] = np.minimum(longer, cap).mean(), (longer <= horizon).mean()
     return rem, p
 
 
-def pace_ratio(lasted: float, expected: float, prior: float) -> float:
-    """(lasted + prior) / (expected + prior): 1 with nothing seen, or with an infinite prior."""
-    return (lasted + prior) / (expected + prior) if np.isfinite(prior) and expected + prior > 0 else 1.0
+class Pace:
+    """The surgeon's pace so far in a trial: (samples its finished segments lasted + prior) / (the training
+    users' mean durations of those gestures + prior), over the finished segments whose gesture the training
+    users performed (mean_duration finite; NONE skipped); 1 before any, or with an infinite prior. `prior`
+    (samples) pulls the factor toward 1 while little has been seen. Offline (pace()) and streaming alike."""
+
+    def __init__(self, mean_duration: np.ndarray, prior: float):
+        self.mean, self.prior, self.lasted, self.expected = mean_duration, prior, 0.0, 0.0
+
+    def ratio(self) -> float:
+        p = self.prior
+        return (self.lasted + p) / (self.expected + p) if np.isfinite(p) and self.expected + p > 0 else 1.0
+
+    def finish(self, g: int, samples: int) -> None:
+        """A segment of gesture g has ended after `samples` (g NONE: no label, a recogniser warming up)."""
+        if g >= 0 and np.isfinite(self.mean[g]):
+            self.lasted, self.expected = self.lasted + samples, self.expected + self.mean[g]
 
 
 def pace(labels: np.ndarray, offsets: np.ndarray, mean_duration: np.ndarray, prior: float) -> np.ndarray:
-    """Per sample, the surgeon's pace so far in its trial: (samples its finished segments lasted + prior) /
-    (the training users' mean durations of those gestures + prior), over the segments before the current one
-    whose gesture the training users performed (mean_duration finite; NONE skipped); 1 in a trial's first
-    segment. `prior` (samples) pulls the factor toward 1 while little has been seen (inf: always 1). Reads no
-    later sample."""
+    """Per sample, Pace over the segments of its trial before its own. Reads no later sample."""
     r = np.ones(len(labels))
-    if not np.isfinite(prior):
-        return r
     for a, b in zip(offsets[:-1], offsets[1:]):
-        seg = labels[a:b]
+        seg, so_far = labels[a:b], Pace(mean_duration, prior)
         cuts = np.flatnonzero(np.diff(seg) != 0) + 1
-        lasted, expected = 0.0, 0.0
         for s, e in zip(np.r_[0, cuts], np.r_[cuts, len(seg)]):
-            r[a + s:a + e] = pace_ratio(lasted, expected, prior)
-            if seg[s] >= 0 and np.isfinite(mean_duration[seg[s]]):  # NONE: no label (a recogniser warming up)
-                lasted, expected = lasted + e - s, expected + mean_duration[seg[s]]
+            r[a + s:a + e] = so_far.ratio()
+            so_far.finish(int(seg[s]), e - s)
     return r
 
 

@@ -332,14 +332,11 @@ class TrialPrediction(TrialRegime, GesturePrediction):
                                                       for y in ys)
         return loss
 
-    def set_test_option(self, key: str, value: str) -> None:
-        value = self.TEST_TIME[key](value)
+    def check_test_option(self, key: str, value) -> None:
         if key == "switch_margin" and not 0.0 <= value < 1.0:
             raise ConfigError(f"switch_margin must be in [0, 1), got {value}")
         if key == "pace_prior_s" and not value >= 0:
             raise ConfigError(f"pace_prior_s must be >= 0 seconds (inf: no pace), got {value}")
-        setattr(self, key, value)
-        self.hparams[key] = value
 
     def decide(self, logp: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         """The forecast distribution [..., T_pred, C] that labels are read from: with task.options.switch_margin
@@ -434,13 +431,13 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         return self.trial_logprobs(batch, g)[-1]
 
     def stream_frame_input(self, state, k, p, gesture=None, future=None):
-        if "context" not in state:  # the gesture context, and the pace: finished segments' samples, their means
-            state |= {"context": ContextState(self.hz, self.n_classes), "lasted": [0.0, 0.0],
-                      "kept": self.kept_durations()}
-            state["mean"] = self.mean_durations(state["kept"])
+        if "context" not in state:  # the gesture context, and the surgeon's pace over the finished segments
+            kept = self.kept_durations()
+            state |= {"context": ContextState(self.hz, self.n_classes), "kept": kept,
+                      "pace": forecasts.Pace(self.mean_durations(kept), self.pace_prior_s * self.hz)}
         ctx, g = state["context"], int(gesture)
-        if ctx.cur is not None and g != ctx.cur and np.isfinite(state["mean"][ctx.cur]):
-            state["lasted"] = [state["lasted"][0] + ctx.t - ctx.since, state["lasted"][1] + state["mean"][ctx.cur]]
+        if ctx.cur is not None and g != ctx.cur:
+            state["pace"].finish(ctx.cur, ctx.t - ctx.since)
         x = ctx.step(g)
         state["g"], state["since"] = [g], ctx.t - 1 - ctx.since
         return torch.cat([k, x])[None]
@@ -457,10 +454,9 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         if self.remaining_weight:
             out["time_to_change_s"] = round(float(self.remaining_s(y)[0]), 3)
         elif state["kept"]:  # (an older checkpoint kept no training durations)
-            r = forecasts.pace_ratio(*state["lasted"], self.pace_prior_s * self.hz)
             stay = logp[0, :, state["g"][0]].exp().numpy()[None]
-            rem = pred.time_to_change(stay, np.array(state["g"]), np.array([state["since"]]), np.array([r]),
-                                      state["kept"], pred.TIME_CAP_S * self.hz)[0]
+            rem = pred.time_to_change(stay, np.array(state["g"]), np.array([state["since"]]),
+                                      np.array([state["pace"].ratio()]), state["kept"], pred.TIME_CAP_S * self.hz)[0]
             out["time_to_change_s"] = round(float(rem) / self.hz, 3)
         return out
 
@@ -474,12 +470,9 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     TEST_TIME = {"correction_scale": float}
     correction_scale = 1.0
 
-    def set_test_option(self, key: str, value: str) -> None:
-        value = self.TEST_TIME[key](value)
+    def check_test_option(self, key: str, value) -> None:
         if not 0.0 <= value <= 1.0:
             raise ConfigError(f"correction_scale must be in [0, 1], got {value}")
-        self.correction_scale = value
-        self.hparams[key] = value
 
     def trial_dims(self):
         P, C, K = self.spec.pred, self.n_classes, self.modes
@@ -599,10 +592,8 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     @torch.no_grad()
     def paths(self, dm, current: dict[int, np.ndarray] | None = None,
-              future: dict[int, np.ndarray] | None = None, modes: bool = False):
-        """TrajectoryPrediction.paths, from this regime's batches; modes=True (task.options.modes > 1): also,
-        per test trial, its windows' last observed samples t and their mixtures at the horizon in mm (paths
-        [len(t), K, T_pred, 6], log weights [len(t), K], endpoint spreads [len(t), K, 6]), as the test keeps them."""
+              future: dict[int, np.ndarray] | None = None) -> tuple[dict[int, np.ndarray], dict[int, tuple]]:
+        """TrajectoryPrediction.paths, from this regime's batches."""
         obs, out, mixtures = self.spec.obs, self.no_paths(dm), {}
         for batch in dm.test_dataloader():
             g, g_fut = batch["g"], None
@@ -619,10 +610,10 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
                     known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs
                     t = t[known[t] & (g_fut[j, t] >= 0).all(-1).numpy()]
                 out[tr][t] = mm[j, t]
-                if modes and log_sigma is not None:
+                if log_sigma is not None:
                     mixtures[tr] = t, (self.to_mm(paths_k[j, t]).numpy(), logw[j, t].numpy(),
                                        (torch.exp(log_sigma[j, t][..., -1:]) * self.pos_std).numpy())
-        return (out, mixtures) if modes else out
+        return out, mixtures
 
     def export_inputs(self, batch=2):
         s, c = self.spec, self.n_classes

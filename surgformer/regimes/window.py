@@ -421,8 +421,8 @@ class WindowTrajectory(WindowRegime, TrajectoryPrediction):
 
     @torch.no_grad()
     def paths(self, dm, current: dict[int, np.ndarray] | None = None,
-              future: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
-        """TrajectoryPrediction.paths, from this regime's batches."""
+              future: dict[int, np.ndarray] | None = None) -> tuple[dict[int, np.ndarray], dict[int, tuple]]:
+        """TrajectoryPrediction.paths, from this regime's batches (one path: no mixtures)."""
         obs, out = self.spec.obs, self.no_paths(dm)
         for batch in dm.test_dataloader():
             rows = list(zip(batch["trial"].tolist(), batch["t"].tolist()))
@@ -435,7 +435,7 @@ class WindowTrajectory(WindowRegime, TrajectoryPrediction):
             for j, (tr, t) in enumerate(rows):
                 if ok[j]:
                     out[tr][t + obs - 1] = mm[j].numpy()
-        return out
+        return out, {}
 
     def export_inputs(self, batch=2):
         s, c = self.spec, self.n_classes

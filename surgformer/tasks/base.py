@@ -129,6 +129,15 @@ class TaskModule(L.LightningModule):
             self.class_bias.fill_(-1e4)
             self.class_bias[torch.as_tensor(allowed)] = 0.0
 
+    def set_test_option(self, key: str, value: str) -> None:
+        """A TEST_TIME option from its text (surgformer.evaluate): parsed, checked by the task, set, recorded."""
+        self.check_test_option(key, value := self.TEST_TIME[key](value))
+        setattr(self, key, value)
+        self.hparams[key] = value
+
+    def check_test_option(self, key: str, value) -> None:
+        """ConfigError for a value the option does not take (each task says which)."""
+
     def restrict(self, logits: torch.Tensor) -> torch.Tensor:
         """Gesture logits [..., C] limited to the target task's gestures (pooled training); as is in training,
         where the pooled tasks' frames need all of them."""

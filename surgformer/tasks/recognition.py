@@ -57,16 +57,13 @@ class GestureRecognition(GestureTask):
     def window(cls, hz, t_obs, t_pred):
         return WindowSpec(cls.PAST, samples(t_obs, hz), 0)
 
-    def set_test_option(self, key: str, value: str) -> None:
-        value = self.TEST_TIME[key](value)
+    def check_test_option(self, key: str, value) -> None:
         if key == "filter" and value not in FILTERS:
             raise ConfigError(f"filter must be one of {FILTERS}, got {value!r}")
         if key == "start" and value not in ("random", "zeros"):
             raise ConfigError("start=learned needs training (the start vector is a trained parameter)")
         if key == "beam" and (value < 1 or not self.autoregressive):
             raise ConfigError("beam needs an autoregressive Transformer and a width >= 1")
-        setattr(self, key, value)
-        self.hparams[key] = value
 
     def headline(self):
         tf = ["test/acc_teacher_forced"] if self.autoregressive else []

@@ -83,10 +83,13 @@ class TrajectoryPrediction(TaskModule):
         return (last - before)[..., None, :] * mult[:, None]
 
     def paths(self, dm, current: dict[int, np.ndarray] | None = None,
-              future: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+              future: dict[int, np.ndarray] | None = None) -> tuple[dict[int, np.ndarray], dict[int, tuple]]:
         """Each test trial's predicted path [n, T_pred, 6] in mm at every sample that ends a window (NaN
         elsewhere), fed the ground truth (None) or the estimates: `current` labels per trial and `future`, the
-        forecast [n, T_pred] made at each sample (GesturePrediction.forecast); windows lacking one get none."""
+        forecast [n, T_pred] made at each sample (GesturePrediction.forecast); windows lacking one get none.
+        With modes (task.options.modes > 1), also per test trial its windows' last observed samples t and their
+        mixtures at the horizon in mm (paths [len(t), K, T_pred, 6], log weights [len(t), K], endpoint spreads
+        [len(t), K, 6]), as the test keeps them; {} for one path."""
         raise NotImplementedError
 
     def no_paths(self, dm) -> dict[int, np.ndarray]:
