@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from surgformer import segmental
+
 NONE = -1
 
 
@@ -59,10 +61,11 @@ def change_accuracy(pred: np.ndarray, target: np.ndarray, current: np.ndarray) -
     return (float((pred[m] == target[m]).mean()) if m.any() else float("nan")), int(m.sum())
 
 
-def next_from_probs(probs: np.ndarray, current: np.ndarray) -> np.ndarray:
+def next_from_probs(probs: np.ndarray, current: np.ndarray, log_prior: np.ndarray | float = 0.0) -> np.ndarray:
     """[N, P, C] forecast distributions -> [N] the most likely gesture other than the current one, summed over
-    the horizon's steps (for the duration head the same as its next-gesture distribution)."""
-    mass = probs.sum(1).copy()
+    the horizon's steps (for the duration head the same as its next-gesture distribution), its log-chance plus
+    `log_prior` [N, C] (a grammar's, weighted; 0: none)."""
+    mass = np.log(np.maximum(probs.sum(1), 1e-30)) + log_prior
     mass[np.arange(len(current)), current] = -np.inf
     return mass.argmax(1)
 
@@ -125,6 +128,31 @@ def pace(labels: np.ndarray, offsets: np.ndarray, mean_duration: np.ndarray, pri
             r[a + s:a + e] = so_far.ratio()
             so_far.finish(int(seg[s]), e - s)
     return r
+
+
+def time_to_change(stay: np.ndarray, cur: np.ndarray, since: np.ndarray, pace: np.ndarray,
+                   durations: dict[int, np.ndarray], cap: int) -> np.ndarray:
+    """A duration head's samples until the current gesture ends [N], from S_j = P(it goes on to step j) [N, P]:
+    the median within the horizon where the head expects the change there; elsewhere the horizon plus the
+    mean remaining duration past it of the training `durations` stretched by `pace` (pace); capped."""
+    P = stay.shape[1]
+    tail, _ = survival_baseline(durations, cur, since + P, cap, P, pace)
+    inside = (stay <= 0.5).any(1)
+    return np.minimum(np.where(inside, median_remaining(stay), P + tail), cap)
+
+
+def transcriptions(labels: np.ndarray, offsets: np.ndarray, trials, n_classes: int
+                   ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """These trials' transcriptions -> how often each gesture followed each one [C, C], and every segment's
+    duration in samples, by gesture."""
+    follow, durations = np.zeros((n_classes, n_classes)), {}
+    for i in trials:
+        segs = segmental.segments(labels[offsets[i]: offsets[i + 1]])
+        for (a, s, e), nxt in zip(segs, [*segs[1:], None]):
+            durations.setdefault(int(a), []).append(e - s)
+            if nxt is not None:
+                follow[a, nxt[0]] += 1
+    return follow, {g: np.array(d) for g, d in durations.items()}
 
 
 def ece(prob: np.ndarray, outcome: np.ndarray, bins: int = 10) -> tuple[float, list[tuple[float, float, int]]]:

@@ -12,10 +12,11 @@ from surgformer import forecasts
 from surgformer.data.jigsaws import feature_columns, load_task
 from surgformer.data.trials import Augment, Columns, augment
 from surgformer.data.windows import Sequences
+from surgformer.forecasts import time_to_change
 from surgformer.models import build_trial_model
 from surgformer.regimes import make_module
 from surgformer.tasks.gestures import hold
-from surgformer.tasks.prediction import TIME_CAP_S, time_to_change
+from surgformer.tasks.prediction import TIME_CAP_S
 from tests.conftest import TINY, compose_cfg, first_trial
 
 MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},

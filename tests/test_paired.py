@@ -83,6 +83,21 @@ def test_versus_tabulates_every_pair_of_values_fold_by_fold():
     assert "| model.width=128 vs model.width=64 | val: val/acc | +0.0010 [+0.0010, +0.0010]" in text
 
 
+def test_versus_compares_a_sweep_rescored_on_its_validation_trials():
+    """surgformer.evaluate --split val writes val/ headlines (no test/ ones): --vs pairs them the same way."""
+    jobs = []
+    for w, shift in (("0", 0.0), ("3", 0.02)):
+        for i, f in enumerate("BCD"):
+            job = _job({"test.grammar_weight": w}, f, 0, 0.0, 0.5)
+            job.record["metrics"] = {"val/next/acc": 0.9 + shift + 0.01 * i}
+            job.record["headline"] = ["val/next/acc"]
+            jobs.append(job)
+    text = "\n".join(versus(aggregate(jobs), "test.grammar_weight")[0])
+    assert "| all: val/next/acc | 0.9100 ± 0.0100 (3) | 0.9300 ± 0.0100 (3) |" in text
+    assert "| test.grammar_weight=3 vs test.grammar_weight=0 | val/next/acc | +0.0200 [+0.0200, +0.0200], " \
+           "better on 3 of 3 folds: better |" in text
+
+
 def test_the_report_sets_each_model_metric_against_its_baselines_fold_by_fold():
     from surgformer.report.render import against_baselines
 

@@ -72,9 +72,11 @@ def test_gesture_baselines_equal_their_definitions():
     labels = np.array([1, 1, 1, 2, 2] * 4)
     dm = _dm(np.zeros((20, 6)), labels, obs=3, pred=3)
     m = make_module("gesture_pred", model={}, hz=10, t_obs=0.3, t_pred=0.3)
-    nxt, durations = m.training_segments(dm)
+    follow, durations = m.training_segments(dm)
+    nxt = follow.argmax(1)
     mean_dur = m.mean_durations(durations)
     assert nxt[1] == 2 and nxt[2] == 1 and mean_dur[1] == 3 and mean_dur[2] == 2
+    assert follow[1, 2] == 4 and follow[2, 1] == 3 and follow.sum() == 7  # 8 segments: 1 2 1 2 1 2 1 2
     b = m.baselines(dm)
     starts = dm.split.test
     last = labels[starts + 2]
@@ -87,6 +89,41 @@ def test_gesture_baselines_equal_their_definitions():
     # the grammar knows this task's durations: better than holding (it misses only two changes within a horizon)
     assert b["baseline/grammar/acc"] > b["baseline/previous_gesture/acc"] + 0.2
     assert b["baseline/majority/acc"] == pytest.approx((fut == 1).mean())  # G1 is the commonest training label
+
+
+def test_grammar_weight_multiplies_the_next_gesture_by_the_training_grammar():
+    """grammar_weight w: the next gesture maximises log q(c) + w log P(c | current), P the training users'
+    transition counts plus one half, normalised; w = 0 is the model alone. Fitted by fit_to, offline = stream."""
+    labels = np.array([1, 1, 1, 2, 2] * 4)  # training: 1 -> 2 four times, 2 -> 1 three times
+    dm = _dm(np.zeros((20, 6)), labels, obs=3, pred=3)
+    small = {"name": "mstcn", "stages": 1, "layers": 2, "width": 8, "dropout": 0.0}
+    m = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
+                    grammar_weight=2.0)
+    dm.feat_norm = SimpleNamespace(mean=np.zeros(m.n_feat), std=np.ones(m.n_feat))
+    dm.pos_norm = SimpleNamespace(mean=np.zeros(6), std=np.ones(6))
+    m.fit_to(dm)
+    C = m.n_classes
+    counts = np.full(C, 0.5)
+    counts[2] += 4
+    np.testing.assert_allclose(m.next_prior(np.array([1]))[0], 2 * np.log(counts / counts.sum()))
+    # the model's mass: G3 0.30 against G2 0.25 over the horizon; the grammar's G2 (4.5 of 12 counts) against G3 (0.5)
+    probs = np.zeros((1, 3, C))
+    probs[0, :, 1] = 0.8
+    probs[0, :, 3], probs[0, :, 2] = 0.1, [0.05, 0.1, 0.1]
+    assert forecasts.next_from_probs(probs, np.array([1])).tolist() == [3]
+    assert forecasts.next_from_probs(probs, np.array([1]), m.next_prior(np.array([1]))).tolist() == [2]
+    m.grammar_weight = 0.0
+    assert forecasts.next_from_probs(probs, np.array([1]), m.next_prior(np.array([1]))).tolist() == [3]
+    # the stream: the head's next-gesture logits favour G3 a little, the grammar turns it to G2
+    m.grammar_weight = 2.0
+    y = torch.zeros(1, 3 + C)
+    y[0, 3 + 3], y[0, 3 + 2] = 1.0, 0.0
+    y[0, 3 + 4:] = -1.0
+    assert m.stream_output(y, {"g": [1], "kept": {}})["gesture_after"] == 2
+    m.grammar_weight = 0.0
+    assert m.stream_output(y, {"g": [1], "kept": {}})["gesture_after"] == 3
+    with pytest.raises(ConfigError, match="grammar_weight"):
+        m.set_test_option("grammar_weight", "-1")
 
 
 def test_duration_and_history_inputs_use_no_later_frame():
@@ -396,3 +433,4 @@ def test_remaining_weight_learns_the_time_to_change_and_the_forecast_metrics_use
                            remaining_weight=0.5)
     restored.load_state_dict(m.state_dict())
     assert {g: d.tolist() for g, d in restored.kept_durations().items()} == {1: [3, 3], 2: [2, 2]}
+    assert restored.transitions[1, 2] == 2 and restored.transitions[2, 1] == 1 and restored.transitions.sum() == 3

@@ -39,6 +39,9 @@ task:
                              # finished gestures took against the training users' means, with this many seconds of
                              # prior at pace 1; inf: no stretch); a test-time option too (surgformer.evaluate
                              # pace_prior_s=...), 16 chosen on Knot_Tying LOUO's validation trials
+    grammar_weight: 3.0      # the next gesture (however far off) from the model's next-gesture chances times the
+                             # training users' transition frequencies to this power (0: the model's alone); a
+                             # test-time option too, 3 chosen on Knot_Tying LOUO's validation trials
 data:
   hz: 10
   features: dipietro

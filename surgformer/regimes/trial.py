@@ -251,7 +251,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     one has lasted, the one before it and the trial's progress), G[t+1..t+T_pred]; `head=auto` is the duration
     head: for each future step, the chance that the current gesture has ended and which gesture comes next."""
 
-    TEST_TIME = {"switch_margin": float, "pace_prior_s": float}
+    TEST_TIME = {"switch_margin": float, "pace_prior_s": float, "grammar_weight": float}
 
     def __init__(self, head: str = "duration", **kw):
         super().__init__(head="duration" if head == "auto" else head, **kw)
@@ -337,6 +337,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             raise ConfigError(f"switch_margin must be in [0, 1), got {value}")
         if key == "pace_prior_s" and not value >= 0:
             raise ConfigError(f"pace_prior_s must be >= 0 seconds (inf: no pace), got {value}")
+        if key == "grammar_weight" and not value >= 0:
+            raise ConfigError(f"grammar_weight must be >= 0, got {value}")
 
     def decide(self, logp: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         """The forecast distribution [..., T_pred, C] that labels are read from: with task.options.switch_margin
@@ -450,12 +452,13 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         if self.head != "duration":
             return out
         # what comes next however far off, and when: the remaining head's, or as forecast_scores reads the curve
-        out["gesture_after"] = int(pred.next_logprobs(self.restrict(y[..., P: P + C]), g)[0].argmax())
+        log_q = pred.next_logprobs(self.restrict(y[..., P: P + C]), g)[0].numpy()
+        out["gesture_after"] = int((log_q + self.next_prior(state["g"])[0]).argmax())
         if self.remaining_weight:
             out["time_to_change_s"] = round(float(self.remaining_s(y)[0]), 3)
         elif state["kept"]:  # (an older checkpoint kept no training durations)
             stay = logp[0, :, state["g"][0]].exp().numpy()[None]
-            rem = pred.time_to_change(stay, np.array(state["g"]), np.array([state["since"]]),
+            rem = forecasts.time_to_change(stay, np.array(state["g"]), np.array([state["since"]]),
                                       np.array([state["pace"].ratio()]), state["kept"], pred.TIME_CAP_S * self.hz)[0]
             out["time_to_change_s"] = round(float(rem) / self.hz, 3)
         return out

@@ -51,9 +51,12 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     rows = [r for r in rows if key in r["overrides"]]
     if not rows:
         raise ValueError(f"no configuration of this sweep sets {key}")
-    if metrics is None:  # every configuration's headline (online rows have online scores, offline rows offline)
-        metrics = list(dict.fromkeys(m for r in rows for m in r["headline"] if m.startswith("test/")))
+    if metrics is None:  # every configuration's headline (online rows have online scores, offline rows offline);
+        # a sweep re-scored on its validation trials (surgformer.evaluate --split val) has val/ ones instead
+        metrics = list(dict.fromkeys(m for r in rows for m in r["headline"] if m.startswith(("test/", "val/"))))
     metrics = [m for m in metrics if any(m in r["mean"] for r in rows)]
+    if not metrics:
+        raise ValueError(f"no headline metric (test/ or val/) in the jobs that set {key}")
     others = [{k: v for k, v in r["overrides"].items() if k != key} for r in rows]
     names, _ = short_names([dict(r, overrides=o) for r, o in zip(rows, others)])
     lines_of = {}

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from surgformer import forecasts, plots, segmental
+from surgformer import forecasts, plots
 from surgformer.errors import ConfigError
 from surgformer.tasks.gestures import GestureTask
 
@@ -21,17 +21,6 @@ log = logging.getLogger("surgformer")
 HEADS = ("auto", "classifier", "duration")  # auto: the regime's (duration for whole-trial models)
 TIME_CAP_S = 10  # time to change is scored up to this many seconds (a longer gesture counts as 10 s)
 KEPT_DURATIONS = 512  # training segments' durations kept per gesture in the checkpoint (more: as many quantiles)
-
-
-def time_to_change(stay: np.ndarray, cur: np.ndarray, since: np.ndarray, pace: np.ndarray,
-                   durations: dict[int, np.ndarray], cap: int) -> np.ndarray:
-    """A duration head's samples until the current gesture ends [N], from S_j = P(it goes on to step j) [N, P]:
-    the median within the horizon where the head expects the change there; elsewhere the horizon plus the
-    mean remaining duration past it of the training `durations` stretched by `pace` (forecasts.pace); capped."""
-    P = stay.shape[1]
-    tail, _ = forecasts.survival_baseline(durations, cur, since + P, cap, P, pace)
-    inside = (stay <= 0.5).any(1)
-    return np.minimum(np.where(inside, forecasts.median_remaining(stay), P + tail), cap)
 
 
 def futures(x: torch.Tensor, steps: int) -> torch.Tensor:
@@ -68,14 +57,16 @@ class GesturePrediction(GestureTask):
     `next_weight`: the duration head's next-gesture distribution also learns, at every frame, the gesture that
     comes next in the training trial, however far off (0: only from the changes inside the horizon);
     `remaining_weight`: the duration head gains an output, the seconds until the current gesture ends (capped at
-    TIME_CAP_S), learnt at every frame with an absolute error of this weight (its median: 0 leaves it out)."""
+    TIME_CAP_S), learnt at every frame with an absolute error of this weight (its median: 0 leaves it out);
+    `grammar_weight` w: the next gesture by q(c) P_grammar(c | current)^w, q the model's (test time)."""
 
     NAME = "gesture_pred"
     STREAM_INPUTS = ("gesture",)
-    REFIT_STATE = GestureTask.REFIT_STATE + ("durations",)
+    REFIT_STATE = GestureTask.REFIT_STATE + ("durations", "transitions")
 
     def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0,
-                 next_weight: float = 0.0, remaining_weight: float = 0.0, pace_prior_s: float = float("inf"), **kw):
+                 next_weight: float = 0.0, remaining_weight: float = 0.0, pace_prior_s: float = float("inf"),
+                 grammar_weight: float = 0.0, **kw):
         if head not in HEADS:
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
         if not 0.0 <= switch_margin < 1.0:
@@ -89,24 +80,37 @@ class GesturePrediction(GestureTask):
                 weights[key] = 0.0
         if not pace_prior_s >= 0:
             raise ConfigError(f"task.options.pace_prior_s must be >= 0 seconds (inf: no pace), got {pace_prior_s}")
+        if not grammar_weight >= 0:
+            raise ConfigError(f"task.options.grammar_weight must be >= 0, got {grammar_weight}")
         self.head, self.switch_margin, self.pace_prior_s = head, float(switch_margin), float(pace_prior_s)
+        self.grammar_weight = float(grammar_weight)
         self.next_weight, self.remaining_weight = float(weights["next_weight"]), float(weights["remaining_weight"])
         super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, pace_prior_s=pace_prior_s,
-                         **weights, **kw)
+                         grammar_weight=grammar_weight, **weights, **kw)
         self.hparams["head"] = head  # what was built (a regime resolves "auto"), not what was asked
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
         # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
         self.hold = nn.Parameter(torch.tensor(4.0)) if hold_prior else None
         # the training users' segment durations per gesture (samples, NaN-padded): the stream's time to change
         self.register_buffer("durations", torch.full((self.n_classes, KEPT_DURATIONS), float("nan")))
+        # how often each gesture followed each one on the training users: the grammar_weight prior on what next
+        self.register_buffer("transitions", torch.zeros(self.n_classes, self.n_classes))
 
     def fit_to(self, dm):
         super().fit_to(dm)
+        follow, durations = self.training_segments(dm)
+        self.transitions.copy_(torch.from_numpy(follow))
         self.durations.fill_(float("nan"))
-        for g, d in self.training_segments(dm)[1].items():
+        for g, d in durations.items():
             if len(d) > KEPT_DURATIONS:
                 d = np.quantile(d, (np.arange(KEPT_DURATIONS) + 0.5) / KEPT_DURATIONS)
             self.durations[g, : len(d)] = torch.from_numpy(np.sort(d).astype(np.float32))
+
+    def next_prior(self, current: np.ndarray) -> np.ndarray:
+        """[N] current gestures -> [N, C] w log P(next = c | current) by the training users' transitions (half a
+        count added to each), w = grammar_weight: added to the model's log-chance of each next gesture."""
+        counts = self.transitions.cpu().double().numpy()[current] + 0.5
+        return self.grammar_weight * np.log(counts / counts.sum(1, keepdims=True))
 
     def kept_durations(self) -> dict[int, np.ndarray]:
         """fit_to's durations per gesture the training users performed (empty for an older checkpoint)."""
@@ -129,21 +133,12 @@ class GesturePrediction(GestureTask):
 
     # -- baselines
     def training_segments(self, dm) -> tuple[np.ndarray, dict[int, np.ndarray]]:
-        """From the training trials' transcriptions: the most frequent gesture after each one (a gesture never
-        seen, or never followed, gets itself) and every segment's duration in samples, by gesture."""
-        C = self.n_classes
-        follow, durations = np.zeros((C, C)), {}
+        """From the training trials' transcriptions: how often each gesture followed each one [C, C], and every
+        segment's duration in samples, by gesture."""
         covered = dm.split_frames("train")  # cv=holdout has no training trials: the trials its windows touch
         train = dm.trial_split.train if dm.trial_split is not None else np.unique(dm.seqs.trial_of(np.flatnonzero(
             covered)))
-        for i in train:
-            segs = segmental.segments(dm.seqs.labels[dm.seqs.offsets[i]: dm.seqs.offsets[i + 1]])
-            for (a, s, e), nxt in zip(segs, [*segs[1:], None]):
-                durations.setdefault(int(a), []).append(e - s)
-                if nxt is not None:
-                    follow[a, nxt[0]] += 1
-        nxt = np.where(follow.sum(1) > 0, follow.argmax(1), np.arange(C))
-        return nxt, {g: np.array(d) for g, d in durations.items()}
+        return forecasts.transcriptions(dm.seqs.labels, dm.seqs.offsets, train, self.n_classes)
 
     def mean_durations(self, durations: dict[int, np.ndarray]) -> np.ndarray:
         """Each gesture's mean duration in samples on the training users (inf for a gesture never seen)."""
@@ -183,7 +178,9 @@ class GesturePrediction(GestureTask):
         pace: the truth, or from a recogniser's estimates in the cascade); scored against the truth."""
         (cur, since, pace), target, P = view, w["target"], dm.spec.pred
         last = cur[:, None]
-        nxt, durations = self.training_segments(dm)  # read once for the grammar and the survival baseline
+        follow, durations = self.training_segments(dm)  # read once for the grammar and the survival baseline
+        # the grammar: the most frequent gesture after each one (a gesture never seen, or never followed: itself)
+        nxt = np.where(follow.sum(1) > 0, follow.argmax(1), np.arange(len(follow)))
         mean_dur = self.mean_durations(durations)
         # frame t+j would be the gesture's (since + 1 + j)-th sample
         grammar = np.where(since[:, None] + 1 + np.arange(1, P + 1) > mean_dur[last], nxt[last], last)
@@ -228,11 +225,12 @@ class GesturePrediction(GestureTask):
         out["test/change/acc"], out["test/change/windows"] = forecasts.change_accuracy(decided.argmax(-1), w["target"],
                                                                                      w["current"])
         has_next = w["next"] != forecasts.NONE
-        out["test/next/acc"] = float((forecasts.next_from_probs(raw, cur) == w["next"])[has_next].mean())
+        nxt = forecasts.next_from_probs(raw, cur, self.next_prior(cur))
+        out["test/next/acc"] = float((nxt == w["next"])[has_next].mean())
         stay = raw[idx, :, cur]  # [N, P] P(g_{t+j} = current)
         if self.head == "duration":  # S_j: the chance it has not ended by step j
             cap = TIME_CAP_S * self.hz  # the model sees only T_pred: past it, the stretched training durations
-            rem = time_to_change(stay, cur, since, pace, self.training_segments(dm)[1], cap)
+            rem = forecasts.time_to_change(stay, cur, since, pace, self.training_segments(dm)[1], cap)
             rem = np.where(np.isnan(remaining), rem, np.clip(remaining, 1, cap))  # the remaining head, if any
             out["test/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
             p_change = 1 - stay[:, -1]
