@@ -20,7 +20,7 @@ from pathlib import Path
 
 import lightning as L
 
-from surgformer.checkpoints import finished_runs, load_run
+from surgformer.checkpoints import finished_runs, load_run, trained_folder
 from surgformer.config import run_cli
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
@@ -76,6 +76,10 @@ def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "te
         keys = [k for k in metrics if k.startswith("val/trial/")]  # one number to choose by: the whole-trial scores
         metrics["val/trial/segmental_mean"] = sum(metrics[k] for k in keys) / max(1, len(keys))
     atomic_write_text(out / "metrics.json", json.dumps(record, indent=2))
+    # the run's config beside it, so a report reads its settings (e.g. --vs data.t_pred over several folders)
+    config = trained_folder(run) / "config.yaml"
+    if config.is_file():
+        atomic_write_text(out / "config.yaml", config.read_text())
     # the report groups folds by their overrides: the original ones, plus the test-time options
     hydra = out / ".hydra"
     hydra.mkdir(exist_ok=True)

@@ -38,6 +38,7 @@ def test_test_time_options_change_decoding_only(recog_run, tmp_path):
     rec = json.loads(job.read_text())
     original = json.loads((recog_run / "metrics.json").read_text())["metrics"]
     assert rec["test_options"] == {"beam": "3", "start": "zeros"}
+    assert (job.parent / "config.yaml").read_text() == (recog_run / "config.yaml").read_text()  # for reports
     assert rec["metrics"]["test/acc_teacher_forced"] == pytest.approx(original["test/acc_teacher_forced"])
     (row,) = aggregate(collect(tmp_path / "ev"))
     assert "test.beam=3" in row["config"] and "test.start=zeros" in row["config"]
