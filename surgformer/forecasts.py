@@ -7,8 +7,9 @@ T_pred future samples), at the model's rate:
   the model's most likely next gesture and the grammar's most frequent successor;
 - time to change: samples until the current gesture ends (capped), against the median remaining duration a
   model's survival curve gives and the training users' mean remaining duration given the gesture and the time
-  already spent in it (a survival baseline), also with the training durations stretched to the surgeon's pace
-  so far in the trial (the pace baseline);
+  already spent in it (a survival baseline), its median (the same baseline at its least absolute error), and
+  that median with the training durations stretched to the surgeon's pace so far in the trial (the pace
+  baseline);
 - the calibration of the predicted chance of a change within the horizon (reliability bins, ECE).
 
 Every function reads labels up to t only for what is predicted, and the truth after t only for scoring.
@@ -83,19 +84,23 @@ def median_remaining(survive: np.ndarray) -> np.ndarray:
 
 
 def survival_baseline(durations: dict[int, np.ndarray], current: np.ndarray, elapsed: np.ndarray, cap: int,
-                      horizon: int, pace: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      horizon: int, pace: np.ndarray | None = None, level: np.ndarray | float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """From the training segments' durations per gesture (samples): for each window, the mean remaining
     duration min(D - e, cap) over the segments of its gesture that lasted longer than the e samples already
-    spent (e + 1 counting t), and the fraction of those that end within the horizon (its chance of a change).
-    A gesture or elapsed time the training users never reached: ends at the next sample, change certain.
-    `pace` [N] (see pace()): the training durations stretched by each window's factor r (D -> r D) first."""
+    spent (e + 1 counting t), or with `level` (per window, or one number) that quantile of it (0.5: the
+    median, the point forecast of least absolute error), and the fraction of those segments that end within
+    the horizon (its chance of a change). A gesture or elapsed time the training users never reached: ends at
+    the next sample, change certain. `pace` [N] (see pace()): the durations stretched by r (D -> r D) first."""
     rem, p = np.ones(len(current)), np.ones(len(current))
     pace = np.ones(len(current)) if pace is None else pace
-    for i, (g, e, r) in enumerate(zip(current, elapsed, pace)):
+    levels = np.broadcast_to(np.nan if level is None else level, len(current))
+    for i, (g, e, r, q) in enumerate(zip(current, elapsed, pace, levels)):
         d = r * durations.get(int(g), np.zeros(0))
         longer = d[d > e] - e  # a segment of D samples, e of them before t: D - e until the next gesture
         if len(longer):
-            rem[i], p[i] = np.minimum(longer, cap).mean(), (longer <= horizon).mean()
+            left = np.minimum(longer, cap)
+            rem[i], p[i] = left.mean() if np.isnan(q) else np.quantile(left, q), (longer <= horizon).mean()
     return rem, p
 
 
@@ -133,10 +138,12 @@ def pace(labels: np.ndarray, offsets: np.ndarray, mean_duration: np.ndarray, pri
 def time_to_change(stay: np.ndarray, cur: np.ndarray, since: np.ndarray, pace: np.ndarray,
                    durations: dict[int, np.ndarray], cap: int) -> np.ndarray:
     """A duration head's samples until the current gesture ends [N], from S_j = P(it goes on to step j) [N, P]:
-    the median within the horizon where the head expects the change there; elsewhere the horizon plus the
-    mean remaining duration past it of the training `durations` stretched by `pace` (pace); capped."""
+    the median within the horizon where the head expects the change there; elsewhere the median of the same
+    distribution continued past the horizon by the training `durations` stretched by `pace` (pace): with
+    S(P + x) = S_P S_tail(x), the horizon plus the tail's (1 - 1/(2 S_P)) quantile; capped."""
     P = stay.shape[1]
-    tail, _ = survival_baseline(durations, cur, since + P, cap, P, pace)
+    level = 1 - 0.5 / np.maximum(stay[:, -1], 0.5)
+    tail, _ = survival_baseline(durations, cur, since + P, cap, P, pace, level)
     inside = (stay <= 0.5).any(1)
     return np.minimum(np.where(inside, median_remaining(stay), P + tail), cap)
 

@@ -76,6 +76,24 @@ def test_survival_baseline_uses_the_segments_that_outlast_the_time_spent():
     slow, p2 = survival_baseline(durations, current[:2], elapsed[:2], cap=6, horizon=2, pace=np.array([2.0, 2.0]))
     assert slow[0] == pytest.approx((4 + 6 + 6) / 3) and p2[0] == 0  # nothing ends within 2 samples now
     assert slow[1] == pytest.approx((1 + 6 + 6) / 3) and p2[1] == pytest.approx(1 / 3)  # 4-3, 10-3, 20-3
+    # level: a quantile of the same remaining durations instead of their mean (G4, nothing spent: 2, 5, 6)
+    med, p3 = survival_baseline(durations, current[:2], elapsed[:2], cap=6, horizon=2, level=0.5)
+    assert med.tolist() == [5, 4] and np.allclose(p3, p[:2])  # the chance of a change stays the share
+    q = survival_baseline(durations, current[:2], elapsed[:2], cap=6, horizon=2, level=np.array([0.25, 1.0]))[0]
+    assert q.tolist() == [3.5, 6]  # between 2 and 5 a quarter of the way (linear); the largest, 7 capped at 6
+
+
+def test_time_to_change_is_the_median_of_the_curve_continued_by_the_training_durations():
+    """Inside the horizon the curve's median; past it S(P + x) = S_P S_tail(x), whose median is the tail's
+    (1 - 1/(2 S_P)) quantile: with S_P = 1 the tail's median, with S_P = 0.8 its 0.375 quantile."""
+    from surgformer.forecasts import time_to_change
+
+    durations = {1: np.array([1, 4, 10])}  # 2 samples spent + a 2-step horizon: the 4 and 10 outlast it
+    stay = np.array([[0.6, 0.4], [1.0, 1.0], [0.9, 0.8]])
+    got = time_to_change(stay, np.array([1, 1, 1]), np.zeros(3, int), np.ones(3), durations, cap=20)
+    # tail past step 2: 4-2 = 2 and 10-2 = 8 samples; the 0.375 quantile 2 + 0.375 * 6 = 4.25
+    assert got.tolist() == [2, 2 + 5, 2 + 4.25]
+    assert time_to_change(stay[1:2], np.array([1]), np.zeros(1, int), np.ones(1), durations, cap=6)[0] == 6
 
 
 def test_pace_is_the_surgeons_speed_over_the_finished_segments_so_far():

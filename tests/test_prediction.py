@@ -245,6 +245,8 @@ def test_forecast_baselines_read_the_training_users_only_and_score_by_hand():
     # last observed samples t = 2..6 of the test trial; remaining 3 2 1 5 4; the training users' G1 and G2
     # remain 1 1 1 2 1 (G1 at 3 and 4 samples outlasts every training G1: ends at the next sample)
     assert b["baseline/survival/time_to_change/mae_s"] == pytest.approx((2 + 1 + 0 + 3 + 3) / 5 / 10)
+    # every training G1 (G2) lasts the same: the median is the mean; at pace 1 (nothing finished) so is the pace's
+    assert b["baseline/survival_median/time_to_change/mae_s"] == pytest.approx((2 + 1 + 0 + 3 + 3) / 5 / 10)
     assert b["baseline/survival/change_prob/ece"] == pytest.approx(0.4)  # always sure of a change; 3 of 5 came
     assert b["baseline/grammar/next/acc"] == 1.0  # G1 -> G2 (the trial's last G2 has no next: not scored)
     # holding, on the windows whose gesture changes within 3 samples (t = 2, 3, 4): 2 + 1 + 0 of 9 steps

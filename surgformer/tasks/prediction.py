@@ -121,7 +121,8 @@ class GesturePrediction(GestureTask):
         return ["test/acc", "baseline/previous_gesture/acc", "baseline/grammar/acc", "baseline/majority/acc",
                 "test/change/acc", "baseline/previous_gesture/change/acc", "baseline/grammar/change/acc",
                 "test/next/acc", "baseline/grammar/next/acc", "test/time_to_change/mae_s",
-                "baseline/survival/time_to_change/mae_s", "baseline/pace/time_to_change/mae_s", "test/change_prob/ece",
+                "baseline/survival/time_to_change/mae_s", "baseline/survival_median/time_to_change/mae_s",
+                "baseline/pace/time_to_change/mae_s", "test/change_prob/ece",
                 "baseline/survival/change_prob/ece", *self.segmental_headline()]
 
     def timeline_title(self) -> str:
@@ -167,8 +168,8 @@ class GesturePrediction(GestureTask):
         grammar: the current gesture until its mean duration on the training users has passed, then the most
         frequent gesture after it; the survival baseline: the training users' mean remaining duration of the
         gesture given the time already spent in it, and the share of those segments that end within the
-        horizon (its chance of a change); the pace baseline: the same with the training durations stretched to
-        the surgeon's pace so far. Forecast metrics (surgformer/forecasts.py) for each."""
+        horizon (its chance of a change); survival_median: its median instead; the pace baseline: that median
+        with the training durations stretched to the surgeon's pace so far. Forecast metrics for each."""
         w = self.test_windows(dm)
         out = {"baseline/majority/acc": float((w["target"] == self.majority(dm)).mean())}
         return out | self.baseline_forecasts(dm, w, (w["current"], w["elapsed"], w["pace"]))
@@ -196,9 +197,10 @@ class GesturePrediction(GestureTask):
         out["baseline/survival/time_to_change/mae_s"] = float(
             np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
         out["baseline/survival/change_prob/ece"] = forecasts.ece(p_change, w["remaining"] <= P)[0]
-        rem = forecasts.survival_baseline(durations, cur, since, cap, P, pace)[0]
-        out["baseline/pace/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean()
-                                                          / self.hz)
+        for name, stretch in (("survival_median", None), ("pace", pace)):  # the medians: least absolute error
+            rem = forecasts.survival_baseline(durations, cur, since, cap, P, stretch, 0.5)[0]
+            out[f"baseline/{name}/time_to_change/mae_s"] = float(
+                np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
         return out
 
     def forecast_metrics(self, dm) -> tuple[dict, object]:
