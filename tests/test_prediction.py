@@ -124,6 +124,11 @@ def test_grammar_weight_multiplies_the_next_gesture_by_the_training_grammar():
     assert m.stream_output(y, {"g": [1], "kept": {}})["gesture_after"] == 3
     with pytest.raises(ConfigError, match="grammar_weight"):
         m.set_test_option("grammar_weight", "-1")
+    # a window model's next gesture is read the same way (forecast_scores), so evaluate may set it there too
+    window = make_module("gesture_pred", model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, hz=10,
+                         t_obs=0.3, t_pred=0.3)
+    window.set_test_option("grammar_weight", "2")
+    assert window.grammar_weight == 2.0 and "switch_margin" not in window.TEST_TIME
 
 
 def test_duration_and_history_inputs_use_no_later_frame():

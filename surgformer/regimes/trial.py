@@ -251,7 +251,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     one has lasted, the one before it and the trial's progress), G[t+1..t+T_pred]; `head=auto` is the duration
     head: for each future step, the chance that the current gesture has ended and which gesture comes next."""
 
-    TEST_TIME = {"switch_margin": float, "pace_prior_s": float, "grammar_weight": float}
+    TEST_TIME = {**GesturePrediction.TEST_TIME, "switch_margin": float, "pace_prior_s": float}
 
     def __init__(self, head: str = "duration", **kw):
         super().__init__(head="duration" if head == "auto" else head, **kw)
@@ -331,14 +331,6 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             loss = loss + self.remaining_weight * sum((self.remaining_s(y) - true_s).abs()[batch["mask"]].mean()
                                                       for y in ys)
         return loss
-
-    def check_test_option(self, key: str, value) -> None:
-        if key == "switch_margin" and not 0.0 <= value < 1.0:
-            raise ConfigError(f"switch_margin must be in [0, 1), got {value}")
-        if key == "pace_prior_s" and not value >= 0:
-            raise ConfigError(f"pace_prior_s must be >= 0 seconds (inf: no pace), got {value}")
-        if key == "grammar_weight" and not value >= 0:
-            raise ConfigError(f"grammar_weight must be >= 0, got {value}")
 
     def decide(self, logp: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         """The forecast distribution [..., T_pred, C] that labels are read from: with task.options.switch_margin

@@ -1,8 +1,7 @@
 """Gesture prediction: the next T_pred samples of gestures, from the kinematics and the current gestures.
 
-The task's own: the duration-aware output, the hold prior, the switch margin, the grammar and its baselines,
-the forecast metrics; the gesture context a whole-trial model reads is in surgformer/tasks/context.py. How each
-regime reads, decodes and streams lives in surgformer/regimes/window.py and trial.py."""
+The task's own: the duration-aware output, hold prior, switch margin, grammar, baselines and forecast metrics;
+the gesture context is in surgformer/tasks/context.py, how each regime reads, decodes and streams in regimes/."""
 
 from __future__ import annotations
 
@@ -63,14 +62,17 @@ class GesturePrediction(GestureTask):
     NAME = "gesture_pred"
     STREAM_INPUTS = ("gesture",)
     REFIT_STATE = GestureTask.REFIT_STATE + ("durations", "transitions")
+    TEST_TIME = {"grammar_weight": float}  # (whole-trial regimes add switch_margin and pace_prior_s)
 
     def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0,
                  next_weight: float = 0.0, remaining_weight: float = 0.0, pace_prior_s: float = float("inf"),
                  grammar_weight: float = 0.0, **kw):
         if head not in HEADS:
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
-        if not 0.0 <= switch_margin < 1.0:
-            raise ConfigError(f"task.options.switch_margin must be in [0, 1), got {switch_margin}")
+        tested = {"switch_margin": switch_margin, "pace_prior_s": pace_prior_s, "grammar_weight": grammar_weight}
+        for key, value in tested.items():  # what test time may change, checked the same way there
+            self.check_test_option(key, value)
+            setattr(self, key, float(value))
         weights = {"next_weight": next_weight, "remaining_weight": remaining_weight}
         for key, w in weights.items():
             if w < 0:
@@ -78,15 +80,9 @@ class GesturePrediction(GestureTask):
             if w and head != "duration":  # the task's default: a classifier head has neither output to learn
                 log.info(f"task.options.{key} left off: it trains the duration head")
                 weights[key] = 0.0
-        if not pace_prior_s >= 0:
-            raise ConfigError(f"task.options.pace_prior_s must be >= 0 seconds (inf: no pace), got {pace_prior_s}")
-        if not grammar_weight >= 0:
-            raise ConfigError(f"task.options.grammar_weight must be >= 0, got {grammar_weight}")
-        self.head, self.switch_margin, self.pace_prior_s = head, float(switch_margin), float(pace_prior_s)
-        self.grammar_weight = float(grammar_weight)
+        self.head = head
         self.next_weight, self.remaining_weight = float(weights["next_weight"]), float(weights["remaining_weight"])
-        super().__init__(hold_prior=hold_prior, head=head, switch_margin=switch_margin, pace_prior_s=pace_prior_s,
-                         grammar_weight=grammar_weight, **weights, **kw)
+        super().__init__(hold_prior=hold_prior, head=head, **tested, **weights, **kw)
         self.hparams["head"] = head  # what was built (a regime resolves "auto"), not what was asked
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
         # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
@@ -95,6 +91,10 @@ class GesturePrediction(GestureTask):
         self.register_buffer("durations", torch.full((self.n_classes, KEPT_DURATIONS), float("nan")))
         # how often each gesture followed each one on the training users: the grammar_weight prior on what next
         self.register_buffer("transitions", torch.zeros(self.n_classes, self.n_classes))
+
+    def check_test_option(self, key: str, value) -> None:  # switch_margin in [0, 1); pace_prior_s (inf: none), W >= 0
+        if not (0.0 <= value < 1.0 if key == "switch_margin" else value >= 0):
+            raise ConfigError(f"{key} must be {'in [0, 1)' if key == 'switch_margin' else '>= 0'}, got {value}")
 
     def fit_to(self, dm):
         super().fit_to(dm)
