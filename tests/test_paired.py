@@ -162,3 +162,26 @@ def test_versus_over_two_sweeps_takes_an_unset_key_from_each_jobs_config(tmp_pat
     assert main([str(tmp_path / "pooled")]) == 0  # its own report says what it learnt from
     assert ("trained on Knot_Tying 28 trials, Needle_Passing 24 trials (first fold; joint, task input)"
             in (tmp_path / "pooled" / "report.md").read_text())
+
+
+def test_versus_over_folders_lines_up_settings_written_differently(tmp_path):
+    """A 1 s sweep that set next_weight=1 (then not the default) beside a 2 s sweep that left it at its config's
+    1.0 and tied t_obs to the horizon: one line over the horizons, not one per folder."""
+    import json
+
+    from surgformer.report.versus import write_versus
+
+    for sweep, t, over in (("h1", 1.0, ["task.options.next_weight=1"]),
+                           ("h2", 2.0, ["data.t_pred=2", "data.t_obs=${data.t_pred}"])):
+        for fold, acc in (("B", 0.9 / t), ("D", 0.8 / t)):
+            d = tmp_path / sweep / f"cv.fold={fold}"
+            (d / ".hydra").mkdir(parents=True)
+            (d / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in [f"cv.fold={fold}", *over]))
+            (d / "config.yaml").write_text(f"data:\n  t_pred: {t}\n  t_obs: {t}\ntask:\n  options:\n"
+                                           "    next_weight: 1.0\n")
+            (d / "metrics.json").write_text(json.dumps({
+                "task": "gesture_pred", "fold": fold, "seed": 0, "metrics": {"test/acc": acc},
+                "headline": ["test/acc"], "monitor": "val/acc", "direction": "maximize"}))
+    text = write_versus([tmp_path / "h2", tmp_path / "h1"], "data.t_pred").read_text()
+    assert "| configuration | data.t_pred=1 | data.t_pred=2 |" in text
+    assert "| all: test/acc | 0.8500 ± 0.0707 (2) | 0.4250 ± 0.0354 (2) |" in text

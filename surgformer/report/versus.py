@@ -21,6 +21,14 @@ def _x(value: str) -> float:
         return math.inf
 
 
+def _canonical(value: str) -> str:
+    """A number as one text whichever way it was written (1, 1.0), so folders that wrote it differently agree."""
+    try:
+        return f"{float(value):g}"
+    except ValueError:
+        return value
+
+
 def _configured(job_dir: Path, key: str) -> str | None:
     """`key`'s value in a job's config.yaml (or, where it predates the key, its documented default), written as
     an override would be (lists [a,b], null, true)."""
@@ -57,7 +65,9 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     metrics = [m for m in metrics if any(m in r["mean"] for r in rows)]
     if not metrics:
         raise ValueError(f"no headline metric (test/ or val/) in the jobs that set {key}")
-    others = [{k: v for k, v in r["overrides"].items() if k != key} for r in rows]
+    # another override written in terms of the key (data.t_obs=${data.t_pred}) moves with it: not another line
+    derived = {k for r in rows for k, v in r["overrides"].items() if "${" + key + "}" in v.replace("\\", "")}
+    others = [{k: v for k, v in r["overrides"].items() if k != key and k not in derived} for r in rows]
     names, _ = short_names([dict(r, overrides=o) for r, o in zip(rows, others)])
     lines_of = {}
     for name, r in zip(names, rows):
@@ -104,12 +114,15 @@ def write_versus(sweep_dirs, key: str) -> Path:
     from surgformer.report.collect import collect
 
     dirs = [Path(d) for d in ([sweep_dirs] if isinstance(sweep_dirs, (str, Path)) else sweep_dirs)]
-    jobs = []
-    for d in dirs:  # two sweeps may hold jobs of the same name: each job's config is read in its own folder
-        for j in collect(d):
-            if len(dirs) > 1 and key not in j.overrides and (value := _configured(d / j.name, key)) is not None:
-                j.overrides[key] = value
-            jobs.append(j)
+    found = [(d, j) for d in dirs for j in collect(d)]
+    if len(dirs) > 1:  # an override one folder sets and another leaves at its config's value: the same setting
+        keys = {k for _, j in found for k in j.overrides if "." in k} - {"cv.fold", "seed"}  # not group choices
+        for d, j in found:  # two sweeps may hold jobs of the same name: each job's config is read in its own folder
+            for k in keys - set(j.overrides):
+                if (value := _configured(d / j.name, k)) is not None:
+                    j.overrides[k] = value
+            j.overrides = {k: _canonical(v) for k, v in j.overrides.items()}
+    jobs = [j for _, j in found]
     lines, fig = versus(aggregate(jobs), key)
     stem = f"versus_{key.replace('.', '_')}"
     fig.savefig(dirs[0] / f"{stem}.png", dpi=120)
