@@ -88,7 +88,7 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
         n += true.size
         kept.append(torch.from_numpy(est[t][ends]))
     metrics.update({f"pred/{k}/acc": v / max(n, 1) for k, v in hits.items()})
-    metrics["pred/windows"] = n // P
+    metrics["pred/windows"], metrics["pred/horizon_s"] = n // P, P / pred.hz
     out = {"pred": torch.cat(kept) if kept else None, "traj": None}
     if traj is not None and dm_traj is not None:
         if traj.hz != pred.hz or traj.spec != pred.spec:
@@ -192,11 +192,12 @@ def stage_table(records: list[dict]) -> str:
             return f"{m:.2f} ± {s:.2f}"
         return f"{100 * m:.1f}% ± {100 * s:.1f}" if pct else f"{m:.2f} ± {s:.2f} mm"
 
+    ahead = f"{records[0]['metrics'].get('pred/horizon_s', 1):g} s ahead" if records else ""
     lines = [f"Cascade, {len(records)} fold(s): {', '.join(sorted(str(r['fold']) for r in records))}", "",
              "| stage | fed ground truth | fed the previous stage's estimates | trivial baseline (fed truth / "
              "fed estimates) |", "|---|---|---|---|",
              f"| recognition, window accuracy (end to end) | | {cell('recog/end_to_end/acc', True)} | |",
-             f"| prediction 1 s ahead, accuracy | {cell('pred/gt_fed/acc', True)} | "
+             f"| prediction {ahead}, accuracy | {cell('pred/gt_fed/acc', True)} | "
              f"{cell('pred/estimate_fed/acc', True)} | hold the current gesture: "
              f"{cell('pred/baseline/hold_true/acc', True)} / {cell('pred/baseline/hold_estimate/acc', True)} |"]
     for key, what, base, pct in (
@@ -210,7 +211,7 @@ def stage_table(records: list[dict]) -> str:
                      f"{cell(f'pred/estimate_fed/{key}', pct)} | {name}: {cell(f'pred/gt_fed/baseline/{base}', pct)}"
                      f" / {cell(f'pred/estimate_fed/baseline/{base}', pct)} |")
     for k in TRAJ:
-        lines.append(f"| trajectory 1 s ahead, {k.upper().replace('_', ' ')} | {cell(f'traj/gt_fed/{k}')} | "
+        lines.append(f"| trajectory {ahead}, {k.upper().replace('_', ' ')} | {cell(f'traj/gt_fed/{k}')} | "
                      f"{cell(f'traj/estimate_fed/{k}')} | constant position: "
                      f"{cell(f'traj/baseline/constant_position/{k}')}; damped constant velocity: "
                      f"{cell(f'traj/baseline/damped_velocity/{k}')} |")
