@@ -185,3 +185,6 @@ def test_versus_over_folders_lines_up_settings_written_differently(tmp_path):
     text = write_versus([tmp_path / "h2", tmp_path / "h1"], "data.t_pred").read_text()
     assert "| configuration | data.t_pred=1 | data.t_pred=2 |" in text
     assert "| all: test/acc | 0.8500 ± 0.0707 (2) | 0.4250 ± 0.0354 (2) |" in text
+    from surgformer.report.__main__ import main  # --metrics: only those (a metric no job has: none left)
+
+    assert main([str(tmp_path / "h2"), str(tmp_path / "h1"), "--vs", "data.t_pred", "--metrics", "test/x"]) == 2

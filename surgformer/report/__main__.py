@@ -19,7 +19,10 @@ def main(argv=None) -> int:
     p.add_argument("--vs", metavar="KEY", help="also tabulate and plot the headline metrics against this override "
                                                "(e.g. model.window_s), into versus_<KEY>.md/.png; with several "
                                                "folders, over all their jobs (a job not setting KEY: its config's)")
+    p.add_argument("--metrics", help="with --vs: these metrics (comma-separated, e.g. test/fde,test/min_fde@5) "
+                                      "instead of the headline, the first six plotted")
     a = p.parse_args(argv)
+    shown = a.metrics.split(",") if a.metrics else None
     try:
         if a.compare:
             print(compare(a.sweep_dir, a.folds))
@@ -29,7 +32,7 @@ def main(argv=None) -> int:
         if len(a.sweep_dir) > 1:  # --vs over several sweeps (e.g. today's default beside data.pool=[...])
             from surgformer.report.versus import write_versus
 
-            print(write_versus(a.sweep_dir, a.vs).read_text())
+            print(write_versus(a.sweep_dir, a.vs, shown).read_text())
             return 0
         if a.paper:
             path = paper_tables(a.sweep_dir[0])
@@ -40,7 +43,7 @@ def main(argv=None) -> int:
         if a.vs:
             from surgformer.report.versus import write_versus
 
-            print(write_versus(a.sweep_dir[0], a.vs).read_text())
+            print(write_versus(a.sweep_dir[0], a.vs, shown).read_text())
     except (NoSweep, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -107,7 +107,7 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     return out + [""], fig
 
 
-def write_versus(sweep_dirs, key: str) -> Path:
+def write_versus(sweep_dirs, key: str, metrics: list[str] | None = None) -> Path:
     """versus_<key>.md/.png in the first folder, over the jobs of every folder given: a job that does not set
     `key` (a sweep of today's default beside a sweep of another value) takes its value from its config."""
     from surgformer.report.aggregate import aggregate
@@ -123,7 +123,7 @@ def write_versus(sweep_dirs, key: str) -> Path:
                     j.overrides[k] = value
             j.overrides = {k: _canonical(v) for k, v in j.overrides.items()}
     jobs = [j for _, j in found]
-    lines, fig = versus(aggregate(jobs), key)
+    lines, fig = versus(aggregate(jobs), key, metrics)
     stem = f"versus_{key.replace('.', '_')}"
     fig.savefig(dirs[0] / f"{stem}.png", dpi=120)
     md = dirs[0] / f"{stem}.md"
