@@ -229,6 +229,27 @@ def stage_table(records: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def paired_rows(records: list[dict]) -> list[str]:
+    """Fed ground truth and fed estimates: each stage's metric against every baseline fed the same (and the
+    trajectory baselines, kinematics only), fold by fold, as the report pairs a run with its baselines."""
+    from surgformer.report.render import against_baselines
+
+    lines = []
+    for fed in ("gt_fed", "estimate_fed"):
+        rename = {f"pred/{fed}/baseline/": "baseline/", f"pred/{fed}/": "test/", f"traj/{fed}/": "test/",
+                  "traj/baseline/": "baseline/"}
+        folds_of: dict[str, dict] = {}
+        for r in records:
+            for k, v in r["metrics"].items():
+                prefix = next((p for p in rename if k.startswith(p)), None)
+                if prefix is not None and np.isfinite(v):
+                    folds_of.setdefault(rename[prefix] + k[len(prefix):], {})[r["fold"]] = v
+        row = {"headline": [k for k in folds_of if k.startswith("test/")], "folds_of": folds_of,
+               "n_folds": len(records)}
+        lines += [f"**{fed.replace('_', ' ')}**", "", *against_baselines(row)]
+    return lines
+
+
 def _runs(folder: Path, task: str, where: str | None = None) -> dict[str, Path]:
     """fold -> run folder of the given task under a sweep (or the folder itself); `where` ("key=value,...")
     keeps the runs whose overrides include every one of them, for a sweep of several configurations."""
@@ -301,7 +322,7 @@ def main(argv=None) -> None:
         records.append(record)
         print(fold, json.dumps({k: round(v, 4) for k, v in metrics.items()}))
     md, _ = write_report(a.out)
-    atomic_write_text(Path(a.out) / "cascade.md", stage_table(records))
+    atomic_write_text(Path(a.out) / "cascade.md", stage_table(records) + "\n" + "\n".join(paired_rows(records)))
     print(stage_table(records))
     print(f"written {md} and {Path(a.out) / 'cascade.md'}")
 

@@ -85,6 +85,14 @@ def test_cascade_cli_from_louo_sweeps(tmp_path, capsys):
     assert "| prediction 1 s ahead, accuracy |" in (tmp_path / "cascade" / "cascade.md").read_text()
     record = {"fold": "B", "metrics": {**folds["cv.fold=B"]["metrics"], "pred/horizon_s": 2.0}}
     assert "| prediction 2 s ahead, accuracy |" in cascade.stage_table([record])
+    # paired over the folds against the baselines fed the same: the end-to-end row by hand
+    from surgformer.report.paired import describe, paired
+
+    est = {f["fold"]: f["metrics"] for f in folds.values()}
+    want = paired({k: m["pred/estimate_fed/baseline/previous_gesture/acc"] for k, m in est.items()},
+                  {k: m["pred/estimate_fed/acc"] for k, m in est.items()})
+    text = (tmp_path / "cascade" / "cascade.md").read_text()
+    assert f"| test/acc | previous_gesture | {describe(want)} |" in text.split("**estimate fed**")[1]
 
 
 @pytest.mark.slow
