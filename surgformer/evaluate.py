@@ -14,6 +14,7 @@ sweep's report.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -90,6 +91,15 @@ def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "te
     return record
 
 
+def folder_name(run_name: str, options: dict) -> str:
+    """<run name>,test.<key>=<value>...: within a file name's 255 bytes (past them, cut and ended by a hash of
+    the whole, still one folder per run and options; the report reads the options from .hydra/overrides.yaml)."""
+    name = run_name + "".join(f",test.{k}={v}" for k, v in options.items())
+    if len(name.encode()) <= 255:
+        return name
+    return name.encode()[:246].decode(errors="ignore") + "," + hashlib.sha1(name.encode()).hexdigest()[:8]
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m surgformer.evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -104,9 +114,8 @@ def main(argv=None) -> None:
     runs = finished_runs(a.runs)
     if not runs:
         raise ConfigError(f"{a.runs}: no finished run (metrics.json beside checkpoints/, or reused from one)")
-    suffix = "".join(f",test.{k}={v}" for k, v in options.items())
     for run in runs:
-        rec = evaluate_run(run, Path(a.out) / f"{run.name}{suffix}", options, a.split)
+        rec = evaluate_run(run, Path(a.out) / folder_name(run.name, options), options, a.split)
         print(run.name, {k: round(v, 4) for k, v in rec["metrics"].items() if k.startswith(("test/", "val/"))
                          and "by_gesture" not in k})
     from surgformer.report import write_report

@@ -104,6 +104,11 @@ def survival_baseline(durations: dict[int, np.ndarray], current: np.ndarray, ela
     return rem, p
 
 
+def mean_durations(durations: dict[int, np.ndarray], n_classes: int) -> np.ndarray:
+    """Each gesture's mean segment duration in samples (inf for a gesture never seen)."""
+    return np.array([durations[g].mean() if g in durations else np.inf for g in range(n_classes)])
+
+
 class Pace:
     """The surgeon's pace so far in a trial: (samples its finished segments lasted + prior) / (the training
     users' mean durations of those gestures + prior), over the finished segments whose gesture the training

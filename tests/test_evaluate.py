@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import surgformer.run as training
-from surgformer.evaluate import evaluate_run, main
+from surgformer.evaluate import evaluate_run, folder_name, main
 from surgformer.models import ConfigError
 from surgformer.report import aggregate, collect
 from tests.conftest import TINY, compose_cfg
@@ -70,3 +70,15 @@ def test_last_ckpt_is_the_final_epoch_so_re_testing_reproduces_a_run_with_valida
     assert last["epoch"] == 2 and (d / "checkpoints" / "best.ckpt").is_file()  # not the best epoch's copy
     rec = evaluate_run(d, tmp_path / "again", {})
     assert rec["metrics"] == pytest.approx(json.loads((d / "metrics.json").read_text())["metrics"])
+
+
+def test_a_long_run_name_with_options_stays_one_folder_a_file_system_can_hold():
+    """A hydra job name near 255 bytes plus test options (it crashed with 'File name too long'): cut and
+    ended by a hash, so every run and set of options still gets its own folder."""
+    run = "cv.fold=B," + ",".join(f"data.option_{i}=value_{i}" for i in range(10))
+    options = {"pace_prior_s": "16", "grammar_weight": "3", "change_temperature": "3", "switch_margin": "0.95"}
+    assert folder_name("cv.fold=B", {"grammar_weight": "3"}) == "cv.fold=B,test.grammar_weight=3"  # short: as it was
+    long = folder_name(run, options)
+    assert len(long.encode()) <= 255 and long.startswith(run)
+    assert long != folder_name(run, {**options, "change_temperature": "2"})
+    assert long != folder_name(run.replace("cv.fold=B", "cv.fold=C"), options)

@@ -265,7 +265,7 @@ def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, 
     outs, _ = _stream_equals_offline(pred, trial, lambda j, s: {"gesture": int(s.labels[j])})
     kept = pred.kept_durations()
     labels, offsets = seqs.labels, np.array([0, len(seqs.labels)])
-    r = forecasts.pace(labels, offsets, pred.mean_durations(kept), 2.0 * 10)
+    r = forecasts.pace(labels, offsets, forecasts.mean_durations(kept, pred.n_classes), 2.0 * 10)
     since = forecasts.segments_of(labels, offsets)[0]
     stay = offline.numpy()[np.arange(len(labels)), :, labels]
     want = time_to_change(stay, labels, since, r, kept, TIME_CAP_S * 10) / 10

@@ -83,19 +83,39 @@ def test_versus_tabulates_every_pair_of_values_fold_by_fold():
     assert "| model.width=128 vs model.width=64 | val: val/acc | +0.0010 [+0.0010, +0.0010]" in text
 
 
+def test_versus_pairs_two_overrides_taken_as_one_setting():
+    """--vs A+B: a temperature with the margin chosen for it against the default pair, fold by fold; values in
+    number order whatever order the jobs came in, labels as written."""
+    jobs = []
+    for (t, m), shift in ((("1.5", "0.8"), 0.03), (("1", "0.95"), 0.0), (("1.5", "0.95"), -0.02)):
+        for i, f in enumerate("BCD"):
+            jobs.append(_job({"test.change_temperature": t, "test.switch_margin": m}, f, 0, 0.6 + shift + 0.01 * i,
+                             0.5 + shift))
+    jobs.append(_job({"test.change_temperature": "2"}, "B", 0, 0.1, 0.1))  # lacks one part: left out
+    lines, _ = versus(aggregate(jobs), "test.change_temperature+test.switch_margin")
+    text = "\n".join(lines)
+    key = "test.change_temperature+test.switch_margin"
+    assert f"| configuration | {key}=1+0.95 | {key}=1.5+0.8 | {key}=1.5+0.95 |" in text
+    assert f"| {key}=1.5+0.8 vs {key}=1+0.95 | test/acc | +0.0300 [+0.0300, +0.0300], better on 3 of 3 folds: " \
+           "better |" in text
+    assert f"{key}=2" not in text
+
+
 def test_versus_compares_a_sweep_rescored_on_its_validation_trials():
     """surgformer.evaluate --split val writes val/ headlines (no test/ ones): --vs pairs them the same way."""
     jobs = []
     for w, shift in (("0", 0.0), ("3", 0.02)):
         for i, f in enumerate("BCD"):
             job = _job({"test.grammar_weight": w}, f, 0, 0.0, 0.5)
-            job.record["metrics"] = {"val/next/acc": 0.9 + shift + 0.01 * i}
-            job.record["headline"] = ["val/next/acc"]
+            job.record["metrics"] = {"val/next/acc": 0.9 + shift + 0.01 * i, "val/acc": 0.8 + shift}
+            job.record["headline"] = ["val/next/acc", "val/acc"]
             jobs.append(job)
     text = "\n".join(versus(aggregate(jobs), "test.grammar_weight")[0])
     assert "| all: val/next/acc | 0.9100 ± 0.0100 (3) | 0.9300 ± 0.0100 (3) |" in text
     assert "| test.grammar_weight=3 vs test.grammar_weight=0 | val/next/acc | +0.0200 [+0.0200, +0.0200], " \
            "better on 3 of 3 folds: better |" in text
+    # the re-scored val/acc (with the options), not training's monitor (without them: the same in both)
+    assert "| val/acc | +0.0200 [" in text and "| val: val/acc |" not in text
 
 
 def test_the_report_sets_each_model_metric_against_its_baselines_fold_by_fold():

@@ -74,7 +74,7 @@ def test_gesture_baselines_equal_their_definitions():
     m = make_module("gesture_pred", model={}, hz=10, t_obs=0.3, t_pred=0.3)
     follow, durations = m.training_segments(dm)
     nxt = follow.argmax(1)
-    mean_dur = m.mean_durations(durations)
+    mean_dur = forecasts.mean_durations(durations, m.n_classes)
     assert nxt[1] == 2 and nxt[2] == 1 and mean_dur[1] == 3 and mean_dur[2] == 2
     assert follow[1, 2] == 4 and follow[2, 1] == 3 and follow.sum() == 7  # 8 segments: 1 2 1 2 1 2 1 2
     b = m.baselines(dm)
@@ -220,6 +220,35 @@ def test_a_switch_margin_predicts_a_change_only_where_the_model_is_that_much_sur
         cur = p.gather(-1, g[..., None, None].expand(-1, -1, 10, 1))[..., 0]
         assert (best[change] > cur[change] + margin - 1e-6).all()  # a change beats going on by the margin
     assert held == sorted(held) and held[0] < held[-1]
+
+
+def test_change_temperature_divides_the_logit_of_a_change_by_each_step_at_test_time_only():
+    """change_temperature T: at test time the chance that the current gesture has ended by step j, 1 - S_j, has
+    its logit divided by T (a survival curve still; the next gesture's share unchanged); training reads T = 1."""
+    m = make_module("gesture_pred", model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, hz=10,
+                    head="duration", hold_prior=True)
+    torch.manual_seed(0)
+    y, g = torch.randn(2, 5, 10 + 16), torch.randint(0, 16, (2, 5))
+
+    def stay(logp):  # S_j: the chance the current gesture goes on to step j
+        return logp.exp().gather(-1, g[..., None, None].expand(-1, -1, 10, 1))[..., 0]
+
+    h = (y[..., :10] - m.hold).detach().double()
+    ended = 1 - torch.sigmoid(-h).cumprod(-1)  # by hand: 1 - prod_i (1 - hazard_i)
+    m.eval()
+    torch.testing.assert_close(1 - stay(m.logprobs(y, g)).double(), ended, rtol=1e-5, atol=1e-6)
+    m.set_test_option("change_temperature", "2.5")
+    tempered = m.logprobs(y, g)
+    want = torch.sigmoid(torch.logit(ended) / 2.5)
+    torch.testing.assert_close(1 - stay(tempered).double(), want, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(tempered.exp().sum(-1), torch.ones(2, 5, 10))
+    assert (stay(tempered)[..., 1:] <= stay(tempered)[..., :-1] + 1e-6).all()
+    assert (want - ended).abs().max() > 0.05  # T moved the chances
+    m.train()  # the loss sees T = 1, whatever test time chose
+    torch.testing.assert_close(1 - stay(m.logprobs(y, g)).double(), ended, rtol=1e-5, atol=1e-6)
+    for bad in ("0", "-1"):
+        with pytest.raises(ConfigError, match="change_temperature must be > 0"):
+            m.set_test_option("change_temperature", bad)
 
 
 def test_auto_head_is_the_duration_head_for_whole_trial_models_and_the_classifier_for_window_models():

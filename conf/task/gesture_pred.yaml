@@ -22,10 +22,13 @@ task:
     head: auto               # whole-trial models: duration (per step the chance the current gesture has ended, and
                              # which gesture comes next) | classifier (each future step's gesture); auto: duration
                              # for whole-trial models, classifier for window models (which have only that)
-    switch_margin: 0.95      # whole-trial models: predict a change only where its probability beats the current
+    switch_margin: 0.8       # whole-trial models: predict a change only where its probability beats the current
                              # gesture's by this much (0: argmax; 1 would hold always). A test-time option
                              # (surgformer.evaluate switch_margin=...); 0.95 was the best on the validation trials
-                             # of Knot_Tying LOUO (docs/results.md)
+                             # of Knot_Tying LOUO at change_temperature 1, 0.8 at 1.5 (docs/results.md)
+    change_temperature: 1.5  # duration head, test time: the chance of a change by each step, its logit divided by
+                             # this (1: as trained; > 1 softens it). 1.5 with switch_margin 0.8 was chosen on
+                             # Knot_Tying LOUO's validation trials (ECE -0.026, 8 of 8 folds; accuracy a tie)
     next_weight: 1.0         # duration head: also learn at every frame which gesture comes next in the training
                              # trial, however far off, with this weight (0: only from changes inside the horizon,
                              # the default before 2026-12-16); 1 was chosen on Knot_Tying LOUO's validation trials

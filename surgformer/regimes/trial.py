@@ -251,7 +251,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     one has lasted, the one before it and the trial's progress), G[t+1..t+T_pred]; `head=auto` is the duration
     head: for each future step, the chance that the current gesture has ended and which gesture comes next."""
 
-    TEST_TIME = {**GesturePrediction.TEST_TIME, "switch_margin": float, "pace_prior_s": float}
+    TEST_TIME = {**GesturePrediction.TEST_TIME, "switch_margin": float, "pace_prior_s": float,
+                 "change_temperature": float}
 
     def __init__(self, head: str = "duration", **kw):
         super().__init__(head="duration" if head == "auto" else head, **kw)
@@ -298,7 +299,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         P = self.spec.pred
         if self.head == "duration":  # hold_prior: a learned offset that makes "the gesture goes on" the start
             hazard = y[..., :P] if self.hold is None else y[..., :P] - self.hold
-            return mixture_logprobs(torch.cat([hazard, self.restrict(y[..., P: P + self.n_classes])], -1), g, P)
+            T = 1.0 if self.training else self.change_temperature  # a test-time calibration, never trained against
+            return mixture_logprobs(torch.cat([hazard, self.restrict(y[..., P: P + self.n_classes])], -1), g, P, T)
         logits = self.restrict(y.unflatten(-1, (P, self.n_classes)))
         if self.hold is not None:
             logits = logits + self.hold * self.onehot(g)[..., None, :]
@@ -427,8 +429,9 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     def stream_frame_input(self, state, k, p, gesture=None, future=None):
         if "context" not in state:  # the gesture context, and the surgeon's pace over the finished segments
             kept = self.kept_durations()
+            mean = forecasts.mean_durations(kept, self.n_classes)
             state |= {"context": ContextState(self.hz, self.n_classes), "kept": kept,
-                      "pace": forecasts.Pace(self.mean_durations(kept), self.pace_prior_s * self.hz)}
+                      "pace": forecasts.Pace(mean, self.pace_prior_s * self.hz)}
         ctx, g = state["context"], int(gesture)
         if ctx.cur is not None and g != ctx.cur:
             state["pace"].finish(ctx.cur, ctx.t - ctx.since)

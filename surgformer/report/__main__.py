@@ -18,7 +18,8 @@ def main(argv=None) -> int:
     p.add_argument("--folds", help="with --compare: only these folds (e.g. B or BCD)")
     p.add_argument("--vs", metavar="KEY", help="also tabulate and plot the headline metrics against this override "
                                                "(e.g. model.window_s), into versus_<KEY>.md/.png; with several "
-                                               "folders, over all their jobs (a job not setting KEY: its config's)")
+                                               "folders, over all their jobs (a job not setting KEY: its config's); "
+                                               "A+B: two overrides as one setting")
     p.add_argument("--metrics", help="with --vs: these metrics (comma-separated, e.g. test/fde,test/min_fde@5) "
                                       "instead of the headline, the first six plotted")
     a = p.parse_args(argv)

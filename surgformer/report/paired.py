@@ -54,7 +54,8 @@ def pairs_table(rows: list[dict], names: list[str], metrics: list[str]) -> list[
     for i, a in enumerate(rows):
         for j in range(i + 1, len(rows)):
             b = rows[j]
-            if a.get("monitor") and a.get("val_folds") and b.get("val_folds"):
+            # (a sweep re-scored on its validation trials has the monitor among its metrics, with the options)
+            if a.get("monitor") and a["monitor"] not in metrics and a.get("val_folds") and b.get("val_folds"):
                 p = paired(a["val_folds"], b["val_folds"], a.get("direction") == "minimize")
                 lines.append(f"| {names[j]} vs {names[i]} | val: {a['monitor']} | {describe(p)} |")
             for m in metrics:

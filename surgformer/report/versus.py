@@ -1,7 +1,8 @@
 """Headline metrics against one override of a sweep (e.g. the context length `model.window_s`), as a table and
-a plot: `python -m surgformer.report SWEEP --vs model.window_s`. Rows that differ in other overrides (e.g.
-`model.causal`) are separate lines. Below them, every pair of values compared fold by fold (paired difference,
-95% interval, folds where one is better; surgformer.report.paired): an interval that spans zero is a tie."""
+a plot: `python -m surgformer.report SWEEP --vs model.window_s` (`--vs A+B`: two overrides as one setting). Rows
+that differ in other overrides (e.g. `model.causal`) are separate lines. Below them, every pair of values compared
+fold by fold (paired difference, 95% interval, folds where one is better; surgformer.report.paired): an interval
+that spans zero is a tie."""
 
 from __future__ import annotations
 
@@ -19,6 +20,12 @@ def _x(value: str) -> float:
         return float(value)
     except ValueError:
         return math.inf
+
+
+def _order(value: str) -> tuple:
+    """A sort key for an override's values: numbers in order, then the empty choice ([], false) before the others
+    (so pairs read "other vs none"); a composite key's ("1.5+0.8") part by part."""
+    return tuple((_x(v), v not in ("[]", "false", "False"), v) for v in value.split("+"))
 
 
 def _canonical(value: str) -> str:
@@ -56,6 +63,11 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     """(markdown lines, figure): each metric's fold mean against `key`, one line per other configuration."""
     import matplotlib.pyplot as plt
 
+    parts = key.split("+")  # several overrides compared as one setting, e.g. a temperature with its margin
+    if len(parts) > 1:
+        rows = [dict(r, overrides={**{k: v for k, v in r["overrides"].items() if k not in parts},
+                                   key: "+".join(r["overrides"][k] for k in parts)})
+                for r in rows if all(k in r["overrides"] for k in parts)]
     rows = [r for r in rows if key in r["overrides"]]
     if not rows:
         raise ValueError(f"no configuration of this sweep sets {key}")
@@ -72,7 +84,7 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     lines_of = {}
     for name, r in zip(names, rows):
         lines_of.setdefault(name if name != r["config"] else "all", []).append(r)
-    xs = sorted({r["overrides"][key] for r in rows}, key=_x)
+    xs = sorted({r["overrides"][key] for r in rows}, key=_order)
     out = [f"## {', '.join(metrics)} against {key} (mean over folds)", "",
            "| configuration | " + " | ".join(f"{key}={x}" for x in xs) + " |", "|---|" + "---|" * len(xs)]
     shown = metrics[:6]  # the plot: the first headline metrics, each with its baselines (dashed); the table: all
@@ -92,7 +104,7 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
                              and "by_gesture" not in k and k.split("/", 2)[-1] == rest}):
                 ax.plot(pos, [by_x[xs[i]]["mean"].get(b, math.nan) for i in pos], ls="--", marker=".",
                         label=f"{b.split('/')[1]}" + ("" if name == "all" else f" ({name})"))
-        ax.set_xticks(range(len(xs)), [x if _x(x) != math.inf else "whole" for x in xs], fontsize=8)
+        ax.set_xticks(range(len(xs)), ["whole" if x in ("null", "None") else x for x in xs], fontsize=8)
         ax.set_xlabel(key, fontsize=8)
         ax.set_title(m.removeprefix("test/"), fontsize=9)
     for ax in axes[0]:
@@ -100,7 +112,7 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     fig.tight_layout()
     out += ["", f"### Paired differences between values of {key} (fold by fold)", ""]
     for name, members in lines_of.items():
-        members = sorted(members, key=lambda r: _x(r["overrides"][key]))
+        members = sorted(members, key=lambda r: _order(r["overrides"][key]))
         if len(members) > 1:
             out += ([f"{name}:", ""] if name != "all" else []) + pairs_table(
                 members, [f"{key}={r['overrides'][key]}" for r in members], metrics) + [""]

@@ -34,13 +34,16 @@ def next_logprobs(logits: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
     return logits.masked_fill(F.one_hot(current, logits.shape[-1]).bool(), float("-inf")).log_softmax(-1)
 
 
-def mixture_logprobs(out: torch.Tensor, current: torch.Tensor, steps: int) -> torch.Tensor:
+def mixture_logprobs(out: torch.Tensor, current: torch.Tensor, steps: int, temperature: float = 1.0) -> torch.Tensor:
     """The duration-aware head: out [...,steps + C] = per-step logits that the current gesture ends at that step
     (a hazard) and the logits of the gesture that comes next. log P(g_{t+j} = c) for c = current is log S_j (the
-    chance it has not ended by step j); for any other c it is log(1 - S_j) + log q(c). -> [..., steps, C]."""
-    hazard = out[..., :steps]
-    log_survive = F.logsigmoid(-hazard).cumsum(-1)  # [..., steps]
+    chance it has not ended by step j); for any other c it is log(1 - S_j) + log q(c). -> [..., steps, C].
+    `temperature` T divides the logit of 1 - S_j, the chance of a change by step j (T > 1 flattens it)."""
+    log_survive = F.logsigmoid(-out[..., :steps]).cumsum(-1)  # [..., steps]
     log_ended = torch.log((-torch.expm1(log_survive)).clamp(min=1e-12))
+    if temperature != 1:  # still a survival curve: dividing by T > 0 keeps the logits' order over j
+        logit = (log_ended - log_survive) / temperature
+        log_survive, log_ended = F.logsigmoid(-logit), F.logsigmoid(logit)
     cur = F.one_hot(current, out.shape[-1] - steps).bool()
     log_q = next_logprobs(out[..., steps:], current)
     mix = log_ended[..., None] + log_q[..., None, :]
@@ -51,25 +54,25 @@ class GesturePrediction(GestureTask):
     """K[t+1..t+T_obs] and the current gestures -> the gestures of the next T_pred samples. The current gestures
     are ground truth here (the paper's row); the cascade feeds the recogniser's estimates. `head`: classifier
     (each future step's gesture; the paper's) or duration (per future step the chance the current gesture has
-    ended, and which gesture comes next; whole-trial models); `hold_prior`: start from "the current gesture
-    goes on"; `switch_margin`: predict a change only where the model is that much surer of it (test time);
+    ended, and which gesture comes next; whole-trial models); `hold_prior`: start from "it goes on";
     `next_weight`: the duration head's next-gesture distribution also learns, at every frame, the gesture that
-    comes next in the training trial, however far off (0: only from the changes inside the horizon);
-    `remaining_weight`: the duration head gains an output, the seconds until the current gesture ends (capped at
-    TIME_CAP_S), learnt at every frame with an absolute error of this weight (its median: 0 leaves it out);
-    `grammar_weight` w: the next gesture by q(c) P_grammar(c | current)^w, q the model's (test time)."""
+    comes next however far off; `remaining_weight`: the duration head gains an output, the seconds until the
+    current gesture ends (capped at TIME_CAP_S), learnt by its absolute error. Test time: `switch_margin` (a
+    change only where the model is that much surer of it), `grammar_weight` w (next gesture by q(c) P(c |
+    current)^w), `change_temperature` (mixture_logprobs' T; training sees 1, so it is not learnt away)."""
 
     NAME = "gesture_pred"
     STREAM_INPUTS = ("gesture",)
     REFIT_STATE = GestureTask.REFIT_STATE + ("durations", "transitions")
-    TEST_TIME = {"grammar_weight": float}  # (whole-trial regimes add switch_margin and pace_prior_s)
+    TEST_TIME = {"grammar_weight": float}  # (whole-trial regimes add the duration head's)
 
     def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0,
                  next_weight: float = 0.0, remaining_weight: float = 0.0, pace_prior_s: float = float("inf"),
-                 grammar_weight: float = 0.0, **kw):
+                 grammar_weight: float = 0.0, change_temperature: float = 1.0, **kw):
         if head not in HEADS:
             raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
-        tested = {"switch_margin": switch_margin, "pace_prior_s": pace_prior_s, "grammar_weight": grammar_weight}
+        tested = {"switch_margin": switch_margin, "pace_prior_s": pace_prior_s, "grammar_weight": grammar_weight,
+                  "change_temperature": change_temperature}
         for key, value in tested.items():  # what test time may change, checked the same way there
             self.check_test_option(key, value)
             setattr(self, key, float(value))
@@ -92,9 +95,11 @@ class GesturePrediction(GestureTask):
         # how often each gesture followed each one on the training users: the grammar_weight prior on what next
         self.register_buffer("transitions", torch.zeros(self.n_classes, self.n_classes))
 
-    def check_test_option(self, key: str, value) -> None:  # switch_margin in [0, 1); pace_prior_s (inf: none), W >= 0
-        if not (0.0 <= value < 1.0 if key == "switch_margin" else value >= 0):
-            raise ConfigError(f"{key} must be {'in [0, 1)' if key == 'switch_margin' else '>= 0'}, got {value}")
+    def check_test_option(self, key: str, value) -> None:  # margin in [0, 1), temperature > 0, the rest >= 0
+        rule = {"switch_margin": (0.0 <= value < 1.0, "in [0, 1)"), "change_temperature": (value > 0, "> 0")}
+        ok, want = rule.get(key, (value >= 0, ">= 0"))
+        if not ok:
+            raise ConfigError(f"{key} must be {want}, got {value}")
 
     def fit_to(self, dm):
         super().fit_to(dm)
@@ -141,14 +146,10 @@ class GesturePrediction(GestureTask):
             covered)))
         return forecasts.transcriptions(dm.seqs.labels, dm.seqs.offsets, train, self.n_classes)
 
-    def mean_durations(self, durations: dict[int, np.ndarray]) -> np.ndarray:
-        """Each gesture's mean duration in samples on the training users (inf for a gesture never seen)."""
-        return np.array([durations[g].mean() if g in durations else np.inf for g in range(self.n_classes)])
-
     def view(self, dm, labels: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What a forecast at samples t is fed, from these labels (the truth, or a recogniser's estimates) up to
         t: the current gesture, the samples it has lasted, and the surgeon's pace so far (forecasts.pace)."""
-        mean = self.mean_durations(self.training_segments(dm)[1])
+        mean = forecasts.mean_durations(self.training_segments(dm)[1], self.n_classes)
         r = forecasts.pace(labels, dm.seqs.offsets, mean, self.pace_prior_s * self.hz)
         return labels[t], forecasts.segments_of(labels, dm.seqs.offsets)[0][t], r[t]
 
@@ -182,7 +183,7 @@ class GesturePrediction(GestureTask):
         follow, durations = self.training_segments(dm)  # read once for the grammar and the survival baseline
         # the grammar: the most frequent gesture after each one (a gesture never seen, or never followed: itself)
         nxt = np.where(follow.sum(1) > 0, follow.argmax(1), np.arange(len(follow)))
-        mean_dur = self.mean_durations(durations)
+        mean_dur = forecasts.mean_durations(durations, self.n_classes)
         # frame t+j would be the gesture's (since + 1 + j)-th sample
         grammar = np.where(since[:, None] + 1 + np.arange(1, P + 1) > mean_dur[last], nxt[last], last)
         out = {"baseline/previous_gesture/acc": float((last == target).mean()),
@@ -246,4 +247,3 @@ class GesturePrediction(GestureTask):
         more, fig = self.forecast_metrics(dm)
         figures["test/change_reliability"] = fig
         return {**metrics, **more}, figures
-
