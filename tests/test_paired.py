@@ -99,6 +99,7 @@ def test_versus_pairs_two_overrides_taken_as_one_setting():
     assert f"| {key}=1.5+0.8 vs {key}=1+0.95 | test/acc | +0.0300 [+0.0300, +0.0300], better on 3 of 3 folds: " \
            "better |" in text
     assert f"{key}=2" not in text
+    assert "| val: " not in text  # test-time options only: one training, so no training-monitor rows
 
 
 def test_versus_compares_a_sweep_rescored_on_its_validation_trials():
@@ -208,3 +209,27 @@ def test_versus_over_folders_lines_up_settings_written_differently(tmp_path):
     from surgformer.report.__main__ import main  # --metrics: only those (a metric no job has: none left)
 
     assert main([str(tmp_path / "h2"), str(tmp_path / "h1"), "--vs", "data.t_pred", "--metrics", "test/x"]) == 2
+
+
+def test_versus_over_folders_fills_a_top_level_key(tmp_path):
+    """`--vs ensemble` over the default's sweep and an ensemble's: the default's jobs take ensemble=1 (a key
+    without a dot, once left out as if a group choice) from their config; a group choice is not filled."""
+    import json
+
+    from surgformer.report.versus import write_versus
+
+    for sweep, over, accs in (("single", [], (0.70, 0.75)), ("ens", ["ensemble=3"], (0.72, 0.78))):
+        for fold, acc in zip("BD", accs):
+            d = tmp_path / sweep / f"cv.fold={fold}"
+            (d / ".hydra").mkdir(parents=True)
+            (d / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in [f"cv.fold={fold}", *over]))
+            (d / "config.yaml").write_text(f"ensemble: {3 if over else 1}\nmodel:\n  name: mstcn\n")
+            (d / "metrics.json").write_text(json.dumps({
+                "task": "gesture_recog", "fold": fold, "seed": 0, "metrics": {"test/acc": acc},
+                "headline": ["test/acc"], "monitor": "val/acc", "direction": "maximize"}))
+    text = write_versus([tmp_path / "single", tmp_path / "ens"], "ensemble").read_text()
+    assert "| configuration | ensemble=1 | ensemble=3 |" in text
+    assert "| ensemble=3 vs ensemble=1 | test/acc | +0.0250 [" in text and "better on 2 of 2 folds" in text
+    from surgformer.report.versus import _configured
+
+    assert _configured(tmp_path / "single" / "cv.fold=B", "model") is None  # model=...: a group, no value

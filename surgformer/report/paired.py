@@ -47,15 +47,17 @@ def describe(p: dict) -> str:
             f"{p['verdict']}")
 
 
-def pairs_table(rows: list[dict], names: list[str], metrics: list[str]) -> list[str]:
+def pairs_table(rows: list[dict], names: list[str], metrics: list[str], monitor: bool = True) -> list[str]:
     """Markdown: every pair of rows (the later against the earlier), each metric's paired difference over folds.
-    Validation (`val:`, what choices are made on) first, then the test metrics."""
+    Validation (`val:`, what choices are made on; monitor=False: not, for rows that differ only in test-time
+    options, whose training and so its monitor are one) first, then the test metrics."""
     lines = ["| b vs a | metric | b - a, mean [95% interval], folds where b is better: verdict |", "|---|---|---|"]
     for i, a in enumerate(rows):
         for j in range(i + 1, len(rows)):
             b = rows[j]
             # (a sweep re-scored on its validation trials has the monitor among its metrics, with the options)
-            if a.get("monitor") and a["monitor"] not in metrics and a.get("val_folds") and b.get("val_folds"):
+            if monitor and a.get("monitor") and a["monitor"] not in metrics and a.get("val_folds") and b.get(
+                    "val_folds"):
                 p = paired(a["val_folds"], b["val_folds"], a.get("direction") == "minimize")
                 lines.append(f"| {names[j]} vs {names[i]} | val: {a['monitor']} | {describe(p)} |")
             for m in metrics:

@@ -54,6 +54,8 @@ def _configured(job_dir: Path, key: str) -> str | None:
         except (KeyError, TypeError):
             return None
     value = OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+    if isinstance(value, dict):  # a config group's choice (data=jigsaws): not one value to compare
+        return None
     if isinstance(value, list):
         return "[" + ",".join(map(str, value)) + "]"
     return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
@@ -78,7 +80,8 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
     if not metrics:
         raise ValueError(f"no headline metric (test/ or val/) in the jobs that set {key}")
     # another override written in terms of the key (data.t_obs=${data.t_pred}) moves with it: not another line
-    derived = {k for r in rows for k, v in r["overrides"].items() if "${" + key + "}" in v.replace("\\", "")}
+    derived = {k for r in rows for k, v in r["overrides"].items()
+               if any("${" + part + "}" in v.replace("\\", "") for part in parts)}
     others = [{k: v for k, v in r["overrides"].items() if k != key and k not in derived} for r in rows]
     names, _ = short_names([dict(r, overrides=o) for r, o in zip(rows, others)])
     lines_of = {}
@@ -115,7 +118,8 @@ def versus(rows: list[dict], key: str, metrics: list[str] | None = None) -> tupl
         members = sorted(members, key=lambda r: _order(r["overrides"][key]))
         if len(members) > 1:
             out += ([f"{name}:", ""] if name != "all" else []) + pairs_table(
-                members, [f"{key}={r['overrides'][key]}" for r in members], metrics) + [""]
+                members, [f"{key}={r['overrides'][key]}" for r in members], metrics,
+                monitor=not all(k.startswith("test.") for k in parts)) + [""]
     return out + [""], fig
 
 
@@ -128,7 +132,7 @@ def write_versus(sweep_dirs, key: str, metrics: list[str] | None = None) -> Path
     dirs = [Path(d) for d in ([sweep_dirs] if isinstance(sweep_dirs, (str, Path)) else sweep_dirs)]
     found = [(d, j) for d in dirs for j in collect(d)]
     if len(dirs) > 1:  # an override one folder sets and another leaves at its config's value: the same setting
-        keys = {k for _, j in found for k in j.overrides if "." in k} - {"cv.fold", "seed"}  # not group choices
+        keys = {k for _, j in found for k in j.overrides} - {"cv.fold", "seed"}  # (a group choice: not filled)
         for d, j in found:  # two sweeps may hold jobs of the same name: each job's config is read in its own folder
             for k in keys - set(j.overrides):
                 if (value := _configured(d / j.name, k)) is not None:
