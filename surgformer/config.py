@@ -259,14 +259,14 @@ def unique_dir(base: str) -> str:
     raise RuntimeError(f"no free sweep folder next to {base}")
 
 
-def job_dir(name: str) -> str:
+def job_dir(name: str, limit: int = 200) -> str:
     """Resolver for sweep job folders: the job's overrides (`task=..,model.N=..,cv.fold=..`), shortened with a
-    hash where they would pass the file-name limit (the full list is in the job's .hydra/overrides.yaml).
+    hash past `limit` characters, below the file-name limit (the full list is in the job's .hydra/overrides.yaml).
     A path in an override (data.root=/a/b) keeps one folder level: its slashes become '_'."""
     name = name.replace("/", "_")
-    if len(name) <= 200:
+    if len(name) <= limit:
         return name or "defaults"
-    return f"{name[:180]}..{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+    return f"{name[:limit - 20]}..{hashlib.sha1(name.encode()).hexdigest()[:8]}"
 
 
 def divisors(d: int) -> str:

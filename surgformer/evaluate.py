@@ -14,7 +14,6 @@ sweep's report.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -22,7 +21,7 @@ from pathlib import Path
 import lightning as L
 
 from surgformer.checkpoints import finished_runs, load_run, trained_folder
-from surgformer.config import run_cli
+from surgformer.config import job_dir, run_cli
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
 
@@ -92,12 +91,10 @@ def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "te
 
 
 def folder_name(run_name: str, options: dict) -> str:
-    """<run name>,test.<key>=<value>...: within a file name's 255 bytes (past them, cut and ended by a hash of
-    the whole, still one folder per run and options; the report reads the options from .hydra/overrides.yaml)."""
-    name = run_name + "".join(f",test.{k}={v}" for k, v in options.items())
-    if len(name.encode()) <= 255:
-        return name
-    return name.encode()[:246].decode(errors="ignore") + "," + hashlib.sha1(name.encode()).hexdigest()[:8]
+    """<run name>,test.<key>=<value>...: the run's folder for these options, shortened as sweep job folders are
+    (config.job_dir; the report reads the options from .hydra/overrides.yaml). A name that fits a file name (255)
+    is kept whole, as evaluate always wrote it: a job's name is at most 200 characters, the options add the rest."""
+    return job_dir(run_name + "".join(f",test.{k}={v}" for k, v in options.items()), limit=255)
 
 
 def main(argv=None) -> None:

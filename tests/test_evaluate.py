@@ -73,8 +73,8 @@ def test_last_ckpt_is_the_final_epoch_so_re_testing_reproduces_a_run_with_valida
 
 
 def test_a_long_run_name_with_options_stays_one_folder_a_file_system_can_hold():
-    """A hydra job name near 255 bytes plus test options (it crashed with 'File name too long'): cut and
-    ended by a hash, so every run and set of options still gets its own folder."""
+    """A long hydra job name plus test options (it crashed with 'File name too long'): cut and ended by a hash
+    (as sweep job folders are), so every run and set of options still gets its own folder."""
     run = "cv.fold=B," + ",".join(f"data.option_{i}=value_{i}" for i in range(10))
     options = {"pace_prior_s": "16", "grammar_weight": "3", "change_temperature": "3", "switch_margin": "0.95"}
     assert folder_name("cv.fold=B", {"grammar_weight": "3"}) == "cv.fold=B,test.grammar_weight=3"  # short: as it was
