@@ -337,6 +337,20 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
     best = logw.argmax(-1)
     point = k3.trial_paths(batch)[-1]
     assert torch.equal(point[1, 4], paths[1, 4, best[1, 4]])  # the point forecast: the most likely mode
+    # point=mean (test time): the weights times the paths, by hand; the mixture itself does not move
+    k3.set_test_option("point", "mean")
+    w = logw[1, 4].exp()
+    assert torch.allclose(k3.trial_paths(batch)[-1][1, 4], w[0] * paths[1, 4, 0] + w[1] * paths[1, 4, 1]
+                          + w[2] * paths[1, 4, 2], atol=1e-6)
+    assert torch.equal(k3.trial_modes(batch)[-1][0], paths)
+    one.set_test_option("correction_scale", "1")
+    one.set_test_option("point", "mean")  # one path: its mean is itself
+    assert torch.allclose(one.trial_paths(batch)[-1], today)
+    with pytest.raises(ConfigError, match="point must be one of"):
+        k3.set_test_option("point", "median")
+    with pytest.raises(ConfigError, match="task.options.point"):
+        make_module("traj_pred", model=small, hz=10, arm="psm", modes=3, point="median")
+    k3.set_test_option("point", "mode")
     loss = k3.loss(batch)
     loss.backward()  # the mixture's likelihood trains every part of the output
     assert torch.isfinite(loss) and all(p.grad is not None for p in k3.net.parameters() if p.requires_grad)
@@ -351,9 +365,11 @@ def test_a_k_mode_trajectory_run_records_its_uncertainty_beside_the_baselines(tm
     import surgformer.run as training
     from tests.conftest import TINY, compose_cfg
 
-    training.train(compose_cfg(*TINY, "task=traj_pred", "task.options.modes=3", "trainer.max_epochs=1",
-                               "model.stages=1", "model.layers=3", "trainer.enable_progress_bar=false", "cv.fold=B",
-                               output_dir=tmp_path))
+    # point=mode: the point forecast is one of the 3 paths, so best-of-3 can be no worse (the default, the
+    # mixture's mean, is no path of them and may beat every one)
+    training.train(compose_cfg(*TINY, "task=traj_pred", "task.options.modes=3", "task.options.point=mode",
+                               "trainer.max_epochs=1", "model.stages=1", "model.layers=3",
+                               "trainer.enable_progress_bar=false", "cv.fold=B", output_dir=tmp_path))
     rec = json.loads((tmp_path / "metrics.json").read_text())
     m = rec["metrics"]
     assert m["test/min_fde@3"] <= m["test/fde"] + 1e-9 and m["test/min_ade@3"] <= m["test/ade"] + 1e-9

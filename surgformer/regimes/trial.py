@@ -28,7 +28,7 @@ from surgformer.tasks.context import ContextState, gesture_context
 from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
 from surgformer.tasks.prediction import GesturePrediction, futures, mixture_logprobs
 from surgformer.tasks.recognition import GestureRecognition
-from surgformer.tasks.trajectory import TrajectoryPrediction, diff
+from surgformer.tasks.trajectory import POINTS, TrajectoryPrediction, diff
 
 
 class TrialRegime:
@@ -463,13 +463,17 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     """At every frame t, from the trial so far and the future gestures, the displacement over the next T_pred
     samples. `relative`: positions (in the kinematics too) as per-frame displacements. `correction_scale` (test
     time): the learnt correction to the guess (damped constant velocity) times s, 1 the model's own, 0 the guess:
-    shrinking toward the baseline, s chosen on the validation trials (surgformer.evaluate ... --split val)."""
+    shrinking toward the baseline, s chosen on the validation trials (surgformer.evaluate ... --split val).
+    `point` (K modes; a test-time option too): the point forecast is the most likely mode's path (`mode`) or the
+    mixture's mean (`mean`, the modes weighted: the path of least expected squared error under the mixture)."""
 
-    TEST_TIME = {"correction_scale": float}
+    TEST_TIME = {"correction_scale": float, "point": str}
     correction_scale = 1.0
 
     def check_test_option(self, key: str, value) -> None:
-        if not 0.0 <= value <= 1.0:
+        if key == "point" and value not in POINTS:
+            raise ConfigError(f"point must be one of {POINTS}, got {value!r}")
+        if key == "correction_scale" and not 0.0 <= value <= 1.0:
             raise ConfigError(f"correction_scale must be in [0, 1], got {value}")
 
     def trial_dims(self):
@@ -501,6 +505,12 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         idx = logw.argmax(-1)[..., None, None, None].expand(*paths.shape[:-3], 1, *paths.shape[-2:])
         return paths.gather(-3, idx)[..., 0, :, :]
 
+    def point_path(self, paths: torch.Tensor, logw: torch.Tensor) -> torch.Tensor:
+        """[..., K, P, 6], [..., K] -> [..., P, 6]: the point forecast `point` asks for (K = 1: the one path)."""
+        if self.point == "mean":
+            return (logw.exp()[..., None, None] * paths).sum(-3)
+        return self.most_likely(paths, logw)
+
     def compute_metrics(self, stage):
         kept = getattr(self, f"{stage}_paths", [])
         if not kept:
@@ -527,8 +537,8 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         return [self.read_modes(y, base) for y in self.net(self.trial_inputs(batch, g_fut), batch["mask"])]
 
     def trial_paths(self, batch, g_fut=None) -> list[torch.Tensor]:
-        """Predicted positions [B,T,T_pred,6] (normalised) of every stage: the most likely mode's."""
-        return [self.most_likely(paths, logw) for paths, logw, _ in self.trial_modes(batch, g_fut)]
+        """Predicted positions [B,T,T_pred,6] (normalised) of every stage: the point forecast."""
+        return [self.point_path(paths, logw) for paths, logw, _ in self.trial_modes(batch, g_fut)]
 
     def loss(self, batch, modes=None):
         """One path: L2 summed over T_pred (the paper's). K modes: the negative log-likelihood of the true path
@@ -557,7 +567,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     def evaluate(self, batch, stage, batch_idx):
         modes = self.trial_modes(batch)
         paths_k, logw, log_sigma = modes[-1]
-        point = self.most_likely(paths_k, logw)
+        point = self.point_path(paths_k, logw)
         target = futures(batch["p"], self.spec.pred)
         kept = self.val_paths if stage == "val" else self.test_paths
         for j, n in enumerate(batch["length"].tolist()):
@@ -601,7 +611,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
                                                         batch_first=True, padding_value=segmental.NONE)
             paths_k, logw, log_sigma = self.trial_modes(dict(batch, g=g.clamp(min=0)), None if g_fut is None else
                                                         g_fut.clamp(min=0))[-1]
-            mm = self.to_mm(self.most_likely(paths_k, logw)).numpy()
+            mm = self.to_mm(self.point_path(paths_k, logw)).numpy()
             for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
                 t = self.trial_windows(n)
                 if g_fut is not None:
@@ -638,11 +648,11 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         return torch.cat([k, dp, self.eye[int(gesture)], self.eye[fut].flatten()])[None]
 
     def stream_output(self, y, state):
-        """The most likely path in mm; with K modes also every mode's path, weight and spread per step and axis
+        """The point forecast in mm (`point`); with K modes also every mode's path, weight and spread per step and axis
         (mm, one standard deviation of its isotropic Gaussian in normalised units)."""
         p = state["p"]
         paths, logw, log_sigma = self.read_modes(y[0], p + self.guess(p, state["before"]))
-        out = {"future_positions_mm": self.to_mm(self.most_likely(paths, logw)).numpy()}
+        out = {"future_positions_mm": self.to_mm(self.point_path(paths, logw)).numpy()}
         if log_sigma is not None:
             out |= {"modes_mm": self.to_mm(paths).numpy(), "mode_weights": logw.exp().numpy(),
                     "mode_sigma_mm": (torch.exp(log_sigma)[..., None] * self.pos_std).numpy()}

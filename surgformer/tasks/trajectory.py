@@ -15,6 +15,7 @@ from surgformer.metrics import D_COLUMNS, tooltip_distance, trajectory_errors, w
 from surgformer.tasks.base import TaskModule
 
 DAMPING_GRID = np.round(np.arange(0.0, 1.0001, 0.05), 2)
+POINTS = ("mode", "mean")  # a K-mode forecast's one path: the most likely mode's, or the mixture's mean
 
 
 def damped_sum(alpha: float | torch.Tensor, steps: int) -> torch.Tensor:
@@ -35,18 +36,21 @@ class TrajectoryPrediction(TaskModule):
     `damped` adds it to a damped constant-velocity guess (damping fitted on the training users). L2 loss
     summed over T_pred; metrics in mm: the paper's per axis and d at the last step, FDE and ADE. `modes` K > 1
     (whole-trial models): K weighted hypotheses of the path, each with a spread per step (a mixture of
-    Gaussians over paths, trained by its likelihood); the point forecast is the most likely mode, and the
-    forecast's own metrics (best-of-K, likelihood and coverage of the true endpoint) come beside the
-    baselines' (surgformer/forecasts.py)."""
+    Gaussians over paths, trained by its likelihood); the point forecast is the most likely mode (`point=mode`)
+    or the mixture's mean (`point=mean`, a test-time option too), and the forecast's own metrics (best-of-K,
+    likelihood and coverage of the true endpoint) come beside the baselines' (surgformer/forecasts.py)."""
 
     NAME = "traj_pred"
     STREAM_INPUTS = ("gesture", "future")
 
-    def __init__(self, residual: bool = False, relative: bool = False, damped: bool = False, modes: int = 1, **kw):
+    def __init__(self, residual: bool = False, relative: bool = False, damped: bool = False, modes: int = 1,
+                 point: str = "mode", **kw):
         if isinstance(modes, bool) or not isinstance(modes, int) or modes < 1:
             raise ConfigError(f"task.options.modes must be a whole number >= 1, got {modes!r}")
-        self.modes = modes  # before the net is built: it sizes the output
-        super().__init__(residual=residual, relative=relative, damped=damped, modes=modes, **kw)
+        if point not in POINTS:
+            raise ConfigError(f"task.options.point must be one of {POINTS}, got {point!r}")
+        self.modes, self.point = modes, point  # before the net is built: modes sizes the output
+        super().__init__(residual=residual, relative=relative, damped=damped, modes=modes, point=point, **kw)
         self.residual, self.relative, self.damped = residual or relative or damped, relative, damped
         self.register_buffer("damping", torch.tensor(0.0))
         kinds = feature_columns(self.hparams.arm, self.hparams.get("features", "group"))
