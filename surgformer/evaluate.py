@@ -6,7 +6,8 @@ Every run under SWEEP_OR_RUN (a folder with metrics.json and checkpoints/) is lo
 tested with and tested on its own test split (`--split val`: on its validation trials, to choose an option
 without looking at the test user); the options (the task's TEST_TIME options: for the autoregressive recogniser
 `beam` and `start` = random | zeros, for whole-trial recognisers `filter` = none | hmm and `filter_weight`)
-change only decoding. Each run writes DIR/<run name>[,options]/metrics.json (plus
+change only decoding. An ensemble's members are scored alone too (metrics.json `members`, on the split asked
+for). Each run writes DIR/<run name>[,options]/metrics.json (plus
 trials.json and plots), so `DIR/report.md` aggregates the folds like any sweep and sits beside the original
 sweep's report.
 """
@@ -24,6 +25,7 @@ from surgformer.checkpoints import finished_runs, load_run, trained_folder
 from surgformer.config import job_dir, run_cli
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
+from surgformer.models.ensemble import Ensemble
 
 
 def key_values(items) -> dict[str, str]:
@@ -56,6 +58,19 @@ def run_test(module, dm, split: str = "test") -> dict[str, float]:
     return module.final_test_metrics
 
 
+def score_members(module, dm, split: str) -> list[dict] | None:
+    """An ensemble's members, each scored alone on the split with the same options (None for one model): on the
+    validation trials, what a single model against the ensemble is chosen by, without training one more."""
+    if not isinstance(module.net, Ensemble):
+        return None
+    members = []
+    for i in range(len(module.net)):
+        with module.net.member(i):
+            m = run_test(module, dm, split)
+        members.append({k.replace("test/", f"{split}/", 1): v for k, v in m.items()})
+    return members
+
+
 def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "test") -> dict:
     from surgformer.run import analyse
 
@@ -69,7 +84,8 @@ def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "te
         metrics = {**run_test(module, dm), **module.baselines(dm)}
         metrics.update(analyse(module, dm, out)[0])
     record = {**{k: v for k, v in rec.items() if k not in ("metrics", "reused_from", "wall_time_s")},
-              "metrics": metrics, "evaluated_from": str(run), "test_options": options, "evaluated_on": split}
+              "metrics": metrics, "evaluated_from": str(run), "test_options": options, "evaluated_on": split,
+              "members": score_members(module, dm, split)}
     if split == "val":
         record["headline"] = [m.replace("test/", "val/", 1) for m in rec.get("headline", []) if m.startswith("test/")]
         record["headline"].append("val/trial/segmental_mean")

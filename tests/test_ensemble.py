@@ -120,3 +120,12 @@ def test_a_run_records_the_ensemble_and_each_member(tmp_path):
     module, _, dm = load_run(tmp_path)  # the checkpoint rebuilds the ensemble: its test is the recorded one
     assert len(module.net) == 2
     assert run_test(module, dm)["test/acc"] == pytest.approx(rec["metrics"]["test/acc"], abs=1e-6)
+    # surgformer.evaluate scores the members alone too: on the test split they are the ones training recorded,
+    # on the validation trials (a single model against the ensemble, chosen without one more training) named val/
+    from surgformer.evaluate import evaluate_run
+
+    again = evaluate_run(tmp_path, tmp_path / "again", {})["members"]
+    for now, then in zip(again, rec["members"]):
+        assert now["test/acc"] == pytest.approx(then["test/acc"], abs=1e-6)
+    val = evaluate_run(tmp_path, tmp_path / "val", {}, "val")["members"]
+    assert len(val) == 2 and all("val/acc" in m and "test/acc" not in m for m in val)
