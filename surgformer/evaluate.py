@@ -25,7 +25,6 @@ from surgformer.checkpoints import finished_runs, load_run, trained_folder
 from surgformer.config import job_dir, run_cli
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
-from surgformer.models.ensemble import Ensemble
 
 
 def key_values(items) -> dict[str, str]:
@@ -58,34 +57,27 @@ def run_test(module, dm, split: str = "test") -> dict[str, float]:
     return module.final_test_metrics
 
 
-def score_members(module, dm, split: str) -> list[dict] | None:
-    """An ensemble's members, each scored alone on the split with the same options (None for one model): on the
-    validation trials, what a single model against the ensemble is chosen by, without training one more."""
-    if not isinstance(module.net, Ensemble):
-        return None
-    members = []
-    for i in range(len(module.net)):
-        with module.net.member(i):
-            m = run_test(module, dm, split)
-        members.append({k.replace("test/", f"{split}/", 1): v for k, v in m.items()})
-    return members
+def on_split(metrics: dict, split: str) -> dict:
+    """Test-loop metrics named for the split they were scored on (test/acc -> val/acc on the validation trials)."""
+    return {k.replace("test/", f"{split}/", 1): v for k, v in metrics.items()}
 
 
 def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "test") -> dict:
-    from surgformer.run import analyse
+    from surgformer.run import analyse, score_members
 
     module, rec, dm = load_run(run)
     apply_options(module, options)
     out.mkdir(parents=True, exist_ok=True)
     if split == "val":  # the validation trials' metrics and whole-trial scores, named val/
         metrics = {**run_test(module, dm, "val"), **analyse(module, dm, out)[0]}
-        metrics = {k.replace("test/", "val/", 1): v for k, v in metrics.items()}
+        metrics = on_split(metrics, "val")
     else:
         metrics = {**run_test(module, dm), **module.baselines(dm)}
         metrics.update(analyse(module, dm, out)[0])
     record = {**{k: v for k, v in rec.items() if k not in ("metrics", "reused_from", "wall_time_s")},
               "metrics": metrics, "evaluated_from": str(run), "test_options": options, "evaluated_on": split,
-              "members": score_members(module, dm, split)}
+              # an ensemble's members alone, on the same split: one model against the ensemble, on validation too
+              "members": score_members(module, lambda: on_split(run_test(module, dm, split), split))}
     if split == "val":
         record["headline"] = [m.replace("test/", "val/", 1) for m in rec.get("headline", []) if m.startswith("test/")]
         record["headline"].append("val/trial/segmental_mean")

@@ -240,7 +240,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         members = None
         if dm.has_test:
             trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
-            members = score_members(trainer, module, dm)
+            members = score_members(module, lambda: tested(trainer, module, dm))
     except SIGTERMException:
         raise Interrupted(f"stopped by SIGTERM in epoch {trainer.current_epoch + 1} of {trainer.max_epochs}: no "
                           f"result recorded; resume with the same overrides plus hydra.run.dir={out} "
@@ -297,19 +297,25 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     return metrics.get(metric_name, math.nan)
 
 
-def score_members(trainer, module, dm) -> list[dict] | None:
-    """An ensemble's members, each tested alone on the same weights (their test metrics); the ensemble's own
-    outputs and metrics are kept for the analysis that follows."""
+def score_members(module, test) -> list[dict] | None:
+    """An ensemble's members, each scored alone on the same weights by test() (one run of the module's test loop,
+    returning its metrics); None for one model. The ensemble's own outputs and metrics are kept for the analysis
+    that follows."""
     if not isinstance(module.net, Ensemble):
         return None
     kept, final = module.outputs, module.final_test_metrics
     members = []
     for i in range(len(module.net)):
         with module.net.member(i):
-            trainer.test(module, datamodule=dm, verbose=False)
-        members.append(module.final_test_metrics)
+            members.append(test())
     module.outputs, module.final_test_metrics = kept, final
     return members
+
+
+def tested(trainer, module, dm) -> dict:
+    """The module's test loop on dm's test split with this trainer: its metrics."""
+    trainer.test(module, datamodule=dm, verbose=False)
+    return module.final_test_metrics
 
 
 def analyse(module, dm, out: Path) -> tuple[dict, dict]:

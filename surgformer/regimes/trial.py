@@ -28,7 +28,7 @@ from surgformer.tasks.context import ContextState, gesture_context
 from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
 from surgformer.tasks.prediction import GesturePrediction, futures, mixture_logprobs
 from surgformer.tasks.recognition import GestureRecognition
-from surgformer.tasks.trajectory import POINTS, TrajectoryPrediction, diff
+from surgformer.tasks.trajectory import TrajectoryPrediction, diff
 
 
 class TrialRegime:
@@ -471,10 +471,9 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     correction_scale = 1.0
 
     def check_test_option(self, key: str, value) -> None:
-        if key == "point" and value not in POINTS:
-            raise ConfigError(f"point must be one of {POINTS}, got {value!r}")
         if key == "correction_scale" and not 0.0 <= value <= 1.0:
             raise ConfigError(f"correction_scale must be in [0, 1], got {value}")
+        super().check_test_option(key, value)
 
     def trial_dims(self):
         P, C, K = self.spec.pred, self.n_classes, self.modes

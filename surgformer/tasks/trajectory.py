@@ -47,8 +47,7 @@ class TrajectoryPrediction(TaskModule):
                  point: str = "mode", **kw):
         if isinstance(modes, bool) or not isinstance(modes, int) or modes < 1:
             raise ConfigError(f"task.options.modes must be a whole number >= 1, got {modes!r}")
-        if point not in POINTS:
-            raise ConfigError(f"task.options.point must be one of {POINTS}, got {point!r}")
+        self.check_test_option("point", point)
         self.modes, self.point = modes, point  # before the net is built: modes sizes the output
         super().__init__(residual=residual, relative=relative, damped=damped, modes=modes, point=point, **kw)
         self.residual, self.relative, self.damped = residual or relative or damped, relative, damped
@@ -56,6 +55,10 @@ class TrajectoryPrediction(TaskModule):
         kinds = feature_columns(self.hparams.arm, self.hparams.get("features", "group"))
         self.register_buffer("pos_feats", torch.tensor([i for i, (_, f, _) in enumerate(kinds) if f == "pos"]),
                              persistent=False)
+
+    def check_test_option(self, key: str, value) -> None:
+        if key == "point" and value not in POINTS:
+            raise ConfigError(f"task.options.point must be one of {POINTS}, got {value!r}")
 
     def headline(self):
         base = [f"baseline/{b}/{m}" for b in ("constant_position", "constant_velocity", "damped_velocity")
