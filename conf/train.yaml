@@ -14,8 +14,8 @@ defaults:
 # +experiment=... (conf/experiment/): settings (window_*: a task's window Transformer; paper_*: the paper's rows)
 
 seed: 42                     # null = random (recorded in metrics.json); 0 is a valid seed
-ensemble: 1                  # K > 1 (whole-trial models): K models side by side, each its own initialisation,
-                             # trained on the same batches; their posteriors / forecasts averaged (docs/tasks.md)
+# ensemble: K (set by each task's config, conf/task/): K > 1 (whole-trial models) trains K models side by side,
+# each its own initialisation, on the same batches; their posteriors / forecasts averaged (docs/tasks.md)
 ckpt_path: null              # resume: ckpt_path=last hydra.run.dir=<the run's folder>, or a .ckpt path
 reuse: true                  # a re-run sweep reuses a job done on the same config, data and code; false: train
                              # every job again (docs/sweeps.md)

@@ -135,7 +135,7 @@ def mixture_rows(traj, dm, mixtures: dict[str, list], p: dict[str, torch.Tensor]
     out = {}
     for name, parts in mixtures.items():
         modes, logw, sigma = (np.concatenate([m[i] for m in parts]) for i in range(3))
-        ade, fde = forecasts.min_of_k(modes, true)
+        ade, fde = forecasts.min_of_k(modes, true, logw, K)
         args = (true[:, -1], modes[:, :, -1], sigma, logw)
         out |= {f"traj/{name}/min_ade@{K}": float(ade.mean()), f"traj/{name}/min_fde@{K}": float(fde.mean()),
                 f"traj/{name}/endpoint_nll": float(forecasts.endpoint_nll(*args).mean()),

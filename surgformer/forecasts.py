@@ -191,9 +191,14 @@ def tooltip_errors(paths: np.ndarray, true: np.ndarray) -> np.ndarray:
     return np.linalg.norm(d, axis=-1).mean(-1)
 
 
-def min_of_k(paths: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def min_of_k(paths: np.ndarray, true: np.ndarray, logw: np.ndarray | None = None,
+             k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Best-of-K: per window the smallest ADE and the smallest FDE over the K hypotheses (each minimised on its
-    own, as Trajectron++ and Social-GAN report them). K = 1: ADE and FDE."""
+    own, as Trajectron++ and Social-GAN report them). K = 1: ADE and FDE. With log weights [N, K] and k: over the
+    k most likely only (an ensemble's mixture has more hypotheses than the k its best-of-k baseline gets)."""
+    if k is not None and k < paths.shape[1]:
+        top = np.argsort(-logw, 1, kind="stable")[:, :k]
+        paths = np.take_along_axis(paths, top.reshape(*top.shape, *(1,) * (paths.ndim - 2)), 1)
     err = tooltip_errors(paths, true)
     return err.mean(-1).min(1), err[..., -1].min(1)
 

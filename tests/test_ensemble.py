@@ -65,6 +65,33 @@ def test_the_ensemble_averages_its_members(task):
         torch.testing.assert_close(both, (alone[0] + alone[1]) / 2, atol=1e-5, rtol=1e-5)
 
 
+def test_an_ensemble_of_mixtures_is_one_mixture_of_all_their_modes():
+    """M members of K modes: M x K modes, each member's weights divided by M; its mean the members' mean."""
+    torch.manual_seed(2)
+    opts = dict(TASKS["traj_pred"], modes=3, point="mean")
+    m = make_module("traj_pred", model=MSTCN, hz=10, arm="psm", ensemble=2, **opts).eval()
+    b = _batch(m)
+    with torch.no_grad():
+        alone = []
+        for i in range(2):
+            with m.net.member(i):
+                alone.append(m.trial_modes(b)[-1])
+        paths, logw, log_sigma = m.trial_modes(b)[-1]
+    assert paths.shape[2] == logw.shape[-1] == log_sigma.shape[2] == 6
+    torch.testing.assert_close(paths, torch.cat([a[0] for a in alone], 2))
+    torch.testing.assert_close(logw.exp(), torch.cat([a[1].exp() / 2 for a in alone], -1), atol=1e-6, rtol=0)
+    torch.testing.assert_close(log_sigma, torch.cat([a[2] for a in alone], 2))
+    mean = sum(m.point_path(a[0], a[1]) for a in alone) / 2
+    torch.testing.assert_close(m.point_path(paths, logw), mean, atol=1e-5, rtol=1e-5)
+    # K identical members: the same mixture density as one of them (its modes M times, at 1/M the weight)
+    one = make_module("traj_pred", model=MSTCN, hz=10, arm="psm", **opts).eval()
+    for member in m.net.members:
+        member.load_state_dict(one.net.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(m.loss(b), one.loss(b), atol=1e-4, rtol=1e-5)
+        torch.testing.assert_close(m.trial_paths(b)[-1], one.trial_paths(b)[-1], atol=1e-5, rtol=1e-5)
+
+
 def test_each_member_learns_from_its_own_outputs_only():
     torch.manual_seed(0)
     m = make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=2)
@@ -83,12 +110,28 @@ def test_each_member_learns_from_its_own_outputs_only():
 def test_ensembles_refuse_what_they_cannot_average():
     with pytest.raises(ConfigError, match="whole-trial model"):
         make_module("gesture_recog", hz=10, arm="psm", ensemble=2)  # the window Transformer
-    with pytest.raises(ConfigError, match="modes=1"):
-        make_module("traj_pred", model=MSTCN, hz=10, arm="psm", ensemble=2, modes=3)
     with pytest.raises(ConfigError, match="head=duration"):
         make_module("gesture_pred", model=MSTCN, hz=10, arm="psm", ensemble=2, head="classifier")
     with pytest.raises(ConfigError, match="ensemble must be"):
         make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=0)
+
+
+def test_each_task_sets_its_ensemble_and_a_window_model_asks_for_one():
+    """traj_pred's default is an ensemble of 3 (chosen on validation); the window experiments set 1; a window
+    model given the default is refused by name."""
+    from omegaconf import OmegaConf
+
+    def module(*overrides):
+        cfg = compose_cfg(*overrides)
+        return make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True), hz=cfg.data.hz,
+                           arm=cfg.data.arm, ensemble=cfg.ensemble, **OmegaConf.to_container(cfg.task.options))
+
+    assert len(module("task=traj_pred").net) == 3
+    assert len(module("task=traj_pred", "task.options.modes=2", "model.stages=1").net) == 3
+    assert compose_cfg("task=gesture_recog").ensemble == compose_cfg("task=gesture_pred").ensemble == 1
+    assert module("+experiment=window_traj").ensemble == 1
+    with pytest.raises(ConfigError, match="set ensemble=1"):
+        module("task=traj_pred", "model=transformer_traj")
 
 
 def test_an_ensemble_streams_as_it_scores_offline(synthetic_root):

@@ -136,6 +136,10 @@ def test_best_of_k_with_one_hypothesis_is_ade_and_fde():
     # a second hypothesis that is exact wins on every window
     ade, fde = min_of_k(np.stack([pred, true], 1), true)
     assert np.allclose(ade, 0) and np.allclose(fde, 0)
+    # best-of-1 over the most likely: the exact hypothesis counts only on the windows where it is the likelier
+    logw = np.log(np.where(np.arange(7)[:, None] < 3, [[0.3, 0.7]], [[0.6, 0.4]]))
+    ade, fde = min_of_k(np.stack([pred, true], 1), true, logw, 1)
+    assert np.allclose(fde[:3], 0) and np.allclose(fde[3:], err[3:, -1]) and np.allclose(ade[3:], err[3:].mean(1))
 
 
 def test_likelihood_and_coverage_of_known_gaussians():

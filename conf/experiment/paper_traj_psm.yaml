@@ -7,6 +7,7 @@ defaults:
   - override /task: traj_pred
   - override /model: transformer_traj
   - override /sweep: louo
+ensemble: 1                  # a window model is one network
 cv:
   val_frac: 0                # as the paper: train on every trial of the other users, test the last epoch
 data:

@@ -7,6 +7,7 @@
 defaults:
   - override /task: traj_pred
   - override /model: transformer_traj
+ensemble: 1                  # a window model is one network
 data:
   arm: psm
   hz: 10

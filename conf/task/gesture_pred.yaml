@@ -7,6 +7,8 @@
 #   +experiment=paper_pred_psm    the same with every setting of the paper's row, as a LOUO multirun
 defaults:
   - override /model: mstcn
+ensemble: 1                  # K > 1 (whole-trial models): K models averaged; one: an ensemble of 3 tied with one
+                             # on the validation trials (docs/results.md)
 task:
   name: gesture_pred
   metric: test/acc

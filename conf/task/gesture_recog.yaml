@@ -7,6 +7,8 @@
 #   +experiment=window_recog              the best one-second-window recogniser (the parallel decoder)
 defaults:
   - override /model: mstcn
+ensemble: 1                  # K > 1 (whole-trial models): K models averaged; one: an ensemble of 3 tied with one
+                             # on the validation trials (docs/results.md)
 task:
   name: gesture_recog
   metric: test/acc           # the paper's window accuracy (window models: end to end; acc_teacher_forced beside it)

@@ -2,12 +2,15 @@
 # Trajectory prediction (docs/design.md): [K, onehot G] over t+1..t+T_obs and [P current, onehot G future] ->
 # P[t+T_obs+1..t+T_obs+T_pred] at 10 Hz, L2 loss summed over T_pred; errors in mm. Fed ground-truth future
 # gestures, as in the paper. The default for new users is the best predictor measured on Knot_Tying LOUO, chosen on
-# the training users' validation trials (docs/results.md): MS-TCN over the trial so far, per-frame displacements,
+# the training users' validation trials (docs/results.md): 3 MS-TCNs over the trial so far, per-frame displacements,
 # a correction to damped constant velocity, the 38 columns of the arm group, 60 epochs. One switch away:
 #   +experiment=window_traj       the paper's one-second-window Transformer (N=1, h_enc=6, h_dec=11, 50 epochs)
 #   +experiment=paper_traj_psm    the same with every setting of the paper's row, as a LOUO multirun
 defaults:
   - override /model: mstcn
+ensemble: 3                  # 3 MS-TCNs averaged (K modes each: one mixture of their 3 x K): chosen on validation,
+                             # Knot_Tying LOUO 1 s FDE -0.27 mm against one, 8 of 8 folds (docs/results.md);
+                             # ensemble=1 for one model (window models are one network: they need it)
 task:
   name: traj_pred
   metric: test/fde           # Euclidean error of both tooltips at the last step (mm); the paper's per-axis and d

@@ -477,12 +477,22 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     def trial_dims(self):
         P, C, K = self.spec.pred, self.n_classes, self.modes
-        if self.ensemble > 1 and K > 1:  # K weighted modes per member: no one K-mode mixture is their average
-            raise ConfigError("ensemble > 1 for traj_pred averages one path per member: task.options.modes=1")
-        return self.n_feat + 6 + C + P * C, P * 6 if K == 1 else K * (P * 6 + 1 + P)
+        return self.n_feat + 6 + C + P * C, P * 6 if K == 1 else K * self.mode_width
+
+    @property
+    def mode_width(self) -> int:
+        return self.spec.pred * 6 + 1 + self.spec.pred  # one mode's output: its path, weight and spread per step
 
     def combine_members(self, outs):
-        return mean_output(outs)  # the members' forecasts, averaged
+        """One path each: the members' paths averaged. K modes each: the average of M mixtures is one mixture of
+        their M x K modes, each weight divided by M (a deep ensemble's predictive distribution), laid out as one
+        member's output with M x K modes (read_modes reads K from the width)."""
+        if self.modes == 1:
+            return mean_output(outs)
+        P, K, M = self.spec.pred, self.modes, len(outs)
+        parts = [(y[..., :K * P * 6], y[..., K * P * 6:K * P * 6 + K].log_softmax(-1) - math.log(M),
+                  y[..., K * P * 6 + K:]) for y in outs]
+        return torch.cat([torch.cat([p[i] for p in parts], -1) for i in range(3)], -1)
 
     def make_metrics(self):
         return {}
@@ -490,9 +500,10 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     def read_modes(self, y: torch.Tensor, base: torch.Tensor):
         """The net's output [..., d_out] and the guess [..., T_pred, 6] -> paths [..., K, T_pred, 6] (normalised),
         log weights [..., K] and log spreads [..., K, T_pred] (None for one path: K = 1 is today's model)."""
-        P, K, s = self.spec.pred, self.modes, self.correction_scale
-        if K == 1:
+        P, s = self.spec.pred, self.correction_scale
+        if self.modes == 1:
             return (base + s * y.unflatten(-1, (P, 6)))[..., None, :, :], torch.zeros_like(y[..., :1]), None
+        K = y.shape[-1] // self.mode_width  # the model's K, or an ensemble's M x K (combine_members)
         mu = s * y[..., :K * P * 6].unflatten(-1, (K, P, 6))
         logw = y[..., K * P * 6:K * P * 6 + K].log_softmax(-1)
         log_sigma = y[..., K * P * 6 + K:].unflatten(-1, (K, P)).clamp(-6.0, 3.0)

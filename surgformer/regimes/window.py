@@ -51,8 +51,8 @@ class WindowRegime:
 
     def build_net(self):
         if self.ensemble > 1:
-            raise ConfigError("ensemble > 1 needs a whole-trial model (model=mstcn, the default, or another; "
-                              "docs/tasks.md): a window model is one network")
+            raise ConfigError(f"ensemble={self.ensemble} needs a whole-trial model (model=mstcn, the default, or "
+                              "another; docs/tasks.md): a window model is one network, set ensemble=1")
         d_enc, d_dec, d_out = self.dims()
         return build_window_model(self.model_cfg, d_enc, d_dec, d_out, max(self.spec.obs, self.spec.pred, 1),
                                   aligned=self.ALIGNED)

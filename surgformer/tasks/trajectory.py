@@ -114,8 +114,8 @@ class TrajectoryPrediction(TaskModule):
         metrics, fig = per_gesture(o, dm, float(self.damping))
         figures = {f"test/{self.NAME}_errors_by_gesture": fig}
         if "modes" in o:  # the forecast's own uncertainty, on the same windows as the baselines'
-            k = self.modes
-            ade, fde = forecasts.min_of_k(o["modes"], o["true_path"])
+            k = self.modes  # an ensemble's mixture has M x K modes: best-of-K reads its K most likely
+            ade, fde = forecasts.min_of_k(o["modes"], o["true_path"], o["logw"], k)
             args = (o["true"], o["modes"][:, :, -1], o["sigma"], o["logw"])
             metrics |= {f"test/min_ade@{k}": float(ade.mean()), f"test/min_fde@{k}": float(fde.mean()),
                         "test/endpoint_nll": float(forecasts.endpoint_nll(*args).mean()),
@@ -124,7 +124,7 @@ class TrajectoryPrediction(TaskModule):
             show = np.argsort(-np.abs(o["true"] - o["held"]).sum(1))[:4]
             figures[f"test/{self.NAME}_modes"] = plots.trajectory_modes(
                 o["held"][show], o["true_path"][show], o["modes"][show], np.exp(o["logw"][show]), o["sigma"][show],
-                f"{k} hypotheses and their 90% regions at {self.spec.pred / self.hz:g} s, right tooltip")
+                f"{o['modes'].shape[1]} hypotheses, their 90% regions at {self.spec.pred / self.hz:g} s, right tooltip")
         trial = int(o["trial"].min())
         sel = o["trial"] == trial
         name = dm.seqs.names[trial]
