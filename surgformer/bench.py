@@ -145,6 +145,8 @@ def _online_modules(cache: str) -> dict:
         if name == "mstcn":  # an ensemble's work per frame: its members', still bounded
             out["gesture_recog, mstcn x3 ensemble (online, 10 Hz)"] = make_module(
                 "gesture_recog", model=cfg, hz=10, arm="psm", ensemble=3).eval()
+            out["traj_pred, mstcn x3 ensemble (the default, 10 Hz)"] = make_module(
+                "traj_pred", model=cfg, hz=10, arm="psm", ensemble=3, relative=True, damped=True).eval()
     return out
 
 
