@@ -158,14 +158,16 @@ def test_likelihood_and_coverage_of_known_gaussians():
                                                 np.zeros((1, 1)))[0])
 
 
-def test_a_k_mode_trajectory_model_streams_its_modes_as_offline(synthetic_root):
+@pytest.mark.parametrize("ensemble", [1, 2])
+def test_a_k_mode_trajectory_model_streams_its_modes_as_offline(synthetic_root, ensemble):
+    """Also an ensemble of two 3-mode models: its one mixture of 6 modes streams as it scores offline."""
     from surgformer.regimes import make_module
     from tests.test_long_context import MODELS, _offline_batch, _stream_equals_offline, _trial, true_futures
 
     trial = _trial(synthetic_root)
     torch.manual_seed(0)
     traj = make_module("traj_pred", model={"name": "mstcn", "causal": True, **MODELS["mstcn"]}, hz=10, arm="psm",
-                       relative=True, damped=True, modes=3).eval()
+                       relative=True, damped=True, modes=3, ensemble=ensemble).eval()
     traj.damping.fill_(0.8)
     outs, seqs = _stream_equals_offline(traj, trial, true_futures)
     with torch.no_grad():
@@ -178,4 +180,4 @@ def test_a_k_mode_trajectory_model_streams_its_modes_as_offline(synthetic_root):
     best = weights.argmax(1)
     np.testing.assert_allclose(np.stack([o["future_positions_mm"] for o in outs]),
                                modes.numpy()[np.arange(len(best)), best], atol=1e-4)
-    assert np.stack([o["mode_sigma_mm"] for o in outs]).shape == (len(outs), 3, 10, 6)
+    assert np.stack([o["mode_sigma_mm"] for o in outs]).shape == (len(outs), 3 * ensemble, 10, 6)
