@@ -134,6 +134,21 @@ def test_each_task_sets_its_ensemble_and_a_window_model_asks_for_one():
         module("task=traj_pred", "model=transformer_traj")
 
 
+@pytest.mark.parametrize("modes", [1, 3])
+def test_a_trajectory_ensemble_exports_to_torchscript_unchanged(tmp_path, modes):
+    """traj_pred's default is an ensemble: its TorchScript file answers as the module does."""
+    from surgformer.export import example_inputs, export_torchscript
+
+    torch.manual_seed(0)
+    m = make_module("traj_pred", model=MSTCN, hz=10, arm="psm", ensemble=3, modes=modes, **TASKS["traj_pred"]).eval()
+    export_torchscript(m, tmp_path / "traj.pt")
+    x = example_inputs(m)
+    with torch.no_grad():
+        torch.testing.assert_close(torch.jit.load(str(tmp_path / "traj.pt"))(*x), m.export_forward(*x))
+        with m.net.member(0):  # not one member's answer: the ensemble's
+            assert not torch.allclose(m.export_forward(*x), torch.jit.load(str(tmp_path / "traj.pt"))(*x))
+
+
 def test_an_ensemble_streams_as_it_scores_offline(synthetic_root):
     from surgformer.stream import Streamer
 
