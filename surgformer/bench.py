@@ -134,7 +134,8 @@ def peak_mm_flops(n: int = 2048) -> float:
 
 
 def _online_modules(cache: str) -> dict:
-    """The whole-trial online models at their config defaults (conf/model/*.yaml), as 10 Hz recognisers."""
+    """The whole-trial online models at their config defaults (conf/model/*.yaml), as 10 Hz recognisers; MS-TCN
+    also as ensembles of 3: a recogniser's and traj_pred's default."""
     import yaml
 
     out = {}

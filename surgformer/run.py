@@ -78,20 +78,26 @@ def build(cfg: DictConfig, seed: int):
     """The task's LightningModule for the configured model's regime (checked first: an unknown model key or a
     bad head count fails before any data is read) and its data module, set up, with what the module takes
     from the training split copied in."""
-    data = OmegaConf.to_container(cfg.data, resolve=True)
-    module = make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True),
-                         optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"], t_obs=data["t_obs"],
-                         t_pred=data["t_pred"], seed=seed, arm=data["arm"], features=data.get("features", "group"),
-                         ensemble=cfg.get("ensemble", 1),
-                         n_feat=input_width(data["arm"], data.get("features", "group"), data.get("pool"),
-                                            data.get("task_input", False)),
-                         **OmegaConf.to_container(cfg.task.options, resolve=True))
+    module = configured_module(cfg, seed)
     check_config(cfg)  # the model's own checks came first (its keys, head counts); none of these reads data
     module.check_widths(cfg.task.d_enc, cfg.task.d_dec)
+    data = OmegaConf.to_container(cfg.data, resolve=True)
     dm = module.make_datamodule(OmegaConf.to_container(cfg.cv, resolve=True), seed, **data)
     dm.setup()
     module.fit_to(dm)
     return module, dm
+
+
+def configured_module(cfg: DictConfig, seed: int):
+    """The task's LightningModule as cfg configures it (task, model, ensemble, options), before any data."""
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    return make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True),
+                       optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"], t_obs=data["t_obs"],
+                       t_pred=data["t_pred"], seed=seed, arm=data["arm"], features=data.get("features", "group"),
+                       ensemble=cfg.get("ensemble", 1),
+                       n_feat=input_width(data["arm"], data.get("features", "group"), data.get("pool"),
+                                          data.get("task_input", False)),
+                       **OmegaConf.to_container(cfg.task.options, resolve=True))
 
 
 def _resume_path(found: tuple[Path, dict] | None, module) -> str | None:

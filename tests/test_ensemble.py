@@ -119,12 +119,8 @@ def test_ensembles_refuse_what_they_cannot_average():
 def test_each_task_sets_its_ensemble_and_a_window_model_asks_for_one():
     """traj_pred's default is an ensemble of 3 (chosen on validation); the window experiments set 1; a window
     model given the default is refused by name."""
-    from omegaconf import OmegaConf
-
     def module(*overrides):
-        cfg = compose_cfg(*overrides)
-        return make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True), hz=cfg.data.hz,
-                           arm=cfg.data.arm, ensemble=cfg.ensemble, **OmegaConf.to_container(cfg.task.options))
+        return training.configured_module(compose_cfg(*overrides), seed=0)
 
     assert len(module("task=traj_pred").net) == 3
     assert len(module("task=traj_pred", "task.options.modes=2", "model.stages=1").net) == 3

@@ -483,16 +483,22 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     def mode_width(self) -> int:
         return self.spec.pred * 6 + 1 + self.spec.pred  # one mode's output: its path, weight and spread per step
 
+    def split_modes(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A K-mode output [..., K x mode_width] -> its paths [..., K*P*6], weight logits [..., K] and log spreads
+        [..., K*P], flat as laid out; K read from the width (the model's K, or an ensemble's M x K)."""
+        P = self.spec.pred
+        K = y.shape[-1] // self.mode_width
+        return y[..., :K * P * 6], y[..., K * P * 6:K * P * 6 + K], y[..., K * P * 6 + K:]
+
     def combine_members(self, outs):
         """One path each: the members' paths averaged. K modes each: the average of M mixtures is one mixture of
         their M x K modes, each weight divided by M (a deep ensemble's predictive distribution), laid out as one
-        member's output with M x K modes (read_modes reads K from the width)."""
+        member's output with M x K modes."""
         if self.modes == 1:
             return mean_output(outs)
-        P, K, M = self.spec.pred, self.modes, len(outs)
-        parts = [(y[..., :K * P * 6], y[..., K * P * 6:K * P * 6 + K].log_softmax(-1) - math.log(M),
-                  y[..., K * P * 6 + K:]) for y in outs]
-        return torch.cat([torch.cat([p[i] for p in parts], -1) for i in range(3)], -1)
+        parts = [self.split_modes(y) for y in outs]
+        weights = [w.log_softmax(-1) - math.log(len(outs)) for _, w, _ in parts]
+        return torch.cat([*(p[0] for p in parts), *weights, *(p[2] for p in parts)], -1)
 
     def make_metrics(self):
         return {}
@@ -503,10 +509,11 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         P, s = self.spec.pred, self.correction_scale
         if self.modes == 1:
             return (base + s * y.unflatten(-1, (P, 6)))[..., None, :, :], torch.zeros_like(y[..., :1]), None
-        K = y.shape[-1] // self.mode_width  # the model's K, or an ensemble's M x K (combine_members)
-        mu = s * y[..., :K * P * 6].unflatten(-1, (K, P, 6))
-        logw = y[..., K * P * 6:K * P * 6 + K].log_softmax(-1)
-        log_sigma = y[..., K * P * 6 + K:].unflatten(-1, (K, P)).clamp(-6.0, 3.0)
+        mu, logits, log_sigma = self.split_modes(y)
+        K = logits.shape[-1]
+        mu = s * mu.unflatten(-1, (K, P, 6))
+        logw = logits.log_softmax(-1)
+        log_sigma = log_sigma.unflatten(-1, (K, P)).clamp(-6.0, 3.0)
         return base[..., None, :, :] + mu, logw, log_sigma
 
     @staticmethod
