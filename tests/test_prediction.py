@@ -358,6 +358,33 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
         make_module("traj_pred", model={"name": "transformer"}, hz=10, arm="psm", modes=3)
 
 
+def test_winner_takes_all_trains_the_closest_path_and_the_mixture_given_the_paths():
+    """mode_loss=wta by hand: the closest path's L2 (the others 5% of theirs) plus the mixture's NLL; the NLL
+    moves no path, and the path loss moves the winner 19 times as hard as each other mode."""
+    torch.manual_seed(0)
+    small = {"name": "mstcn", "stages": 1, "layers": 2, "width": 8, "dropout": 0.0}
+    kw = dict(model=small, hz=10, arm="psm", t_obs=0.2, t_pred=0.2, modes=2)
+    nll = make_module("traj_pred", **kw)
+    wta = make_module("traj_pred", **kw, mode_loss="wta")
+    wta.load_state_dict(nll.state_dict())
+    B, T = 1, 6
+    batch = {"k": torch.randn(B, T, nll.n_feat), "p": torch.randn(B, T, 6), "g": torch.randint(0, 16, (B, T)),
+             "mask": torch.ones(B, T, dtype=torch.bool), "length": torch.tensor([T]), "start": torch.zeros(B)}
+    modes = [tuple(x.detach().requires_grad_() for x in m) for m in wta.trial_modes(batch)]
+    paths, logw, log_sigma = modes[-1]
+    target = torch.stack([batch["p"][:, t + 1:t + 3] for t in range(T - 2)], 1)  # the 2 next samples, 4 frames
+    sse = ((paths[:, :4] - target[:, :, None]) ** 2).sum((-1, -2))  # [1,4,2]
+    win = sse.argmin(-1)
+    path_loss = (0.95 * sse.gather(-1, win[..., None]) + 0.05 * sse.gather(-1, 1 - win[..., None])).mean()
+    assert torch.allclose(wta.loss(batch, modes), path_loss + nll.loss(batch, modes))
+    wta.loss(batch, modes).backward()
+    (g_path,) = torch.autograd.grad(path_loss, paths)
+    assert torch.allclose(paths.grad, g_path)  # the likelihood reads the paths fixed
+    assert logw.grad.abs().sum() > 0 and log_sigma.grad.abs().sum() > 0
+    with pytest.raises(ConfigError, match="mode_loss must be one of"):
+        make_module("traj_pred", **kw, mode_loss="best")
+
+
 @pytest.mark.slow
 def test_a_k_mode_trajectory_run_records_its_uncertainty_beside_the_baselines(tmp_path):
     import json

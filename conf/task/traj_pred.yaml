@@ -29,6 +29,8 @@ task:
                              # on the training users)
     modes: 1                 # K > 1 (whole-trial models): K weighted hypotheses of the path with a spread per step,
                              # trained by their likelihood; adds best-of-K, endpoint NLL and 50/90% coverage
+    mode_loss: nll           # K > 1: how the K paths learn: nll (the mixture's likelihood) or wta (the closest path
+                             # alone moves toward the truth, best-of-K; weights and spreads still by likelihood)
     point: mean              # K > 1: the point forecast (FDE, the stream's path) is the mixture's mean (mean) or
                              # the most likely mode (mode); mean was chosen on the validation trials (Knot_Tying
                              # LOUO 1 s: FDE -0.18 mm, 7 of 8 folds; docs/results.md). A test-time option too

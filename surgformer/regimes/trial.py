@@ -557,9 +557,13 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         """Predicted positions [B,T,T_pred,6] (normalised) of every stage: the point forecast."""
         return [self.point_path(paths, logw) for paths, logw, _ in self.trial_modes(batch, g_fut)]
 
+    WTA_OTHERS = 0.05  # mode_loss=wta: the share of the path loss the K - 1 losing modes get, so none is left untrained
+
     def loss(self, batch, modes=None):
         """One path: L2 summed over T_pred (the paper's). K modes: the negative log-likelihood of the true path
-        under the mixture (isotropic Gaussians per step, in normalised units)."""
+        under the mixture (isotropic Gaussians per step, in normalised units). `mode_loss=wta`: the paths learn by
+        the closest one's L2 instead (the others WTA_OTHERS of theirs: relaxed winner-takes-all), and the
+        likelihood, read with the paths held fixed, trains only the weights and spreads."""
         modes = modes if modes is not None else self.trial_modes(batch)
         target = futures(batch["p"], self.spec.pred)
         T = batch["p"].shape[1]
@@ -570,6 +574,12 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
                 total = total + ((paths[..., 0, :, :] - target) ** 2).sum((2, 3))[ok].mean()
                 continue
             d2 = ((paths - target[..., None, :, :]) ** 2).sum(-1)  # [B,T,K,P]
+            if self.mode_loss == "wta" and d2.shape[-2] > 1:
+                sse, K = d2.sum(-1), d2.shape[-2]  # [B,T,K]
+                win = F.one_hot(sse.argmin(-1), K).to(sse)
+                share = win * (1 - self.WTA_OTHERS) + (1 - win) * self.WTA_OTHERS / (K - 1)
+                total = total + (share * sse).sum(-1)[ok].mean()
+                d2 = d2.detach()
             log_n = (-0.5 * d2 * torch.exp(-2 * log_sigma) - 6 * log_sigma).sum(-1)  # constants dropped
             total = total - torch.logsumexp(logw + log_n, -1)[ok].mean()
         return total

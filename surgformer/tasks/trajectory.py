@@ -16,6 +16,7 @@ from surgformer.tasks.base import TaskModule
 
 DAMPING_GRID = np.round(np.arange(0.0, 1.0001, 0.05), 2)
 POINTS = ("mode", "mean")  # a K-mode forecast's one path: the most likely mode's, or the mixture's mean
+MODE_LOSSES = ("nll", "wta")  # how K paths learn: the mixture's likelihood, or the winner takes all (best-of-K)
 
 
 def damped_sum(alpha: float | torch.Tensor, steps: int) -> torch.Tensor:
@@ -38,18 +39,23 @@ class TrajectoryPrediction(TaskModule):
     (whole-trial models): K weighted hypotheses of the path, each with a spread per step (a mixture of
     Gaussians over paths, trained by its likelihood); the point forecast is the most likely mode (`point=mode`)
     or the mixture's mean (`point=mean`, a test-time option too), and the forecast's own metrics (best-of-K,
-    likelihood and coverage of the true endpoint) come beside the baselines' (surgformer/forecasts.py)."""
+    likelihood and coverage of the true endpoint) come beside the baselines' (surgformer/forecasts.py).
+    `mode_loss=wta`: the paths learn best-of-K instead (only the closest one moves toward the true path, multiple
+    choice learning), the weights and spreads the mixture's likelihood given those paths."""
 
     NAME = "traj_pred"
     STREAM_INPUTS = ("gesture", "future")
 
     def __init__(self, residual: bool = False, relative: bool = False, damped: bool = False, modes: int = 1,
-                 point: str = "mode", **kw):
+                 point: str = "mode", mode_loss: str = "nll", **kw):
         if isinstance(modes, bool) or not isinstance(modes, int) or modes < 1:
             raise ConfigError(f"task.options.modes must be a whole number >= 1, got {modes!r}")
+        if mode_loss not in MODE_LOSSES:
+            raise ConfigError(f"task.options.mode_loss must be one of {MODE_LOSSES}, got {mode_loss!r}")
         self.check_test_option("point", point)
-        self.modes, self.point = modes, point  # before the net is built: modes sizes the output
-        super().__init__(residual=residual, relative=relative, damped=damped, modes=modes, point=point, **kw)
+        self.modes, self.point, self.mode_loss = modes, point, mode_loss  # before the net: modes sizes the output
+        super().__init__(residual=residual, relative=relative, damped=damped, modes=modes, point=point,
+                         mode_loss=mode_loss, **kw)
         self.residual, self.relative, self.damped = residual or relative or damped, relative, damped
         self.register_buffer("damping", torch.tensor(0.0))
         kinds = feature_columns(self.hparams.arm, self.hparams.get("features", "group"))
