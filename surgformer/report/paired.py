@@ -40,6 +40,16 @@ def paired(a: dict[str, float], b: dict[str, float], lower_better: bool = False)
     return {"n": n, "mean": mean, "lo": mean - half, "hi": mean + half, "better": better, "verdict": verdict}
 
 
+def compare(metric: str, a: dict[str, float], b: dict[str, float]) -> tuple[dict, str]:
+    """paired(a, b) judged the way `metric` is: lower or higher is better, and a region's coverage (coverage@L)
+    is right when it is its level, so there the distances to L% are compared. Also the metric's name as shown."""
+    if "coverage@" in metric:
+        level = int(metric.rsplit("@", 1)[1]) / 100
+        return (paired(*({f: abs(x - level) for f, x in d.items()} for d in (a, b)), lower_better=True),
+                f"{metric}: distance to {level:g}")
+    return paired(a, b, lower_is_better(metric)), metric
+
+
 def describe(p: dict) -> str:
     if p["n"] < 2:
         return f"{p['mean']:+.4f} ({p['verdict']})"
@@ -62,6 +72,6 @@ def pairs_table(rows: list[dict], names: list[str], metrics: list[str], monitor:
                 lines.append(f"| {names[j]} vs {names[i]} | val: {a['monitor']} | {describe(p)} |")
             for m in metrics:
                 if m in a["folds_of"] and m in b["folds_of"]:
-                    p = paired(a["folds_of"][m], b["folds_of"][m], lower_is_better(m))
-                    lines.append(f"| {names[j]} vs {names[i]} | {m} | {describe(p)} |")
+                    p, name = compare(m, a["folds_of"][m], b["folds_of"][m])
+                    lines.append(f"| {names[j]} vs {names[i]} | {name} | {describe(p)} |")
     return lines

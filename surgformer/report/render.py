@@ -47,20 +47,14 @@ def side_by_side(rows: list[dict]) -> list[str]:
 def against_baselines(row: dict) -> list[str]:
     """Each headline test metric against every baseline scored the same way (baseline/<name>/<same metric>),
     fold by fold: the paired difference with its 95% interval (surgformer/report/paired.py)."""
-    from surgformer.report.paired import describe, lower_is_better, paired
+    from surgformer.report.paired import compare, describe
 
     out = []
     for m in (m for m in row["headline"] if m.startswith("test/") and m in row["folds_of"]):
         rest = m.removeprefix("test/")
-        level = int(m.rsplit("@", 1)[1]) / 100 if "/coverage@" in m else None
         for b in sorted(k for k in row["folds_of"] if k.startswith("baseline/") and "by_gesture" not in k
                         and k.split("/", 2)[-1] == rest):
-            a, v = row["folds_of"][b], row["folds_of"][m]
-            if level is None:
-                p, name = paired(a, v, lower_is_better(m)), m
-            else:  # a region's coverage is right when it is its level: compare the distances to it
-                p = paired(*({f: abs(x - level) for f, x in d.items()} for d in (a, v)), lower_better=True)
-                name = f"{m}: distance to {level:g}"
+            p, name = compare(m, row["folds_of"][b], row["folds_of"][m])
             out.append(f"| {name} | {b.split('/')[1]} | {describe(p)} |")
     if not out or row["n_folds"] < 2:
         return []
