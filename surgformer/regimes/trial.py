@@ -469,6 +469,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     TEST_TIME = {"correction_scale": float, "point": str}
     correction_scale = 1.0
+    WTA_OTHERS = 0.05  # mode_loss=wta: the share of the path loss the K - 1 losing modes get, so none is left untrained
 
     def check_test_option(self, key: str, value) -> None:
         if key == "correction_scale" and not 0.0 <= value <= 1.0:
@@ -556,8 +557,6 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     def trial_paths(self, batch, g_fut=None) -> list[torch.Tensor]:
         """Predicted positions [B,T,T_pred,6] (normalised) of every stage: the point forecast."""
         return [self.point_path(paths, logw) for paths, logw, _ in self.trial_modes(batch, g_fut)]
-
-    WTA_OTHERS = 0.05  # mode_loss=wta: the share of the path loss the K - 1 losing modes get, so none is left untrained
 
     def loss(self, batch, modes=None):
         """One path: L2 summed over T_pred (the paper's). K modes: the negative log-likelihood of the true path
