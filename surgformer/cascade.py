@@ -6,7 +6,7 @@ test ground truth, beside the same stages fed ground truth on the same windows.
 SWEEP folders are LOUO multiruns (or single runs) of gesture_recog, gesture_pred and traj_pred on the same data
 and arm, window or whole-trial models alike; folds are matched by cv.fold. Options after the folders set the
 recogniser's test-time decoding (surgformer.evaluate); --pred-options switch_margin=M the
-predictor's. Per fold, on that fold's test trials:
+predictor's, --traj-options hypotheses=cover the trajectory model's. Per fold, on that fold's test trials:
   recognition  end-to-end accuracy (and teacher-forced, for the paper's autoregressive decoder);
   prediction   the current gestures are the recogniser's online labels (each frame from frames up to it:
                usable live), held to the predictor's rate, instead of the ground truth;
@@ -135,7 +135,7 @@ def mixture_rows(traj, dm, mixtures: dict[str, list], p: dict[str, torch.Tensor]
     out = {}
     for name, parts in mixtures.items():
         modes, logw, sigma = (np.concatenate([m[i] for m in parts]) for i in range(3))
-        ade, fde = forecasts.min_of_k(modes, true, logw, K)
+        ade, fde = forecasts.min_of_k(traj.best_of_k(modes, logw, sigma)[0], true)
         args = (true[:, -1], modes[:, :, -1], sigma, logw)
         out |= {f"traj/{name}/min_ade@{K}": float(ade.mean()), f"traj/{name}/min_fde@{K}": float(fde.mean()),
                 f"traj/{name}/endpoint_nll": float(forecasts.endpoint_nll(*args).mean()),
@@ -290,9 +290,11 @@ def main(argv=None) -> None:
     p.add_argument("--traj-where", help="the same for the trajectory sweep")
     p.add_argument("--pred-options", default="", help="key=value[,...]: the predictor's test-time options, e.g. "
                                                       "switch_margin=0.5 (chosen on validation trials)")
+    p.add_argument("--traj-options", default="", help="the same for the trajectory model, e.g. hypotheses=cover")
     p.add_argument("options", nargs="*", help="the recogniser's test-time decoding, e.g. beam=4 start=zeros")
     a = p.parse_intermixed_args(argv)
     options, pred_options = key_values(a.options), key_values(a.pred_options.split(","))
+    traj_options = key_values(a.traj_options.split(","))
     stages = {"recog": _runs(a.recog, "gesture_recog", a.recog_where),
               "pred": _runs(a.pred, "gesture_pred", a.pred_where)}
     if a.traj:
@@ -308,6 +310,8 @@ def main(argv=None) -> None:
         apply_options(loaded["recog"][0], options)
         apply_options(loaded["pred"][0], pred_options)
         traj = loaded.get("traj", (None, None, None))
+        if traj[0] is not None:
+            apply_options(traj[0], traj_options)
         metrics, _ = cascade_fold(loaded["recog"][0], loaded["pred"][0], traj[0],
                                   loaded["recog"][2], loaded["pred"][2], traj[2])
         rec = loaded["recog"][1]
@@ -315,7 +319,7 @@ def main(argv=None) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         record = {"task": "cascade", "data_task": rec["data_task"], "data_root": rec["data_root"],
                   "arm": rec["arm"], "fold": fold, "metrics": metrics, "recognizer_options": options,
-                  "predictor_options": pred_options,
+                  "predictor_options": pred_options, "trajectory_options": traj_options,
                   "headline": [k for k in HEADLINE if k in metrics], "direction": "maximize",
                   "runs": {k: str(v[fold]) for k, v in stages.items()}}
         atomic_write_text(folder / "metrics.json", json.dumps(record, indent=2))

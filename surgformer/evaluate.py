@@ -38,8 +38,8 @@ def key_values(items) -> dict[str, str]:
 def apply_options(module, options: dict[str, str]) -> None:
     for key, value in options.items():
         if key not in module.TEST_TIME:
-            raise ConfigError(f"{key}={value}: only {sorted(module.TEST_TIME) or 'no options'} change at test time "
-                              f"for {module.NAME}")
+            known = f"only {sorted(module.TEST_TIME)} change" if module.TEST_TIME else "no option changes"
+            raise ConfigError(f"{key}={value}: {known} at test time for {module.NAME} ({type(module).__name__})")
         module.set_test_option(key, value)
 
 

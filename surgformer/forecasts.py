@@ -182,6 +182,19 @@ def ece(prob: np.ndarray, outcome: np.ndarray, bins: int = 10) -> tuple[float, l
 
 
 # ---------------------------------------------------------------- trajectories with their uncertainty
+def _spread_start(x: np.ndarray, first: np.ndarray, k: int, rng) -> np.ndarray:
+    """k-means++: k starting centres [N, k, 6] among the draws x [N, S, 6], the first given [N, 6], each next one
+    drawn with chance proportional to its squared distance from the nearest chosen so far."""
+    n, samples, _ = x.shape
+    c = np.repeat(first[:, None], k, 1)
+    for j in range(1, k):
+        gap = np.linalg.norm((x[:, :, None] - c[:, None, :j]).reshape(n, samples, j, 2, 3), axis=-1).mean(-1).min(-1)
+        u = rng.random((n, 1)) * (gap ** 2).sum(1, keepdims=True)
+        at = (np.cumsum(gap ** 2, 1) < u).sum(1).clip(max=samples - 1)
+        c[:, j] = np.take_along_axis(x, at[:, None, None], 1)[:, 0]
+    return c
+
+
 # paths [N, K, T_pred, 6] (mm; the two tooltips' xyz), weights as log-probabilities [N, K], endpoint spreads as
 # per-axis standard deviations [N, K, 6] (a mixture of diagonal Gaussians at the horizon).
 
@@ -191,16 +204,75 @@ def tooltip_errors(paths: np.ndarray, true: np.ndarray) -> np.ndarray:
     return np.linalg.norm(d, axis=-1).mean(-1)
 
 
-def min_of_k(paths: np.ndarray, true: np.ndarray, logw: np.ndarray | None = None,
-             k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def min_of_k(paths: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Best-of-K: per window the smallest ADE and the smallest FDE over the K hypotheses (each minimised on its
-    own, as Trajectron++ and Social-GAN report them). K = 1: ADE and FDE. With log weights [N, K] and k: over the
-    k most likely only (an ensemble's mixture has more hypotheses than the k its best-of-k baseline gets)."""
-    if k is not None and k < paths.shape[1]:
-        top = np.argsort(-logw, 1, kind="stable")[:, :k]
-        paths = np.take_along_axis(paths, top.reshape(*top.shape, *(1,) * (paths.ndim - 2)), 1)
+    own, as Trajectron++ and Social-GAN report them). K = 1: ADE and FDE. Which K of a larger mixture (an
+    ensemble's M x K modes): choose_hypotheses."""
     err = tooltip_errors(paths, true)
     return err.mean(-1).min(1), err[..., -1].min(1)
+
+
+HYPOTHESES = ("top", "cover")  # which k of a mixture's paths best-of-k reads: the k most likely, or k that cover it
+
+
+def choose_hypotheses(paths: np.ndarray, logw: np.ndarray, sigma: np.ndarray, k: int, how: str = "top",
+                      samples: int = 1024, iters: int = 10, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """k hypotheses [N, k, P, 6] and their log weights [N, k] out of a mixture ([N, K, P, 6] paths, [N, K] log
+    weights, [N, K, 6] endpoint spreads). `top`: the k most likely modes. `cover`: the k endpoints of least
+    expected best-of-k error under the mixture itself, found by Lloyd's algorithm on `samples` draws of its
+    endpoint (each centre the per-tooltip geometric median of its cell, one Weiszfeld step an iteration; started
+    twice, at the k most likely modes and as k-means++ does, the lower kept); each path is the mean of the modes
+    its cell's draws came from (an empty cell: the most likely mode), shifted linearly in time to end at its
+    centre; its weight, its cell's share of the draws. Likelihood-trained modes overlap where the next second is
+    uncertain: `cover` spreads k guesses over what the mixture believes, without retraining it."""
+    top = np.argsort(-logw, 1, kind="stable")[:, :k]
+    pick = lambda a: np.take_along_axis(a, top.reshape(*top.shape, *(1,) * (a.ndim - 2)), 1)  # noqa: E731
+    if how == "top":
+        return pick(paths), pick(logw)
+    n, K, P, _ = paths.shape
+    if n > 512:  # in blocks: the draws' distances to the centres are [n, samples, k, 2]
+        parts = [choose_hypotheses(paths[i:i + 512], logw[i:i + 512], sigma[i:i + 512], k, how, samples, iters, seed)
+                 for i in range(0, n, 512)]
+        return np.concatenate([p for p, _ in parts]), np.concatenate([lw for _, lw in parts])
+    rng = np.random.default_rng(seed)
+    w = np.exp(logw - logw.max(1, keepdims=True))
+    comp = (rng.random((n, samples, 1)) > np.cumsum(w / w.sum(1, keepdims=True), 1)[:, None]).sum(-1).clip(max=K - 1)
+    end = np.take_along_axis(paths[:, :, -1], comp[..., None], 1)  # [N, S, 6]
+    x = end + np.take_along_axis(sigma, comp[..., None], 1) * rng.standard_normal(end.shape)
+    xs = [x[..., :3], x[..., 3:]]  # per tooltip [N, S, 3]
+    sq = [(t ** 2).sum(-1, keepdims=True) for t in xs]
+
+    def dist(c):  # [N, S, k, 2]: each draw's distance to each centre, per tooltip (batched matmuls, not [N,S,k,6])
+        return np.stack([np.sqrt(np.maximum(q - 2 * t @ ct.transpose(0, 2, 1) + (ct ** 2).sum(-1)[:, None], 0))
+                         for t, q, ct in zip(xs, sq, (c[..., :3], c[..., 3:]))], -1)
+
+    best = None
+    for c in (pick(paths)[:, :, -1].copy(), _spread_start(x, pick(paths)[:, 0, -1], k, rng)):  # [N, k, 6] each
+        for _ in range(iters):
+            d = dist(c)
+            cell = np.eye(k)[d.mean(-1).argmin(-1)]  # [N, S, k]
+            for tool in (0, 1):
+                inv = (cell / np.maximum(d[..., tool], 1e-6)).transpose(0, 2, 1)  # Weiszfeld: 1 / distance, in the cell
+                num, den = inv @ xs[tool], inv.sum(-1, keepdims=True)
+                old = c[..., 3 * tool: 3 * tool + 3]
+                c[..., 3 * tool: 3 * tool + 3] = np.where(den > 0, num / np.maximum(den, 1e-12), old)
+        d = dist(c).mean(-1)
+        cost, cell = d.min(-1).mean(1), np.eye(k)[d.argmin(-1)]  # expected best-of-k on the draws
+        if best is None:
+            best = [cost, c, cell]
+        else:  # per window, the start that ended lower
+            win = cost < best[0]
+            best = [np.where(win, cost, best[0]), np.where(win[:, None, None], c, best[1]),
+                    np.where(win[:, None, None], cell, best[2])]
+    _, c, cell = best
+    share = cell.transpose(0, 2, 1) @ np.eye(K)[comp]  # draws of cell j from mode m
+    count = share.sum(-1)
+    lonely = count == 0
+    share[lonely] = np.eye(K)[top][lonely]
+    base = np.einsum("nkm,nmpd->nkpd", share / share.sum(-1, keepdims=True), paths)
+    ramp = (np.arange(1, P + 1) / P)[None, None, :, None]
+    out = base + (c - base[:, :, -1])[:, :, None] * ramp
+    return out, np.log(np.maximum(count, 0.5) / samples)
 
 
 def _log_normal(x: np.ndarray, mu: np.ndarray, sigma: np.ndarray) -> np.ndarray:

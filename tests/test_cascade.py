@@ -81,6 +81,10 @@ def test_cascade_cli_from_louo_sweeps(tmp_path, capsys):
     assert run_cli(cascade.main, ["--recog", str(tmp_path / "gesture_recog"), "--pred", str(tmp_path / "gesture_pred"),
                                   "--out", str(tmp_path / "cascade2"), "--pred-options", "switch_margin=0.5"]) == 2
     assert "switch_margin=0.5: only ['grammar_weight'] change at test time for gesture_pred" in capsys.readouterr().err
+    assert run_cli(cascade.main, ["--recog", str(tmp_path / "gesture_recog"), "--pred", str(tmp_path / "gesture_pred"),
+                                  "--traj", str(tmp_path / "traj_pred"), "--out", str(tmp_path / "cascade3"),
+                                  "--traj-options", "hypotheses=cover"]) == 2
+    assert "hypotheses=cover: no option changes at test time for traj_pred" in capsys.readouterr().err
     # the stage table names the runs' horizon (1 s here; 2 s for a 2 s sweep)
     assert "| prediction 1 s ahead, accuracy |" in (tmp_path / "cascade" / "cascade.md").read_text()
     record = {"fold": "B", "metrics": {**folds["cv.fold=B"]["metrics"], "pred/horizon_s": 2.0}}

@@ -7,6 +7,7 @@ import torch
 from surgformer.forecasts import (
     NONE,
     change_accuracy,
+    choose_hypotheses,
     coverage,
     ece,
     endpoint_nll,
@@ -138,8 +139,31 @@ def test_best_of_k_with_one_hypothesis_is_ade_and_fde():
     assert np.allclose(ade, 0) and np.allclose(fde, 0)
     # best-of-1 over the most likely: the exact hypothesis counts only on the windows where it is the likelier
     logw = np.log(np.where(np.arange(7)[:, None] < 3, [[0.3, 0.7]], [[0.6, 0.4]]))
-    ade, fde = min_of_k(np.stack([pred, true], 1), true, logw, 1)
+    top, top_w = choose_hypotheses(np.stack([pred, true], 1), logw, np.ones((7, 2, 6)), 1, "top")
+    ade, fde = min_of_k(top, true)
     assert np.allclose(fde[:3], 0) and np.allclose(fde[3:], err[3:, -1]) and np.allclose(ade[3:], err[3:].mean(1))
+    assert np.allclose(top_w[:, 0], np.log(np.where(np.arange(7) < 3, 0.7, 0.6)))
+
+
+def test_covering_hypotheses_find_separate_modes_and_spread_over_one():
+    P, ramp = 5, (np.arange(1, 6) / 5)[:, None]
+    # two tight modes far apart, one likely: cover keeps both (top-1 of them would be the likely one alone)
+    ends = np.array([[[10.0, 0, 0, 0, 0, 0], [-10.0, 0, 0, 0, 0, 0]]])
+    paths = ends[:, :, None] * ramp
+    logw = np.log([[0.8, 0.2]])
+    h, hw = choose_hypotheses(paths, logw, np.full((1, 2, 6), 0.01), 2, "cover")
+    order = np.argsort(-h[0, :, -1, 0])
+    assert np.allclose(h[0, order], paths[0], atol=0.01)  # each hypothesis is one mode's path, as it was
+    assert np.allclose(np.exp(hw[0, order]), [0.8, 0.2], atol=0.1)  # weighted by the draws in its cell
+    # one broad Gaussian, two equal modes at its centre: the two most likely are one guess twice; two that cover
+    # it sit apart, and under the forecast itself (its own draws) their best-of-2 is smaller
+    rng = np.random.default_rng(0)
+    paths, logw, sigma = np.zeros((300, 2, P, 6)), np.log(np.full((300, 2), 0.5)), np.full((300, 2, 6), 3.0)
+    h, _ = choose_hypotheses(paths, logw, sigma, 2, "cover")
+    true = rng.normal(0, 3.0, (300, 6))[:, None] * ramp
+    assert min_of_k(h, true)[1].mean() < 0.97 * min_of_k(paths, true)[1].mean()
+    assert np.allclose(h[:, :, 0], h[:, :, -1] / P)  # the paths reach their endpoints linearly from the centre
+    assert (np.abs(h[:, 0, -1] - h[:, 1, -1]).sum(-1) > 1.0).all()
 
 
 def test_likelihood_and_coverage_of_known_gaussians():

@@ -350,6 +350,14 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
         k3.set_test_option("point", "median")
     with pytest.raises(ConfigError, match="task.options.point"):
         make_module("traj_pred", model=small, hz=10, arm="psm", modes=3, point="median")
+    # hypotheses (test time): which 3 paths best-of-3 scores; `top` the 3 modes themselves, `cover` 3 others
+    mm = (k3.to_mm(paths[1]).detach().numpy(), logw[1].detach().numpy(), np.ones((T, 3, 6)))
+    assert np.array_equal(np.sort(k3.best_of_k(*mm)[0], 1), np.sort(mm[0], 1))
+    k3.set_test_option("hypotheses", "cover")
+    covered = k3.best_of_k(*mm)[0]
+    assert covered.shape == mm[0].shape and not np.allclose(covered, np.sort(mm[0], 1))
+    with pytest.raises(ConfigError, match="hypotheses must be one of"):
+        k3.set_test_option("hypotheses", "all")
     k3.set_test_option("point", "mode")
     loss = k3.loss(batch)
     loss.backward()  # the mixture's likelihood trains every part of the output

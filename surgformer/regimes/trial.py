@@ -467,7 +467,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     `point` (K modes; a test-time option too): the point forecast is the most likely mode's path (`mode`) or the
     mixture's mean (`mean`, the modes weighted: the path of least expected squared error under the mixture)."""
 
-    TEST_TIME = {"correction_scale": float, "point": str}
+    TEST_TIME = {"correction_scale": float, "point": str, "hypotheses": str}
     correction_scale = 1.0
     WTA_OTHERS = 0.05  # mode_loss=wta: the share of the path loss the K - 1 losing modes get, so none is left untrained
 

@@ -47,15 +47,16 @@ class TrajectoryPrediction(TaskModule):
     STREAM_INPUTS = ("gesture", "future")
 
     def __init__(self, residual: bool = False, relative: bool = False, damped: bool = False, modes: int = 1,
-                 point: str = "mode", mode_loss: str = "nll", **kw):
+                 point: str = "mode", mode_loss: str = "nll", hypotheses: str = "top", **kw):
         if isinstance(modes, bool) or not isinstance(modes, int) or modes < 1:
             raise ConfigError(f"task.options.modes must be a whole number >= 1, got {modes!r}")
         if mode_loss not in MODE_LOSSES:
             raise ConfigError(f"task.options.mode_loss must be one of {MODE_LOSSES}, got {mode_loss!r}")
         self.check_test_option("point", point)
-        self.modes, self.point, self.mode_loss = modes, point, mode_loss  # before the net: modes sizes the output
+        self.check_test_option("hypotheses", hypotheses)
+        self.modes, self.point, self.mode_loss, self.hypotheses = modes, point, mode_loss, hypotheses  # before the net
         super().__init__(residual=residual, relative=relative, damped=damped, modes=modes, point=point,
-                         mode_loss=mode_loss, **kw)
+                         mode_loss=mode_loss, hypotheses=hypotheses, **kw)
         self.residual, self.relative, self.damped = residual or relative or damped, relative, damped
         self.register_buffer("damping", torch.tensor(0.0))
         kinds = feature_columns(self.hparams.arm, self.hparams.get("features", "group"))
@@ -63,8 +64,13 @@ class TrajectoryPrediction(TaskModule):
                              persistent=False)
 
     def check_test_option(self, key: str, value) -> None:
-        if key == "point" and value not in POINTS:
-            raise ConfigError(f"task.options.point must be one of {POINTS}, got {value!r}")
+        allowed = {"point": POINTS, "hypotheses": forecasts.HYPOTHESES}.get(key)
+        if allowed and value not in allowed:
+            raise ConfigError(f"task.options.{key} must be one of {allowed}, got {value!r}")
+
+    def best_of_k(self, modes: np.ndarray, logw: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The K paths (and log weights) best-of-K reads from a mixture in mm, an ensemble's M x K modes too."""
+        return forecasts.choose_hypotheses(modes, logw, sigma, self.modes, self.hypotheses)
 
     def headline(self):
         base = [f"baseline/{b}/{m}" for b in ("constant_position", "constant_velocity", "damped_velocity")
@@ -92,8 +98,7 @@ class TrajectoryPrediction(TaskModule):
         """[...,6] x2 -> [...,T_pred,6]: the damped constant-velocity guess of the displacement (0 unless damped)."""
         if not self.damped:
             return torch.zeros(*last.shape[:-1], self.spec.pred, 6, device=last.device)
-        mult = damped_sum(self.damping, self.spec.pred).to(last)
-        return (last - before)[..., None, :] * mult[:, None]
+        return (last - before)[..., None, :] * damped_sum(self.damping, self.spec.pred).to(last)[:, None]
 
     def paths(self, dm, current: dict[int, np.ndarray] | None = None,
               future: dict[int, np.ndarray] | None = None) -> tuple[dict[int, np.ndarray], dict[int, tuple]]:
@@ -120,8 +125,8 @@ class TrajectoryPrediction(TaskModule):
         metrics, fig = per_gesture(o, dm, float(self.damping))
         figures = {f"test/{self.NAME}_errors_by_gesture": fig}
         if "modes" in o:  # the forecast's own uncertainty, on the same windows as the baselines'
-            k = self.modes  # an ensemble's mixture has M x K modes: best-of-K reads its K most likely
-            ade, fde = forecasts.min_of_k(o["modes"], o["true_path"], o["logw"], k)
+            k = self.modes
+            ade, fde = forecasts.min_of_k(self.best_of_k(o["modes"], o["logw"], o["sigma"])[0], o["true_path"])
             args = (o["true"], o["modes"][:, :, -1], o["sigma"], o["logw"])
             metrics |= {f"test/min_ade@{k}": float(ade.mean()), f"test/min_fde@{k}": float(fde.mean()),
                         "test/endpoint_nll": float(forecasts.endpoint_nll(*args).mean()),
@@ -143,15 +148,12 @@ class TrajectoryPrediction(TaskModule):
         """On the test windows, in mm: constant position (the last observed position held), constant velocity
         (the last step extrapolated) and damped constant velocity (damping fitted on the training users)."""
         true, guesses = baseline_paths(dm, "test", float(self.damping))
-        out = {}
-        for name, path in guesses.items():
-            out.update(trajectory_errors(path, true, f"baseline/{name}/"))
+        out = {k: v for name, g in guesses.items() for k, v in trajectory_errors(g, true, f"baseline/{name}/").items()}
         return out | uncertain_baselines(dm, float(self.damping), self.baseline_modes, (true, guesses))
 
     def describe(self, out: dict) -> str:
         last = out["future_positions_mm"][-1]
         return f"in {self.spec.pred / self.hz:g} s (mm): " + " ".join(f"{v:.1f}" for v in last)
-
 
 
 def diff(x: torch.Tensor) -> torch.Tensor:
