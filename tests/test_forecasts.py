@@ -204,4 +204,11 @@ def test_a_k_mode_trajectory_model_streams_its_modes_as_offline(synthetic_root, 
     best = weights.argmax(1)
     np.testing.assert_allclose(np.stack([o["future_positions_mm"] for o in outs]),
                                modes.numpy()[np.arange(len(best)), best], atol=1e-4)
-    assert np.stack([o["mode_sigma_mm"] for o in outs]).shape == (len(outs), 3 * ensemble, 10, 6)
+    sigma = np.stack([o["mode_sigma_mm"] for o in outs])
+    assert sigma.shape == (len(outs), 3 * ensemble, 10, 6) and "hypotheses_mm" not in outs[0]
+    # hypotheses=cover: each frame also streams the 3 paths best-of-3 scores offline (from its mixture, its draws)
+    traj.set_test_option("hypotheses", "cover")
+    last = _stream_equals_offline(traj, trial, true_futures)[0][-1]
+    want, want_w = traj.best_of_k(modes.numpy()[-1:], np.log(weights[-1:]), sigma[-1:, :, -1])
+    np.testing.assert_allclose(last["hypotheses_mm"], want[0], atol=1e-3)
+    np.testing.assert_allclose(last["hypothesis_weights"], np.exp(want_w[0]), atol=1e-6)

@@ -675,13 +675,17 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     def stream_output(self, y, state):
         """The point forecast in mm (`point`); with K modes also every mode's path, weight and spread per step and axis
-        (mm, one standard deviation of its isotropic Gaussian in normalised units)."""
+        (mm, one standard deviation of its isotropic Gaussian in normalised units), and with `hypotheses=cover` the K
+        paths that cover the mixture and their weights."""
         p = state["p"]
         paths, logw, log_sigma = self.read_modes(y[0], p + self.guess(p, state["before"]))
         out = {"future_positions_mm": self.to_mm(self.point_path(paths, logw)).numpy()}
         if log_sigma is not None:
             out |= {"modes_mm": self.to_mm(paths).numpy(), "mode_weights": logw.exp().numpy(),
                     "mode_sigma_mm": (torch.exp(log_sigma)[..., None] * self.pos_std).numpy()}
+            if self.hypotheses == "cover":  # the K paths best-of-K scores, as the test chose them
+                h, hw = self.best_of_k(out["modes_mm"][None], logw.numpy()[None], out["mode_sigma_mm"][None, :, -1])
+                out |= {"hypotheses_mm": h[0], "hypothesis_weights": np.exp(hw[0])}
         return out
 
 
