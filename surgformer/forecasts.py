@@ -182,19 +182,6 @@ def ece(prob: np.ndarray, outcome: np.ndarray, bins: int = 10) -> tuple[float, l
 
 
 # ---------------------------------------------------------------- trajectories with their uncertainty
-def _spread_start(x: np.ndarray, first: np.ndarray, k: int, rng) -> np.ndarray:
-    """k-means++: k starting centres [N, k, 6] among the draws x [N, S, 6], the first given [N, 6], each next one
-    drawn with chance proportional to its squared distance from the nearest chosen so far."""
-    n, samples, _ = x.shape
-    c = np.repeat(first[:, None], k, 1)
-    for j in range(1, k):
-        gap = np.linalg.norm((x[:, :, None] - c[:, None, :j]).reshape(n, samples, j, 2, 3), axis=-1).mean(-1).min(-1)
-        u = rng.random((n, 1)) * (gap ** 2).sum(1, keepdims=True)
-        at = (np.cumsum(gap ** 2, 1) < u).sum(1).clip(max=samples - 1)
-        c[:, j] = np.take_along_axis(x, at[:, None, None], 1)[:, 0]
-    return c
-
-
 # paths [N, K, T_pred, 6] (mm; the two tooltips' xyz), weights as log-probabilities [N, K], endpoint spreads as
 # per-axis standard deviations [N, K, 6] (a mixture of diagonal Gaussians at the horizon).
 
@@ -213,6 +200,19 @@ def min_of_k(paths: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 HYPOTHESES = ("top", "cover")  # which k of a mixture's paths best-of-k reads: the k most likely, or k that cover it
+
+
+def _spread_start(x: np.ndarray, first: np.ndarray, k: int, rng) -> np.ndarray:
+    """k-means++: k starting centres [N, k, 6] among the draws x [N, S, 6], the first given [N, 6], each next one
+    drawn with chance proportional to its squared distance from the nearest chosen so far."""
+    n, samples, _ = x.shape
+    c = np.repeat(first[:, None], k, 1)
+    for j in range(1, k):
+        gap = np.linalg.norm((x[:, :, None] - c[:, None, :j]).reshape(n, samples, j, 2, 3), axis=-1).mean(-1).min(-1)
+        u = rng.random((n, 1)) * (gap ** 2).sum(1, keepdims=True)
+        at = (np.cumsum(gap ** 2, 1) < u).sum(1).clip(max=samples - 1)
+        c[:, j] = np.take_along_axis(x, at[:, None, None], 1)[:, 0]
+    return c
 
 
 def choose_hypotheses(paths: np.ndarray, logw: np.ndarray, sigma: np.ndarray, k: int, how: str = "top",
