@@ -400,9 +400,10 @@ def test_a_k_mode_trajectory_run_records_its_uncertainty_beside_the_baselines(tm
     import surgformer.run as training
     from tests.conftest import TINY, compose_cfg
 
-    # point=mode: the point forecast is one of the 3 paths, so best-of-3 can be no worse (the default, the
-    # mixture's mean, is no path of them and may beat every one)
+    # point=mode and hypotheses=top: the point forecast is one of the 3 paths best-of-3 reads, so best-of-3 can be
+    # no worse (the defaults, the mixture's mean and 3 paths that cover it, are other paths)
     training.train(compose_cfg(*TINY, "task=traj_pred", "task.options.modes=3", "task.options.point=mode",
+                               "task.options.hypotheses=top",
                                "trainer.max_epochs=1", "model.stages=1", "model.layers=3",
                                "trainer.enable_progress_bar=false", "cv.fold=B", output_dir=tmp_path))
     rec = json.loads((tmp_path / "metrics.json").read_text())

@@ -31,8 +31,10 @@ task:
                              # trained by their likelihood; adds best-of-K, endpoint NLL and 50/90% coverage
     mode_loss: nll           # K > 1: how the K paths learn: nll (the mixture's likelihood) or wta (the closest path
                              # alone moves toward the truth, best-of-K; weights and spreads still by likelihood)
-    hypotheses: top          # K > 1: which K paths best-of-K scores: the K most likely modes (top) or K that spread
-                             # over the mixture (cover: least expected best-of-K under it); a test-time option too
+    hypotheses: cover        # K > 1: which K paths best-of-K scores: K that spread over the mixture (cover: least
+                             # expected best-of-K under it) or the K most likely modes (top); cover was chosen on
+                             # the validation trials (Knot_Tying LOUO 1 s, 5 modes: minFDE@5 -0.16 mm, 8 of 8
+                             # folds; docs/results.md). A test-time option too
     point: mean              # K > 1: the point forecast (FDE, the stream's path) is the mixture's mean (mean) or
                              # the most likely mode (mode); mean was chosen on the validation trials (Knot_Tying
                              # LOUO 1 s: FDE -0.18 mm, 7 of 8 folds; docs/results.md). A test-time option too
