@@ -465,7 +465,9 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     time): the learnt correction to the guess (damped constant velocity) times s, 1 the model's own, 0 the guess:
     shrinking toward the baseline, s chosen on the validation trials (surgformer.evaluate ... --split val).
     `point` (K modes; a test-time option too): the point forecast is the most likely mode's path (`mode`) or the
-    mixture's mean (`mean`, the modes weighted: the path of least expected squared error under the mixture)."""
+    mixture's mean (`mean`, the modes weighted: the path of least expected squared error under the mixture).
+    `hypotheses` (K modes; test time too): which K paths best-of-K scores and the stream gives
+    (TrajectoryPrediction.best_of_k: K covering the mixture, or its K most likely modes)."""
 
     TEST_TIME = {"correction_scale": float, "point": str, "hypotheses": str}
     correction_scale = 1.0
