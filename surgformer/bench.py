@@ -135,7 +135,8 @@ def peak_mm_flops(n: int = 2048) -> float:
 
 def _online_modules(cache: str) -> dict:
     """The whole-trial online models at their config defaults (conf/model/*.yaml), as 10 Hz recognisers; MS-TCN
-    also as ensembles of 3: a recogniser's and traj_pred's default."""
+    also as ensembles of 3 (a recogniser's and traj_pred's default) and as a 5-mode trajectory model that streams
+    its covering paths."""
     import yaml
 
     out = {}
@@ -148,6 +149,10 @@ def _online_modules(cache: str) -> dict:
                 "gesture_recog", model=cfg, hz=10, arm="psm", ensemble=3).eval()
             out["traj_pred, mstcn x3 ensemble (the default, 10 Hz)"] = make_module(
                 "traj_pred", model=cfg, hz=10, arm="psm", ensemble=3, relative=True, damped=True).eval()
+            # 5 modes: the covering paths (hypotheses=cover, Lloyd's algorithm in numpy) are work done each frame
+            out["traj_pred, mstcn, 5 modes, hypotheses=cover (10 Hz)"] = make_module(
+                "traj_pred", model=cfg, hz=10, arm="psm", relative=True, damped=True, modes=5,
+                hypotheses="cover").eval()
     return out
 
 

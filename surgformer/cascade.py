@@ -122,16 +122,16 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
             metrics.update({f"traj/baseline/{name}/{k}": base.get(k, float("nan")) for k in TRAJ})
         metrics["traj/windows"] = len(p["true"])
         if gt_mix and len(p["true"]):
-            metrics.update(mixture_rows(traj, dm_traj, mixtures, p, traj.modes))
+            metrics.update(mixture_rows(traj, dm_traj, mixtures, p))
         out["traj"] = p["estimate_fed"].float()
     return metrics, out
 
 
-def mixture_rows(traj, dm, mixtures: dict[str, list], p: dict[str, torch.Tensor], K: int) -> dict[str, float]:
+def mixture_rows(traj, dm, mixtures: dict[str, list], p: dict[str, torch.Tensor]) -> dict[str, float]:
     """A K-mode trajectory model's own metrics (best-of-K, the true endpoint's NLL, 50/90% coverage) fed ground
     truth and fed estimates, beside the uncertain damped constant-velocity baselines on the same windows (fitted
     on the training users; kinematics only, so the same however the earlier stages were fed)."""
-    true = p["true"].numpy()
+    true, K = p["true"].numpy(), traj.modes
     out = {}
     for name, parts in mixtures.items():
         modes, logw, sigma = (np.concatenate([m[i] for m in parts]) for i in range(3))

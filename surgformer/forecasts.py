@@ -199,6 +199,13 @@ def min_of_k(paths: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return err.mean(-1).min(1), err[..., -1].min(1)
 
 
+def draw_components(logw: np.ndarray, samples: int, rng) -> np.ndarray:
+    """[N, K] log weights -> [N, samples]: the mixture component each of a window's draws comes from."""
+    w = np.exp(logw - logw.max(1, keepdims=True))
+    cum = np.cumsum(w / w.sum(1, keepdims=True), 1)
+    return (rng.random((len(logw), samples, 1)) > cum[:, None]).sum(-1).clip(max=logw.shape[1] - 1)
+
+
 HYPOTHESES = ("top", "cover")  # which k of a mixture's paths best-of-k reads: the k most likely, or k that cover it
 
 
@@ -235,8 +242,7 @@ def choose_hypotheses(paths: np.ndarray, logw: np.ndarray, sigma: np.ndarray, k:
                  for i in range(0, n, 512)]
         return np.concatenate([p for p, _ in parts]), np.concatenate([lw for _, lw in parts])
     rng = np.random.default_rng(seed)
-    w = np.exp(logw - logw.max(1, keepdims=True))
-    comp = (rng.random((n, samples, 1)) > np.cumsum(w / w.sum(1, keepdims=True), 1)[:, None]).sum(-1).clip(max=K - 1)
+    comp = draw_components(logw, samples, rng)
     end = np.take_along_axis(paths[:, :, -1], comp[..., None], 1)  # [N, S, 6]
     x = end + np.take_along_axis(sigma, comp[..., None], 1) * rng.standard_normal(end.shape)
     xs = [x[..., :3], x[..., 3:]]  # per tooltip [N, S, 3]
@@ -300,10 +306,8 @@ def coverage(end: np.ndarray, mu: np.ndarray, sigma: np.ndarray, logw: np.ndarra
     (its 3-D marginal) and averaged over the two: the region holds the points whose density is above the
     (1 - level) quantile of the density of draws from the forecast (exact in the limit of many draws)."""
     rng = np.random.default_rng(seed)
-    n, k, _ = mu.shape
-    w = np.exp(logw - logw.max(1, keepdims=True))
-    w /= w.sum(1, keepdims=True)
-    comp = (rng.random((n, samples, 1)) > np.cumsum(w, 1)[:, None, :]).sum(-1).clip(max=k - 1)  # [N, S]
+    n = len(mu)
+    comp = draw_components(logw, samples, rng)  # [N, S]
     inside = {lv: [] for lv in levels}
     for tool in (slice(0, 3), slice(3, 6)):
         m, s = mu[..., tool], sigma[..., tool]

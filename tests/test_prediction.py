@@ -355,7 +355,7 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
     assert np.array_equal(np.sort(k3.best_of_k(*mm)[0], 1), np.sort(mm[0], 1))
     k3.set_test_option("hypotheses", "cover")
     covered = k3.best_of_k(*mm)[0]
-    assert covered.shape == mm[0].shape and not np.allclose(covered, np.sort(mm[0], 1))
+    assert covered.shape == mm[0].shape and not np.allclose(np.sort(covered, 1), np.sort(mm[0], 1))
     with pytest.raises(ConfigError, match="hypotheses must be one of"):
         k3.set_test_option("hypotheses", "all")
     k3.set_test_option("point", "mode")
