@@ -181,6 +181,46 @@ def ece(prob: np.ndarray, outcome: np.ndarray, bins: int = 10) -> tuple[float, l
     return float(err), points
 
 
+def switch_forecast(current: np.ndarray, k: np.ndarray, g: np.ndarray, horizon: int) -> np.ndarray:
+    """[N] current gestures, samples until the predicted change k, gesture after it g (NONE: hold) -> [N, P]
+    labels: the current gesture before step k, g from it."""
+    g = np.where(g == NONE, current, g)
+    return np.where(np.arange(1, horizon + 1) >= np.asarray(k)[:, None], g[:, None], current[:, None])
+
+
+def duration_oracles(w: dict, train: dict[int, np.ndarray], own: dict[int, np.ndarray], successor: np.ndarray,
+                     horizon: int, cap: int) -> dict[str, float]:
+    """How far time to change and the change windows can get from gesture durations alone, even told what no
+    forecast may know. `w`: test_windows' arrays (current, elapsed, remaining, next, target, pace); `train`,
+    `own`: the training users' and the test surgeon's own segment durations by gesture (own holds the very
+    segments scored); successor [C]: the grammar's next gesture. Time to change (mean absolute error, samples,
+    capped) from the median remaining duration of: the training durations (survival_median), stretched by the
+    pace so far (pace), by the surgeon's true pace over all their trials (true_pace), by their true pace in each
+    gesture (true_gesture_pace), and their own durations (own_durations). Change-window accuracy: holding; the
+    true next gesture at each of those medians (next_known+...); the grammar's next at the true time."""
+    cur, e, true_rem = w["current"], w["elapsed"], np.minimum(w["remaining"], cap)
+    tm, om = mean_durations(train, len(successor)), mean_durations(own, len(successor))
+    seen = [g for g in own if np.isfinite(tm[g])]
+    pace = sum(own[g].sum() for g in seen) / max(sum(len(own[g]) * tm[g] for g in seen), 1e-9)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_g = np.where(np.isfinite(om) & np.isfinite(tm), om / tm, pace)
+    medians = {"survival_median": (train, None), "pace": (train, w["pace"]),
+               "true_pace": (train, np.full(len(cur), pace)), "true_gesture_pace": (train, per_g[cur]),
+               "own_durations": (own, None)}
+    def acc(k, g):
+        return change_accuracy(switch_forecast(cur, k, g, horizon), w["target"], cur)[0]
+
+    mean_rem = survival_baseline(train, cur, e, cap, horizon)[0]
+    out = {"time_to_change/survival": float(np.abs(mean_rem - true_rem).mean())}
+    out["change/hold"] = acc(np.full(len(cur), horizon + 1), w["next"])
+    for name, (d, stretch) in medians.items():
+        rem = survival_baseline(d, cur, e, cap, horizon, stretch, 0.5)[0]
+        out[f"time_to_change/{name}"] = float(np.abs(rem - true_rem).mean())
+        out[f"change/next_known+{name}"] = acc(np.round(rem), w["next"])
+    out["change/time_known+grammar"] = acc(w["remaining"], successor[cur])
+    return out
+
+
 # ---------------------------------------------------------------- trajectories with their uncertainty
 # paths [N, K, T_pred, 6] (mm; the two tooltips' xyz), weights as log-probabilities [N, K], endpoint spreads as
 # per-axis standard deviations [N, K, 6] (a mixture of diagonal Gaussians at the horizon).

@@ -9,6 +9,7 @@ from surgformer.forecasts import (
     change_accuracy,
     choose_hypotheses,
     coverage,
+    duration_oracles,
     ece,
     endpoint_nll,
     median_remaining,
@@ -17,6 +18,7 @@ from surgformer.forecasts import (
     pace,
     segments_of,
     survival_baseline,
+    switch_forecast,
 )
 from surgformer.tasks.prediction import mixture_logprobs
 
@@ -116,6 +118,31 @@ def test_pace_is_the_surgeons_speed_over_the_finished_segments_so_far():
     later[10:] = 2
     one = np.array([0, 19])
     assert np.array_equal(pace(later, one, mean, 4.0)[:10], pace(labels, one, mean, 4.0)[:10])
+
+
+def test_a_switch_forecast_holds_until_its_step_then_takes_the_next_gesture():
+    out = switch_forecast(np.array([3, 4, 5]), np.array([2, 1, 9]), np.array([7, NONE, 6]), 3)
+    assert out.tolist() == [[3, 7, 7], [4, 4, 4], [5, 5, 5]]  # NONE: holds; a change past the horizon: holds
+
+
+def test_duration_oracles_against_hand_computed_values():
+    # window 0: gesture 0 just started, ends after 2 samples (a change window: [0, 1]); window 1: gesture 1, one
+    # sample in, 5 to go (no change within the 2-step horizon)
+    w = {"current": np.array([0, 1]), "elapsed": np.array([0, 1]), "remaining": np.array([2, 5]),
+         "next": np.array([1, 0]), "target": np.array([[0, 1], [1, 1]]), "pace": np.array([0.5, 1.0])}
+    train, own = {0: np.array([4]), 1: np.array([2, 6])}, {0: np.array([2]), 1: np.array([6])}
+    out = duration_oracles(w, train, own, successor=np.array([1, 0]), horizon=2, cap=10)
+    # survival mean: [4] -> 4 (truth 2); [2, 6] outlasting 1 sample -> [1, 5], mean 3 (truth 5): both off by 2
+    assert out["time_to_change/survival"] == pytest.approx(2.0)
+    assert out["time_to_change/survival_median"] == pytest.approx(2.0)  # medians 4 and 3
+    assert out["time_to_change/true_pace"] == pytest.approx(2.0)  # (2 + 6) / (4 + 4) = 1: no stretch
+    assert out["time_to_change/pace"] == pytest.approx(1.0)  # window 0 at pace 0.5: [2] -> 2, exact
+    assert out["time_to_change/true_gesture_pace"] == 0.0  # 2/4 and 6/4: [2] -> 2, [3, 9] - 1 -> median 5
+    assert out["time_to_change/own_durations"] == 0.0
+    assert out["change/hold"] == 0.5  # the one change window, [0, 0] against [0, 1]
+    assert out["change/next_known+survival_median"] == 0.5  # the change predicted at 4 samples: holds
+    assert out["change/next_known+own_durations"] == 1.0 and out["change/next_known+pace"] == 1.0
+    assert out["change/time_known+grammar"] == 1.0  # the grammar's successor of 0 is 1
 
 
 def test_ece_of_a_calibrated_and_an_overconfident_forecast():
