@@ -201,12 +201,14 @@ def duration_oracles(w: dict, train: dict[int, np.ndarray], own: dict[int, np.nd
     cur, e, true_rem = w["current"], w["elapsed"], np.minimum(w["remaining"], cap)
     tm, om = mean_durations(train, len(successor)), mean_durations(own, len(successor))
     seen = [g for g in own if np.isfinite(tm[g])]
-    pace = sum(own[g].sum() for g in seen) / max(sum(len(own[g]) * tm[g] for g in seen), 1e-9)
+    # the surgeon's true pace: their durations against the training users' means, gestures both did (1: none)
+    pace = sum(own[g].sum() for g in seen) / sum(len(own[g]) * tm[g] for g in seen) if seen else 1.0
     with np.errstate(invalid="ignore", divide="ignore"):
         per_g = np.where(np.isfinite(om) & np.isfinite(tm), om / tm, pace)
     medians = {"survival_median": (train, None), "pace": (train, w["pace"]),
                "true_pace": (train, np.full(len(cur), pace)), "true_gesture_pace": (train, per_g[cur]),
                "own_durations": (own, None)}
+
     def acc(k, g):
         return change_accuracy(switch_forecast(cur, k, g, horizon), w["target"], cur)[0]
 
