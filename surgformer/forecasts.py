@@ -167,6 +167,12 @@ def transcriptions(labels: np.ndarray, offsets: np.ndarray, trials, n_classes: i
     return follow, {g: np.array(d) for g, d in durations.items()}
 
 
+def successors(follow: np.ndarray) -> np.ndarray:
+    """[C, C] how often each gesture followed each one -> [C] the grammar's next gesture: the most frequent one
+    after each (a gesture never seen, or never followed: itself)."""
+    return np.where(follow.sum(1) > 0, follow.argmax(1), np.arange(len(follow)))
+
+
 def ece(prob: np.ndarray, outcome: np.ndarray, bins: int = 10) -> tuple[float, list[tuple[float, float, int]]]:
     """Expected calibration error of predicted chances against 0/1 outcomes over equal-width bins, and the
     reliability diagram's points (mean predicted, observed frequency, count) of the bins that hold any."""
@@ -188,18 +194,19 @@ def switch_forecast(current: np.ndarray, k: np.ndarray, g: np.ndarray, horizon: 
     return np.where(np.arange(1, horizon + 1) >= np.asarray(k)[:, None], g[:, None], current[:, None])
 
 
-def duration_oracles(w: dict, train: dict[int, np.ndarray], own: dict[int, np.ndarray], successor: np.ndarray,
+def duration_oracles(w: dict, train: dict[int, np.ndarray], own: dict[int, np.ndarray], follow: np.ndarray,
                      horizon: int, cap: int) -> dict[str, float]:
     """How far time to change and the change windows can get from gesture durations alone, even told what no
     forecast may know. `w`: test_windows' arrays (current, elapsed, remaining, next, target, pace); `train`,
     `own`: the training users' and the test surgeon's own segment durations by gesture (own holds the very
-    segments scored); successor [C]: the grammar's next gesture. Time to change (mean absolute error, samples,
-    capped) from the median remaining duration of: the training durations (survival_median), stretched by the
-    pace so far (pace), by the surgeon's true pace over all their trials (true_pace), by their true pace in each
-    gesture (true_gesture_pace), and their own durations (own_durations). Change-window accuracy: holding; the
-    true next gesture at each of those medians (next_known+...); the grammar's next at the true time."""
+    segments scored); `follow` [C, C]: the training users' transitions (the grammar: successors). Time to change
+    (mean absolute error, samples, capped) from the median remaining duration of: the training durations
+    (survival_median), stretched by the pace so far (pace), by the surgeon's true pace over all their trials
+    (true_pace), by their true pace in each gesture (true_gesture_pace), and their own durations
+    (own_durations). Change-window accuracy: holding; the true next gesture at each of those medians
+    (next_known+...); the grammar's next at the true time."""
     cur, e, true_rem = w["current"], w["elapsed"], np.minimum(w["remaining"], cap)
-    tm, om = mean_durations(train, len(successor)), mean_durations(own, len(successor))
+    tm, om = mean_durations(train, len(follow)), mean_durations(own, len(follow))
     seen = [g for g in own if np.isfinite(tm[g])]
     # the surgeon's true pace: their durations against the training users' means, gestures both did (1: none)
     pace = sum(own[g].sum() for g in seen) / sum(len(own[g]) * tm[g] for g in seen) if seen else 1.0
@@ -219,7 +226,7 @@ def duration_oracles(w: dict, train: dict[int, np.ndarray], own: dict[int, np.nd
         rem = survival_baseline(d, cur, e, cap, horizon, stretch, 0.5)[0]
         out[f"time_to_change/{name}"] = float(np.abs(rem - true_rem).mean())
         out[f"change/next_known+{name}"] = acc(np.round(rem), w["next"])
-    out["change/time_known+grammar"] = acc(w["remaining"], successor[cur])
+    out["change/time_known+grammar"] = acc(w["remaining"], successors(follow)[cur])
     return out
 
 

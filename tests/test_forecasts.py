@@ -131,7 +131,8 @@ def test_duration_oracles_against_hand_computed_values():
     w = {"current": np.array([0, 1]), "elapsed": np.array([0, 1]), "remaining": np.array([2, 5]),
          "next": np.array([1, 0]), "target": np.array([[0, 1], [1, 1]]), "pace": np.array([0.5, 1.0])}
     train, own = {0: np.array([4]), 1: np.array([2, 6])}, {0: np.array([2]), 1: np.array([6])}
-    out = duration_oracles(w, train, own, successor=np.array([1, 0]), horizon=2, cap=10)
+    follow = np.array([[0, 3], [2, 0]])  # 1 always follows 0, 0 follows 1
+    out = duration_oracles(w, train, own, follow, horizon=2, cap=10)
     # survival mean: [4] -> 4 (truth 2); [2, 6] outlasting 1 sample -> [1, 5], mean 3 (truth 5): both off by 2
     assert out["time_to_change/survival"] == pytest.approx(2.0)
     assert out["time_to_change/survival_median"] == pytest.approx(2.0)  # medians 4 and 3
@@ -143,6 +144,9 @@ def test_duration_oracles_against_hand_computed_values():
     assert out["change/next_known+survival_median"] == 0.5  # the change predicted at 4 samples: holds
     assert out["change/next_known+own_durations"] == 1.0 and out["change/next_known+pace"] == 1.0
     assert out["change/time_known+grammar"] == 1.0  # the grammar's successor of 0 is 1
+    # a surgeon twice as fast as the training users ((2 + 2) / (4 + 4)): [4] -> [2], exact; [1, 3] - 1 -> 2 (truth 5)
+    faster = duration_oracles(w, train, {0: np.array([2]), 1: np.array([2])}, follow, horizon=2, cap=10)
+    assert faster["time_to_change/true_pace"] == pytest.approx(1.5)
 
 
 def test_ece_of_a_calibrated_and_an_overconfident_forecast():

@@ -181,8 +181,7 @@ class GesturePrediction(GestureTask):
         (cur, since, pace), target, P = view, w["target"], dm.spec.pred
         last = cur[:, None]
         follow, durations = self.training_segments(dm)  # read once for the grammar and the survival baseline
-        # the grammar: the most frequent gesture after each one (a gesture never seen, or never followed: itself)
-        nxt = np.where(follow.sum(1) > 0, follow.argmax(1), np.arange(len(follow)))
+        nxt = forecasts.successors(follow)  # the grammar: the most frequent gesture after each one
         mean_dur = forecasts.mean_durations(durations, self.n_classes)
         # frame t+j would be the gesture's (since + 1 + j)-th sample
         grammar = np.where(since[:, None] + 1 + np.arange(1, P + 1) > mean_dur[last], nxt[last], last)
