@@ -15,8 +15,10 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write
 from surgformer.models import model_class
-from surgformer.regimes import TASKS, make_module
+from surgformer.regimes import TASKS, make_module, module_class
 from surgformer.tasks import TaskModule
+
+RETIRED = {"remaining_weight": 0.0, "mode_loss": "nll", "model.dual_dilated": False}  # option: its only value now
 
 
 class CheckpointError(ConfigError):
@@ -80,10 +82,18 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
             raise CheckpointError(f"{path} is a {meta['task']} checkpoint for the {meta['arm']} arm; "
                                   f"expected {what} {want}")
     hparams = dict(ckpt["hyper_parameters"])
-    # checkpoints from before models owned their keys carry the task's Transformer sizes for any model: drop them
     model = dict(hparams.get("model") or {})
+    options = hparams.pop("options", None)
+    if options is None:  # a checkpoint from before the options object: its options were flat hyperparameters
+        options = {k: hparams.pop(k) for k in list(hparams) if k in module_class(meta["task"], model).OPTIONS.fields()}
+    for key, default in RETIRED.items():  # options removed since: a checkpoint trained with one is refused
+        value = (model if key.startswith("model.") else hparams).pop(key.removeprefix("model."), default)
+        if value != default:
+            raise CheckpointError(f"{path} was trained with {key}={value!r}, which this version no longer has "
+                                  f"(retired: docs/results.md#tried-and-not-adopted)")
+    # checkpoints from before models owned their keys carry the task's Transformer sizes for any model: drop them
     hparams["model"] = {k: v for k, v in model.items() if k == "name" or k in model_class(model).KEYS}
-    module = make_module(meta["task"], **hparams)
+    module = make_module(meta["task"], options=options, **hparams)
     missing, unexpected = module.load_state_dict(ckpt["state_dict"], strict=False)
     # a checkpoint from before a buffer was added (e.g. the recogniser's transitions) loads; load_run refits it
     if unexpected or set(missing) - set(module.REFIT_STATE):

@@ -18,6 +18,7 @@ from surgformer.data.synthetic import ensure_synthetic
 from surgformer.data.windows import rate_step, samples
 from surgformer.errors import ConfigError
 from surgformer.files import CONF
+from surgformer.tasks import TASKS
 
 
 def user_error(e: BaseException) -> Exception | None:
@@ -63,8 +64,9 @@ RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "o
 # keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;
 # Lightning takes devices as 1, [0, 1] or "auto", precision as "32-true" or 16
 # Lightning checks trainer
-OWNED = ("data", "data.synthetic", "data.augment", "data.table", "cv", "task", "task.options", "optim")
-FREE = ("cv.fold", "trainer.devices", "trainer.precision", "trainer.accelerator", "trainer.strategy",
+OWNED = ("data", "data.synthetic", "data.augment", "data.table", "cv", "task", "optim")
+FREE = ("task.options",  # the task's options dataclass checks them (task_options)
+        "cv.fold", "trainer.devices", "trainer.precision", "trainer.accelerator", "trainer.strategy",
         "data.table.columns",  # the column map: checked by its reader (surgformer/data/table.py), key by key
         "data.pool")  # a list of task names, checked by the data module
 
@@ -77,6 +79,8 @@ def _reference(cfg: DictConfig) -> dict:
 
     top = load("train.yaml")
     task = load("task", f"{cfg.task.get('name')}.yaml")
+    if cfg.task.get("name") in TASKS:  # its options' defaults are their dataclass's
+        task.setdefault("task", {})["options"] = TASKS[cfg.task.name].OPTIONS().as_dict()
     data = load("data", "synthetic.yaml") | load("data", f"{cfg.data.get('source')}.yaml")
     data.pop("defaults", None)
     return {**top, "data": data, "model": load("model", f"{cfg.model.get('name')}.yaml"),
@@ -144,6 +148,21 @@ def check_types(cfg: DictConfig) -> None:
             raise
         raise err from None
     walk(ref, given, "")
+    task_options(cfg)
+
+
+def task_options(cfg: DictConfig):
+    """The configured task's options object (surgformer/tasks/options.py), checked: a ConfigError names the key."""
+    name = cfg.task.get("name")
+    if name not in TASKS:
+        raise ConfigError(f"task.name must be one of {sorted(TASKS)}, got {name!r}")
+    try:
+        values = OmegaConf.to_container(cfg.task.get("options") or {}, resolve=True)
+    except Exception as e:
+        if (err := user_error(e)) is None:
+            raise
+        raise err from None
+    return TASKS[name].OPTIONS.parse(values)
 
 def check_config(cfg: DictConfig) -> None:
     """Values that would otherwise fail deep inside torch after the data has loaded, each named by its key."""
@@ -280,14 +299,20 @@ RESOLVERS = {"louo_users": louo_users, "loso_trials": loso_trials, "unique_dir":
 
 
 def register_resolvers() -> None:
-    """The resolvers conf/ uses; called by the entry point (and by anything composing configs itself)."""
+    """The resolvers conf/ uses and each task's options (the config group `options`, from the task's dataclass:
+    conf/task/<task>.yaml composes `/options@task.options: <task>`); called by the entry point (and by anything
+    composing configs itself)."""
+    from hydra.core.config_store import ConfigStore
+
     for name, fn in RESOLVERS.items():
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn, use_cache=True)
+    for name, task in TASKS.items():
+        ConfigStore.instance().store(group="options", name=name, node=task.OPTIONS().as_dict())
 
 
 __all__ = ["check_config", "check_root", "code_version", "config_hash", "data_fingerprint", "documented_default",
-           "implied_model", "register_resolvers", "reuse_key"]
+           "implied_model", "register_resolvers", "reuse_key", "task_options"]
 
 
 def _defaults(path: Path) -> list[dict]:

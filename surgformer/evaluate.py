@@ -4,8 +4,9 @@
 
 Every run under SWEEP_OR_RUN (a folder with metrics.json and checkpoints/) is loaded from the checkpoint it was
 tested with and tested on its own test split (`--split val`: on its validation trials, to choose an option
-without looking at the test user); the options (the task's TEST_TIME options: for the autoregressive recogniser
-`beam` and `start` = random | zeros, for whole-trial recognisers `filter` = none | hmm and `filter_weight`)
+without looking at the test user); the options (the test-time fields of the task's options: for the
+autoregressive recogniser `beam` and `start` = random | zeros, for whole-trial recognisers `filter` = none | hmm
+and `filter_weight`)
 change only decoding. An ensemble's members are scored alone too (metrics.json `members`, on the split asked
 for). Each run writes DIR/<run name>[,options]/metrics.json (plus
 trials.json and plots), so `DIR/report.md` aggregates the folds like any sweep and sits beside the original
@@ -37,9 +38,6 @@ def key_values(items) -> dict[str, str]:
 
 def apply_options(module, options: dict[str, str]) -> None:
     for key, value in options.items():
-        if key not in module.TEST_TIME:
-            known = f"only {sorted(module.TEST_TIME)} change" if module.TEST_TIME else "no option changes"
-            raise ConfigError(f"{key}={value}: {known} at test time for {module.NAME} ({type(module).__name__})")
         module.set_test_option(key, value)
 
 

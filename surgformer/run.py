@@ -22,7 +22,7 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
 from surgformer.checkpoints import AtomicCheckpointIO, check_checkpoint_file
-from surgformer.config import check_config, check_types, reuse_key
+from surgformer.config import check_config, check_types, reuse_key, task_options
 from surgformer.data.datamodule import input_width
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
@@ -97,7 +97,7 @@ def configured_module(cfg: DictConfig, seed: int):
                        ensemble=cfg.get("ensemble", 1),
                        n_feat=input_width(data["arm"], data.get("features", "group"), data.get("pool"),
                                           data.get("task_input", False)),
-                       **OmegaConf.to_container(cfg.task.options, resolve=True))
+                       options=task_options(cfg))
 
 
 def _resume_path(found: tuple[Path, dict] | None, module) -> str | None:
@@ -107,13 +107,15 @@ def _resume_path(found: tuple[Path, dict] | None, module) -> str | None:
     if found is None:
         return None
     path, ckpt = found
-    theirs = {"task": (ckpt.get("surgformer") or {}).get("task"), **ckpt.get("hyper_parameters", {})}
-    ours = {"task": module.NAME, **module.hparams}
+    theirs = _flat({"task": (ckpt.get("surgformer") or {}).get("task"), **ckpt.get("hyper_parameters", {})})
+    ours = _flat({"task": module.NAME, **module.hparams})
+
     def text(v):
         return json.dumps(v, sort_keys=True, default=str)
 
-    differ = [k for k in sorted(set(theirs) | set(ours))
-              if k not in RESUMABLE and text(theirs.get(k)) != text(ours.get(k))]
+    first = {"task": 0, "model.name": 1}  # the difference that matters most is named first
+    differ = sorted((k for k in set(theirs) | set(ours) if k.split(".")[0] not in RESUMABLE
+                     and text(theirs.get(k)) != text(ours.get(k))), key=lambda k: (first.get(k, 2), k))
     if differ:
         shown = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in differ[:3])
         raise ConfigError(f"ckpt_path={path} was trained with other settings ({shown}): resume with the run's own "

@@ -11,10 +11,13 @@ from surgformer.regimes import make_module
 SMALL = {"N": 1, "h_enc": 2, "h_dec": 2, "d_ff": 32}
 
 
+PAPER = {"decoder": "autoregressive", "start": "random", "beam": 1}  # the paper's decoding (+experiment=paper_recog_*)
+
+
 def _recog(**options):
     torch.manual_seed(0)
     model = options.pop("model", SMALL)
-    return make_module("gesture_recog", model=model, hz=30, **options).eval()
+    return make_module("gesture_recog", model=model, hz=30, options={**PAPER, **options}).eval()
 
 
 def _batch(b=4, t=30, seed=1):

@@ -14,7 +14,8 @@ from surgformer.regimes import make_module
 from tests.conftest import TINY, compose_cfg, first_trial
 
 MSTCN = {"name": "mstcn", "causal": True, "stages": 2, "layers": 3, "width": 8, "dropout": 0.0}
-TASKS = {"gesture_recog": {}, "gesture_pred": {"head": "duration", "hold_prior": True},
+# gesture_pred: the members' survival curves averaged as trained (the test-time temperature acts on the average)
+TASKS = {"gesture_recog": {}, "gesture_pred": {"head": "duration", "hold_prior": True, "change_temperature": 1.0},
          "traj_pred": {"relative": True, "damped": True}}
 
 

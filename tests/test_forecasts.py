@@ -222,7 +222,7 @@ def test_a_k_mode_trajectory_model_streams_its_modes_as_offline(synthetic_root, 
     trial = _trial(synthetic_root)
     torch.manual_seed(0)
     traj = make_module("traj_pred", model={"name": "mstcn", "causal": True, **MODELS["mstcn"]}, hz=10, arm="psm",
-                       relative=True, damped=True, modes=3, ensemble=ensemble).eval()
+                       relative=True, damped=True, modes=3, ensemble=ensemble, point="mode", hypotheses="top").eval()
     traj.damping.fill_(0.8)
     outs, seqs = _stream_equals_offline(traj, trial, true_futures)
     with torch.no_grad():

@@ -20,7 +20,6 @@ from surgformer.tasks.prediction import TIME_CAP_S
 from tests.conftest import TINY, compose_cfg, first_trial
 
 MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
-          "mstcn++": {"name": "mstcn", "dual_dilated": True, "stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
           "long_transformer": {"N": 2, "heads": 2, "d_model": 16, "d_ff": 32, "dropout": 0.0, "window_s": 1.0},
           "trial_lstm": {"hidden": 16, "dropout": 0.0}}
 
@@ -159,7 +158,7 @@ def test_synthetic_trials_have_realistic_length_and_a_phase(synthetic_root):
     ("gesture_recog", "mstcn", []),
     ("gesture_recog", "long_transformer", ["model.causal=false"]),
     ("gesture_recog", "trial_lstm", ["data.hz=5"]),
-    ("gesture_pred", "mstcn", ["task.options.head=duration", "task.options.remaining_weight=1"]),
+    ("gesture_pred", "mstcn", ["task.options.head=duration"]),
     ("gesture_pred", "long_transformer", []),
     ("traj_pred", "mstcn", ["task.options.relative=true", "task.options.damped=true"]),
 ])
@@ -179,9 +178,8 @@ def test_whole_trial_models_train_through_the_same_tasks(tmp_path, task, model, 
         assert value == m["test/acc"] and 0 <= m["test/acc"] <= 1
         mode = "offline" if "model.causal=false" in extra else "online"
         assert f"test/trial/{mode}/edit" in m and (tmp_path / "trials.json").is_file()
-    if "task.options.remaining_weight=1" in extra:  # time to change read from the remaining head, capped at 10 s
-        from surgformer.checkpoints import load_run
-        assert 0 <= m["test/time_to_change/mae_s"] <= 10 and load_run(tmp_path)[0].remaining_weight == 1
+    if task == "gesture_pred":  # time to change read from the duration head's curve, capped at 10 s
+        assert 0 <= m["test/time_to_change/mae_s"] <= 10
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
 
 
@@ -251,16 +249,16 @@ def test_streamed_whole_trial_tasks_equal_their_offline_outputs(synthetic_root, 
     offline = recog.net(b["k"], b["mask"])[-1][0].softmax(-1)
     torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
 
-    pred = make_module("gesture_pred", model=cfg, hz=10, arm="psm", head="duration", remaining_weight=1.0).eval()
+    # switch_margin 0: the stream's probabilities are the model's own
+    pred = make_module("gesture_pred", model=cfg, hz=10, arm="psm", head="duration", switch_margin=0.0,
+                       pace_prior_s=2.0).eval()
     outs, seqs = _stream_equals_offline(pred, trial, lambda j, s: {"gesture": int(s.labels[j])})
     with torch.no_grad():
         y = pred.trial_outputs(_offline_batch(pred, seqs))[-1]
         offline = pred.logprobs(y, _offline_batch(pred, seqs)["g"])[0].exp()
     torch.testing.assert_close(torch.from_numpy(np.stack([o["probs"] for o in outs])), offline, atol=1e-5, rtol=0)
-    np.testing.assert_allclose([o["time_to_change_s"] for o in outs], pred.remaining_s(y)[0].numpy(), atol=2e-3)
-    # without the remaining head: the curve's median in the horizon, past it the kept training durations
-    # stretched to the pace so far, tracked frame by frame as forecasts.pace and segments_of compute them offline
-    pred.remaining_weight, pred.pace_prior_s = 0.0, 2.0
+    # time to change: the curve's median in the horizon, past it the kept training durations stretched to the
+    # pace so far, tracked frame by frame as forecasts.pace and segments_of compute them offline
     pred.durations[:, :3] = torch.tensor([5.0, 20.0, 60.0])  # every gesture: 0.5, 2 and 6 s on the training users
     outs, _ = _stream_equals_offline(pred, trial, lambda j, s: {"gesture": int(s.labels[j])})
     kept = pred.kept_durations()

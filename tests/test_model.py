@@ -78,8 +78,8 @@ def test_task_dimensions_follow_spec():
         make_module("traj_pred", hz=10, model={"h_enc": 6, "h_dec": 4})
     with pytest.raises(ConfigError, match="same number of samples"):
         make_module("gesture_pred", hz=10, t_obs=1.0, t_pred=2.0)
-    with pytest.raises(ConfigError, match="causal"):
-        make_module("gesture_recog", hz=30, model={"causal": False})
+    with pytest.raises(ConfigError, match="causal"):  # the paper's autoregressive decoder needs its causal mask
+        make_module("gesture_recog", hz=30, model={"causal": False}, decoder="autoregressive")
 
 
 def test_noam_schedule():
@@ -113,4 +113,4 @@ def test_hold_prior_starts_from_the_last_observed_gesture():
     m.net.out.bias.data.zero_()  # the network itself says nothing: the prior alone decides
     pred = m.forward_batch({"k": torch.randn(4, 10, 38), "g_obs": g}).argmax(-1)
     assert torch.equal(pred, g[:, -1:].expand(-1, 10))
-    assert make_module("gesture_pred", hz=10).hold is None  # the paper's model by default
+    assert make_module("gesture_pred", hz=10, hold_prior=False).hold is None  # the paper's model

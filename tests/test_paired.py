@@ -145,13 +145,13 @@ def test_coverage_is_better_when_closer_to_its_level_not_higher():
     assert "| test/coverage@90: distance to 0.9 | g |" in text and "better on 3 of 3 folds" in text
     # and between two settings (--vs): 60% of endpoints in a 50% region is worse than 52%, though higher
     jobs = []
-    for loss, cov in (("nll", 0.52), ("wta", 0.60)):
+    for point, cov in (("mean", 0.52), ("mode", 0.60)):
         for i, f in enumerate("BCD"):
-            job = _job({"task.options.mode_loss": loss}, f, 0, 0.0, 0.5)
+            job = _job({"task.options.point": point}, f, 0, 0.0, 0.5)
             job.record["metrics"] = {"test/coverage@50": cov + 0.01 * i}
             job.record["headline"] = ["test/coverage@50"]
             jobs.append(job)
-    text = "\n".join(versus(aggregate(jobs), "task.options.mode_loss")[0])
+    text = "\n".join(versus(aggregate(jobs), "task.options.point")[0])
     assert "| test/coverage@50: distance to 0.5 | +0.0800 [+0.0800, +0.0800], better on 0 of 3 folds: worse |" in text
 
 

@@ -2,6 +2,7 @@
 FDE/ADE and every trivial baseline against its definition on small cases."""
 
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -98,7 +99,7 @@ def test_grammar_weight_multiplies_the_next_gesture_by_the_training_grammar():
     dm = _dm(np.zeros((20, 6)), labels, obs=3, pred=3)
     small = {"name": "mstcn", "stages": 1, "layers": 2, "width": 8, "dropout": 0.0}
     m = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
-                    grammar_weight=2.0)
+                    grammar_weight=2.0, hold_prior=False)
     dm.feat_norm = SimpleNamespace(mean=np.zeros(m.n_feat), std=np.ones(m.n_feat))
     dm.pos_norm = SimpleNamespace(mean=np.zeros(6), std=np.ones(6))
     m.fit_to(dm)
@@ -112,15 +113,15 @@ def test_grammar_weight_multiplies_the_next_gesture_by_the_training_grammar():
     probs[0, :, 3], probs[0, :, 2] = 0.1, [0.05, 0.1, 0.1]
     assert forecasts.next_from_probs(probs, np.array([1])).tolist() == [3]
     assert forecasts.next_from_probs(probs, np.array([1]), m.next_prior(np.array([1]))).tolist() == [2]
-    m.grammar_weight = 0.0
+    m.options = replace(m.options, grammar_weight=0.0)
     assert forecasts.next_from_probs(probs, np.array([1]), m.next_prior(np.array([1]))).tolist() == [3]
     # the stream: the head's next-gesture logits favour G3 a little, the grammar turns it to G2
-    m.grammar_weight = 2.0
+    m.options = replace(m.options, grammar_weight=2.0)
     y = torch.zeros(1, 3 + C)
     y[0, 3 + 3], y[0, 3 + 2] = 1.0, 0.0
     y[0, 3 + 4:] = -1.0
     assert m.stream_output(y, {"g": [1], "kept": {}})["gesture_after"] == 2
-    m.grammar_weight = 0.0
+    m.options = replace(m.options, grammar_weight=0.0)
     assert m.stream_output(y, {"g": [1], "kept": {}})["gesture_after"] == 3
     with pytest.raises(ConfigError, match="grammar_weight"):
         m.set_test_option("grammar_weight", "-1")
@@ -128,7 +129,9 @@ def test_grammar_weight_multiplies_the_next_gesture_by_the_training_grammar():
     window = make_module("gesture_pred", model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, hz=10,
                          t_obs=0.3, t_pred=0.3)
     window.set_test_option("grammar_weight", "2")
-    assert window.grammar_weight == 2.0 and "switch_margin" not in window.TEST_TIME
+    assert window.options.grammar_weight == 2.0
+    with pytest.raises(ConfigError, match="switch_margin changes the whole-trial predictors' duration head"):
+        window.set_test_option("switch_margin", "0.5")
 
 
 def test_duration_and_history_inputs_use_no_later_frame():
@@ -211,7 +214,7 @@ def test_a_switch_margin_predicts_a_change_only_where_the_model_is_that_much_sur
     g = torch.randint(0, 16, (3, 7))
     held = []
     for margin in (0.0, 0.2, 0.5, 0.99):
-        m.switch_margin = margin
+        m.options = replace(m.options, switch_margin=margin)
         lab = m.decide(logp, g).argmax(-1)
         held.append(float((lab == g[..., None]).float().mean()))
         p = logp.exp()
@@ -226,7 +229,7 @@ def test_change_temperature_divides_the_logit_of_a_change_by_each_step_at_test_t
     """change_temperature T: at test time the chance that the current gesture has ended by step j, 1 - S_j, has
     its logit divided by T (a survival curve still; the next gesture's share unchanged); training reads T = 1."""
     m = make_module("gesture_pred", model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, hz=10,
-                    head="duration", hold_prior=True)
+                    head="duration", hold_prior=True, change_temperature=1.0)
     torch.manual_seed(0)
     y, g = torch.randn(2, 5, 10 + 16), torch.randint(0, 16, (2, 5))
 
@@ -247,7 +250,7 @@ def test_change_temperature_divides_the_logit_of_a_change_by_each_step_at_test_t
     m.train()  # the loss sees T = 1, whatever test time chose
     torch.testing.assert_close(1 - stay(m.logprobs(y, g)).double(), ended, rtol=1e-5, atol=1e-6)
     for bad in ("0", "-1"):
-        with pytest.raises(ConfigError, match="change_temperature must be > 0"):
+        with pytest.raises(ConfigError, match=r"change_temperature must be in \(0, inf\)"):
             m.set_test_option("change_temperature", bad)
 
 
@@ -255,7 +258,7 @@ def test_auto_head_is_the_duration_head_for_whole_trial_models_and_the_classifie
     whole = make_module("gesture_pred", model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, head="auto")
     window = make_module("gesture_pred", model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="auto")
     assert (whole.head, window.head) == ("duration", "classifier")
-    assert whole.hparams.head == "duration"  # the checkpoint records what was built, not "auto"
+    assert whole.hparams.options["head"] == "duration"  # the checkpoint records what was built, not "auto"
     with pytest.raises(Exception, match="needs a whole-trial model"):
         make_module("gesture_pred", model={"name": "transformer", "N": 1, "h_enc": 1, "h_dec": 1}, head="duration")
 
@@ -329,7 +332,8 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
     assert torch.equal(one.trial_paths(batch)[-1], guess)
     with pytest.raises(ConfigError, match="correction_scale"):
         one.set_test_option("correction_scale", "1.5")
-    k3 = make_module("traj_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, modes=3)
+    k3 = make_module("traj_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, modes=3, point="mode",
+                     hypotheses="top")
     assert k3.trial_dims()[1] == 3 * (3 * 6 + 1 + 3)
     paths, logw, log_sigma = k3.trial_modes(batch)[-1]
     assert paths.shape == (B, T, 3, 3, 6) and logw.shape == (B, T, 3) and log_sigma.shape == (B, T, 3, 3)
@@ -364,33 +368,6 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
     assert torch.isfinite(loss) and all(p.grad is not None for p in k3.net.parameters() if p.requires_grad)
     with pytest.raises(ConfigError, match="modes > 1 .* needs a whole-trial model"):
         make_module("traj_pred", model={"name": "transformer"}, hz=10, arm="psm", modes=3)
-
-
-def test_winner_takes_all_trains_the_closest_path_and_the_mixture_given_the_paths():
-    """mode_loss=wta by hand: the closest path's L2 (the others 5% of theirs) plus the mixture's NLL; the NLL
-    moves no path, and the path loss moves the winner 19 times as hard as each other mode."""
-    torch.manual_seed(0)
-    small = {"name": "mstcn", "stages": 1, "layers": 2, "width": 8, "dropout": 0.0}
-    kw = dict(model=small, hz=10, arm="psm", t_obs=0.2, t_pred=0.2, modes=2)
-    nll = make_module("traj_pred", **kw)
-    wta = make_module("traj_pred", **kw, mode_loss="wta")
-    wta.load_state_dict(nll.state_dict())
-    B, T = 1, 6
-    batch = {"k": torch.randn(B, T, nll.n_feat), "p": torch.randn(B, T, 6), "g": torch.randint(0, 16, (B, T)),
-             "mask": torch.ones(B, T, dtype=torch.bool), "length": torch.tensor([T]), "start": torch.zeros(B)}
-    modes = [tuple(x.detach().requires_grad_() for x in m) for m in wta.trial_modes(batch)]
-    paths, logw, log_sigma = modes[-1]
-    target = torch.stack([batch["p"][:, t + 1:t + 3] for t in range(T - 2)], 1)  # the 2 next samples, 4 frames
-    sse = ((paths[:, :4] - target[:, :, None]) ** 2).sum((-1, -2))  # [1,4,2]
-    win = sse.argmin(-1)
-    path_loss = (0.95 * sse.gather(-1, win[..., None]) + 0.05 * sse.gather(-1, 1 - win[..., None])).mean()
-    assert torch.allclose(wta.loss(batch, modes), path_loss + nll.loss(batch, modes))
-    wta.loss(batch, modes).backward()
-    (g_path,) = torch.autograd.grad(path_loss, paths)
-    assert torch.allclose(paths.grad, g_path)  # the likelihood reads the paths fixed
-    assert logw.grad.abs().sum() > 0 and log_sigma.grad.abs().sum() > 0
-    with pytest.raises(ConfigError, match="mode_loss must be one of"):
-        make_module("traj_pred", **kw, mode_loss="best")
 
 
 @pytest.mark.slow
@@ -428,7 +405,8 @@ def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
     assert remaining.tolist() == [[2, 1, 3, 2, 1, 1, 0, -1], [3, 2, 1, 5, 4, 3, 2, 1]]
     small = {"name": "mstcn", "stages": 2, "layers": 2, "width": 8, "dropout": 0.0}
     torch.manual_seed(0)
-    base = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration")
+    base = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
+                       next_weight=0.0)
     torch.manual_seed(0)
     weighted = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
                            next_weight=0.5)
@@ -449,64 +427,46 @@ def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
     # the task's default (1) on a model without the duration head: nothing to train, left off, not an error
     window = make_module("gesture_pred", model={"name": "transformer"}, hz=10, arm="psm", next_weight=1.0)
     classifier = make_module("gesture_pred", model=small, hz=10, arm="psm", head="classifier", next_weight=1.0)
-    assert window.next_weight == classifier.next_weight == 0.0 and weighted.next_weight == 0.5
+    assert window.options.next_weight == classifier.options.next_weight == 0.0
+    assert weighted.options.next_weight == 0.5
 
 
-def test_remaining_weight_learns_the_time_to_change_and_the_forecast_metrics_use_it():
-    """task.options.remaining_weight: one more output, seconds until the current gesture ends; the loss adds W
-    times its absolute error (capped at 10 s) over the real frames, the forecast metrics and the stream read it."""
-    from surgformer.tasks.prediction import TIME_CAP_S
-
+def test_the_duration_head_streams_what_comes_next_and_reads_time_to_change_from_its_curve():
+    """The stream names the gesture after the current one (the head's next-gesture logits, the current one
+    excluded); time to change is the survival curve's over the horizon, past it the training durations
+    (stretched to the surgeon's pace); the checkpoint keeps the training users' durations and transitions."""
     g = torch.tensor([[1] * 150 + [2] * 10, [4, 4, 5, 5, 5] + [0] * 155])
     length = torch.tensor([160, 5])
     small = {"name": "mstcn", "stages": 2, "layers": 2, "width": 8, "dropout": 0.0}
     torch.manual_seed(0)
     m = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
-                    next_weight=0.0, remaining_weight=0.5)
+                    grammar_weight=0.0).eval()
     P, C = 3, m.n_classes
     B, T = g.shape
     batch = {"k": torch.randn(B, T, m.n_feat), "g": g, "mask": torch.arange(T)[None] < length[:, None],
              "length": length, "start": torch.zeros(B, dtype=torch.long)}
-    ys = m.trial_outputs(batch)
-    assert ys[-1].shape == (B, T, P + C + 1)
-    # by hand, in seconds: row 0's G1 ends after 150 samples (15 s, capped at 10), then G2 runs to the row's end
-    true = torch.zeros(B, T)
-    true[0, :150] = torch.minimum(150 - torch.arange(150.0), torch.tensor(TIME_CAP_S * 10.0)) / 10
-    true[0, 150:] = (160 - torch.arange(150.0, 160)) / 10
-    true[1, :5] = torch.tensor([2, 1, 3, 2, 1]) / 10
-    expected = sum((4 * torch.nn.functional.softplus(y[..., P + C]) - true).abs()[batch["mask"]].mean() for y in ys)
-    loss = m.loss(batch)
-    m.remaining_weight = 0.0  # the same outputs without the remaining term
-    assert torch.allclose(loss, m.loss(batch, ys) + 0.5 * expected, atol=1e-5)
-    m.remaining_weight = 0.5
-    # the stream names the gesture after the current one and the head's time to change, frame by frame
-    m.eval()
     with torch.no_grad():
         y = m.trial_outputs(batch)[-1][0, 40]
-        out = m.stream_output(y[None], {"g": [1]})
+        out = m.stream_output(y[None], {"g": [1], "kept": {}})
+    assert y.shape == (P + C,)
     q = y[P: P + C].clone()
     q[1] = float("-inf")
     assert out["gesture_after"] == int(q.argmax()) != 1
-    assert out["time_to_change_s"] == pytest.approx(float(4 * torch.nn.functional.softplus(y[P + C])), abs=1e-3)
-    # time to change is the head's (clipped to [1, cap] samples) where it has one, the survival curve where NaN
     dm = two_user_dm()
     w = m.test_windows(dm)  # test windows end at t = 2..6; remaining 3 2 1 5 4 samples
     probs = np.zeros((5, P, C))
     probs[np.arange(5), :, w["current"]] = 1.0  # certain the gesture goes on over the horizon
-    head = np.array([3.0, 0.2, 1.0, 100.0, 4.0])  # exact, below one sample, exact, past the cap, exact
-    scores, _ = m.forecast_scores(dm, w, probs, probs, head)
-    assert scores["test/time_to_change/mae_s"] == pytest.approx((0 + 1 + 0 + 95 + 0) / 5 / 10)
-    # without the head: the horizon (3) plus the training users' mean remaining duration past it; training G1
+    # the horizon (3) plus the training users' mean remaining duration past it; training G1
     # lasts 3, G2 2 samples, so past 3 samples every one has ended (1 more sample): 4 at every window
-    m.pace_prior_s = float("inf")
-    survival, _ = m.forecast_scores(dm, m.test_windows(dm), probs, probs, np.full(5, np.nan))
+    m.options = replace(m.options, pace_prior_s=float("inf"))
+    survival, _ = m.forecast_scores(dm, m.test_windows(dm), probs, probs)
     assert survival["test/time_to_change/mae_s"] == pytest.approx((1 + 2 + 3 + 1 + 0) / 5 / 10)
     # with the pace (no prior): after G1 took 5 samples against 3, G2's training durations stretch to 10/3, so
     # at t = 5 (G2 just begun) 1/3 sample remains past the horizon: 3.33 against the true 5
-    m.pace_prior_s = 0.0
+    m.options = replace(m.options, pace_prior_s=0.0)
     w = m.test_windows(dm)
     assert np.allclose(w["pace"], [1, 1, 1, 5 / 3, 5 / 3])
-    paced, _ = m.forecast_scores(dm, w, probs, probs, np.full(5, np.nan))
+    paced, _ = m.forecast_scores(dm, w, probs, probs)
     assert paced["test/time_to_change/mae_s"] == pytest.approx((1 + 2 + 3 + 5 / 3 + 0) / 5 / 10)
     with pytest.raises(ConfigError, match="pace_prior_s"):
         m.set_test_option("pace_prior_s", "-1")
@@ -517,8 +477,7 @@ def test_remaining_weight_learns_the_time_to_change_and_the_forecast_metrics_use
     m.fit_to(dm)
     kept = m.kept_durations()
     assert sorted(kept) == [1, 2] and kept[1].tolist() == [3, 3] and kept[2].tolist() == [2, 2]
-    restored = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
-                           remaining_weight=0.5)
+    restored = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration")
     restored.load_state_dict(m.state_dict())
     assert {g: d.tolist() for g, d in restored.kept_durations().items()} == {1: [3, 3], 2: [2, 2]}
     assert restored.transitions[1, 2] == 2 and restored.transitions[2, 1] == 1 and restored.transitions.sum() == 3

@@ -62,7 +62,7 @@ def test_a_value_of_the_wrong_kind_names_its_key(override, key):
     ("+data.augment.rotate=5", "data.augment.rotate"),
 ])
 def test_a_key_nothing_reads_is_refused_naming_it(override, key):
-    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + " is not a key"):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + " is not (a key|an option)"):
         check_types(compose_cfg(override))
 
 
@@ -246,7 +246,9 @@ def _user_keys():
     for group in ("data/synthetic", "cv/louo", "trainer/default"):
         walk(yaml.safe_load((CONF / f"{group}.yaml").read_text()), group.split("/")[0] + ".")
     walk({k: v for k, v in yaml.safe_load((CONF / "model" / "mstcn.yaml").read_text()).items()}, "model.")
-    walk(yaml.safe_load((CONF / "task" / "gesture_recog.yaml").read_text())["task"]["options"], "task.options.")
+    from surgformer.tasks.recognition import RecognitionOptions
+
+    walk(RecognitionOptions().as_dict(), "task.options.")
     keys.pop("data.task", None)
     walk({k: v for k, v in yaml.safe_load((CONF / "train.yaml").read_text()).items()
           if k in ("seed", "test_ckpt", "reuse", "optim")}, "")

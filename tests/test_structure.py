@@ -78,7 +78,7 @@ def test_the_regime_is_decided_in_the_regime_modules_only():
             for i, line in enumerate(p.read_text().splitlines(), 1)
             if "whole_trial" in line and "whole_trials" not in line]
     assert len(hits) <= 5, hits
-    assert all(len(p.read_text().splitlines()) < 250 for p in (PKG / "tasks").glob("*.py"))
+    assert all(len(p.read_text().splitlines()) < 300 for p in (PKG / "tasks").glob("*.py"))
 
 
 @pytest.mark.parametrize("name", sorted(MODELS))

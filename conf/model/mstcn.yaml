@@ -10,5 +10,3 @@ stages: 4                    # 1 prediction stage + 3 refinement stages
 layers: 10                   # dilated residual layers per stage (dilation 1, 2, ..., 512)
 width: 64                    # feature maps
 dropout: 0.5
-dual_dilated: false          # true: the prediction stage's layers are MS-TCN++'s dual dilated layers (Li et al.,
-                             # TPAMI 2020): dilations 2^l and 2^(layers-1-l) side by side, fused

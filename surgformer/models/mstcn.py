@@ -1,6 +1,5 @@
 """MS-TCN (Farha & Gall 2019) over whole trials: a prediction stage and refinement stages of dilated residual
-convolutions (or, `dual_dilated`, MS-TCN++'s prediction stage: Li et al. 2020); `causal=True` pads on the left
-only, so the output at frame t uses frames up to t (online).
+convolutions; `causal=True` pads on the left only, so the output at frame t uses frames up to t (online).
 
 forward(x [B,T,d_in], mask [B,T]) -> [stage outputs [B,T,d_out]], the last one the model's output. Each
 refinement stage reads `refine(previous output)` (class probabilities for the gesture tasks). Features are
@@ -50,50 +49,11 @@ class DilatedResidual(nn.Module):
         return x + F.linear(F.relu(h), self.mix.weight[..., 0], self.mix.bias)
 
 
-class DualDilatedResidual(nn.Module):
-    """MS-TCN++'s dual dilated layer (Li et al., TPAMI 2020): at layer l of L, a dilation 2^l and a dilation
-    2^(L-1-l) side by side, fused by a 1x1 convolution, so early layers see both near and far frames."""
-
-    def __init__(self, small: int, large: int, width: int, dropout: float, causal: bool, kernel: int = 3):
-        super().__init__()
-        self.dilations, self.causal, self.kernel = (large, small), causal, kernel
-        self.convs = nn.ModuleList(nn.Conv1d(width, width, kernel, dilation=d) for d in self.dilations)
-        self.fuse = nn.Conv1d(2 * width, width, 1)
-        self.drop = nn.Dropout(dropout)
-
-    @property
-    def reach(self) -> int:
-        return (self.kernel - 1) * max(self.dilations)
-
-    def forward(self, x, mask):  # x [B,W,T], mask [B,1,T]
-        hs = []
-        for conv, d in zip(self.convs, self.dilations):
-            r = (self.kernel - 1) * d
-            hs.append(conv(F.pad(x, (r, 0) if self.causal else (r // 2, r - r // 2))))
-        return (x + self.drop(F.relu(self.fuse(torch.cat(hs, 1))))) * mask
-
-    def step(self, x, ring: list):  # as DilatedResidual.step, one buffer read at both dilations' taps
-        if not ring:
-            ws = [c.weight.permute(0, 2, 1).reshape(c.out_channels, -1) for c in self.convs]
-            ring += [x.new_zeros(self.reach + 1, x.shape[-1]), 0, ws]
-        buf, n, ws = ring
-        buf[n % len(buf)] = x[0]
-        ring[1] = n + 1
-        hs = []
-        for conv, d, w in zip(self.convs, self.dilations, ws):
-            idx = [(n - (self.kernel - 1 - j) * d) % len(buf) for j in range(self.kernel)]
-            hs.append(F.linear(buf[idx].reshape(1, -1), w, conv.bias))
-        return x + F.relu(F.linear(torch.cat(hs, -1), self.fuse.weight[..., 0], self.fuse.bias))
-
-
 class Stage(nn.Module):
-    def __init__(self, d_in: int, d_out: int, width: int, layers: int, dropout: float, causal: bool,
-                 dual: bool = False):
+    def __init__(self, d_in: int, d_out: int, width: int, layers: int, dropout: float, causal: bool):
         super().__init__()
         self.inp = nn.Conv1d(d_in, width, 1)
-        self.layers = nn.ModuleList(
-            DualDilatedResidual(2**i, 2 ** (layers - 1 - i), width, dropout, causal) if dual
-            else DilatedResidual(2**i, width, dropout, causal) for i in range(layers))
+        self.layers = nn.ModuleList(DilatedResidual(2**i, width, dropout, causal) for i in range(layers))
         self.out = nn.Conv1d(width, d_out, 1)
 
     def forward(self, x, mask):  # x [B,d_in,T]
@@ -104,25 +64,19 @@ class Stage(nn.Module):
 
 
 class MSTCN(nn.Module):
-    """stages: 1 prediction stage + (stages - 1) refinement stages; layers per stage, width feature maps;
-    dual_dilated: the prediction stage's layers are MS-TCN++'s dual dilated layers (refinement stays MS-TCN's)."""
+    """stages: 1 prediction stage + (stages - 1) refinement stages; layers per stage, width feature maps."""
 
-    REGIME, KEYS = "trial", ("causal", "lookahead_s", "stages", "layers", "width", "dropout", "dual_dilated")
+    REGIME, KEYS = "trial", ("causal", "lookahead_s", "stages", "layers", "width", "dropout")
 
     def __init__(self, d_in: int, d_out: int, refine=None, stages: int = 4, layers: int = 10, width: int = 64,
-                 dropout: float = 0.5, causal: bool = True, dual_dilated: bool = False):
+                 dropout: float = 0.5, causal: bool = True):
         super().__init__()
         if stages < 1 or layers < 1 or width < 1:
             raise ConfigError(f"model.stages, model.layers and model.width must be >= 1, got {stages}, {layers}, "
                               f"{width}")
         self.causal, self.refine = causal, refine or (lambda y: y)
-        self.stages = nn.ModuleList(Stage(d_in if s == 0 else d_out, d_out, width, layers, dropout, causal,
-                                          dual=dual_dilated and s == 0) for s in range(stages))
-
-    @property
-    def receptive_field(self) -> int:
-        """Frames of history the causal output at t depends on (offline: on each side, about half)."""
-        return sum(layer.reach for s in self.stages for layer in s.layers)
+        self.stages = nn.ModuleList(Stage(d_in if s == 0 else d_out, d_out, width, layers, dropout, causal)
+                                    for s in range(stages))
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> list[torch.Tensor]:
         m = mask[:, None, :].to(x.dtype)

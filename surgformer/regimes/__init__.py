@@ -6,6 +6,7 @@ from surgformer.errors import ConfigError
 from surgformer.models import model_regime
 from surgformer.regimes import trial, window
 from surgformer.tasks import TASKS, TaskModule
+from surgformer.tasks.options import Options
 
 MODULES = {"window": window.MODULES, "trial": trial.MODULES}
 
@@ -16,9 +17,21 @@ def module_class(task: str, model: dict | None) -> type[TaskModule]:
     return MODULES[model_regime(model or {})][task]
 
 
-def make_module(task: str, **hparams) -> TaskModule:
-    """The task's module for `hparams["model"]` (the paper's window Transformer when none is given)."""
-    return module_class(task, hparams.get("model"))(**hparams)
+SETUP = {"model", "optim", "hz", "t_obs", "t_pred", "n_feat", "n_classes", "seed", "arm", "features", "ensemble"}
+
+
+def make_module(task: str, options: Options | dict | None = None, **setup) -> TaskModule:
+    """The task's module for `setup["model"]` (the paper's window Transformer when none is given). `options`: the
+    task's options object, or a dict of them (checked); a script or test may also name options beside the setup
+    (`make_module("gesture_pred", hz=10, head="duration")`)."""
+    cls = module_class(task, setup.get("model"))
+    if not isinstance(options, Options):
+        loose = {k: setup.pop(k) for k in list(setup) if k in cls.OPTIONS.fields()}
+        options = cls.OPTIONS.parse({**(options or {}), **loose})
+    unknown = sorted(set(setup) - SETUP)
+    if unknown:
+        cls.OPTIONS.parse({unknown[0]: None})  # names it as a misspelt option
+    return cls(options=options, **setup)
 
 
 __all__ = ["MODULES", "TASKS", "make_module", "module_class"]

@@ -118,7 +118,6 @@ class TrialRecognition(TrialRegime, GestureRecognition):
     window models' windows."""
 
     REFINE = staticmethod(class_probabilities)
-    TEST_TIME = {"filter": str, "filter_weight": float}
 
     def trial_dims(self):
         return self.n_feat, self.n_classes
@@ -137,17 +136,17 @@ class TrialRecognition(TrialRegime, GestureRecognition):
         pairs = mask[:, 1:] & mask[:, :-1]
         for y in outputs:
             total = total + F.cross_entropy(y[mask], g[mask])
-            if self.smoothing:
+            if self.options.smoothing:
                 lp = y.log_softmax(-1)
                 d = (lp[:, 1:] - lp[:, :-1].detach()).pow(2).clamp(max=16.0).mean(-1)
-                total = total + self.smoothing * d[pairs].mean()
+                total = total + self.options.smoothing * d[pairs].mean()
         return total
 
     def evaluate(self, batch, stage, batch_idx):
         outputs = self.net(batch["k"], batch["mask"])
         y = self.restrict(outputs[-1])
         probs = y.softmax(-1)
-        if self.filter == "hmm":
+        if self.options.filter == "hmm":
             probs = probs.clone()
             for j, n in enumerate(batch["length"].tolist()):
                 probs[j, :n] = self.hmm(y[j, :n].log_softmax(-1)).exp()
@@ -205,7 +204,7 @@ class TrialRecognition(TrialRegime, GestureRecognition):
         step = self.rate_step
         k, _ = self.normalise_frame(torch.from_numpy(np.asarray(kin[::step], dtype=np.float32)))
         logits = self.restrict(self.net(k[None], torch.ones(1, len(k), dtype=torch.bool))[-1][0])
-        probs = self.hmm(logits.log_softmax(-1)).exp() if self.filter == "hmm" else logits.softmax(-1)
+        probs = self.hmm(logits.log_softmax(-1)).exp() if self.options.filter == "hmm" else logits.softmax(-1)
         return np.repeat(probs.numpy(), step, 0)[: len(kin)]
 
     def export_inputs(self, batch=2):
@@ -221,7 +220,7 @@ class TrialRecognition(TrialRegime, GestureRecognition):
     def stream_output(self, y, state):
         y = self.restrict(y)
         probs = y[0].softmax(-1)
-        if self.filter == "hmm":
+        if self.options.filter == "hmm":
             probs = self.hmm(y[:1].log_softmax(-1), state)[0].exp()
         return {"gesture": int(probs.argmax()), "probs": probs.numpy()}
 
@@ -251,23 +250,17 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     one has lasted, the one before it and the trial's progress), G[t+1..t+T_pred]; `head=auto` is the duration
     head: for each future step, the chance that the current gesture has ended and which gesture comes next."""
 
-    TEST_TIME = {**GesturePrediction.TEST_TIME, "switch_margin": float, "pace_prior_s": float,
-                 "change_temperature": float}
+    HEAD = "duration"
 
-    def __init__(self, head: str = "duration", **kw):
-        super().__init__(head="duration" if head == "auto" else head, **kw)
-        if self.ensemble > 1 and self.head != "duration":
+    def resolve(self, options):
+        options = super().resolve(options)
+        if self.ensemble > 1 and options.head != "duration":
             raise ConfigError("ensemble > 1 for gesture_pred needs task.options.head=duration (the default)")
+        return options
 
     def trial_dims(self):
         P, C = self.spec.pred, self.n_classes
-        return self.n_feat + 2 * C + 2, (P + C + bool(self.remaining_weight) if self.head == "duration" else P * C)
-
-    def remaining_s(self, y: torch.Tensor) -> torch.Tensor | None:
-        """The remaining head's seconds until the current gesture ends [...] (None without one): softplus x 4
-        starts near the training users' mean (~2.8 s) and stays positive."""
-        P, C = self.spec.pred, self.n_classes
-        return 4 * F.softplus(y[..., P + C]) if self.remaining_weight else None
+        return self.n_feat + 2 * C + 2, (P + C if self.head == "duration" else P * C)
 
     def make_metrics(self):
         return {"acc": MeanMetric()}
@@ -280,9 +273,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         log_s = torch.logsumexp(F.logsigmoid(-h).cumsum(-1), 0) - math.log(len(outs))  # mean survival, log
         log_stay = (log_s - F.pad(log_s[..., :-1], (1, 0))).clamp(max=-1e-7)  # log(1 - hazard) of each step
         hazard = torch.log(-torch.expm1(log_stay)) - log_stay + shift  # its logit, before the hold prior
-        C = self.n_classes  # and the remaining head's outputs (if any), averaged
-        rest = [torch.stack([o[..., P + C:] for o in outs]).mean(0)]
-        return torch.cat([hazard, mean_posterior([o[..., P: P + C] for o in outs]), *rest], -1)
+        return torch.cat([hazard, mean_posterior([o[..., P:] for o in outs])], -1)
 
     def trial_outputs(self, batch, g: torch.Tensor | None = None) -> list[torch.Tensor]:
         """Every stage's outputs [B,T,...] from current gestures g (default: the batch's)."""
@@ -299,7 +290,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         P = self.spec.pred
         if self.head == "duration":  # hold_prior: a learned offset that makes "the gesture goes on" the start
             hazard = y[..., :P] if self.hold is None else y[..., :P] - self.hold
-            T = 1.0 if self.training else self.change_temperature  # a test-time calibration, never trained against
+            # a test-time calibration, never trained against
+            T = 1.0 if self.training else self.options.change_temperature
             return mixture_logprobs(torch.cat([hazard, self.restrict(y[..., P: P + self.n_classes])], -1), g, P, T)
         logits = self.restrict(y.unflatten(-1, (P, self.n_classes)))
         if self.hold is not None:
@@ -313,34 +305,29 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def loss(self, batch, outputs=None, logps=None):
         """The negative log-likelihood of each frame's T_pred future labels, every stage; with next_weight, plus
-        that weight times the next gesture's (every frame whose next gesture lies in the row); with
-        remaining_weight, plus that weight times the absolute error (s) of the time until the current gesture
-        ends, capped (every real frame; with data.crop_s a crop's last segment counts to the crop's end).
+        that weight times the next gesture's (every frame whose next gesture lies in the row).
         `outputs` / `logps`: the stages' outputs and log-probabilities where the caller has them already."""
         g = batch["g"]
         ys = outputs if outputs is not None else self.trial_outputs(batch)
         logps = logps if logps is not None else [self.logprobs(y, g) for y in ys]
         target, ok = futures(g, self.spec.pred), self.scored(batch)
         loss = sum(-lp.gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for lp in logps)
-        nxt, remaining = next_gestures(g, batch["length"])
+        nxt, _ = next_gestures(g, batch["length"])
         has, P, C = nxt >= 0, self.spec.pred, self.n_classes
-        if self.next_weight and has.any():
+        w = self.options.next_weight
+        if w and has.any():
             lq = [pred.next_logprobs(self.restrict(y[..., P: P + C]), g) for y in ys]
-            loss = loss + self.next_weight * sum(-q.gather(-1, nxt.clamp(min=0)[..., None])[..., 0][has].mean()
-                                                 for q in lq)
-        if self.remaining_weight:
-            true_s = remaining.clamp(max=pred.TIME_CAP_S * self.hz) / self.hz
-            loss = loss + self.remaining_weight * sum((self.remaining_s(y) - true_s).abs()[batch["mask"]].mean()
-                                                      for y in ys)
+            loss = loss + w * sum(-q.gather(-1, nxt.clamp(min=0)[..., None])[..., 0][has].mean() for q in lq)
         return loss
 
     def decide(self, logp: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         """The forecast distribution [..., T_pred, C] that labels are read from: with task.options.switch_margin
         m, the current gesture's probability is raised by m (then renormalised), so a change is predicted only
         where the model is that much surer of it than of the gesture going on (chosen on validation trials)."""
-        if not self.switch_margin:
+        margin = self.options.switch_margin
+        if not margin:
             return logp
-        p = logp.exp() + self.switch_margin * self.onehot(g)[..., None, :]
+        p = logp.exp() + margin * self.onehot(g)[..., None, :]
         return (p / p.sum(-1, keepdim=True)).log()
 
     def evaluate(self, batch, stage, batch_idx):
@@ -352,22 +339,16 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             t = self.trial_windows(n)
             if len(t):
                 self.metrics[stage]["acc"].update((labels[j, t] == target[j, t]).float().mean(), len(t))
-        self.keep_trials(stage, batch, probs=decided.exp(), raw=logps[-1].exp(), remaining=self.remaining(ys[-1]))
+        self.keep_trials(stage, batch, probs=decided.exp(), raw=logps[-1].exp())
         return self.loss(batch, ys, logps)
 
-    def remaining(self, y: torch.Tensor) -> torch.Tensor:
-        """[B,T] predicted samples until the current gesture ends (NaN without the remaining head)."""
-        r = self.remaining_s(y)
-        return torch.full(y.shape[:-1], float("nan")) if r is None else r * self.hz
-
-    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The tested windows' starts (global sample index), their forecast distributions [N, T_pred, C] (the
-        ones its labels are read from, after switch_margin, and the model's own) and predicted samples until
-        the current gesture ends [N] (NaN without the remaining head)."""
+    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C] (the
+        ones its labels are read from, after switch_margin, and the model's own)."""
         rows = [(i, v, self.trial_windows(len(v["probs"]))) for i, v in sorted(self.test_outputs().items())]
         back = self.spec.past + self.spec.obs - 1  # a window's start, from its last observed sample
         starts = np.concatenate([dm.seqs.offsets[i] + t - back for i, _, t in rows])
-        return (starts, *(np.concatenate([v[k][t] for _, v, t in rows]) for k in ("probs", "raw", "remaining")))
+        return (starts, *(np.concatenate([v[k][t] for _, v, t in rows]) for k in ("probs", "raw")))
 
     def trial_labels(self, dm):
         out = {}
@@ -392,17 +373,16 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     @torch.no_grad()
     def forecast_windows(self, dm, current: dict[int, np.ndarray] | None = None):
         """forecast()'s labels per trial, and the forecast windows' starts (global sample index) with their
-        distributions [N, T_pred, C] (after switch_margin, and the model's own) and remaining samples [N], as
-        window_probs gives them."""
+        distributions [N, T_pred, C] (after switch_margin, and the model's own), as window_probs gives them."""
         P, obs, none = self.spec.pred, self.spec.obs, segmental.NONE
         out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), none) for i in dm.trial_split.test}
-        starts, decided, raw, remaining = [], [], [], []
+        starts, decided, raw = [], [], []
         back = self.spec.past + obs - 1  # a window's start, from its last observed sample
         for batch in dm.test_dataloader():
             g = batch["g"] if current is None else pad([current[int(tr)] for tr in batch["trial"]], none)
             y = self.trial_outputs(batch, g.clamp(min=0))[-1]
             logp = self.logprobs(y, g.clamp(min=0))
-            probs, left = self.decide(logp, g.clamp(min=0)).exp(), self.remaining(y)
+            probs = self.decide(logp, g.clamp(min=0)).exp()
             labels = probs.argmax(-1).numpy()
             for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
                 known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs  # window all estimated
@@ -412,8 +392,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
                 starts.append(dm.seqs.offsets[tr] + t - back)
                 decided.append(probs[j, t].numpy())
                 raw.append(logp[j, t].exp().numpy())
-                remaining.append(left[j, t].numpy())
-        return out, *(np.concatenate(x) for x in (starts, decided, raw, remaining))
+        return out, *(np.concatenate(x) for x in (starts, decided, raw))
 
     def export_inputs(self, batch=2):
         return (torch.randn(batch, self.spec.obs, self.n_feat),
@@ -431,7 +410,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             kept = self.kept_durations()
             mean = forecasts.mean_durations(kept, self.n_classes)
             state |= {"context": ContextState(self.hz, self.n_classes), "kept": kept,
-                      "pace": forecasts.Pace(mean, self.pace_prior_s * self.hz)}
+                      "pace": forecasts.Pace(mean, self.options.pace_prior_s * self.hz)}
         ctx, g = state["context"], int(gesture)
         if ctx.cur is not None and g != ctx.cur:
             state["pace"].finish(ctx.cur, ctx.t - ctx.since)
@@ -446,12 +425,10 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         out = {"future_gestures": lp.argmax(-1).numpy(), "probs": lp.exp().numpy()}
         if self.head != "duration":
             return out
-        # what comes next however far off, and when: the remaining head's, or as forecast_scores reads the curve
+        # what comes next however far off, and when, as forecast_scores reads the curve
         log_q = pred.next_logprobs(self.restrict(y[..., P: P + C]), g)[0].numpy()
         out["gesture_after"] = int((log_q + self.next_prior(state["g"])[0]).argmax())
-        if self.remaining_weight:
-            out["time_to_change_s"] = round(float(self.remaining_s(y)[0]), 3)
-        elif state["kept"]:  # (an older checkpoint kept no training durations)
+        if state["kept"]:  # (an older checkpoint kept no training durations)
             stay = logp[0, :, state["g"][0]].exp().numpy()[None]
             rem = forecasts.time_to_change(stay, np.array(state["g"]), np.array([state["since"]]),
                                       np.array([state["pace"].ratio()]), state["kept"], pred.TIME_CAP_S * self.hz)[0]
@@ -468,15 +445,6 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     mixture's mean (`mean`, the modes weighted: the path of least expected squared error under the mixture).
     `hypotheses` (K modes; test time too): which K paths best-of-K scores and the stream gives
     (TrajectoryPrediction.best_of_k: K covering the mixture, or its K most likely modes)."""
-
-    TEST_TIME = {"correction_scale": float, "point": str, "hypotheses": str}
-    correction_scale = 1.0
-    WTA_OTHERS = 0.05  # mode_loss=wta: the share of the path loss the K - 1 losing modes get, so none is left untrained
-
-    def check_test_option(self, key: str, value) -> None:
-        if key == "correction_scale" and not 0.0 <= value <= 1.0:
-            raise ConfigError(f"correction_scale must be in [0, 1], got {value}")
-        super().check_test_option(key, value)
 
     def trial_dims(self):
         P, C, K = self.spec.pred, self.n_classes, self.modes
@@ -509,7 +477,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     def read_modes(self, y: torch.Tensor, base: torch.Tensor):
         """The net's output [..., d_out] and the guess [..., T_pred, 6] -> paths [..., K, T_pred, 6] (normalised),
         log weights [..., K] and log spreads [..., K, T_pred] (None for one path: K = 1 is today's model)."""
-        P, s = self.spec.pred, self.correction_scale
+        P, s = self.spec.pred, 1.0 if self.training else self.options.correction_scale
         if self.modes == 1:
             return (base + s * y.unflatten(-1, (P, 6)))[..., None, :, :], torch.zeros_like(y[..., :1]), None
         mu, logits, log_sigma = self.split_modes(y)
@@ -527,7 +495,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     def point_path(self, paths: torch.Tensor, logw: torch.Tensor) -> torch.Tensor:
         """[..., K, P, 6], [..., K] -> [..., P, 6]: the point forecast `point` asks for (K = 1: the one path)."""
-        if self.point == "mean":
+        if self.options.point == "mean":
             return (logw.exp()[..., None, None] * paths).sum(-3)
         return self.most_likely(paths, logw)
 
@@ -562,9 +530,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
 
     def loss(self, batch, modes=None):
         """One path: L2 summed over T_pred (the paper's). K modes: the negative log-likelihood of the true path
-        under the mixture (isotropic Gaussians per step, in normalised units). `mode_loss=wta`: the paths learn by
-        the closest one's L2 instead (the others WTA_OTHERS of theirs: relaxed winner-takes-all), and the
-        likelihood, read with the paths held fixed, trains only the weights and spreads."""
+        under the mixture (isotropic Gaussians per step, in normalised units)."""
         modes = modes if modes is not None else self.trial_modes(batch)
         target = futures(batch["p"], self.spec.pred)
         T = batch["p"].shape[1]
@@ -575,12 +541,6 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
                 total = total + ((paths[..., 0, :, :] - target) ** 2).sum((2, 3))[ok].mean()
                 continue
             d2 = ((paths - target[..., None, :, :]) ** 2).sum(-1)  # [B,T,K,P]
-            if self.mode_loss == "wta" and d2.shape[-2] > 1:
-                sse, K = d2.sum(-1), d2.shape[-2]  # [B,T,K]
-                win = F.one_hot(sse.argmin(-1), K).to(sse)
-                share = win * (1 - self.WTA_OTHERS) + (1 - win) * self.WTA_OTHERS / (K - 1)
-                total = total + (share * sse).sum(-1)[ok].mean()
-                d2 = d2.detach()
             log_n = (-0.5 * d2 * torch.exp(-2 * log_sigma) - 6 * log_sigma).sum(-1)  # constants dropped
             total = total - torch.logsumexp(logw + log_n, -1)[ok].mean()
         return total
@@ -685,7 +645,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
         if log_sigma is not None:
             out |= {"modes_mm": self.to_mm(paths).numpy(), "mode_weights": logw.exp().numpy(),
                     "mode_sigma_mm": (torch.exp(log_sigma)[..., None] * self.pos_std).numpy()}
-            if self.hypotheses == "cover":  # the K paths best-of-K scores, as the test chose them
+            if self.options.hypotheses == "cover":  # the K paths best-of-K scores, as the test chose them
                 h, hw = self.best_of_k(out["modes_mm"][None], logw.numpy()[None], out["mode_sigma_mm"][None, :, -1])
                 out |= {"hypotheses_mm": h[0], "hypothesis_weights": np.exp(hw[0])}
         return out

@@ -145,24 +145,27 @@ class WindowRecognition(WindowRegime, GestureRecognition):
     pass); LSTM/BiLSTM/TCN models tag each frame from the kinematics."""
 
     ALIGNED = True
-    TEST_TIME = {"beam": int, "start": str}
 
-    def __init__(self, **kw):
-        super().__init__(**kw)
-        if self.filter != "none":
+    def init_task(self):
+        super().init_task()
+        o = self.options
+        if o.filter != "none":
             raise ConfigError("task.options.filter=hmm acts on whole-trial recognisers (model=mstcn, ...)")
-        if not self.autoregressive and self.p_sample > 0:
+        if not self.autoregressive and o.scheduled_sampling > 0:
             raise ConfigError("scheduled sampling needs the autoregressive Transformer decoder")
         if self.autoregressive and not self.net.causal:
             raise ConfigError("gesture_recog needs model.causal=true: without the look-ahead mask teacher "
                               "forcing shows the decoder the very labels it must output")
-        # beam search applies where labels are fed back: the parallel decoder and the taggers decode in one pass
-        self.beam = int(self.hparams.beam) if self.autoregressive else 1
-        self.start_vec = torch.nn.Parameter(torch.zeros(self.n_classes), requires_grad=self.start == "learned")
+        self.start_vec = torch.nn.Parameter(torch.zeros(self.n_classes), requires_grad=o.start == "learned")
 
     @property
     def autoregressive(self) -> bool:
-        return isinstance(self.net, Transformer) and self.hparams.get("decoder", "autoregressive") == "autoregressive"
+        return isinstance(self.net, Transformer) and self.options.decoder == "autoregressive"
+
+    @property
+    def beam(self) -> int:
+        """Beam search applies where labels are fed back: the parallel decoder and the taggers decode in one pass."""
+        return self.options.beam if self.autoregressive else 1
 
     def dims(self):
         return self.n_feat, self.n_classes, self.n_classes
@@ -182,12 +185,13 @@ class WindowRecognition(WindowRegime, GestureRecognition):
     def sampling_prob(self) -> float:
         """Scheduled sampling (Bengio et al. 2015): the chance that a decoder input is the model's own label,
         rising linearly from 0 to task.options.scheduled_sampling over training."""
-        if self.p_sample == 0.0 or self._trainer is None:
-            return self.p_sample
-        return self.p_sample * min(1.0, self.trainer.global_step / max(1, self.trainer.estimated_stepping_batches))
+        p = self.options.scheduled_sampling
+        if p == 0.0 or self._trainer is None:
+            return p
+        return p * min(1.0, self.trainer.global_step / max(1, self.trainer.estimated_stepping_batches))
 
     def start_vector(self, batch_size: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        if self.start == "random":  # the paper's R
+        if self.options.start == "random":  # the paper's R
             return torch.rand(batch_size, self.n_classes, generator=generator).to(self.start_vec.device)
         return self.start_vec.expand(batch_size, -1)
 
@@ -282,11 +286,20 @@ class WindowPrediction(WindowRegime, GesturePrediction):
     """K[t+1..t+T_obs] and current G[t+1..t+T_obs] -> future G[t+T_obs+1..t+T_obs+T_pred], one pass (the
     paper); `head=auto` is the classifier (a window has no duration to read)."""
 
-    def __init__(self, head: str = "classifier", **kw):
-        if head == "duration":
+    DURATION_ONLY = ("switch_margin", "change_temperature", "pace_prior_s")  # test-time options it has no use for
+
+    def resolve(self, options):
+        if options.head == "duration":
             raise ConfigError("task.options.head=duration needs a whole-trial model (model=mstcn, ...)")
-        super().__init__(head="classifier" if head == "auto" else head, **kw)
-        self.FIRST_OUTPUT = self.spec.obs
+        return super().resolve(options)
+
+    def check_test_option(self, key, value):
+        if key in self.DURATION_ONLY:
+            raise ConfigError(f"{key} changes the whole-trial predictors' duration head, not a window model's")
+
+    @property
+    def FIRST_OUTPUT(self) -> int:
+        return self.spec.obs
 
     def dims(self):
         return self.n_feat, self.n_classes, self.n_classes
@@ -318,7 +331,7 @@ class WindowPrediction(WindowRegime, GesturePrediction):
     @torch.no_grad()
     def forecast_windows(self, dm, current: dict[int, np.ndarray] | None = None):
         """forecast()'s labels per trial, and the forecast windows' starts with their distributions [N, T_pred, C]
-        (twice, as window_probs gives them: no test-time option changes them here) and no remaining time (NaN)."""
+        (twice, as window_probs gives them: no test-time option changes them here)."""
         P, obs = self.spec.pred, self.spec.obs
         out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), segmental.NONE)
                for i in dm.trial_split.test}
@@ -335,15 +348,14 @@ class WindowPrediction(WindowRegime, GesturePrediction):
                     starts.append(dm.seqs.offsets[tr] + t - dm.spec.past)
                     probs.append(p[j].numpy())
         probs = np.stack(probs) if probs else np.zeros((0, P, self.n_classes), dtype=np.float32)
-        return out, np.asarray(starts, dtype=np.int64), probs, probs, np.full(len(probs), np.nan)
+        return out, np.asarray(starts, dtype=np.int64), probs, probs
 
-    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def window_probs(self, dm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C]: the
-        ones its labels are read from, and the model's own (the same here: no test-time option changes them);
-        a window model predicts no remaining time (NaN)."""
+        ones its labels are read from, and the model's own (the same here: no test-time option changes them)."""
         out = self.test_outputs()
         starts = dm.seqs.offsets[out["trial"]] + out["t"] - dm.spec.past
-        return starts, out["probs"], out["probs"], np.full(len(starts), np.nan)
+        return starts, out["probs"], out["probs"]
 
     def export_inputs(self, batch=2):
         return (torch.randn(batch, self.spec.obs, self.n_feat),
@@ -362,11 +374,15 @@ class WindowTrajectory(WindowRegime, TrajectoryPrediction):
     """[K, onehot G][t+1..t+T_obs] and [P[t+1..t+T_obs], onehot G[t+T_obs+1..]] -> P[t+T_obs+1..t+T_obs+T_pred]
     (the paper). `relative`: positions relative to the last observed one, in the encoder's kinematics too."""
 
-    def __init__(self, modes: int = 1, **kw):
-        if modes != 1:
+    def resolve(self, options):
+        if options.modes != 1:
             raise ConfigError("task.options.modes > 1 (several hypotheses of the path) needs a whole-trial model "
                               "(model=mstcn, ...): the paper's window Transformer decodes one path")
-        super().__init__(modes=modes, **kw)
+        return options
+
+    def check_test_option(self, key, value):
+        if key in ("correction_scale", "point", "hypotheses"):
+            raise ConfigError(f"{key} changes the whole-trial trajectory models, not a window model")
 
     def dims(self):
         return self.n_feat + self.n_classes, 6 + self.n_classes, 6

@@ -12,7 +12,6 @@ module, never a task's name or a regime:
 
 from __future__ import annotations
 
-import inspect
 import warnings
 
 import lightning as L
@@ -23,6 +22,7 @@ from surgformer.data.jigsaws import M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COL
 from surgformer.data.windows import WindowSpec, rate_step, samples
 from surgformer.errors import ConfigError
 from surgformer.models.ensemble import Ensemble
+from surgformer.tasks.options import Options
 
 # TaskModule overrides transfer_batch_to_device on purpose; Lightning warns whenever a DataModule comes with it
 warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
@@ -30,32 +30,33 @@ warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_devic
 
 class TaskModule(L.LightningModule):
     NAME = ""  # the task's config name
+    OPTIONS: type[Options] = Options  # the task's options (surgformer/tasks/options.py), one dataclass per task
     REGIME = ""  # "window" | "trial": set by the regime class (surgformer/regimes/)
     PAST = 0  # samples before the observation the window needs (recognition: 1, for G[t])
     ONLINE_ONLY = True  # a whole-trial model of this task must be causal (it forecasts what it has not seen)
-    TEST_TIME: dict = {}  # options that change only how a trained model decodes (surgformer.evaluate)
     REFIT_STATE: tuple[str, ...] = ("class_bias",)  # buffers fitted on the training split an older checkpoint may lack
     STREAM_INPUTS: tuple[str, ...] = ()  # what a stream must give each frame besides kinematics (gesture, future)
     STAGES = ("val", "test")
 
-    def __init__(self, model: dict | None = None, optim: dict | None = None, hz: int = 10, t_obs: float = 1.0,
-                 t_pred: float = 1.0, n_feat: int = N_FEATURES, n_classes: int = N_CLASSES, seed: int = 0,
-                 arm: str = "mtm", features: str = "group", ensemble: int = 1, **task_kw):
+    def __init__(self, options: Options | None = None, model: dict | None = None, optim: dict | None = None,
+                 hz: int = 10, t_obs: float = 1.0, t_pred: float = 1.0, n_feat: int = N_FEATURES,
+                 n_classes: int = N_CLASSES, seed: int = 0, arm: str = "mtm", features: str = "group",
+                 ensemble: int = 1):
         super().__init__()
-        options = {p for c in type(self).__mro__ if issubclass(c, TaskModule) and c is not TaskModule
-                   and "__init__" in vars(c) for p in inspect.signature(c.__init__).parameters} - {"self", "kw"}
-        unknown = sorted(set(task_kw) - options)
-        if unknown:  # the task classes pass their own options on by name: anything else is a misspelt key
-            raise ConfigError(f"task.options.{unknown[0]} is not an option of {self.NAME} (its options: "
-                              f"{', '.join(sorted(options))})")
-        self.save_hyperparameters()
+        if options is None:
+            options = self.OPTIONS()
+        if type(options) is not self.OPTIONS:
+            raise TypeError(f"{type(self).__name__} takes {self.OPTIONS.__name__}, got {type(options).__name__}")
+        if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
+            raise ConfigError(f"ensemble must be a whole number of members >= 1, got {ensemble!r}")
         self.model_cfg = dict(model or {})
         self.optim = {"warmup": 2000, "lr_factor": 1.0, "betas": (0.9, 0.98), "eps": 1e-9, "lr": 5e-4,
                       "weight_decay": 0.0, **(optim or {})}
         self.n_feat, self.n_classes, self.hz = n_feat, n_classes, hz
-        if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
-            raise ConfigError(f"ensemble must be a whole number of members >= 1, got {ensemble!r}")
         self.ensemble = ensemble  # K > 1: the regime builds K models side by side (surgformer/models/ensemble.py)
+        self.options = self.resolve(options)  # what is built: a regime's choice for "auto", checked against it
+        self.save_hyperparameters(ignore=["options"])
+        self.hparams["options"] = self.options.as_dict()
         self.spec = self.window(hz, t_obs, t_pred)
         self.net = self.build_net()
         self.metrics = nn.ModuleDict({s: nn.ModuleDict(self.make_metrics()) for s in self.STAGES})
@@ -67,6 +68,15 @@ class TaskModule(L.LightningModule):
         # its outputs never name them (added to gesture logits outside training; zeros: no restriction)
         self.register_buffer("class_bias", torch.zeros(n_classes))
         self.outputs: dict = {}
+        self.init_task()
+
+    def resolve(self, options: Options) -> Options:
+        """The options as this task and regime build them (e.g. head=auto made concrete); ConfigError for a
+        combination the regime cannot build. Runs before the network is built."""
+        return options
+
+    def init_task(self) -> None:
+        """The task's own parameters and buffers, after the network (each class adds its own, then super's)."""
 
     # -- what each task (or its regime class) defines
     @classmethod
@@ -130,10 +140,12 @@ class TaskModule(L.LightningModule):
             self.class_bias[torch.as_tensor(allowed)] = 0.0
 
     def set_test_option(self, key: str, value: str) -> None:
-        """A TEST_TIME option from its text (surgformer.evaluate): parsed, checked by the task, set, recorded."""
-        self.check_test_option(key, value := self.TEST_TIME[key](value))
-        setattr(self, key, value)
-        self.hparams[key] = value
+        """A test-time option from its text (surgformer.evaluate): parsed and checked by the options, then by the
+        task and regime, set, recorded."""
+        options = self.options.with_text(key, value)
+        self.check_test_option(key, getattr(options, key))
+        self.options = options
+        self.hparams["options"] = options.as_dict()
 
     def check_test_option(self, key: str, value) -> None:
         """ConfigError for a value the option does not take (each task says which)."""

@@ -5,7 +5,9 @@ the gesture context is in surgformer/tasks/context.py, how each regime reads, de
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -13,8 +15,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from surgformer import forecasts, plots
-from surgformer.errors import ConfigError
 from surgformer.tasks.gestures import GestureTask
+from surgformer.tasks.options import Options, option
 
 log = logging.getLogger("surgformer")
 HEADS = ("auto", "classifier", "duration")  # auto: the regime's (duration for whole-trial models)
@@ -50,56 +52,62 @@ def mixture_logprobs(out: torch.Tensor, current: torch.Tensor, steps: int, tempe
     return torch.where(cur[..., None, :], log_survive[..., None].expand_as(mix), mix)
 
 
+@dataclass(frozen=True)
+class PredictionOptions(Options):
+    TASK = "gesture_pred"
+
+    hold_prior: bool = option(True, "start from \"the current gesture goes on\": a learnt bonus on its logit "
+                              "(classifier) or a learnt offset against the chance it ends (duration head)")
+    head: str = option("auto", "duration (per future step the chance the current gesture has ended, and which "
+                       "gesture comes next; whole-trial models) | classifier (each future step's gesture) | auto: "
+                       "duration for whole-trial models, classifier for window models", choices=HEADS)
+    switch_margin: float = option(0.8, "whole-trial models: predict a change only where its probability beats the "
+                                  "current gesture's by this much (0: argmax)", lo=0.0, below=1.0, test_time=True)
+    change_temperature: float = option(1.5, "duration head: the logit of the chance of a change by each step is "
+                                       "divided by this (1: as trained; > 1 softens it)", above=0.0, test_time=True)
+    next_weight: float = option(1.0, "duration head: weight of also learning, at every frame, which gesture comes "
+                                "next however far off (0: only from changes inside the horizon)", lo=0.0)
+    pace_prior_s: float = option(16.0, "time to change past the horizon and the pace baseline: the training users' "
+                                 "durations stretched by the surgeon's pace so far, with this many seconds of "
+                                 "prior at pace 1 (inf: no stretch)", lo=0.0, inf=True, test_time=True)
+    grammar_weight: float = option(3.0, "the next gesture from the model's chances times the training users' "
+                                   "transition frequencies to this power (0: the model's alone)", lo=0.0,
+                                   test_time=True)
+
+
 class GesturePrediction(GestureTask):
-    """K[t+1..t+T_obs] and the current gestures -> the gestures of the next T_pred samples. The current gestures
-    are ground truth here (the paper's row); the cascade feeds the recogniser's estimates. `head`: classifier
-    (each future step's gesture; the paper's) or duration (per future step the chance the current gesture has
-    ended, and which gesture comes next; whole-trial models); `hold_prior`: start from "it goes on";
-    `next_weight`: the duration head's next-gesture distribution also learns, at every frame, the gesture that
-    comes next however far off; `remaining_weight`: the duration head gains an output, the seconds until the
-    current gesture ends (capped at TIME_CAP_S), learnt by its absolute error. Test time: `switch_margin` (a
-    change only where the model is that much surer of it), `grammar_weight` w (next gesture by q(c) P(c |
-    current)^w), `change_temperature` (mixture_logprobs' T; training sees 1, so it is not learnt away)."""
+    """K[t+1..t+T_obs] and the current gestures -> the gestures of the next T_pred samples; its options are
+    PredictionOptions. The current gestures are ground truth here (the paper's row); the cascade feeds the
+    recogniser's estimates. Test time: `switch_margin`, `grammar_weight` w (next gesture by q(c) P(c |
+    current)^w), `change_temperature` (mixture_logprobs' T; training sees 1, so it is not learnt away) and
+    `pace_prior_s`."""
 
     NAME = "gesture_pred"
+    OPTIONS = PredictionOptions
+    HEAD = "classifier"  # what head=auto builds (the whole-trial regime's: duration)
     STREAM_INPUTS = ("gesture",)
     REFIT_STATE = GestureTask.REFIT_STATE + ("durations", "transitions")
-    TEST_TIME = {"grammar_weight": float}  # (whole-trial regimes add the duration head's)
 
-    def __init__(self, hold_prior: bool = False, head: str = "classifier", switch_margin: float = 0.0,
-                 next_weight: float = 0.0, remaining_weight: float = 0.0, pace_prior_s: float = float("inf"),
-                 grammar_weight: float = 0.0, change_temperature: float = 1.0, **kw):
-        if head not in HEADS:
-            raise ConfigError(f"task.options.head must be one of {HEADS}, got {head!r}")
-        tested = {"switch_margin": switch_margin, "pace_prior_s": pace_prior_s, "grammar_weight": grammar_weight,
-                  "change_temperature": change_temperature}
-        for key, value in tested.items():  # what test time may change, checked the same way there
-            self.check_test_option(key, value)
-            setattr(self, key, float(value))
-        weights = {"next_weight": next_weight, "remaining_weight": remaining_weight}
-        for key, w in weights.items():
-            if w < 0:
-                raise ConfigError(f"task.options.{key} must be >= 0, got {w}")
-            if w and head != "duration":  # the task's default: a classifier head has neither output to learn
-                log.info(f"task.options.{key} left off: it trains the duration head")
-                weights[key] = 0.0
-        self.head = head
-        self.next_weight, self.remaining_weight = float(weights["next_weight"]), float(weights["remaining_weight"])
-        super().__init__(hold_prior=hold_prior, head=head, **tested, **weights, **kw)
-        self.hparams["head"] = head  # what was built (a regime resolves "auto"), not what was asked
+    def resolve(self, options):
+        head = self.HEAD if options.head == "auto" else options.head
+        if head != "duration" and options.next_weight:  # a classifier head has no next-gesture output to learn
+            log.info("task.options.next_weight left off: it trains the duration head")
+            options = dataclasses.replace(options, next_weight=0.0)
+        return dataclasses.replace(options, head=head)  # what was built, not what was asked
+
+    @property
+    def head(self) -> str:
+        return self.options.head
+
+    def init_task(self):
+        super().init_task()
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
         # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
-        self.hold = nn.Parameter(torch.tensor(4.0)) if hold_prior else None
+        self.hold = nn.Parameter(torch.tensor(4.0)) if self.options.hold_prior else None
         # the training users' segment durations per gesture (samples, NaN-padded): the stream's time to change
         self.register_buffer("durations", torch.full((self.n_classes, KEPT_DURATIONS), float("nan")))
         # how often each gesture followed each one on the training users: the grammar_weight prior on what next
         self.register_buffer("transitions", torch.zeros(self.n_classes, self.n_classes))
-
-    def check_test_option(self, key: str, value) -> None:  # margin in [0, 1), temperature > 0, the rest >= 0
-        rule = {"switch_margin": (0.0 <= value < 1.0, "in [0, 1)"), "change_temperature": (value > 0, "> 0")}
-        ok, want = rule.get(key, (value >= 0, ">= 0"))
-        if not ok:
-            raise ConfigError(f"{key} must be {want}, got {value}")
 
     def fit_to(self, dm):
         super().fit_to(dm)
@@ -115,7 +123,7 @@ class GesturePrediction(GestureTask):
         """[N] current gestures -> [N, C] w log P(next = c | current) by the training users' transitions (half a
         count added to each), w = grammar_weight: added to the model's log-chance of each next gesture."""
         counts = self.transitions.cpu().double().numpy()[current] + 0.5
-        return self.grammar_weight * np.log(counts / counts.sum(1, keepdims=True))
+        return self.options.grammar_weight * np.log(counts / counts.sum(1, keepdims=True))
 
     def kept_durations(self) -> dict[int, np.ndarray]:
         """fit_to's durations per gesture the training users performed (empty for an older checkpoint)."""
@@ -150,7 +158,7 @@ class GesturePrediction(GestureTask):
         """What a forecast at samples t is fed, from these labels (the truth, or a recogniser's estimates) up to
         t: the current gesture, the samples it has lasted, and the surgeon's pace so far (forecasts.pace)."""
         mean = forecasts.mean_durations(self.training_segments(dm)[1], self.n_classes)
-        r = forecasts.pace(labels, dm.seqs.offsets, mean, self.pace_prior_s * self.hz)
+        r = forecasts.pace(labels, dm.seqs.offsets, mean, self.options.pace_prior_s * self.hz)
         return labels[t], forecasts.segments_of(labels, dm.seqs.offsets)[0][t], r[t]
 
     def test_windows(self, dm, starts: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -211,13 +219,12 @@ class GesturePrediction(GestureTask):
         return out, plots.reliability(points, f"chance of a change within {P / self.hz:g} s "
                                               f"(ECE {out['test/change_prob/ece']:.3f})")
 
-    def forecast_scores(self, dm, w: dict, decided, raw, remaining, view: tuple | None = None) -> tuple[dict, list]:
+    def forecast_scores(self, dm, w: dict, decided, raw, view: tuple | None = None) -> tuple[dict, list]:
         """Forecast metrics of windows `w` (test_windows) from their forecast distributions [N, T_pred, C]
-        (`decided`: what labels are read from; `raw`: the model's own) and predicted samples until the current
-        gesture ends [N] (NaN: the model has no such output), and the reliability diagram's points. `view`
-        (current gestures, samples each has lasted, pace) is what the model was fed: the truth by default, a
-        recogniser's estimates in the cascade; the targets are the truth. Time to change needs a survival
-        curve or that output: the duration head gives the curve (over its horizon; past it, the training users'
+        (`decided`: what labels are read from; `raw`: the model's own), and the reliability diagram's points.
+        `view` (current gestures, samples each has lasted, pace) is what the model was fed: the truth by default,
+        a recogniser's estimates in the cascade; the targets are the truth. Time to change needs a survival
+        curve: the duration head gives it (over its horizon; past it, the training users'
         survival curve stretched to the surgeon's pace), a classifier head does not (its per-step marginals may
         leave and return to the current gesture)."""
         P = dm.spec.pred
@@ -233,7 +240,6 @@ class GesturePrediction(GestureTask):
         if self.head == "duration":  # S_j: the chance it has not ended by step j
             cap = TIME_CAP_S * self.hz  # the model sees only T_pred: past it, the stretched training durations
             rem = forecasts.time_to_change(stay, cur, since, pace, self.training_segments(dm)[1], cap)
-            rem = np.where(np.isnan(remaining), rem, np.clip(remaining, 1, cap))  # the remaining head, if any
             out["test/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
             p_change = 1 - stay[:, -1]
         else:  # a lower bound: the largest per-step chance of another gesture

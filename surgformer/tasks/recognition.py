@@ -7,6 +7,8 @@ surgformer/regimes/window.py and trial.py."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -14,39 +16,46 @@ from surgformer.data.windows import WindowSpec, samples
 from surgformer.errors import ConfigError
 from surgformer.tasks.base import TaskModule
 from surgformer.tasks.gestures import GestureTask
+from surgformer.tasks.options import Options, option
 
 FILTERS = ("none", "hmm")
 STARTS = ("random", "zeros", "learned")
 UNSEEN = -30.0  # log-prior below which a gesture counts as never seen in training
 
 
+@dataclass(frozen=True)
+class RecognitionOptions(Options):
+    TASK = "gesture_recog"
+
+    decoder: str = option("parallel", "window Transformer: parallel (no label input, one pass) | autoregressive "
+                          "(the paper's, fed its own labels)", choices=("parallel", "autoregressive"))
+    start: str = option("zeros", "autoregressive decoder, first input at test: zeros | random (the paper's R, "
+                        "drawn anew per window) | learned", choices=STARTS, test_time=True)
+    scheduled_sampling: float = option(0.0, "autoregressive decoder: the largest chance that a training input is "
+                                       "the model's own label (0: teacher forcing)", lo=0.0, hi=1.0)
+    beam: int = option(4, "autoregressive decoder: beam width at test (1: greedy)", lo=1, test_time=True)
+    smoothing: float = option(0.15, "whole-trial models: weight of MS-TCN's truncated smoothing loss (0: "
+                              "cross-entropy only)", lo=0.0)
+    filter: str = option("none", "whole-trial models: none | hmm (the training users' gesture transitions as an "
+                         "HMM over the frame posteriors: forward filtering online, Viterbi offline)",
+                         choices=FILTERS, test_time=True)
+    filter_weight: float = option(0.5, "filter=hmm: weight of the transitions (0: no memory, only unseen gestures "
+                                  "removed)", lo=0.0, test_time=True)
+
+
 class GestureRecognition(GestureTask):
-    """K[t+1..t+T] -> G[t+1..t+T]. The keyword defaults are the paper's recipe (autoregressive decoder, random
-    start, greedy); conf/task/gesture_recog.yaml sets the recommended model, +experiment=paper_recog_* the
-    paper's. Window models: `decoder` (autoregressive | parallel), `start`, `scheduled_sampling`, `beam`;
-    whole-trial models: `smoothing` (MS-TCN's truncated smoothing loss), `filter` (none | hmm) and
-    `filter_weight`. An option of the other regime at its default is not used; set, it is a config error."""
+    """K[t+1..t+T] -> G[t+1..t+T]; its options are RecognitionOptions (window models: `decoder`, `start`,
+    `scheduled_sampling`, `beam`; whole-trial models: `smoothing`, `filter`, `filter_weight`). An option of the
+    other regime at its default is not used; set otherwise, it is a config error."""
 
     NAME = "gesture_recog"
+    OPTIONS = RecognitionOptions
     ONLINE_ONLY = False
     PAST = 1
     REFIT_STATE = TaskModule.REFIT_STATE + ("log_trans", "log_prior")
 
-    def __init__(self, start: str = "random", decoder: str = "autoregressive", scheduled_sampling: float = 0.0,
-                 beam: int = 1, smoothing: float = 0.15, filter: str = "none", filter_weight: float = 0.5, **kw):
-        if filter not in FILTERS:
-            raise ConfigError(f"task.options.filter must be one of {FILTERS}, got {filter!r}")
-        if decoder not in ("autoregressive", "parallel"):
-            raise ConfigError(f"task.options.decoder must be autoregressive or parallel, got {decoder!r}")
-        if start not in STARTS:
-            raise ConfigError(f"task.options.start must be random, zeros or learned, got {start!r}")
-        if not 0.0 <= scheduled_sampling <= 1.0 or int(beam) < 1:
-            raise ConfigError(f"task.options.scheduled_sampling must be in [0, 1] and beam >= 1, got "
-                              f"{scheduled_sampling}, {beam}")
-        super().__init__(start=start, decoder=decoder, scheduled_sampling=scheduled_sampling, beam=beam,
-                         smoothing=smoothing, filter=filter, filter_weight=filter_weight, **kw)
-        self.filter, self.filter_weight = filter, float(filter_weight)
-        self.start, self.p_sample, self.smoothing = start, float(scheduled_sampling), float(smoothing)
+    def init_task(self):
+        super().init_task()
         # the training users' gesture transitions at the model's rate (log), for filter=hmm
         self.register_buffer("log_trans", torch.zeros(self.n_classes, self.n_classes))
         self.register_buffer("log_prior", torch.zeros(self.n_classes))
@@ -58,8 +67,6 @@ class GestureRecognition(GestureTask):
         return WindowSpec(cls.PAST, samples(t_obs, hz), 0)
 
     def check_test_option(self, key: str, value) -> None:
-        if key == "filter" and value not in FILTERS:
-            raise ConfigError(f"filter must be one of {FILTERS}, got {value!r}")
         if key == "start" and value not in ("random", "zeros"):
             raise ConfigError("start=learned needs training (the start vector is a trained parameter)")
         if key == "beam" and (value < 1 or not self.autoregressive):
@@ -91,7 +98,7 @@ class GestureRecognition(GestureTask):
         filtering, each frame from frames up to it (`state` carries the last frame's belief when streaming);
         offline: the Viterbi path, as one-hot log-probabilities."""
         emit = logp.masked_fill(self.log_prior < UNSEEN, float("-inf"))
-        trans = self.filter_weight * self.log_trans
+        trans = self.options.filter_weight * self.log_trans
         if not self.net.causal:
             back, score = [], emit[0] - torch.logsumexp(emit[0], -1)
             for t in range(1, len(emit)):

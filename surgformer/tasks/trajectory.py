@@ -5,18 +5,19 @@ errors by gesture and the plots. How each regime reads, predicts and streams liv
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 from surgformer import forecasts, plots
 from surgformer.data.jigsaws import feature_columns
-from surgformer.errors import ConfigError
 from surgformer.metrics import D_COLUMNS, tooltip_distance, trajectory_errors, with_distance
 from surgformer.tasks.base import TaskModule
+from surgformer.tasks.options import Options, option
 
 DAMPING_GRID = np.round(np.arange(0.0, 1.0001, 0.05), 2)
 POINTS = ("mode", "mean")  # a K-mode forecast's one path: the most likely mode's, or the mixture's mean
-MODE_LOSSES = ("nll", "wta")  # how K paths learn: the mixture's likelihood, or the winner takes all (best-of-K)
 
 
 def damped_sum(alpha: float | torch.Tensor, steps: int) -> torch.Tensor:
@@ -26,51 +27,53 @@ def damped_sum(alpha: float | torch.Tensor, steps: int) -> torch.Tensor:
     return torch.cumsum(a ** torch.arange(1, steps + 1, dtype=torch.float64), 0)
 
 
+@dataclass(frozen=True)
+class TrajectoryOptions(Options):
+    TASK = "traj_pred"
+
+    residual: bool = option(False, "predict the displacement from the last observed position (not in the paper)")
+    relative: bool = option(True, "every position input relative to the last observed one (window models) or as "
+                            "per-frame displacements (whole-trial models): where a surgeon works does not matter")
+    damped: bool = option(True, "predict the correction to a damped constant-velocity guess (damping fitted on the "
+                          "training users)")
+    modes: int = option(1, "whole-trial models: K > 1 weighted hypotheses of the path with a spread per step, "
+                        "trained by their likelihood; adds best-of-K, endpoint NLL and 50/90% coverage", lo=1)
+    hypotheses: str = option("cover", "K > 1: the K paths best-of-K scores: K that spread over the mixture (cover) "
+                             "or its K most likely modes (top)", choices=forecasts.HYPOTHESES, test_time=True)
+    point: str = option("mean", "K > 1: the point forecast is the mixture's mean (mean) or its most likely mode "
+                        "(mode)", choices=POINTS, test_time=True)
+    correction_scale: float = option(1.0, "whole-trial models, test time: the learnt correction to the guess times "
+                                     "this (1: the model's own, 0: the guess alone)", lo=0.0, hi=1.0, test_time=True)
+
+
 class TrajectoryPrediction(TaskModule):
     """[K, onehot G] observed and [P observed, onehot G future] -> P over the next T_pred samples (the paper's
-    window Transformer; a whole-trial model forecasts at every frame from the trial so far). The future
-    gestures are ground truth here (the paper's row); the cascade feeds the gesture predictor's estimates.
-
-    Beyond the paper (task.options): `relative` makes every position input relative (window: to the last
-    observed position, in the encoder's kinematics too; whole trial: per-frame displacements), so where a
-    surgeon works does not matter; `residual` predicts the displacement from the last observed position;
-    `damped` adds it to a damped constant-velocity guess (damping fitted on the training users). L2 loss
-    summed over T_pred; metrics in mm: the paper's per axis and d at the last step, FDE and ADE. `modes` K > 1
-    (whole-trial models): K weighted hypotheses of the path, each with a spread per step (a mixture of
-    Gaussians over paths, trained by its likelihood); the point forecast is the most likely mode (`point=mode`)
-    or the mixture's mean (`point=mean`, a test-time option too), and the forecast's own metrics (best-of-K,
-    likelihood and coverage of the true endpoint) come beside the baselines' (surgformer/forecasts.py).
-    `mode_loss=wta`: the paths learn best-of-K instead (only the closest one moves toward the true path, multiple
-    choice learning), the weights and spreads the mixture's likelihood given those paths."""
+    window Transformer; a whole-trial model forecasts at every frame from the trial so far); its options are
+    TrajectoryOptions. The future gestures are ground truth here (the paper's row); the cascade feeds the
+    gesture predictor's estimates. L2 loss summed over T_pred; metrics in mm: the paper's per axis and d at the
+    last step, FDE and ADE; with `modes` K > 1 (a mixture of Gaussians over paths) the forecast's own metrics
+    (best-of-K, likelihood and coverage of the true endpoint) come beside the baselines' (forecasts.py)."""
 
     NAME = "traj_pred"
+    OPTIONS = TrajectoryOptions
     STREAM_INPUTS = ("gesture", "future")
 
-    def __init__(self, residual: bool = False, relative: bool = False, damped: bool = False, modes: int = 1,
-                 point: str = "mode", mode_loss: str = "nll", hypotheses: str = "top", **kw):
-        if isinstance(modes, bool) or not isinstance(modes, int) or modes < 1:
-            raise ConfigError(f"task.options.modes must be a whole number >= 1, got {modes!r}")
-        if mode_loss not in MODE_LOSSES:
-            raise ConfigError(f"task.options.mode_loss must be one of {MODE_LOSSES}, got {mode_loss!r}")
-        self.check_test_option("point", point)
-        self.check_test_option("hypotheses", hypotheses)
-        self.modes, self.point, self.mode_loss, self.hypotheses = modes, point, mode_loss, hypotheses  # before the net
-        super().__init__(residual=residual, relative=relative, damped=damped, modes=modes, point=point,
-                         mode_loss=mode_loss, hypotheses=hypotheses, **kw)
-        self.residual, self.relative, self.damped = residual or relative or damped, relative, damped
+    def init_task(self):
+        super().init_task()
+        o = self.options
+        self.residual, self.relative, self.damped = o.residual or o.relative or o.damped, o.relative, o.damped
         self.register_buffer("damping", torch.tensor(0.0))
         kinds = feature_columns(self.hparams.arm, self.hparams.get("features", "group"))
         self.register_buffer("pos_feats", torch.tensor([i for i, (_, f, _) in enumerate(kinds) if f == "pos"]),
                              persistent=False)
 
-    def check_test_option(self, key: str, value) -> None:
-        allowed = {"point": POINTS, "hypotheses": forecasts.HYPOTHESES}.get(key)
-        if allowed and value not in allowed:
-            raise ConfigError(f"task.options.{key} must be one of {allowed}, got {value!r}")
+    @property
+    def modes(self) -> int:
+        return self.options.modes
 
     def best_of_k(self, modes: np.ndarray, logw: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The K paths (and log weights) best-of-K reads from a mixture in mm, an ensemble's M x K modes too."""
-        return forecasts.choose_hypotheses(modes, logw, sigma, self.modes, self.hypotheses)
+        return forecasts.choose_hypotheses(modes, logw, sigma, self.modes, self.options.hypotheses)
 
     def headline(self):
         base = [f"baseline/{b}/{m}" for b in ("constant_position", "constant_velocity", "damped_velocity")
