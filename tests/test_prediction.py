@@ -394,7 +394,7 @@ def test_a_k_mode_trajectory_run_records_its_uncertainty_beside_the_baselines(tm
 
 
 def test_next_weight_adds_the_next_gestures_likelihood_at_every_frame():
-    from surgformer.regimes.trial import next_gestures
+    from surgformer.regimes.trial.prediction import next_gestures
 
     g = torch.tensor([[1, 1, 2, 2, 2, 3, 0, 0], [4, 4, 4, 5, 5, 5, 5, 5]])
     length = torch.tensor([6, 8])

@@ -1,14 +1,20 @@
 """Two regimes, three tasks: `make_module(task, model=..., ...)` builds the task's LightningModule for the regime
-of the configured model (window.py: one window at a time; trial.py: the whole trial), the only place that
-chooses between them."""
+of the configured model (window/: one window at a time; trial/: the whole trial; a file per task in each), the
+only place that chooses between them."""
 
 from surgformer.errors import ConfigError
 from surgformer.models import model_regime
-from surgformer.regimes import trial, window
+from surgformer.regimes.trial.prediction import TrialPrediction
+from surgformer.regimes.trial.recognition import TrialRecognition
+from surgformer.regimes.trial.trajectory import TrialTrajectory
+from surgformer.regimes.window.prediction import WindowPrediction
+from surgformer.regimes.window.recognition import WindowRecognition
+from surgformer.regimes.window.trajectory import WindowTrajectory
 from surgformer.tasks import TASKS, TaskModule
 from surgformer.tasks.options import Options
 
-MODULES = {"window": window.MODULES, "trial": trial.MODULES}
+MODULES = {"window": {c.NAME: c for c in (WindowRecognition, WindowPrediction, WindowTrajectory)},
+           "trial": {c.NAME: c for c in (TrialRecognition, TrialPrediction, TrialTrajectory)}}
 
 
 def module_class(task: str, model: dict | None) -> type[TaskModule]:

@@ -3,7 +3,7 @@
 The task's own: its options, the training users' gesture transitions (for the HMM filter), the HMM filter
 itself, the headline and test-time options. How a window model decodes (the paper's autoregressive decoder,
 beam search, the parallel decoder) and how a whole-trial model is trained and scored at 30 Hz live in
-surgformer/regimes/window.py and trial.py."""
+surgformer/regimes/window/recognition.py and trial/recognition.py."""
 
 from __future__ import annotations
 
