@@ -1,6 +1,7 @@
 """K independently initialised copies of a whole-trial model trained side by side (`ensemble=K`): one output, the
 task's combination of theirs (averaged frame posteriors, averaged forecasts; each task's file in
-surgformer/regimes/trial/ says which). `member(i)` lets member i alone answer: each member is trained on its own outputs and scored alone too."""
+surgformer/regimes/trial/ says which). `member(i)` lets member i alone answer: each member is trained on its own
+outputs and scored alone too."""
 
 from __future__ import annotations
 
