@@ -36,8 +36,10 @@ import numpy as np
 from surgformer import plots, segmental
 from surgformer.checkpoints import CheckpointError, finished_runs, load_module, trained_folder
 from surgformer.config import run_cli
-from surgformer.data.jigsaws import N_CLASSES, DataError, parse_transcription
-from surgformer.data.table import SUFFIXES, UNITS, TableSpec, labels_beside, layout, read_any
+from surgformer.data.jigsaws import parse_transcription
+from surgformer.data.schema import N_CLASSES, DataError
+from surgformer.data.table import SUFFIXES, labels_beside, read_any
+from surgformer.data.table_map import UNITS, TableSpec, layout
 from surgformer.files import atomic_write_text
 from surgformer.stream import Pipeline, Streamer
 

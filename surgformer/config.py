@@ -12,8 +12,9 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from surgformer.data.cache import default_cache_dir
 from surgformer.data.datamodule import input_width, load_data, pool_list
-from surgformer.data.jigsaws import DataError, default_cache_dir, feature_width
+from surgformer.data.schema import DataError, feature_width
 from surgformer.data.synthetic import ensure_synthetic
 from surgformer.data.windows import rate_step, samples
 from surgformer.errors import ConfigError

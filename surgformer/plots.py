@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from surgformer.data.jigsaws import N_CLASSES  # noqa: E402
+from surgformer.data.schema import N_CLASSES  # noqa: E402
 
 # tab20's strong colours first, then its light ones: neighbouring gesture ids get different hues
 _TAB20 = plt.get_cmap("tab20").colors

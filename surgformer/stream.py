@@ -30,8 +30,10 @@ import torch
 
 from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.config import run_cli
-from surgformer.data.jigsaws import ARMS, FLOAT32_MAX, N_COLS, DataError, parse_transcription
-from surgformer.data.table import SUFFIXES, layout, read_any
+from surgformer.data.jigsaws import parse_transcription
+from surgformer.data.schema import ARMS, FLOAT32_MAX, N_COLS, DataError
+from surgformer.data.table import SUFFIXES, read_any
+from surgformer.data.table_map import layout
 from surgformer.forecasts import next_change
 from surgformer.regimes import TASKS
 from surgformer.tasks import TaskModule

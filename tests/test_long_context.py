@@ -9,7 +9,8 @@ import torch
 
 import surgformer.run as training
 from surgformer import forecasts
-from surgformer.data.jigsaws import feature_columns, load_task
+from surgformer.data.jigsaws import load_task
+from surgformer.data.schema import feature_columns
 from surgformer.data.trials import Augment, Columns, augment
 from surgformer.data.windows import Sequences
 from surgformer.forecasts import time_to_change

@@ -11,7 +11,7 @@ import torch
 import surgformer.run as training
 from surgformer.config import data_fingerprint
 from surgformer.data.datamodule import TrialDataModule, WindowDataModule
-from surgformer.data.jigsaws import DataError
+from surgformer.data.schema import DataError
 from surgformer.data.synthetic import write_synthetic
 from surgformer.data.windows import WindowSpec
 from surgformer.errors import ConfigError

@@ -6,7 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from surgformer.data.jigsaws import DataError, load_task
+from surgformer.data.jigsaws import load_task
+from surgformer.data.schema import DataError
 
 
 def _load(root, task):

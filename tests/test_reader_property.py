@@ -9,7 +9,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from surgformer.data.jigsaws import DataError, _load_kinematics_cached, _parse_slow, parse_transcription
+from surgformer.data.jigsaws import _load_kinematics_cached, _parse_slow, parse_transcription
+from surgformer.data.schema import DataError
 
 ROW = " ".join(f"{v:14.8f}" for v in np.linspace(-1, 1, 76))
 GOOD = "\n".join([ROW] * 40) + "\n"

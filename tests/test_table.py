@@ -11,17 +11,13 @@ import surgformer.run as training
 from surgformer.annotate import main as annotate
 from surgformer.checkpoints import load_module
 from surgformer.config import run_cli
-from surgformer.data.jigsaws import DataError, load_task
+from surgformer.data.jigsaws import load_task
+from surgformer.data.rotations import matrix_to_quat, quat_to_matrix
+from surgformer.data.schema import DataError
 from surgformer.data.synthetic import write_synthetic
-from surgformer.data.table import (
-    TableSpec,
-    default_columns,
-    load_table,
-    matrix_to_quat,
-    parse_table,
-    quat_to_matrix,
-    write_table,
-)
+from surgformer.data.table import load_table, parse_table
+from surgformer.data.table_map import TableSpec
+from surgformer.data.write import default_columns, write_table
 from surgformer.errors import ConfigError
 from tests.conftest import compose_cfg
 

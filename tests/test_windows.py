@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from surgformer.data.datamodule import WindowDataModule
-from surgformer.data.jigsaws import DataError, load_task
+from surgformer.data.jigsaws import load_task
+from surgformer.data.schema import DataError
 from surgformer.data.windows import Sequences, WindowSpec, holdout_split, leave_out_split, louo_split, samples
 
 

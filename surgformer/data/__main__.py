@@ -10,8 +10,9 @@ import sys
 from pathlib import Path
 
 from surgformer.data.datamodule import load_data
-from surgformer.data.jigsaws import DataError
-from surgformer.data.table import table_config, write_table
+from surgformer.data.schema import DataError
+from surgformer.data.table_map import table_config
+from surgformer.data.write import write_table
 
 
 def main(argv=None) -> int:

@@ -9,9 +9,12 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from surgformer.data.jigsaws import DataError, TaskData, default_cache_dir, feature_columns, feature_width, load_task
+from surgformer.data.cache import default_cache_dir
+from surgformer.data.jigsaws import load_task
+from surgformer.data.schema import DataError, TaskData, feature_columns, feature_width
 from surgformer.data.synthetic import ensure_synthetic
-from surgformer.data.table import TableSpec, check_mapped, load_table
+from surgformer.data.table import check_mapped, load_table
+from surgformer.data.table_map import TableSpec
 from surgformer.data.trials import Augment, Columns, TrialDataset
 from surgformer.data.windows import (
     EpochSampler,

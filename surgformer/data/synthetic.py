@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from surgformer.data.jigsaws import N_COLS
+from surgformer.data.schema import N_COLS
 
 VERSION = "v3"
 HZ = 30

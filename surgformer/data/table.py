@@ -19,127 +19,19 @@ import io
 import json
 import math
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from surgformer.data.jigsaws import (
-    CACHE_VERSION,
-    N_COLS,
-    DataError,
-    Issue,
-    TaskData,
-    Trial,
-    cached_parse,
-    default_cache_dir,
-    feature_columns,
-    parse_transcription,
-)
+from surgformer.data.cache import CACHE_VERSION, cached_parse, default_cache_dir
+from surgformer.data.jigsaws import parse_transcription
+from surgformer.data.rotations import angular_velocity, quat_to_matrix
+from surgformer.data.schema import N_COLS, DataError, Issue, TaskData, Trial, feature_columns
+from surgformer.data.table_map import MANIPULATORS, UNITS, TableSpec
 
 HZ = 30
 # JIGSAWS's order of the 76 columns: four manipulators of 19 (pos 3, rot 9, vel 3, angvel 3, grip 1)
-MANIPULATORS = ("mtm_left", "mtm_right", "psm_left", "psm_right")
-OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
-WIDTHS = {"pos": 3, "rot": 9, "quat": 4, "vel": 3, "angvel": 3, "grip": 1}
 TABLE_VERSION = 1  # bump when parse_table's output changes: cached parses of older versions are not used
-UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
-
-
-@dataclass(frozen=True)
-class TableSpec:
-    """`data.table`: which files, which columns, and how users and labels are found. Checked on creation,
-    every problem named by its key."""
-    columns: dict  # manipulator -> {field: column name or list of names}; a manipulator set to null is absent
-    files: str = "*.csv"
-    time: str = "time"
-    time_unit: str = "s"
-    user: str | None = None
-    pattern: str = r"(?P<user>[A-Za-z]+)(?P<trial>\d+)$"
-    labels: str | None = ".labels.csv"
-    max_gap_s: float = 0.5
-
-    @classmethod
-    def from_config(cls, d: dict | None) -> TableSpec:
-        d = dict(d or {})
-        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise DataError(f"data.table.{unknown[0]} is not a key of data.table "
-                            f"(its keys: {', '.join(cls.__dataclass_fields__)})")
-        spec = cls(**{**d, "columns": _columns(d.get("columns"))})
-        if spec.time_unit not in UNITS:
-            raise DataError(f"data.table.time_unit must be one of {', '.join(UNITS)}, got {spec.time_unit!r}")
-        try:
-            groups = re.compile(spec.pattern).groupindex
-        except re.error as e:
-            raise DataError(f"data.table.pattern {spec.pattern!r} is not a regular expression: {e}") from None
-        if spec.user is None and "user" not in groups:
-            raise DataError(f"data.table.pattern {spec.pattern!r} has no (?P<user>...) group and data.table.user "
-                            "names no column: where does a recording's surgeon come from?")
-        if not spec.max_gap_s > 0:
-            raise DataError(f"data.table.max_gap_s must be positive seconds, got {spec.max_gap_s!r}")
-        return spec
-
-    @property
-    def needed(self) -> list[str]:
-        """Every column read, the timestamp first (and the user column, where there is one, last)."""
-        names = [self.time] + [c for m in self.columns.values() for f in m.values() for c in f]
-        return names + ([self.user] if self.user else [])
-
-    def missing(self, path: str, header: list[str], line: str = "") -> DataError | None:
-        """The error for a header that lacks a mapped column, naming the key that maps it."""
-        absent = [c for c in self.needed if c not in header]
-        if not absent:
-            return None
-        key = {self.time: "data.table.time", **({self.user: "data.table.user"} if self.user else {})}
-        for m, fields in self.columns.items():
-            for f, cs in fields.items():
-                key.update({c: f"data.table.columns.{m}.{f}" for c in cs})
-        c = absent[0]
-        hint = f"; set data.table.columns.{key[c].split('.')[3]}=null if it is not recorded" if "columns" in key[c] \
-            else ""
-        return DataError(f"{path}{line}: no column {c!r} ({key[c]} names it{hint}; {len(absent)} mapped column(s) "
-                         f"absent; the file has {', '.join(header[:6])}{' ...' if len(header) > 6 else ''})")
-
-    @property
-    def mapped(self) -> set[str]:
-        return set(self.columns)
-
-    def as_dict(self) -> dict:
-        """What a checkpoint records, so annotate and stream read new recordings as the model was trained."""
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-
-def _columns(cols) -> dict:
-    if not isinstance(cols, dict) or not any(v for v in cols.values()):
-        raise DataError("data.table.columns must map at least one manipulator (" + ", ".join(MANIPULATORS)
-                        + ") to its columns, e.g. psm_left: {pos: [x, y, z], quat: [qx, qy, qz, qw], grip: jaw}")
-    out = {}
-    for m, fields in cols.items():
-        if m not in MANIPULATORS:
-            raise DataError(f"data.table.columns.{m}: not a manipulator (expected {', '.join(MANIPULATORS)})")
-        if not fields:
-            continue  # null: this manipulator is not recorded; its 19 columns stay zero
-        if not isinstance(fields, dict):
-            raise DataError(f"data.table.columns.{m} must map fields ({', '.join(WIDTHS)}) to column names")
-        got = {}
-        for f, names in fields.items():
-            if f not in WIDTHS:
-                raise DataError(f"data.table.columns.{m}.{f}: not a field (expected {', '.join(WIDTHS)})")
-            if names is None:
-                continue
-            names = [names] if isinstance(names, str) else list(names)
-            if len(names) != WIDTHS[f] or not all(isinstance(n, str) for n in names):
-                raise DataError(f"data.table.columns.{m}.{f} must name {WIDTHS[f]} column(s), got {names!r}")
-            got[f] = names
-        if "pos" not in got:
-            raise DataError(f"data.table.columns.{m} must name its position columns (pos: [x, y, z])")
-        if "rot" in got and "quat" in got:
-            raise DataError(f"data.table.columns.{m}: give rot (9 matrix entries) or quat (x, y, z, w), not both")
-        out[m] = got
-    return out
-
-
 # ---------------------------------------------------------------- reading one table
 
 def _read_csv(path: str, data: bytes, spec: TableSpec) -> tuple[np.ndarray, list[int], list[Issue], dict]:
@@ -255,7 +147,7 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
         kin[:, base:base + 3] = take["pos"]
         kin[:, base + 3:base + 12] = rot.reshape(len(grid), 9)
         kin[:, base + 12:base + 15] = take["vel"] if "vel" in take else np.gradient(take["pos"], 1 / HZ, axis=0)
-        kin[:, base + 15:base + 18] = take["angvel"] if "angvel" in take else _angular_velocity(rot)
+        kin[:, base + 15:base + 18] = take["angvel"] if "angvel" in take else angular_velocity(rot, HZ)
         kin[:, base + 18] = take["grip"][:, 0] if "grip" in take else 0.0
     user = next(iter(users), None)
     return kin.astype(np.float32), issues, {"t0": float(t[0]), "user": user}
@@ -278,39 +170,6 @@ def _rotations(grid, t, arr, col, fields) -> np.ndarray:
         u[:, :, 2] *= d[:, None]
         return u @ vt
     return np.broadcast_to(np.eye(3), (len(grid), 3, 3)).copy()
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Unit quaternions [n, 4] in (x, y, z, w) order (ROS, dVRK) -> rotation matrices [n, 3, 3]."""
-    x, y, z, w = q.T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1).reshape(-1, 3, 3)
-
-
-def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """Rotation matrices [n, 3, 3] -> unit quaternions [n, 4] (x, y, z, w), from the largest diagonal term."""
-    out = np.zeros((len(r), 4))
-    for i, m in enumerate(r):
-        tr = np.trace(m)
-        if tr > max(m[0, 0], m[1, 1], m[2, 2]):
-            s = 2 * math.sqrt(1 + tr)
-            out[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-        else:
-            a = int(np.argmax(np.diag(m)))
-            b, c = (a + 1) % 3, (a + 2) % 3
-            s = 2 * math.sqrt(1 + m[a, a] - m[b, b] - m[c, c])
-            v = np.zeros(4)
-            v[a], v[b], v[c], v[3] = s / 4, (m[b, a] + m[a, b]) / s, (m[c, a] + m[a, c]) / s, (m[c, b] - m[b, c]) / s
-            out[i] = v
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
-def _angular_velocity(rot: np.ndarray) -> np.ndarray:
-    """Angular velocity (rad/s) from rotations on the 30 Hz grid, in the tool's own frame (the skew part of
-    R^T dR/dt), as the synthetic data integrates it."""
-    w = np.transpose(rot, (0, 2, 1)) @ np.gradient(rot, 1 / HZ, axis=0)
-    return 0.5 * np.stack([w[:, 2, 1] - w[:, 1, 2], w[:, 0, 2] - w[:, 2, 0], w[:, 1, 0] - w[:, 0, 1]], 1)
 
 
 def parse_labels(path: str, text: str, t0: float, n_frames: int, unit: float = 1.0) -> tuple[np.ndarray, list[Issue]]:
@@ -347,14 +206,6 @@ def parse_labels(path: str, text: str, t0: float, n_frames: int, unit: float = 1
 # ---------------------------------------------------------------- a folder of recordings
 
 SUFFIXES = (".csv", ".parquet")
-
-
-def layout(table: str | None, modules=()) -> TableSpec | None:
-    """The layout new recordings are read in: --table's map, else the one the (first) model was trained on."""
-    if table:
-        return TableSpec.from_config(table_config(table))
-    found = [m.layout for m in modules if getattr(m, "layout", None)]
-    return TableSpec.from_config(found[0]) if found else None
 
 
 def read_any(path: Path, spec: TableSpec | None, max_bad_fraction: float = 0.05):
@@ -466,81 +317,3 @@ def check_mapped(data: TaskData, arm: str, features: str) -> None:
                         f"data.table.columns maps {', '.join(sorted(data.mapped)) or 'none'}")
 
 
-def write_table(trial: Trial, out: Path, hz: float = 100.0, jitter: float = 0.0, drop: float = 0.0,
-                seed: int = 0, quaternions: bool = True, start: float = 0.0) -> Path:
-    """A JIGSAWS trial as a recording in the table layout (the default column map's names): sampled at `hz`
-    from the 30 Hz frames (positions linearly, rotations as quaternions along the shorter arc), timestamps in
-    seconds with uniform `jitter` (a fraction of the sample period) and a fraction `drop` of samples left out
-    (never the first or last), plus its label table. The test fixture for data=table, and a format example."""
-    rng = np.random.default_rng(seed)
-    kin = trial.kinematics.astype(np.float64)
-    n = len(kin)
-    t30 = np.arange(n) / HZ
-    t = np.arange(int(math.floor(t30[-1] * hz + 1e-9)) + 1) / hz
-    if t[-1] < t30[-1]:
-        t = np.r_[t, t30[-1]]
-    t[1:-1] += rng.uniform(-jitter, jitter, len(t) - 2) / hz
-    keep = np.r_[True, rng.random(len(t) - 2) >= drop, True]
-    t = t[keep]
-    head, cols = ["time"], [t + start]
-    for k, m in enumerate(MANIPULATORS):
-        b = 19 * k
-        fields = [("pos", [f"{m}_{a}" for a in "xyz"], kin[:, b:b + 3])]
-        r = kin[:, b + 3:b + 12].reshape(n, 3, 3)
-        if quaternions:
-            q = matrix_to_quat(r)
-            q *= np.cumprod(np.r_[1.0, np.sign(np.einsum("ij,ij->i", q[1:], q[:-1]) + 1e-12)])[:, None]
-            fields.append(("quat", [f"{m}_q{a}" for a in "xyzw"], q))
-        else:
-            fields.append(("rot", [f"{m}_r{i}{j}" for i in range(1, 4) for j in range(1, 4)], r.reshape(n, 9)))
-        fields += [("vel", [f"{m}_v{a}" for a in "xyz"], kin[:, b + 12:b + 15]),
-                   ("angvel", [f"{m}_w{a}" for a in "xyz"], kin[:, b + 15:b + 18]),
-                   ("grip", [f"{m}_grip"], kin[:, b + 18:b + 19])]
-        for f, names, v in fields:
-            vals = np.stack([np.interp(t, t30, v[:, j]) for j in range(v.shape[1])], 1)
-            if f == "quat":
-                vals /= np.linalg.norm(vals, axis=1, keepdims=True)
-            head += names
-            cols += list(vals.T)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{trial.name}.csv"
-    body = np.stack(cols, 1)
-    with open(path, "w") as f:
-        f.write(",".join(head) + "\n")
-        np.savetxt(f, body, fmt="%.9g", delimiter=",")
-    if trial.labels is not None:
-        rows = ["start,end,gesture"]
-        idx = np.flatnonzero(np.diff(np.r_[-1, trial.labels]) != 0)
-        for s, e in zip(idx, np.r_[idx[1:], n]):
-            if trial.labels[s]:
-                rows.append(f"{start + s / HZ:.6f},{start + e / HZ:.6f},G{trial.labels[s]}")
-        (out / f"{trial.name}.labels.csv").write_text("\n".join(rows) + "\n")
-    return path
-
-
-def table_config(path: str) -> dict:
-    """A data.table mapping from a YAML file (its keys, or a data config holding `table:`); 'default': the one in
-    conf/data/table.yaml (what write_table writes)."""
-    from omegaconf import OmegaConf
-
-    from surgformer.files import CONF
-
-    file = CONF / "data" / "table.yaml" if path == "default" else Path(path)
-    if not file.is_file():
-        raise DataError(f"--table {path}: no such YAML file (a data.table mapping, or 'default')")
-    try:
-        d = OmegaConf.to_container(OmegaConf.load(file), resolve=True)
-    except Exception as e:  # OmegaConf's and YAML's own error kinds
-        raise DataError(f"{file}: not a readable YAML mapping ({str(e).splitlines()[0][:100]})") from None
-    d = d.get("table", d) if isinstance(d, dict) else d
-    if not isinstance(d, dict):
-        raise DataError(f"{file}: expected a data.table mapping (files, time, columns, ...)")
-    TableSpec.from_config(d)  # every problem named now, before any file is read
-    return d
-
-
-def default_columns() -> dict:
-    """The column map of write_table's files (and conf/data/table.yaml's default)."""
-    return {m: {"pos": [f"{m}_{a}" for a in "xyz"], "quat": [f"{m}_q{a}" for a in "xyzw"],
-                "vel": [f"{m}_v{a}" for a in "xyz"], "angvel": [f"{m}_w{a}" for a in "xyz"], "grip": f"{m}_grip"}
-            for m in MANIPULATORS}

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from surgformer.data.jigsaws import DataError
+from surgformer.data.schema import DataError
 
 
 @dataclass

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from surgformer.data.jigsaws import DataError, Trial
+from surgformer.data.schema import DataError, Trial
 
 RAW_HZ = 30
 

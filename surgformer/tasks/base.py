@@ -18,7 +18,7 @@ import lightning as L
 import torch
 from torch import nn
 
-from surgformer.data.jigsaws import M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS, feature_columns
+from surgformer.data.schema import M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS, feature_columns
 from surgformer.data.windows import WindowSpec, rate_step, samples
 from surgformer.errors import ConfigError
 from surgformer.models.ensemble import Ensemble

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from surgformer import forecasts, plots
-from surgformer.data.jigsaws import feature_columns
+from surgformer.data.schema import feature_columns
 from surgformer.metrics import D_COLUMNS, tooltip_distance, trajectory_errors, with_distance
 from surgformer.tasks.base import TaskModule
 from surgformer.tasks.options import Options, option

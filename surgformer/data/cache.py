@@ -1,0 +1,50 @@
+"""The parse cache: a parsed file's array, issues and info, keyed by the file's content hash, so an edited or
+replaced file is never served stale. Entries live under data.cache_dir (default ~/.cache/surgformer)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from surgformer.data.schema import Issue
+from surgformer.files import atomic_write_text
+
+CACHE_VERSION = "v2"
+def default_cache_dir() -> Path:
+    env = os.environ.get("SURGFORMER_CACHE")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "surgformer"
+
+
+def cached_parse(path: Path, cache: Path | None, salt: str, parse) -> tuple[np.ndarray, list[Issue], dict]:
+    """`parse(path, bytes) -> (array, issues, info)` through a cache keyed by the file's content hash and `salt`
+    (what else the result depends on): an edited or replaced file is never stale."""
+    data = path.read_bytes()
+    if cache is None:
+        return parse(str(path), data)
+    key = hashlib.sha1(data + salt.encode()).hexdigest()
+    npy, meta = cache / f"{key}.npy", cache / f"{key}.json"
+    if npy.exists() and meta.exists():
+        try:
+            rec = json.loads(meta.read_text())
+            issues = [Issue(str(path), i["line"], i["message"], i["action"]) for i in rec["issues"]]
+            return np.load(npy), issues, rec["info"]
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # unreadable cache entry: parse again and overwrite
+    arr, issues, info = parse(str(path), data)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = cache / f".{key}.{os.getpid()}.tmp.npy"
+        np.save(tmp, arr)
+        os.replace(tmp, npy)
+        atomic_write_text(meta, json.dumps({"issues": [{"line": i.line, "message": i.message, "action": i.action}
+                                                       for i in issues], "info": info}))
+    except OSError as e:
+        warnings.warn(f"surgformer: cannot write parse cache {cache}: {e}", stacklevel=2)
+    return arr, issues, info

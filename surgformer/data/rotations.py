@@ -1,0 +1,41 @@
+"""Rotation maths the readers share: quaternions (x, y, z, w order, as ROS and the dVRK write them) to and from
+rotation matrices, and angular velocity from a sampled rotation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions [n, 4] in (x, y, z, w) order (ROS, dVRK) -> rotation matrices [n, 3, 3]."""
+    x, y, z, w = q.T
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1).reshape(-1, 3, 3)
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """Rotation matrices [n, 3, 3] -> unit quaternions [n, 4] (x, y, z, w), from the largest diagonal term."""
+    out = np.zeros((len(r), 4))
+    for i, m in enumerate(r):
+        tr = np.trace(m)
+        if tr > max(m[0, 0], m[1, 1], m[2, 2]):
+            s = 2 * math.sqrt(1 + tr)
+            out[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+        else:
+            a = int(np.argmax(np.diag(m)))
+            b, c = (a + 1) % 3, (a + 2) % 3
+            s = 2 * math.sqrt(1 + m[a, a] - m[b, b] - m[c, c])
+            v = np.zeros(4)
+            v[a], v[b], v[c], v[3] = s / 4, (m[b, a] + m[a, b]) / s, (m[c, a] + m[a, c]) / s, (m[c, b] - m[b, c]) / s
+            out[i] = v
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def angular_velocity(rot: np.ndarray, hz: float) -> np.ndarray:
+    """Angular velocity (rad/s) from rotations [frames, 3, 3] sampled at `hz`, in the tool's own frame (the
+    skew part of R^T dR/dt), as the synthetic data integrates it."""
+    w = np.transpose(rot, (0, 2, 1)) @ np.gradient(rot, 1 / hz, axis=0)
+    return 0.5 * np.stack([w[:, 2, 1] - w[:, 1, 2], w[:, 0, 2] - w[:, 2, 0], w[:, 1, 0] - w[:, 0, 1]], 1)

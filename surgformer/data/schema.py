@@ -1,0 +1,128 @@
+"""What the data is, whatever file it came from: the JIGSAWS 76-column kinematics layout (four manipulators of
+19 columns each, positions in metres), the feature sets, and the types every reader returns (`Trial`, `TaskData`,
+`Issue`, `DataError`)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+N_COLS = 76
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+N_CLASSES = 16  # 0 = frame in no transcription segment, 1..15 = G1..G15
+N_FEATURES = 38  # one arm group: two manipulators x 19
+ARMS = {"mtm": slice(0, 38), "psm": slice(38, 76)}
+# xyz of the left and right tooltip of each arm group (0-based columns)
+POSITION_COLS = {"mtm": [0, 1, 2, 19, 20, 21], "psm": [38, 39, 40, 57, 58, 59]}
+M_TO_MM = 1000.0  # positions are stored in metres; every position the project shows or predicts is in mm
+# the 19 columns of one manipulator (0-based within it), by what they hold
+FIELDS = {"pos": range(0, 3), "rot": range(3, 12), "vel": range(12, 15), "angvel": range(15, 18), "grip": range(18, 19)}
+# data.features: which columns the models read. group: the 38 of data.arm's two manipulators (the paper);
+# dipietro: their tooltip positions, linear velocities and gripper angles (14; DiPietro et al. 2016);
+# both: all 76 (MTM and PSM)
+FEATURE_SETS = {"group": ("pos", "rot", "vel", "angvel", "grip"), "dipietro": ("pos", "vel", "grip")}
+
+
+def feature_columns(arm: str, features: str = "group") -> list[tuple[int, str, int]]:
+    """The kinematics columns a feature set reads, as (0-based column of the 76, field, component)."""
+    groups = {"mtm": [0], "psm": [1]}.get(arm) if features != "both" else [0, 1]
+    if groups is None:
+        raise DataError(f"data.arm must be one of {sorted(ARMS)}, got {arm!r}")
+    fields = FEATURE_SETS.get("group" if features == "both" else features)
+    if fields is None:
+        raise DataError(f"data.features must be one of {sorted([*FEATURE_SETS, 'both'])}, got {features!r}")
+    return [(38 * g + 19 * m + c, f, i) for g in groups for m in (0, 1) for f in fields
+            for i, c in enumerate(FIELDS[f])]
+class DataError(ValueError):
+    """Input that cannot be used, with the file (and line) it comes from."""
+
+
+@dataclass(frozen=True)
+class Issue:
+    path: str
+    line: int | None  # 1-based, None for a whole-file issue
+    message: str
+    action: str  # "skipped" (file/trial/line left out), "repaired", "note"
+
+    def __str__(self) -> str:
+        where = f"{self.path}:{self.line}" if self.line else self.path
+        return f"{where}: {self.message} [{self.action}]"
+
+
+@dataclass
+class Trial:
+    task: str
+    user: str
+    number: int
+    kinematics: np.ndarray  # float32 [frames, 76]
+    labels: np.ndarray | None  # int64 [frames] in 0..15; None when there is no transcription
+    skill: str | None = None
+    grs: int | None = None
+    stem: str | None = None  # a recording's file name (data=table); JIGSAWS names are <task>_<user><number>
+
+    @property
+    def name(self) -> str:
+        return self.stem or f"{self.task}_{self.user}{self.number:03d}"
+
+    def __len__(self) -> int:
+        return len(self.kinematics)
+
+    def features(self, arm: str, features: str = "group") -> np.ndarray:
+        return self.kinematics[:, [c for c, _, _ in feature_columns(arm, features)]]
+
+    def positions_mm(self, arm: str) -> np.ndarray:
+        return self.kinematics[:, POSITION_COLS[_arm(arm)]] * M_TO_MM
+
+
+def feature_width(arm: str, features: str = "group") -> int:
+    """How many kinematics columns a feature set reads (38 for one arm group): the encoder width."""
+    return len(feature_columns(arm, features))
+
+
+def _arm(arm: str) -> str:
+    if arm not in ARMS:
+        raise DataError(f"data.arm must be one of {sorted(ARMS)}, got {arm!r}")
+    return arm
+
+
+@dataclass
+class TaskData:
+    root: Path
+    task: str
+    trials: list[Trial]  # labelled, usable trials
+    unlabelled: list[Trial] = field(default_factory=list)
+    issues: list[Issue] = field(default_factory=list)
+    official_folds: dict[str, str] = field(default_factory=dict)  # trial name -> user letter of its Test fold
+    mapped: set[str] | None = None  # data=table: the manipulators its column map reads (None: all 76 columns)
+
+    @property
+    def users(self) -> list[str]:
+        return sorted({t.user for t in self.trials})
+
+    def summary(self) -> str:
+        per_user = Counter(t.user for t in self.trials)
+        frames = sum(len(t) for t in self.trials)
+        gestures = Counter()
+        for t in self.trials:
+            gestures.update(np.bincount(t.labels, minlength=N_CLASSES).nonzero()[0].tolist())
+        lines = [
+            f"{self.task} at {self.root}",
+            f"labelled trials used: {len(self.trials)} from {len(per_user)} users, {frames} frames",
+            "  per user: " + ", ".join(f"{u}={n}" for u, n in sorted(per_user.items())),
+            "  gestures present (trials): "
+            + ", ".join(f"{'G' + str(g) if g else 'G0(unannotated)'}={n}" for g, n in sorted(gestures.items())),
+        ]
+        if self.unlabelled:
+            lines.append("unlabelled trials (no transcription, not used for supervised tasks): "
+                         + ", ".join(t.name for t in self.unlabelled))
+        if self.official_folds:
+            lines.append(f"official UserOut split: {len(set(self.official_folds.values()))} folds checked")
+        by_action = {a: [i for i in self.issues if i.action == a] for a in ("skipped", "repaired", "note")}
+        for action, issues in by_action.items():
+            if issues:
+                lines.append(f"{action} ({len(issues)}):")
+                lines += [f"  {i}" for i in issues]
+        return "\n".join(lines)

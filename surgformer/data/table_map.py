@@ -1,0 +1,139 @@
+"""The column map of data=table (`data.table`): which columns hold each manipulator's position, rotation,
+velocities and gripper, the time column and its unit, how users are read from file names, where labels are;
+checked field by field (`TableSpec.from_config`) before any file is read."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from surgformer.data.schema import DataError
+
+MANIPULATORS = ("mtm_left", "mtm_right", "psm_left", "psm_right")
+OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
+WIDTHS = {"pos": 3, "rot": 9, "quat": 4, "vel": 3, "angvel": 3, "grip": 1}
+UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """`data.table`: which files, which columns, and how users and labels are found. Checked on creation,
+    every problem named by its key."""
+    columns: dict  # manipulator -> {field: column name or list of names}; a manipulator set to null is absent
+    files: str = "*.csv"
+    time: str = "time"
+    time_unit: str = "s"
+    user: str | None = None
+    pattern: str = r"(?P<user>[A-Za-z]+)(?P<trial>\d+)$"
+    labels: str | None = ".labels.csv"
+    max_gap_s: float = 0.5
+
+    @classmethod
+    def from_config(cls, d: dict | None) -> TableSpec:
+        d = dict(d or {})
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise DataError(f"data.table.{unknown[0]} is not a key of data.table "
+                            f"(its keys: {', '.join(cls.__dataclass_fields__)})")
+        spec = cls(**{**d, "columns": _columns(d.get("columns"))})
+        if spec.time_unit not in UNITS:
+            raise DataError(f"data.table.time_unit must be one of {', '.join(UNITS)}, got {spec.time_unit!r}")
+        try:
+            groups = re.compile(spec.pattern).groupindex
+        except re.error as e:
+            raise DataError(f"data.table.pattern {spec.pattern!r} is not a regular expression: {e}") from None
+        if spec.user is None and "user" not in groups:
+            raise DataError(f"data.table.pattern {spec.pattern!r} has no (?P<user>...) group and data.table.user "
+                            "names no column: where does a recording's surgeon come from?")
+        if not spec.max_gap_s > 0:
+            raise DataError(f"data.table.max_gap_s must be positive seconds, got {spec.max_gap_s!r}")
+        return spec
+
+    @property
+    def needed(self) -> list[str]:
+        """Every column read, the timestamp first (and the user column, where there is one, last)."""
+        names = [self.time] + [c for m in self.columns.values() for f in m.values() for c in f]
+        return names + ([self.user] if self.user else [])
+
+    def missing(self, path: str, header: list[str], line: str = "") -> DataError | None:
+        """The error for a header that lacks a mapped column, naming the key that maps it."""
+        absent = [c for c in self.needed if c not in header]
+        if not absent:
+            return None
+        key = {self.time: "data.table.time", **({self.user: "data.table.user"} if self.user else {})}
+        for m, fields in self.columns.items():
+            for f, cs in fields.items():
+                key.update({c: f"data.table.columns.{m}.{f}" for c in cs})
+        c = absent[0]
+        hint = f"; set data.table.columns.{key[c].split('.')[3]}=null if it is not recorded" if "columns" in key[c] \
+            else ""
+        return DataError(f"{path}{line}: no column {c!r} ({key[c]} names it{hint}; {len(absent)} mapped column(s) "
+                         f"absent; the file has {', '.join(header[:6])}{' ...' if len(header) > 6 else ''})")
+
+    @property
+    def mapped(self) -> set[str]:
+        return set(self.columns)
+
+    def as_dict(self) -> dict:
+        """What a checkpoint records, so annotate and stream read new recordings as the model was trained."""
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _columns(cols) -> dict:
+    if not isinstance(cols, dict) or not any(v for v in cols.values()):
+        raise DataError("data.table.columns must map at least one manipulator (" + ", ".join(MANIPULATORS)
+                        + ") to its columns, e.g. psm_left: {pos: [x, y, z], quat: [qx, qy, qz, qw], grip: jaw}")
+    out = {}
+    for m, fields in cols.items():
+        if m not in MANIPULATORS:
+            raise DataError(f"data.table.columns.{m}: not a manipulator (expected {', '.join(MANIPULATORS)})")
+        if not fields:
+            continue  # null: this manipulator is not recorded; its 19 columns stay zero
+        if not isinstance(fields, dict):
+            raise DataError(f"data.table.columns.{m} must map fields ({', '.join(WIDTHS)}) to column names")
+        got = {}
+        for f, names in fields.items():
+            if f not in WIDTHS:
+                raise DataError(f"data.table.columns.{m}.{f}: not a field (expected {', '.join(WIDTHS)})")
+            if names is None:
+                continue
+            names = [names] if isinstance(names, str) else list(names)
+            if len(names) != WIDTHS[f] or not all(isinstance(n, str) for n in names):
+                raise DataError(f"data.table.columns.{m}.{f} must name {WIDTHS[f]} column(s), got {names!r}")
+            got[f] = names
+        if "pos" not in got:
+            raise DataError(f"data.table.columns.{m} must name its position columns (pos: [x, y, z])")
+        if "rot" in got and "quat" in got:
+            raise DataError(f"data.table.columns.{m}: give rot (9 matrix entries) or quat (x, y, z, w), not both")
+        out[m] = got
+    return out
+
+
+def layout(table: str | None, modules=()) -> TableSpec | None:
+    """The layout new recordings are read in: --table's map, else the one the (first) model was trained on."""
+    if table:
+        return TableSpec.from_config(table_config(table))
+    found = [m.layout for m in modules if getattr(m, "layout", None)]
+    return TableSpec.from_config(found[0]) if found else None
+
+
+def table_config(path: str) -> dict:
+    """A data.table mapping from a YAML file (its keys, or a data config holding `table:`); 'default': the one in
+    conf/data/table.yaml (what write_table writes)."""
+    from omegaconf import OmegaConf
+
+    from surgformer.files import CONF
+
+    file = CONF / "data" / "table.yaml" if path == "default" else Path(path)
+    if not file.is_file():
+        raise DataError(f"--table {path}: no such YAML file (a data.table mapping, or 'default')")
+    try:
+        d = OmegaConf.to_container(OmegaConf.load(file), resolve=True)
+    except Exception as e:  # OmegaConf's and YAML's own error kinds
+        raise DataError(f"{file}: not a readable YAML mapping ({str(e).splitlines()[0][:100]})") from None
+    d = d.get("table", d) if isinstance(d, dict) else d
+    if not isinstance(d, dict):
+        raise DataError(f"{file}: expected a data.table mapping (files, time, columns, ...)")
+    TableSpec.from_config(d)  # every problem named now, before any file is read
+    return d
