@@ -79,7 +79,7 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
     n, kept = 0, []
     P = pred.spec.pred
     for t, ends in rows.items():
-        labels = dm_pred.seqs.labels[dm_pred.seqs.offsets[t]: dm_pred.seqs.offsets[t + 1]]
+        labels = dm_pred.seqs.labels[dm_pred.seqs.rows(t)]
         true = labels[ends[:, None] + 1 + np.arange(P)]
         hits["gt_fed"] += int((gt[t][ends] == true).sum())
         hits["estimate_fed"] += int((est[t][ends] == true).sum())
@@ -100,7 +100,7 @@ def cascade_fold(recog, pred, traj, dm_recog, dm_pred, dm_traj=None) -> tuple[di
         mixtures = {"gt_fed": [], "estimate_fed": []}
         for t, path in est_paths.items():
             ends = np.flatnonzero(~np.isnan(path).any((1, 2)))
-            pos = dm_traj.seqs.pos[dm_traj.seqs.offsets[t]: dm_traj.seqs.offsets[t + 1]]
+            pos = dm_traj.seqs.pos[dm_traj.seqs.rows(t)]
             paths["estimate_fed"].append(path[ends])
             paths["gt_fed"].append(gt_paths[t][ends])
             for name, mix in (("gt_fed", gt_mix), ("estimate_fed", est_mix)):
@@ -153,8 +153,8 @@ def forecast_rows(pred, dm, current: dict[int, np.ndarray], est_w: list, gt_w: l
     gt_w = [x[keep] for x in gt_w]
     labels = dm.seqs.labels.copy()  # the estimated labels in place of the truth, for what the model was fed
     for t, v in current.items():
-        labels[dm.seqs.offsets[t]: dm.seqs.offsets[t + 1]] = v
-    ends = est_w[0] + dm.spec.past + dm.spec.obs - 1
+        labels[dm.seqs.rows(t)] = v
+    ends = dm.spec.last_observed(est_w[0])
     out = {}
     for fed, windows, view in (("gt_fed", gt_w, None), ("estimate_fed", est_w, pred.view(dm, labels, ends))):
         w = pred.test_windows(dm, windows[0])

@@ -92,10 +92,10 @@ def whole_trials(outputs: dict[str, np.ndarray], seqs, first_output: int) -> tup
     steps = np.arange(outputs["probs"].shape[1])
     for i in np.unique(outputs["trial"]):
         sel = outputs["trial"] == i
-        n = int(seqs.offsets[i + 1] - seqs.offsets[i])
+        n = seqs.length(i)
         frames = outputs["t"][sel][:, None] + first_output + steps
         online, offline = frame_labels(frames, outputs["probs"][sel], n)
-        true = seqs.labels[seqs.offsets[i]: seqs.offsets[i + 1]]
+        true = seqs.labels[seqs.rows(i)]
         m = {f"{mode}/{k}": v for mode, lab in (("online", online), ("offline", offline))
              for k, v in trial_metrics(lab, true).items()}
         trials[seqs.names[i]] = {"online": online, "offline": offline, "true": true, "metrics": m}

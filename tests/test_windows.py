@@ -113,3 +113,16 @@ def test_holdout_is_the_papers_shuffled_70_30(data):
     assert "optimistic" in split.description
     # shuffled over all trials: the test windows come from (almost) every trial
     assert len(set(seqs.trial_of(split.test))) == len(seqs.names)
+
+
+def test_the_window_and_sequence_index_helpers():
+    from surgformer.data.windows import Sequences, WindowSpec
+
+    s = WindowSpec(past=1, obs=3, pred=2)
+    assert s.lead == 3 and s.last_observed(np.array([0, 5])).tolist() == [3, 8]
+    assert s.ends(8).tolist() == [3, 4, 5]  # windows of 6 samples in 8: starting at 0, 1, 2
+    known = np.array([1, 1, 1, 0, 1, 1, 1, 1], dtype=bool)
+    assert s.fully_known(known).tolist() == [False, False, True, False, False, False, True, True]
+    seqs = Sequences(np.zeros((7, 1)), np.zeros((7, 6)), np.arange(7), np.array([0, 3, 7]), ["a", "b"], ["B", "C"],
+                     [1, 1])
+    assert seqs.labels[seqs.rows(1)].tolist() == [3, 4, 5, 6] and seqs.length(0) == 3

@@ -164,7 +164,7 @@ class WindowDataModule(L.LightningDataModule):
             return None
         frames = np.zeros(len(self.seqs.labels), dtype=bool)
         for i in self.trial_split.train:
-            frames[self.seqs.offsets[i]: self.seqs.offsets[i + 1]] = True
+            frames[self.seqs.rows(i)] = True
         return np.unique(self.seqs.labels[frames])
 
     @property
@@ -252,7 +252,7 @@ class TrialDataModule(WindowDataModule):
         seqs, t = self.seqs, self.trial_split
         frames = np.zeros(len(seqs.labels), dtype=bool)
         for i in t.train + t.pool:
-            frames[seqs.offsets[i]: seqs.offsets[i + 1]] = True
+            frames[seqs.rows(i)] = True
         self.feat_norm = Normalizer.fit(seqs.feats[frames])
         self.pos_norm = Normalizer.fit(seqs.pos[frames])
         cols = Columns(feature_columns(self.arm, self.features))

@@ -105,8 +105,8 @@ class TrialDataset(torch.utils.data.Dataset):
 
     def item(self, i: int) -> dict:
         t = self.trials[i]
-        a, b = self.seqs.offsets[t], self.seqs.offsets[t + 1]
-        feats, pos, labels = self.seqs.feats[a:b], self.seqs.pos[a:b], self.seqs.labels[a:b]
+        rows = self.seqs.rows(t)
+        feats, pos, labels = self.seqs.feats[rows], self.seqs.pos[rows], self.seqs.labels[rows]
         rng = np.random.default_rng([self.seed, self.epoch, t])
         if self.aug is not None and self.aug.active:
             feats, pos, labels = augment(self.aug, self.cols, feats, pos, labels, rng)

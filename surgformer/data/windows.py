@@ -28,6 +28,23 @@ class WindowSpec:
     def span(self) -> int:
         return self.past + self.obs + self.pred
 
+    @property
+    def lead(self) -> int:
+        """Samples from a window's first to its last observed one."""
+        return self.past + self.obs - 1
+
+    def last_observed(self, starts):
+        """The last observed sample of the windows that start at `starts` (where a forecast is made)."""
+        return starts + self.lead
+
+    def ends(self, n: int) -> np.ndarray:
+        """The last observed sample of every window of a trial of n samples, in order."""
+        return np.arange(n - self.span + 1) + self.lead
+
+    def fully_known(self, known: np.ndarray) -> np.ndarray:
+        """[n] bool per sample (an estimate exists) -> [n] bool: the obs samples up to each one are all known."""
+        return np.convolve(known, np.ones(self.obs), "full")[: len(known)] == self.obs
+
 
 def samples(seconds: float, hz: int) -> int:
     n = round(seconds * hz)
@@ -68,6 +85,13 @@ class Sequences:
             users=[t.user for t in trials],
             numbers=[t.number for t in trials],
         )
+
+    def rows(self, i: int) -> slice:
+        """Trial i's samples in the concatenated arrays."""
+        return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
+
+    def length(self, i: int) -> int:
+        return int(self.offsets[i + 1] - self.offsets[i])
 
     def trial_of(self, starts: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.offsets, starts, side="right") - 1

@@ -166,7 +166,7 @@ class GesturePrediction(GestureTask):
         labels, and what the forecast metrics score: how long the current gesture has lasted, how long it still
         lasts and the gesture after it (NONE where the trial ends first), and the surgeon's pace so far."""
         s = dm.spec
-        t = (dm.split.test if starts is None else starts) + s.past + s.obs - 1
+        t = s.last_observed(dm.split.test if starts is None else starts)
         _, remaining, nxt = forecasts.segments_of(dm.seqs.labels, dm.seqs.offsets)
         cur, elapsed, pace = self.view(dm, dm.seqs.labels, t)
         return {"t": t, "current": cur, "target": dm.seqs.labels[t[:, None] + 1 + np.arange(s.pred)],

@@ -83,7 +83,7 @@ class GestureRecognition(GestureTask):
         C, counts = self.n_classes, np.ones((self.n_classes, self.n_classes))  # add-one: no transition impossible
         prior = np.zeros(C)
         for i in dm.trial_split.train:
-            y = dm.seqs.labels[dm.seqs.offsets[i]: dm.seqs.offsets[i + 1]]
+            y = dm.seqs.labels[dm.seqs.rows(i)]
             np.add.at(counts, (y[:-1], y[1:]), 1)
             prior += np.bincount(y, minlength=C)
         self.log_trans.copy_(torch.from_numpy(np.log(counts / counts.sum(1, keepdims=True))))

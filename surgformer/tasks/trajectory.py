@@ -115,7 +115,7 @@ class TrajectoryPrediction(TaskModule):
 
     def no_paths(self, dm) -> dict[int, np.ndarray]:
         """paths() before any is filled in: NaN at every sample of every test trial."""
-        return {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), self.spec.pred, 6), np.nan)
+        return {i: np.full((dm.seqs.length(i), self.spec.pred, 6), np.nan)
                 for i in dm.trial_split.test}
 
     def window_outputs(self) -> dict[str, np.ndarray]:
@@ -168,7 +168,7 @@ def baseline_paths(dm, part: str, damping: float) -> tuple[torch.Tensor, dict[st
     """True future paths [N,T_pred,6] (mm) of the part's windows and the trivial guesses of them."""
     pos = torch.from_numpy(dm.seqs.pos).double()  # mm, not normalised
     s, starts = dm.spec, getattr(dm.split, part)
-    last_i = starts + s.past + s.obs - 1
+    last_i = s.last_observed(starts)
     fut = torch.from_numpy(last_i[:, None] + 1 + np.arange(s.pred))
     return pos[fut], trivial_guesses(pos[last_i], pos[last_i - 1], damping, s.pred)
 
@@ -216,7 +216,7 @@ def fit_damping(dm) -> float:
     """The damping of the damped constant-velocity guess with the lowest mean FDE on the training windows."""
     pos = torch.from_numpy(dm.seqs.pos).double()
     s, starts = dm.spec, dm.split.train
-    last_i = starts + s.past + s.obs - 1
+    last_i = s.last_observed(starts)
     true = pos[torch.from_numpy(last_i + s.pred)]
     last, v = pos[last_i], pos[last_i] - pos[last_i - 1]
     fde = [float(tooltip_distance(last + damped_sum(a, s.pred)[-1] * v, true).mean()) for a in DAMPING_GRID]

@@ -70,7 +70,7 @@ class TrialRegime:
         """Index (at the model's rate) of the last observed sample of every window of one trial of n samples:
         whole-trial outputs are scored on exactly the windows the window models see."""
         s = self.spec
-        return np.arange(n - s.span + 1) + s.past + s.obs - 1
+        return s.ends(n)
 
     def stream_adapter(self, jit: bool = True, start_seed: int = 0):
         return TrialAdapter(self)

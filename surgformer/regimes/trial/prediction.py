@@ -132,7 +132,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         """The tested windows' starts (global sample index) and their forecast distributions [N, T_pred, C] (the
         ones its labels are read from, after switch_margin, and the model's own)."""
         rows = [(i, v, self.trial_windows(len(v["probs"]))) for i, v in sorted(self.test_outputs().items())]
-        back = self.spec.past + self.spec.obs - 1  # a window's start, from its last observed sample
+        back = self.spec.lead  # a window's start, from its last observed sample
         starts = np.concatenate([dm.seqs.offsets[i] + t - back for i, _, t in rows])
         return (starts, *(np.concatenate([v[k][t] for _, v, t in rows]) for k in ("probs", "raw")))
 
@@ -143,7 +143,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             t = self.trial_windows(n)
             frames = t[:, None] + 1 + np.arange(self.spec.pred)
             online, offline = segmental.frame_labels(frames, v["probs"][t], n)
-            true = dm.seqs.labels[dm.seqs.offsets[i]: dm.seqs.offsets[i + 1]]
+            true = dm.seqs.labels[dm.seqs.rows(i)]
             m = {f"{mode}/{k}": val for mode, lab in (("online", online), ("offline", offline))
                  for k, val in segmental.trial_metrics(lab, true).items()}
             out[dm.seqs.names[i]] = {"online": online, "offline": offline, "ground truth": true, "metrics": m,
@@ -160,10 +160,10 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     def forecast_windows(self, dm, current: dict[int, np.ndarray] | None = None):
         """forecast()'s labels per trial, and the forecast windows' starts (global sample index) with their
         distributions [N, T_pred, C] (after switch_margin, and the model's own), as window_probs gives them."""
-        P, obs, none = self.spec.pred, self.spec.obs, segmental.NONE
-        out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), none) for i in dm.trial_split.test}
+        P, none = self.spec.pred, segmental.NONE
+        out = {i: np.full((dm.seqs.length(i), P), none) for i in dm.trial_split.test}
         starts, decided, raw = [], [], []
-        back = self.spec.past + obs - 1  # a window's start, from its last observed sample
+        back = self.spec.lead  # a window's start, from its last observed sample
         for batch in dm.test_dataloader():
             g = batch["g"] if current is None else pad([current[int(tr)] for tr in batch["trial"]], none)
             y = self.trial_outputs(batch, g.clamp(min=0))[-1]
@@ -171,7 +171,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             probs = self.decide(logp, g.clamp(min=0)).exp()
             labels = probs.argmax(-1).numpy()
             for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
-                known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs  # window all estimated
+                known = self.spec.fully_known((g[j, :n] >= 0).numpy())  # window all estimated
                 t = self.trial_windows(n)
                 t = t[known[t]]
                 out[tr][t] = labels[j, t]

@@ -170,7 +170,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     def paths(self, dm, current: dict[int, np.ndarray] | None = None,
               future: dict[int, np.ndarray] | None = None) -> tuple[dict[int, np.ndarray], dict[int, tuple]]:
         """TrajectoryPrediction.paths, from this regime's batches."""
-        obs, out, mixtures = self.spec.obs, self.no_paths(dm), {}
+        out, mixtures = self.no_paths(dm), {}
         for batch in dm.test_dataloader():
             g, g_fut = batch["g"], None
             if current is not None:
@@ -183,7 +183,7 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
             for j, (tr, n) in enumerate(zip(batch["trial"].tolist(), batch["length"].tolist())):
                 t = self.trial_windows(n)
                 if g_fut is not None:
-                    known = np.convolve((g[j, :n] >= 0).numpy(), np.ones(obs), "full")[:n] == obs
+                    known = self.spec.fully_known((g[j, :n] >= 0).numpy())
                     t = t[known[t] & (g_fut[j, t] >= 0).all(-1).numpy()]
                 out[tr][t] = mm[j, t]
                 if log_sigma is not None:

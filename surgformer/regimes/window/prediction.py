@@ -64,7 +64,7 @@ class WindowPrediction(WindowRegime, GesturePrediction):
         """forecast()'s labels per trial, and the forecast windows' starts with their distributions [N, T_pred, C]
         (twice, as window_probs gives them: no test-time option changes them here)."""
         P, obs = self.spec.pred, self.spec.obs
-        out = {i: np.full((int(dm.seqs.offsets[i + 1] - dm.seqs.offsets[i]), P), segmental.NONE)
+        out = {i: np.full((dm.seqs.length(i), P), segmental.NONE)
                for i in dm.trial_split.test}
         starts, probs = [], []
         for batch in dm.test_dataloader():

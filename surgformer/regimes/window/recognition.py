@@ -127,7 +127,7 @@ class WindowRecognition(WindowRegime, GestureRecognition):
         out = {}
         for t in np.unique(o["trial"]):
             sel = o["trial"] == t
-            n = int(dm.seqs.offsets[t + 1] - dm.seqs.offsets[t])
+            n = dm.seqs.length(t)
             out[int(t)] = segmental.frame_labels(o["t"][sel][:, None] + steps, o["probs"][sel], n)[0]
         return out
 
