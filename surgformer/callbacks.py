@@ -12,11 +12,12 @@ log = logging.getLogger("surgformer")
 
 
 class EpochLog(L.Callback):
-    """One line per epoch (training loss, validation metrics, time) where no progress bar is shown: logs written
-    to a file, or trainer.enable_progress_bar=false. `always=true` prints it beside the bar too."""
+    """One line per epoch where no progress bar is shown (logs written to a file, or
+    trainer.enable_progress_bar=false): the training loss, the monitored validation metric (`monitor`, the
+    task's) and the time; every other metric goes to the loggers. `always=true` prints it beside the bar too."""
 
-    def __init__(self, always: bool = False):
-        self.always, self.t0 = always, 0.0
+    def __init__(self, monitor: str | None = None, always: bool = False):
+        self.monitor, self.always, self.t0 = monitor, always, 0.0
 
     def on_train_epoch_start(self, trainer, pl_module):
         self.t0 = time.perf_counter()
@@ -25,8 +26,8 @@ class EpochLog(L.Callback):
         shown = trainer.progress_bar_callback is not None and sys.stderr.isatty()
         if shown and not self.always:
             return
-        m = {k: float(v) for k, v in trainer.callback_metrics.items() if k == "train/loss_epoch" or
-             (k.startswith("val/") and k != "val/loss")}
-        text = ", ".join(f"{k.removesuffix('_epoch')} {v:.4f}" for k, v in sorted(m.items()))
-        log.info("epoch %d/%d: %s (%.1f s)", trainer.current_epoch + 1, trainer.max_epochs, text,
+        m = trainer.callback_metrics
+        parts = [f"{name} {float(m[key]):.4f}" for key, name in (("train/loss_epoch", "train/loss"),
+                                                                  (self.monitor, self.monitor)) if key in m]
+        log.info("epoch %d/%d: %s (%.1f s)", trainer.current_epoch + 1, trainer.max_epochs, ", ".join(parts),
                  time.perf_counter() - self.t0)

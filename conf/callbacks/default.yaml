@@ -15,5 +15,6 @@ last_checkpoint:             # checkpoints/last.ckpt, every epoch: what ckpt_pat
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
-epoch_log:                   # one line per epoch where no progress bar is shown (a log file, a cluster job)
-  _target_: surgformer.callbacks.EpochLog
+epoch_log:                   # one line per epoch where no progress bar is shown (a log file, a cluster job): the
+  _target_: surgformer.callbacks.EpochLog   # training loss, the monitored metric and the time
+  monitor: ${task.monitor}
