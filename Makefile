@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ARGS ?=
 
-.PHONY: install train test test-fast lint bench clean reproduce
+.PHONY: install train test test-fast lint bench results clean reproduce
 
 # torch==2.13.0 first: a looser pin would make pip pull a multi-GB CUDA build on CPU machines. setuptools in
 # the venv itself, so the editable install needs no isolated build environment (a download and install less).
@@ -35,6 +35,10 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m surgformer.bench $(ARGS)
+
+# the tables of README.md and docs/ from the committed records in results/ (docs/results.md says how to add one)
+results: $(STAMP)
+	$(PY) -m surgformer.report --tables results
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

@@ -1,4 +1,5 @@
-"""`python -m surgformer.report MULTIRUN_DIR [--paper | --compare DIR ... [--folds BCD]]`."""
+"""`python -m surgformer.report MULTIRUN_DIR [--paper | --compare DIR ... [--folds BCD]]`; `--tables results`
+renders the committed records into the docs (surgformer/report/records.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from surgformer.report import NoSweep, compare, paper_tables, write_report
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m surgformer.report", description="Combine the jobs of a sweep into "
                                 "report.md / report.csv (folds averaged per configuration).")
-    p.add_argument("sweep_dir", nargs="+", help="a multirun folder; with --paper, the folder holding the paper_* "
+    p.add_argument("sweep_dir", nargs="*", help="a multirun folder; with --paper, the folder holding the paper_* "
                                                 "sweeps; with --compare, several")
     p.add_argument("--paper", action="store_true", help="write the paper's three tables (see make reproduce)")
     p.add_argument("--compare", action="store_true", help="print the sweeps' configurations side by side")
@@ -22,9 +23,31 @@ def main(argv=None) -> int:
                                                "A+B: two overrides as one setting")
     p.add_argument("--metrics", help="with --vs: these metrics (comma-separated, e.g. test/fde,test/min_fde@5) "
                                       "instead of the headline, the first six plotted")
+    p.add_argument("--tables", metavar="DIR", help="rewrite the marked tables of README.md and docs/ from the "
+                                                  "records in DIR (results/)")
+    p.add_argument("--check", action="store_true", help="with --tables: change nothing, exit 1 where a doc differs")
+    p.add_argument("--record", metavar="FILE", help="add the sweep as a row of this record (results/NAME.json)")
+    p.add_argument("--row", help="with --record: the row's id (a row of that id is replaced)")
+    p.add_argument("--label", help="with --record: the row's label in the table")
+    p.add_argument("--command", help="with --record: the command that made the sweep")
     a = p.parse_args(argv)
     shown = a.metrics.split(",") if a.metrics else None
+    from surgformer.report import records
+
     try:
+        if a.tables:
+            changed = records.update(a.tables, check=a.check)
+            for doc in changed:
+                print(f"{'differs from its records' if a.check else 'rewritten'}: {doc}")
+            return 1 if a.check and changed else 0
+        if not a.sweep_dir:
+            p.error("a multirun folder, or --tables DIR")
+        if a.record:
+            if not a.row or not a.label:
+                p.error("--record needs --row ID and --label TEXT")
+            records.record_sweep(a.sweep_dir[0], a.record, a.row, a.label, a.command)
+            print(f"recorded {a.sweep_dir[0]} as row {a.row} of {a.record}")
+            return 0
         if a.compare:
             print(compare(a.sweep_dir, a.folds))
             return 0

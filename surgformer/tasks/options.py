@@ -70,6 +70,18 @@ class Options:
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def table(cls) -> str:
+        """The options as a Markdown table (docs/tasks.md is generated from it: `make results`)."""
+        rows = ["| `task.options.` | type | default | range or values | test time | what |", "|---" * 6 + "|"]
+        for name, (kind, m) in cls.fields().items():
+            default = getattr(cls(), name)
+            values = " \\| ".join(m["choices"]) if m["choices"] else range_text(m) if kind in (int, float) else ""
+            shown = str(default).lower() if isinstance(default, bool) else default
+            rows.append(f"| `{name}` | {kind.__name__} | `{shown}` | {values} | {'yes' if m['test_time'] else ''} | "
+                        f"{m['meaning'].replace('|', chr(92) + '|')} |")
+        return "\n".join(rows)
+
 
 def check(key: str, value, kind: type, meta: dict):
     """`value` as the field's type (an int where a float is wanted becomes a float), or a ConfigError."""

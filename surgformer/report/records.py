@@ -1,0 +1,184 @@
+"""Results kept as records: one JSON file per table in results/ (what was run, on what data, machine, date and
+commit, and each row's figures, per fold where kept), rendered into the docs' tables by one command:
+
+    python -m surgformer.report --tables results          # rewrite the marked tables of README.md and docs/
+    python -m surgformer.report --tables results --check  # exit 1 where a doc differs from its records
+    python -m surgformer.report SWEEP --record results/NAME.json --row ID --label "..."   # a sweep as a row
+
+`<!-- options: TASK -->` ... `<!-- /options -->` is filled with the task's options (its dataclass) the same way.
+A doc marks where a table goes with `<!-- record: NAME -->` ... `<!-- /record -->`; `<!-- record: NAME
+rows=a,b columns=test/acc,test/trial/edit -->` (on one line or more) shows only those rows and columns, one
+number per cell (README's small tables)."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import platform
+import re
+import subprocess
+from pathlib import Path
+
+from surgformer.files import atomic_write_text
+
+FIELDS = ("title", "data", "command", "machine", "date", "commit", "columns", "rows")
+MARK = re.compile(r"<!-- record: (?P<name>[\w-]+)(?P<opts>[^>]*?) -->\n.*?<!-- /record -->", re.S)
+OPTIONS = re.compile(r"<!-- options: (?P<task>\w+) -->\n.*?<!-- /options -->", re.S)  # a task's options table
+DOCS = ("README.md",)  # and every docs/*.md
+
+
+def load(folder: str | Path) -> dict[str, dict]:
+    """Every record in `folder`, by name; ValueError naming the file and the field a record lacks."""
+    out = {}
+    for path in sorted(Path(folder).glob("*.json")):
+        try:
+            rec = json.loads(path.read_text())
+        except ValueError as e:
+            raise ValueError(f"{path}: not a JSON record ({e})") from None
+        missing = [k for k in FIELDS if k not in rec]
+        if missing:
+            raise ValueError(f"{path}: a record needs {', '.join(missing)}")
+        keys = {c["key"] for c in rec["columns"]}
+        for row in rec["rows"]:
+            if "id" not in row or "label" not in row:
+                raise ValueError(f"{path}: every row needs an id and a label ({row})")
+            if unknown := set(row.get("values", {})) - keys:
+                raise ValueError(f"{path}: row {row['id']} has values for no column: {sorted(unknown)}")
+        out[path.stem] = rec
+    return out
+
+
+def cell(value, fmt: str) -> str:
+    """One table cell: a number, [mean, sd], a paired difference {d, lo, hi, better, of, verdict}, or text."""
+    if value is None:
+        return ""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, dict):  # a paired difference against the default, over folds
+        sign = lambda x: f"{x:+.{digits(fmt)}f}"  # noqa: E731
+        scale = 100 if fmt == "pct" else 1
+        return (f"{sign(value['d'] * scale)} [{sign(value['lo'] * scale)}, {sign(value['hi'] * scale)}], "
+                f"{value['better']} of {value['of']}: {value['verdict']}")
+    if isinstance(value, list):
+        return f"{cell(value[0], fmt)} ± {cell(value[1], fmt)}"
+    if not math.isfinite(value):
+        return "n/a"
+    return f"{value * (100 if fmt == 'pct' else 1):.{digits(fmt)}f}"
+
+
+def digits(fmt: str) -> int:
+    return {"pct": 1, "f1": 1, "f2": 2, "f3": 3, "f0": 0}.get(fmt, 2)
+
+
+def render(rec: dict, rows: list[str] | None = None, columns: list[str] | None = None, spread: bool = True) -> str:
+    """The record as a Markdown table; `rows` / `columns`: only those (by id / key); spread=False: means alone
+    (one number per cell)."""
+    cols = [c for c in rec["columns"] if columns is None or c["key"] in columns]
+    shown = [r for r in rec["rows"] if rows is None or r["id"] in rows]
+    if rows is not None and (absent := set(rows) - {r["id"] for r in shown}):
+        raise ValueError(f"record {rec['title']!r} has no rows {sorted(absent)}")
+    lines = [f"| {rec.get('first', 'setting')} | " + " | ".join(c["name"] for c in cols) + " |",
+             "|---" * (len(cols) + 1) + "|"]
+    for r in shown:
+        label = f"**{r['label']}**" if r.get("role") == "default" else r["label"]
+        label = f"*{label}*" if r.get("role") == "paper" else label
+        values = r.get("values", {})
+        shown_values = [values.get(c["key"]) for c in cols]
+        if not spread:
+            shown_values = [v[0] if isinstance(v, list) else v for v in shown_values]
+        lines.append(f"| {label} | " + " | ".join(cell(v, c.get("format", "f2")) for v, c in zip(shown_values, cols))
+                     + " |")
+    return "\n".join(lines)
+
+
+def provenance(name: str, rec: dict) -> str:
+    return (f"Record `results/{name}.json`: {rec['data']}; {rec['machine']}, {rec['date']}, commit "
+            f"{rec['commit']}." + (f" {rec['note']}" if rec.get("note") else ""))
+
+
+def block(name: str, rec: dict, opts: str) -> str:
+    """What stands between a doc's markers: the table (full: with its command and provenance)."""
+    o = dict(re.findall(r"(\w+)=(\S+)", opts))
+    rows, columns = (o[k].split(",") if k in o else None for k in ("rows", "columns"))
+    if rows is not None or columns is not None:  # an excerpt (README): the table alone, one number per cell
+        return render(rec, rows, columns, spread=False)
+    table = render(rec, rows, columns)
+    return f"```bash\n{rec['command'].strip()}\n```\n\n{table}\n\n{provenance(name, rec)}"
+
+
+def update(folder: str | Path, root: str | Path = ".", check: bool = False) -> list[Path]:
+    """Rewrite every marked table of README.md and docs/ from the records; the docs that changed (or, with
+    check, that would change). A marker naming no record is a ValueError."""
+    records, root, changed = load(folder), Path(root), []
+    def fill(m, doc):
+        name, opts = m.group("name"), m.group("opts")
+        if name not in records:
+            raise ValueError(f"{doc}: the marker names no record results/{name}.json")
+        return f"<!-- record: {name}{opts} -->\n{block(name, records[name], opts)}\n<!-- /record -->"
+
+    for doc in [root / DOCS[0], *sorted((root / "docs").glob("*.md"))]:
+        if not doc.is_file():
+            continue
+        text = doc.read_text()
+        new = MARK.sub(lambda m, doc=doc: fill(m, doc), text)
+        new = OPTIONS.sub(options_table, new)
+        if new != text:
+            changed.append(doc)
+            if not check:
+                atomic_write_text(doc, new)
+    return changed
+
+
+def options_table(m) -> str:
+    from surgformer.tasks import TASKS
+
+    task = m.group("task")
+    if task not in TASKS:
+        raise ValueError(f"<!-- options: {task} -->: no such task (tasks: {', '.join(TASKS)})")
+    return f"<!-- options: {task} -->\n{TASKS[task].OPTIONS.table()}\n<!-- /options -->"
+
+
+def commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def machine() -> str:
+    import torch
+
+    return (f"{platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, Python "
+            f"{platform.python_version()}" + (", CUDA" if torch.cuda.is_available() else ", CPU"))
+
+
+def record_sweep(sweep: str | Path, path: str | Path, row: str, label: str, command: str | None = None) -> dict:
+    """A sweep's jobs (one per fold) as the row `row` of the record at `path` (made if absent; a row of that id
+    replaced): every column's metric as mean and sample sd over folds, and each fold's value."""
+    from surgformer.checkpoints import finished_runs
+
+    jobs = [json.loads((r / "metrics.json").read_text()) for r in finished_runs(sweep)]
+    if not jobs:
+        raise ValueError(f"{sweep}: no finished runs to record")
+    path = Path(path)
+    rec = json.loads(path.read_text()) if path.is_file() else {
+        "title": path.stem, "data": f"{jobs[0]['data_task']}, {jobs[0]['cv']}", "command": command or "",
+        "columns": [{"key": k, "name": k, "format": "f2"} for k in jobs[0]["headline"][:4]], "rows": []}
+    folds = {str(j.get("fold")): j["metrics"] for j in jobs}
+    values, per_fold = {}, {}
+    for c in rec["columns"]:
+        xs = [m[c["key"]] for m in folds.values() if c["key"] in m]
+        if xs:
+            mean = sum(xs) / len(xs)
+            sd = math.sqrt(sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
+            values[c["key"]] = [round(mean, 6), round(sd, 6)]
+            per_fold[c["key"]] = {f: round(m[c["key"]], 6) for f, m in folds.items() if c["key"] in m}
+    new = {"id": row, "label": label, "folds": sorted(folds), "values": values, "per_fold": per_fold}
+    rec["rows"] = [r for r in rec["rows"] if r["id"] != row] + [new]
+    rec.update(machine=machine(), date=datetime.date.today().isoformat(), commit=commit(),
+               command=command or rec["command"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(rec, indent=1) + "\n")
+    return rec

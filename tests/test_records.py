@@ -1,0 +1,71 @@
+"""Results kept as records (surgformer/report/records.py): a record renders into its docs' tables, a changed
+figure changes the table, a doc naming no record is an error, and a sweep becomes a row with its folds."""
+
+import json
+import math
+import shutil
+
+import pytest
+
+from surgformer.report import records
+from tests.conftest import REPO
+
+
+def _copy(tmp_path):
+    shutil.copytree(REPO / "results", tmp_path / "results")
+    (tmp_path / "docs").mkdir()
+    shutil.copy(REPO / "docs" / "results.md", tmp_path / "docs" / "results.md")
+    shutil.copy(REPO / "README.md", tmp_path / "README.md")
+    return tmp_path
+
+
+def test_a_changed_figure_changes_the_docs_table(tmp_path):
+    root = _copy(tmp_path)
+    path = root / "results" / "kt_recognition.json"
+    rec = json.loads(path.read_text())
+    rec["rows"][0]["values"]["test/acc"] = [0.123, 0.01]
+    path.write_text(json.dumps(rec))
+    assert records.update(root / "results", root, check=True) == [root / "README.md", root / "docs" / "results.md"]
+    records.update(root / "results", root)
+    assert "12.3 ± 1.0" in (root / "docs" / "results.md").read_text()
+    assert records.update(root / "results", root, check=True) == []
+
+
+def test_a_marker_naming_no_record_and_a_record_missing_a_field_are_errors(tmp_path):
+    root = _copy(tmp_path)
+    (root / "docs" / "results.md").write_text("<!-- record: nothing_here -->\n<!-- /record -->\n")
+    with pytest.raises(ValueError, match="names no record results/nothing_here.json"):
+        records.update(root / "results", root)
+    (root / "results" / "bad.json").write_text(json.dumps({"title": "x"}))
+    with pytest.raises(ValueError, match="bad.json: a record needs data, command, machine, date, commit"):
+        records.load(root / "results")
+
+
+def test_cells_render_means_spreads_and_paired_differences():
+    assert records.cell([0.755, 0.106], "pct") == "75.5 ± 10.6"
+    assert records.cell({"d": -0.021, "lo": -0.041, "hi": -0.002, "better": 1, "of": 8, "verdict": "worse"},
+                        "pct") == "-2.1 [-4.1, -0.2], 1 of 8: worse"
+    assert records.cell(7.304, "f2") == "7.30" and records.cell(None, "f2") == ""
+    assert records.cell(math.nan, "f2") == "n/a"
+    rec = json.loads((REPO / "results" / "kt_trajectory.json").read_text())
+    table = records.render(rec, rows=["default", "dcv"], columns=["test/fde"])
+    assert table.splitlines()[2].startswith("| **3 MS-TCNs") and len(table.splitlines()) == 4
+    with pytest.raises(ValueError, match="no rows"):
+        records.render(rec, rows=["nope"])
+
+
+def test_a_sweep_becomes_a_row_with_its_folds(tmp_path):
+    for fold, acc in (("B", 0.70), ("C", 0.80), ("D", 0.90)):
+        job = tmp_path / "sweep" / f"cv.fold={fold}"
+        (job / "checkpoints").mkdir(parents=True)
+        (job / "metrics.json").write_text(json.dumps({"fold": fold, "data_task": "Knot_Tying", "cv": "louo",
+                                                      "headline": ["test/acc"], "metrics": {"test/acc": acc}}))
+    out = tmp_path / "results" / "mine.json"
+    rec = records.record_sweep(tmp_path / "sweep", out, "default", "the default", "python train.py -m sweep=louo")
+    row = rec["rows"][0]
+    assert row["folds"] == ["B", "C", "D"] and row["per_fold"]["test/acc"] == {"B": 0.7, "C": 0.8, "D": 0.9}
+    assert row["values"]["test/acc"] == [pytest.approx(0.8), pytest.approx(0.1)]
+    assert rec["command"] == "python train.py -m sweep=louo" and rec["date"] and rec["machine"]
+    records.record_sweep(tmp_path / "sweep", out, "default", "again")  # the same id: replaced, not added
+    assert [r["label"] for r in json.loads(out.read_text())["rows"]] == ["again"]
+    assert "mine" in records.load(out.parent)
