@@ -206,6 +206,8 @@ def train(cfg: DictConfig, console: bool = True) -> float:
 
 
 def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: bool) -> float:
+    """One run's steps in the order they must happen: seed, checkpoint check, build, fit, test, analyse, record.
+    Kept whole: the steps share the trainer, module, data module and the record they fill."""
     seed = cfg.seed if cfg.seed is not None else random.randrange(2**31)  # None = random, 0 is a seed
     L.seed_everything(seed, workers=True, verbose=False)
     if is_rank_zero():

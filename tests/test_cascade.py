@@ -14,9 +14,13 @@ from tests.conftest import WINDOW, compose_cfg
 SYN = {"users": "BCD", "trials_per_user": 2, "max_seconds": 8.0}
 
 
+PAPER = {"gesture_recog": {"decoder": "autoregressive", "start": "random", "beam": 1},  # each task's paper recipe
+         "gesture_pred": {"hold_prior": False}, "traj_pred": {"relative": False, "damped": False}}
+
+
 def _stage(cls, hz, **model):
     torch.manual_seed(0)
-    m = make_module(cls, model={"N": 1, "d_ff": 16, **model}, hz=hz, arm="psm").eval()
+    m = make_module(cls, model={"N": 1, "d_ff": 16, **model}, hz=hz, arm="psm", options=PAPER[cls]).eval()
     dm = WindowDataModule(m.spec, task="Suturing", arm="psm", hz=hz, synthetic=SYN,
                           cv={"name": "louo", "fold": "B", "val_frac": 0.0})
     dm.setup()
@@ -80,11 +84,12 @@ def test_cascade_cli_from_louo_sweeps(tmp_path, capsys):
     capsys.readouterr()
     assert run_cli(cascade.main, ["--recog", str(tmp_path / "gesture_recog"), "--pred", str(tmp_path / "gesture_pred"),
                                   "--out", str(tmp_path / "cascade2"), "--pred-options", "switch_margin=0.5"]) == 2
-    assert "switch_margin=0.5: only ['grammar_weight'] change at test time for gesture_pred" in capsys.readouterr().err
+    assert "switch_margin changes the whole-trial predictors' duration head, not a window model's" in \
+        capsys.readouterr().err
     assert run_cli(cascade.main, ["--recog", str(tmp_path / "gesture_recog"), "--pred", str(tmp_path / "gesture_pred"),
                                   "--traj", str(tmp_path / "traj_pred"), "--out", str(tmp_path / "cascade3"),
                                   "--traj-options", "hypotheses=cover"]) == 2
-    assert "hypotheses=cover: no option changes at test time for traj_pred" in capsys.readouterr().err
+    assert "hypotheses changes the whole-trial trajectory models, not a window model" in capsys.readouterr().err
     # the stage table names the runs' horizon (1 s here; 2 s for a 2 s sweep)
     assert "| prediction 1 s ahead, accuracy |" in (tmp_path / "cascade" / "cascade.md").read_text()
     record = {"fold": "B", "metrics": {**folds["cv.fold=B"]["metrics"], "pred/horizon_s": 2.0}}
@@ -116,7 +121,7 @@ def test_whole_trial_cascade_outputs_do_not_depend_on_test_ground_truth(modes):
         return m, dm
 
     (recog, dm_r), (pred, dm_p) = stage("gesture_recog"), stage("gesture_pred", head="duration")
-    traj, dm_t = stage("traj_pred", relative=True, damped=True, modes=modes)
+    traj, dm_t = stage("traj_pred", relative=True, damped=True, modes=modes, point="mode", hypotheses="top")
     metrics, out = cascade_fold(recog, pred, traj, dm_r, dm_p, dm_t)
     # an online whole-trial recogniser labels every frame: every test window has estimates
     assert metrics["pred/windows"] == len(dm_p.split.test) == metrics["traj/windows"]

@@ -149,3 +149,13 @@ def test_the_paper_settings_are_read_from_the_paper_experiments():
     assert paper_setting("gesture_recog") == {"hz": 30, "model": {"N": 1, "h_enc": 1, "h_dec": 1}}
     assert paper_setting("gesture_pred") == {"hz": 10, "model": {"N": 4, "h_enc": 1, "h_dec": 4}}
     assert paper_setting("traj_pred") == {"hz": 10, "model": {"N": 1, "h_enc": 6, "h_dec": 11}}
+
+
+def test_modules_and_functions_stay_short():
+    """No module in surgformer/ over 400 lines; a function over 60 lines says why in its docstring ("Kept whole")."""
+    for path in PKG.rglob("*.py"):
+        text = path.read_text()
+        assert len(text.splitlines()) <= 400, f"{path.relative_to(REPO)}: over 400 lines"
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef) and node.end_lineno - node.lineno >= 60:
+                assert "Kept whole" in (ast.get_docstring(node) or ""), f"{path.relative_to(REPO)}:{node.name}"

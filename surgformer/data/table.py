@@ -244,7 +244,8 @@ def read_recording(path: str | Path, spec: TableSpec, max_bad_fraction: float = 
 
 def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str | Path | None = None,
                use_cache: bool = True, max_bad_fraction: float = 0.05) -> TaskData:
-    """Every recording under `root` matching data.table.files, as trials of `task` (their names: the file stems)."""
+    """Every recording under `root` matching data.table.files, as trials of `task` (their names: the file stems).
+    Kept whole: one pass over the recordings, each defect added to the same issue list as it is found."""
     spec = TableSpec.from_config(table)
     root = Path(root).expanduser()
     if not root.is_dir():

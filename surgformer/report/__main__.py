@@ -10,6 +10,7 @@ from surgformer.report import NoSweep, compare, paper_tables, write_report
 
 
 def main(argv=None) -> int:
+    """The command line. Kept whole: the argument list, then one branch per mode, each a call into report/."""
     p = argparse.ArgumentParser(prog="python -m surgformer.report", description="Combine the jobs of a sweep into "
                                 "report.md / report.csv (folds averaged per configuration).")
     p.add_argument("sweep_dir", nargs="*", help="a multirun folder; with --paper, the folder holding the paper_* "

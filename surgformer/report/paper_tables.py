@@ -31,7 +31,8 @@ def _paper_acc(task: str, arm: str) -> str:
 
 
 def paper_tables(out_dir: str | Path) -> Path:
-    """out_dir/paper_tables.md from out_dir/paper_<row>/ (each sweep's own report is written too)."""
+    """out_dir/paper_tables.md from out_dir/paper_<row>/ (each sweep's own report is written too). Kept whole: the
+    paper's three tables in its order, each a few lines."""
     from surgformer.report.write import write_report
 
     out_dir = Path(out_dir)
