@@ -7,6 +7,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -203,9 +204,9 @@ def config_hash(cfg: DictConfig) -> str:
 
 
 def data_fingerprint(data: DictConfig | dict) -> str:
-    """What the data is: the name, size and modification time of every file of the configured task folder and of
-    each pooled task's (the synthetic data's generated folders included). Removing a user's trials, or editing a
-    file, changes it."""
+    """What the data is: the path and the content hash of every file the reader can read in the configured task
+    folder and each pooled task's (the synthetic data's generated folders included), folder links followed as the
+    reader follows them. Removing a user's trials, or editing a byte of a file, changes it."""
     d = OmegaConf.to_container(data, resolve=True) if isinstance(data, DictConfig) else dict(data)
     check_root(d)
     pool = pool_list(d.get("pool"))
@@ -217,15 +218,26 @@ def data_fingerprint(data: DictConfig | dict) -> str:
                    / t for t in [d["task"], *pool]]
     h = hashlib.sha1()
     for folder in folders:
-        for f in sorted(folder.rglob("*")) if folder.is_dir() else []:
+        for f in _files(folder):
             try:
-                st = f.stat()
-            except OSError:  # a dangling link: the reader skips it, the fingerprint names it
-                h.update(f"{f.relative_to(folder)}:unreadable\n".encode())
-                continue
-            if f.is_file():
-                h.update(f"{f.relative_to(folder)}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+                digest = hashlib.sha1(f.read_bytes()).hexdigest()
+            except OSError:  # a dangling link or an unreadable file: the reader reports it, the fingerprint names it
+                digest = "unreadable"
+            h.update(f"{f.relative_to(folder)}:{digest}\n".encode())
     return h.hexdigest()
+
+
+def _files(folder: Path) -> list[Path]:
+    """Every file under `folder`, sorted, through folder links too (a link back into the tree is walked once)."""
+    out, seen = [], set()
+    for top, dirs, files in os.walk(folder, followlinks=True):
+        real = os.path.realpath(top)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        out += [Path(top) / f for f in files]
+    return sorted(out)
 
 
 @functools.cache  # the source does not change while a process runs: hash it once, not per job

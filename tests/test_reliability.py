@@ -283,3 +283,66 @@ def test_the_property_test_covers_every_group_a_user_sets():
     groups = {k.split(".")[0] if k.count(".") else k for k in USER_KEYS}
     assert {"data", "cv", "trainer", "model", "task", "optim", "seed", "test_ckpt", "reuse"} <= groups
     assert {"model.causal", "task.options.filter", "data.augment.rotate_deg", "optim.betas"} <= set(USER_KEYS)
+
+
+def test_the_fingerprint_follows_folder_links_and_sees_an_edit_that_keeps_size_and_time(task_copy, tmp_path):
+    """The fingerprint sees exactly what the reader reads: through a linked transcriptions/ folder too, and an
+    edited byte even where the file keeps its size and modification time."""
+    from surgformer.config import data_fingerprint
+
+    root, task, names = task_copy
+    real = tmp_path / "elsewhere"
+    (root / task / "transcriptions").rename(real)
+    (root / task / "transcriptions").symlink_to(real, target_is_directory=True)
+    data = {"source": "jigsaws", "root": str(root), "task": task}
+    before = data_fingerprint(data)
+    (real / f"{names[-1]}.txt").unlink()  # a user's transcription removed behind the link
+    assert data_fingerprint(data) != before
+    after_removal = data_fingerprint(data)
+    path = _kin(root, task, names[0])
+    st = path.stat()
+    body = bytearray(path.read_bytes())
+    i = body.index(b"0")
+    body[i:i + 1] = b"1"  # one digit changed: same size
+    path.write_bytes(bytes(body))
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))  # same modification time
+    assert path.stat().st_size == st.st_size and data_fingerprint(data) != after_removal
+
+
+def test_a_damaged_parse_cache_entry_is_parsed_again_and_said_once(task_copy, tmp_path):
+    import warnings
+
+    import numpy as np
+
+    root, task, _ = task_copy
+    cache = tmp_path / "cache_damaged"
+    first = load_task(root, task, cache_dir=cache)
+    entries = sorted((cache / "parsed").rglob("*.npy"))
+    for npy in entries[:2]:  # the array bodies damaged, their headers intact
+        body = bytearray(npy.read_bytes())
+        body[-400:] = b"\x7f" * 400
+        npy.write_bytes(bytes(body))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        again = load_task(root, task, cache_dir=cache)
+    assert all(np.array_equal(a.kinematics, b.kinematics) for a, b in zip(first.trials, again.trials))
+    said = [w for w in caught if "damaged parse cache entry" in str(w.message)]
+    assert len(said) == 2 and all(str(root) in str(w.message) for w in said)
+    with warnings.catch_warnings(record=True) as caught:  # rewritten whole: nothing more to say
+        warnings.simplefilter("always")
+        load_task(root, task, cache_dir=cache)
+    assert not [w for w in caught if "parse cache" in str(w.message)]
+
+
+def test_a_cache_that_cannot_be_written_is_said_once_not_once_per_file(task_copy, tmp_path):
+    import warnings
+
+    root, task, names = task_copy
+    blocked = tmp_path / "not_a_folder"
+    blocked.write_text("a file where the cache folder would be")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        data = load_task(root, task, cache_dir=blocked)
+    assert len(data.trials) == len(names)
+    said = [w for w in caught if "cannot write parse cache" in str(w.message)]
+    assert len(said) == 1 and "parsed each time" in str(said[0].message)
