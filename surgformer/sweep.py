@@ -21,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from surgformer.config import reuse_key, user_error
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
+from surgformer.report.collect import wanted_jobs
 from surgformer.run import Interrupted, train
 
 log = logging.getLogger("surgformer")
@@ -107,8 +108,8 @@ class _JobName(logging.Filter):
 
 def _varying(sweep_dir: Path) -> list[str]:
     try:
-        jobs = json.loads((sweep_dir / "expected_jobs.json").read_text())
-    except (OSError, ValueError):
+        jobs = wanted_jobs(sweep_dir)
+    except ValueError:
         return []
     keys = sorted({k for j in jobs for k in j})
     return [k for k in keys if len({j.get(k) for j in jobs}) > 1]
@@ -128,8 +129,10 @@ def _progress(sweep_dir: Path, label: str, hc) -> None:
     """One line per finished job: its headline metrics, how many of the sweep's jobs are done and about how long
     the rest will take (the mean time of the jobs trained so far, over the launcher's parallel jobs)."""
     try:
-        n = len(json.loads((sweep_dir / "expected_jobs.json").read_text()))
-    except (OSError, ValueError):
+        n = len(wanted_jobs(sweep_dir))
+    except ValueError:
+        return
+    if not n:
         return
     done, times, record = 0, [], None
     for job in sweep_dir.iterdir():

@@ -320,3 +320,24 @@ def _a_console_a_person_can_follow(r, sweep):
     tail = [ln for ln in r.stdout.splitlines() if ln.strip()]
     assert tail[-1] == f"surgformer: sweep report written to {sweep / 'report.md'}"
     assert tail[-2].startswith("| ") and any(ln.startswith("## Side by side: gesture_pred") for ln in tail[-8:])
+
+
+def test_a_damaged_expectation_is_rebuilt_from_multirun_yaml_or_named_never_empty(tmp_path):
+    """A damaged expected_jobs.json must not make the report say that no job is missing."""
+    import pytest
+
+    sweep = tmp_path / "s"
+    done = sweep / "cv.fold=B"
+    (done / ".hydra").mkdir(parents=True)
+    (done / ".hydra" / "overrides.yaml").write_text("- cv.fold=B\n")
+    (done / "metrics.json").write_text(json.dumps({"task": "gesture_pred", "fold": "B", "metrics": {"test/acc": .5}}))
+    (sweep / "expected_jobs.json").write_text('[{"cv.fold": "B"}, {"cv.fo')  # cut short
+    with pytest.raises(ValueError, match="expected_jobs.json is damaged .*multirun.yaml cannot rebuild it"):
+        collect(sweep)
+    (sweep / "multirun.yaml").write_text("hydra:\n  overrides:\n    task: ['cv.fold=B,C,D']\n  sweeper: {}\n")
+    jobs = collect(sweep)
+    assert sorted((j.status, j.overrides["cv.fold"]) for j in jobs) == [("done", "B"), ("missing", "C"),
+                                                                       ("missing", "D")]
+    assert json.loads((sweep / "expected_jobs.json").read_text()) == [{"cv.fold": f} for f in "BCD"]
+    (sweep / "expected_jobs.json").write_text('{"not": "a list"}')
+    assert len(collect(sweep)) == 3

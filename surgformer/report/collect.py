@@ -8,6 +8,8 @@ from pathlib import Path
 
 import yaml
 
+from surgformer.files import atomic_write_text
+
 STATUS_FILES = {"metrics.json": "done", "failed.json": "failed", "skipped.json": "skipped"}
 
 
@@ -58,6 +60,37 @@ def expected_jobs(config) -> list[dict[str, str]]:
     return jobs
 
 
+def wanted_jobs(sweep_dir: Path) -> list[dict[str, str]]:
+    """The jobs the sweep asked for (expected_jobs.json, written when it started; [] for a folder without one).
+    A damaged file is rebuilt from the sweep's multirun.yaml, else a ValueError names it: a damaged expectation
+    must never read as "no job is missing"."""
+    path = sweep_dir / "expected_jobs.json"
+    if not path.exists():
+        return []
+    try:
+        jobs = json.loads(path.read_text())
+        if isinstance(jobs, list) and all(isinstance(j, dict) and all(isinstance(k, str) and isinstance(v, str)
+                                                                      for k, v in j.items()) for j in jobs):
+            return jobs
+        problem = "not a list of jobs' overrides"
+    except (OSError, ValueError) as e:
+        problem = f"unreadable: {e}"
+    try:
+        from omegaconf import OmegaConf
+
+        from surgformer.config import register_resolvers
+
+        register_resolvers()
+        jobs = expected_jobs(OmegaConf.load(sweep_dir / "multirun.yaml"))
+    except Exception as e:  # noqa: BLE001 - Hydra's and OmegaConf's own error kinds: the message says what failed
+        raise ValueError(f"{path} is damaged ({problem}) and {sweep_dir / 'multirun.yaml'} cannot rebuild it "
+                         f"({type(e).__name__}: {str(e).splitlines()[0][:100]}): which jobs the sweep asked for is "
+                         "unknown; delete the file to report only the jobs present") from None
+    atomic_write_text(path, json.dumps(jobs, indent=1))
+    print(f"surgformer: {path} was damaged ({problem}): rebuilt from multirun.yaml ({len(jobs)} jobs)")
+    return jobs
+
+
 def _read(path: Path, status: str) -> tuple[str, dict]:
     """A status file's record; an unreadable one makes the job failed, naming the file."""
     try:
@@ -84,12 +117,7 @@ def collect(sweep_dir: str | Path) -> list[Job]:
             status, record = _read(d / next(f for f, s in STATUS_FILES.items() if s == status), status)
         jobs.append(Job(d.name, status or "missing", overrides(d), record))
     present = [j.overrides for j in jobs]
-    expected = sweep_dir / "expected_jobs.json"
-    try:
-        wanted = json.loads(expected.read_text()) if expected.is_file() else []
-    except (OSError, ValueError):
-        wanted = []
-    for exp in wanted:
+    for exp in wanted_jobs(sweep_dir):
         if not any(all(o.get(k) == v for k, v in exp.items()) for o in present):
             jobs.append(Job(",".join(f"{k}={v}" for k, v in sorted(exp.items())), "missing", exp))
     if not jobs:
