@@ -137,6 +137,9 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
         print(f"warning: {i}", file=sys.stderr)
     probs = np.mean([m.frame_posteriors(kin) for m in modules], 0)
     known = ~np.isnan(probs).any(1)
+    if not known.any():  # nothing written for it: a recording shorter than the model's window
+        raise DataError(f"{path}: {len(kin)} usable frames, too short for the model (a window model labels a frame "
+                        f"only from a whole window of {max(m.spec.obs * m.rate_step for m in modules)} frames)")
     labels = np.where(known, np.nan_to_num(probs).argmax(1), segmental.NONE)
     name = path.stem
     text, conf = transcription(labels, probs)
@@ -181,6 +184,9 @@ def main(argv=None) -> int:
     p.add_argument("--pred", help="a gesture_pred checkpoint or run: forecasts of the next gesture and when")
     p.add_argument("--traj", help="a traj_pred checkpoint or run (needs --pred): the tooltips at the horizon")
     a = p.parse_args(argv)
+    out = Path(a.out)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {out}: a file, not a folder (annotate writes a folder of transcriptions)")
     modules = [load_module(c, "gesture_recog") for c in checkpoints(a.ckpt)]
     spec = layout(a.table, modules)
     if a.traj and not a.pred:
@@ -189,7 +195,6 @@ def main(argv=None) -> int:
     pred, traj = (Streamer(load_module(checkpoints(c)[0], task), jit=False) if c else None
                   for c, task in ((a.pred, "gesture_pred"), (a.traj, "traj_pred")))
     pipe = Pipeline(None, pred, traj) if pred else None
-    out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, scores, skipped = [], {}, []
     files = recordings(a.input, spec)

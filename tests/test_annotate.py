@@ -110,3 +110,23 @@ def test_forecasts_say_what_comes_next_and_when_from_past_frames_only(synthetic_
     before = [r for r in out["orig"] if int(r["frame"]) <= 150]
     assert before == [r for r in out["later"] if int(r["frame"]) <= 150]
     assert out["orig"] != out["later"]  # ... and the later frames do change the later forecasts
+
+
+def test_a_recording_too_short_for_the_model_is_reported_and_nothing_is_written_for_it(tmp_path, capsys):
+    from surgformer.annotate import annotate as annotate_one
+    from surgformer.config import run_cli
+    from surgformer.data.schema import DataError
+
+    m = make_module("gesture_recog", model={"name": "transformer", "d_ff": 16}, hz=10, decoder="parallel").eval()
+    out = tmp_path / "out"
+    out.mkdir()
+    for n in (10, 1):  # a window model labels a frame only from a whole second (30 frames)
+        path = tmp_path / f"short{n}.txt"
+        path.write_text("\n".join(" ".join(["0.5"] * 76) for _ in range(n)) + "\n")
+        with pytest.raises(DataError, match=f"short{n}.txt: {n} usable frames, too short for the model"):
+            annotate_one([m], path, out, 0.05)
+    assert not list(out.iterdir())
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    assert run_cli(annotate, ["--ckpt", str(tmp_path / "none"), "--input", str(tmp_path), "--out", str(blocker)]) == 2
+    assert f"--out {blocker}: a file, not a folder" in capsys.readouterr().err
