@@ -15,6 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import lightning as L
+import torch
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
@@ -100,22 +101,40 @@ def configured_module(cfg: DictConfig, seed: int):
                        options=task_options(cfg))
 
 
-def _resume_path(found: tuple[Path, dict] | None, module) -> str | None:
+def data_identity(cfg: DictConfig) -> dict:
+    """What a run learns from, besides its settings: the data (where, which task, pooled tasks, its content
+    fingerprint) and the split (cross-validation, fold, validation share)."""
+    from surgformer.config import data_fingerprint
+
+    d = cfg.data
+    return {"task": d.task, "source": d.get("source", "synthetic"),
+            "root": str(Path(d.root).expanduser().resolve()) if d.get("root") else None,
+            "pool": OmegaConf.to_container(d.pool) if OmegaConf.is_config(d.get("pool")) else d.get("pool"),
+            "fingerprint": data_fingerprint(d), "cv": cfg.cv.name, "fold": str(cfg.cv.get("fold")),
+            "val_frac": cfg.cv.get("val_frac")}
+
+
+FIRST = ("task", "data.task", "data.root", "data.source", "data.pool", "data.fingerprint", "data.cv", "data.fold",
+         "data.val_frac", "model.name")  # a resume names the difference that matters most first
+
+
+def _resume_path(found: tuple[Path, dict] | None, module, identity: dict) -> str | None:
     """The checkpoint to resume from (`_checkpoint_file`'s, read once), refused (one line, exit 2) unless it is of
-    this very configuration: another task, arm, rate, feature set or model would be recorded as a clean run of
-    this one."""
+    this very configuration and data: another task, data folder, data content, split, arm, rate, feature set or
+    model would be recorded as a clean run of this one."""
     if found is None:
         return None
     path, ckpt = found
-    theirs = _flat({"task": (ckpt.get("surgformer") or {}).get("task"), **ckpt.get("hyper_parameters", {})})
-    ours = _flat({"task": module.NAME, **module.hparams})
+    meta = ckpt.get("surgformer") or {}
+    theirs = _flat({"task": meta.get("task"), "data": meta.get("data") or {}, **ckpt.get("hyper_parameters", {})})
+    ours = _flat({"task": module.NAME, "data": identity if "data" in meta else {}, **module.hparams})
 
     def text(v):
         return json.dumps(v, sort_keys=True, default=str)
 
-    first = {"task": 0, "model.name": 1}  # the difference that matters most is named first
     differ = sorted((k for k in set(theirs) | set(ours) if k.split(".")[0] not in RESUMABLE
-                     and text(theirs.get(k)) != text(ours.get(k))), key=lambda k: (first.get(k, 2), k))
+                     and text(theirs.get(k)) != text(ours.get(k))),
+                    key=lambda k: (FIRST.index(k) if k in FIRST else len(FIRST), k))
     if differ:
         shown = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in differ[:3])
         raise ConfigError(f"ckpt_path={path} was trained with other settings ({shown}): resume with the run's own "
@@ -210,12 +229,17 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     Kept whole: the steps share the trainer, module, data module and the record they fill."""
     seed = cfg.seed if cfg.seed is not None else random.randrange(2**31)  # None = random, 0 is a seed
     L.seed_everything(seed, workers=True, verbose=False)
+    # a missing, damaged or foreign checkpoint is refused before anything is read or written
+    found = _checkpoint_file(cfg.ckpt_path, out / "checkpoints") if cfg.get("ckpt_path") is not None else None
+    identity = data_identity(cfg)
+    resume = None
+    if found is not None:
+        with torch.random.fork_rng():  # the module built to compare with leaves the run's initialisation as it was
+            resume = _resume_path(found, configured_module(cfg, seed), identity)
     if is_rank_zero():
         OmegaConf.save(cfg, out / "config.yaml", resolve=True)
-
-    # a missing or damaged checkpoint is said before any data is read
-    found = _checkpoint_file(cfg.ckpt_path, out / "checkpoints") if cfg.get("ckpt_path") is not None else None
     module, dm = build(cfg, seed)
+    module.data_identity = identity  # kept in every checkpoint: what a resume must read again
     data_issues = [str(i) for i in dm.data.issues if i.action != "note"]
     fixed = {a: len({i.path for i in dm.data.issues if i.action == a}) for a in ("repaired", "skipped")}
     if data_issues:
@@ -234,7 +258,6 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         trainer_cfg["enable_progress_bar"] = sys.stderr.isatty()
     trainer = instantiate(trainer_cfg, logger=loggers or False, callbacks=callbacks, default_root_dir=str(out),
                           plugins=[AtomicCheckpointIO()])
-    resume = _resume_path(found, module)
     if cfg.test_ckpt == "best" and not has_val:
         log.warning("test_ckpt=best: this run has no validation trials (cv.val_frac=0), so nothing is best by "
                     "them: the last epoch's weights are tested")

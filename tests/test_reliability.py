@@ -132,6 +132,28 @@ def test_resuming_another_configurations_checkpoint_is_refused(tmp_path):
         training.train(compose_cfg(*ONE, "data.arm=psm", "ckpt_path=last", output_dir=tmp_path))
 
 
+@pytest.mark.slow
+def test_resuming_on_other_data_is_refused_naming_the_data_first_and_writing_nothing(task_copy, tmp_path):
+    """A checkpoint trained on one data folder, task or content is refused on another, before any file of the
+    run folder is written; the first difference named is the one that matters (the task, then the data)."""
+    root, task, names = task_copy
+    run, small = tmp_path / "run", [*ONE, "cv.fold=B", "cv.val_frac=0"]
+    training.train(compose_cfg(*small, output_dir=run))  # the synthetic data
+    (run / "metrics.json").unlink()  # as if stopped: keep its checkpoint
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    # the real copy is another task; the synthetic stand-in the same task in another folder
+    with pytest.raises(ConfigError, match=r"\((data.task: 'Suturing' there, 'Knot_Tying'|data.root: 'None' there)"):
+        training.train(compose_cfg(*small, "data=jigsaws", f"data.root={root}", f"data.task={task}",
+                                   "ckpt_path=last", output_dir=run))
+    ckpt = check_checkpoint_file(run / "checkpoints" / "last.ckpt")  # another task: named before anything else
+    recog = training.configured_module(compose_cfg(*TINY, "+experiment=window_recog", "data.arm=psm"), 0)
+    with pytest.raises(ConfigError, match=r"\(task: 'gesture_pred' there, 'gesture_recog' here, data.root"):
+        training._resume_path((run / "last.ckpt", ckpt), recog, {**ckpt["surgformer"]["data"], "root": "/x"})
+    with pytest.raises(ConfigError, match=r"\(data.fold: 'B' there, 'C' here"):
+        training.train(compose_cfg(*small, "cv.fold=C", "ckpt_path=last", output_dir=run))
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before  # config.yaml included
+
+
 # 7 a full disk never leaves a truncated checkpoint: the previous one stays whole and resumable
 @pytest.mark.slow
 def test_a_full_disk_keeps_the_previous_last_checkpoint_resumable(tmp_path, monkeypatch):

@@ -222,6 +222,8 @@ class TaskModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint):
         checkpoint["rng_torch"] = torch.get_rng_state()
         checkpoint["surgformer"] = {"task": self.NAME, "arm": self.hparams.arm}  # checked when streaming
+        if getattr(self, "data_identity", None):  # what it learnt from (run.data_identity): checked on resume
+            checkpoint["surgformer"]["data"] = self.data_identity
         if getattr(self, "layout", None):
             checkpoint["surgformer"]["table"] = self.layout
 
