@@ -4,6 +4,7 @@ copies in tmp_path, and a property-based test of every key a user sets."""
 import errno
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -16,6 +17,7 @@ import surgformer.run as training
 from surgformer.checkpoints import AtomicCheckpointIO, check_checkpoint_file
 from surgformer.config import check_types, reuse_key, run_cli
 from surgformer.data.jigsaws import load_task
+from surgformer.data.schema import DataError
 from surgformer.errors import ConfigError
 from surgformer.sweep import find_done
 from tests.conftest import CONF, TINY, compose_cfg, run_python
@@ -368,3 +370,25 @@ def test_a_cache_that_cannot_be_written_is_said_once_not_once_per_file(task_copy
     assert len(data.trials) == len(names)
     said = [w for w in caught if "cannot write parse cache" in str(w.message)]
     assert len(said) == 1 and "parsed each time" in str(said[0].message)
+
+
+def test_one_recording_under_two_names_is_noted_and_never_on_both_sides_of_a_split(task_copy):
+    from surgformer.data.datamodule import TrialDataModule
+    from surgformer.data.windows import WindowSpec
+
+    root, task, names = task_copy
+    copy = names[0][:-4] + "C006"  # B001's recording again, as another user's trial
+    for sub in ("kinematics/AllGestures", "transcriptions"):
+        shutil.copy(root / task / sub / f"{names[0]}.txt", root / task / sub / f"{copy}.txt")
+    data = load_task(root, task, use_cache=False)
+    assert [i for i in data.issues if copy in i.message and names[0] in i.message and i.action == "note"]
+
+    def split(fold):
+        dm = TrialDataModule(WindowSpec(0, 10, 10), root=str(root), task=task, source="jigsaws", hz=10,
+                             cv={"name": "louo", "fold": fold, "val_frac": 0.0}, use_cache=False)
+        dm.setup()
+        return dm
+
+    with pytest.raises(DataError, match=f"{names[0]} and {copy} are one recording .* on both sides of the split"):
+        split(names[0][-4])  # B tests B001 while its copy C006 trains
+    assert split(names[2][-4]).trial_split.test  # D: both copies train, nothing leaks into the test user

@@ -120,11 +120,21 @@ class WindowDataModule(L.LightningDataModule):
                                 f"{self.hz} Hz (trials too short?)")
         self.make_sets()
 
+    def refuse_copies_across(self, t: TrialSplit) -> None:
+        """A recording under two names must not train the fold that tests it: DataError naming both."""
+        side = {self.seqs.names[i]: part for part in ("train", "val", "test") for i in getattr(t, part)}
+        for names in self.data.copies():
+            parts = {side.get(n) for n in names} - {None}
+            if "test" in parts and parts - {"test"}:
+                raise DataError(f"{' and '.join(names)} are one recording (identical kinematics) on both sides of "
+                                f"the split ({t.description}): remove the copy from the data folder")
+
     def make_split(self) -> tuple[TrialSplit | None, Split]:
         seqs, cv = self.seqs, self.cv
         if cv["name"] in ("louo", "loso", "all"):
             t = trial_split(seqs, {"louo": "user", "loso": "trial"}.get(cv["name"], "all"), str(cv.get("fold")),
                             cv.get("val_frac", 0.0), self.seed, n=len(self.data.trials))
+            self.refuse_copies_across(t)
             if self.pool:
                 t.description += f"; pooled: {self.pool_description(t)}"
             split = Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description,

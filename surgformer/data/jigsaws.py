@@ -277,6 +277,9 @@ def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike |
         raise DataError(f"{tdir}: no usable labelled trial (kinematics and transcription pair); "
                         f"problems found:\n" + "\n".join(f"  {i}" for i in issues))
     data = TaskData(root, task, trials, unlabelled, issues)
+    for names in data.copies():  # the split refuses to put them on both sides (TrialDataModule, WindowDataModule)
+        data.issues.append(Issue(str(kin_dir), None, f"identical kinematics under {len(names)} names: "
+                                 f"{', '.join(names)}: one recording?", "note"))
     _check_official_split(data)
     return data
 

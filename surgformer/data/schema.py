@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -101,6 +102,13 @@ class TaskData:
     @property
     def users(self) -> list[str]:
         return sorted({t.user for t in self.trials})
+
+    def copies(self) -> list[list[str]]:
+        """Groups of trials whose kinematics are identical (one recording under several names), by name."""
+        by = {}
+        for t in self.trials:
+            by.setdefault(hashlib.sha1(np.ascontiguousarray(t.kinematics).tobytes()).hexdigest(), []).append(t.name)
+        return [names for names in by.values() if len(names) > 1]
 
     def summary(self) -> str:
         per_user = Counter(t.user for t in self.trials)
