@@ -7,6 +7,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -60,7 +61,8 @@ CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.feat
            "data.pool_mode": ("joint", "finetune")}
 RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "optim.lr": (1e-12, None),
           "optim.lr_factor": (1e-12, None), "optim.weight_decay": (0.0, None), "optim.warmup": (1, None),
-          "cv.train_frac": (1e-9, 0.999), "data.finetune_frac": (0.0, 1.0), "ensemble": (1, None)}
+          "cv.train_frac": (1e-9, 0.999), "data.finetune_frac": (0.0, 1.0), "ensemble": (1, None),
+          "seed": (0, 2**32 - 1), "cv.val_frac": (0.0, 0.999), "data.t_obs": (1e-9, None), "data.t_pred": (1e-9, None)}
 
 
 # keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;
@@ -128,6 +130,8 @@ def check_types(cfg: DictConfig) -> None:
             if isinstance(val, bool) or not isinstance(val, (int, float)) or (isinstance(ref, int) and
                                                                                 isinstance(val, float)):
                 raise ConfigError(f"{key} must be a{' whole' if isinstance(ref, int) else ''} number, got {val!r}")
+            if not math.isfinite(val):  # NaN passes every comparison: a range check alone would let it through
+                raise ConfigError(f"{key} must be a finite number, got {val!r}")
         elif isinstance(ref, str) and not isinstance(val, str):
             raise ConfigError(f"{key} must be a string (like {ref!r}), got {val!r}")
 
@@ -139,7 +143,8 @@ def check_types(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if isinstance(value, (int, float)) and not isinstance(value, bool) and (
                 value < lo or (hi is not None and value > hi)):
-            raise ConfigError(f"{key} must be in [{lo:g}, {'inf' if hi is None else f'{hi:g}'}], got {value!r}")
+            top = "inf" if hi is None else hi if isinstance(hi, int) else f"{hi:g}"
+            raise ConfigError(f"{key} must be in [{lo:g}, {top}], got {value!r}")
 
     ref = _reference(cfg)
     try:

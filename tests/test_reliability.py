@@ -52,6 +52,10 @@ def test_the_reuse_key_changes_with_the_data(task_copy, tmp_path):
     ("data.max_bad_fraction=-1", "data.max_bad_fraction"), ("data.use_cache=yes", "data.use_cache"),
     ("seed=abc", "seed"), ("data.hz=abc", "data.hz"), ("optim.lr=-1", "optim.lr"), ("data.arm=both", "data.arm"),
     ("data.features=all", "data.features"), ("task.options.smoothing=abc", "task.options.smoothing"),
+    # NaN passes every comparison and inf every lower bound: each refused by name
+    ("optim.lr=nan", "optim.lr"), ("optim.lr=inf", "optim.lr"), ("model.dropout=nan", "model.dropout"),
+    ("data.max_bad_fraction=nan", "data.max_bad_fraction"), ("data.t_obs=inf", "data.t_obs"), ("seed=-1", "seed"),
+    ("task.options.smoothing=-1", "task.options.smoothing"), ("task.options.filter_weight=inf", "filter_weight"),
 ])
 def test_a_value_of_the_wrong_kind_names_its_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
