@@ -14,6 +14,7 @@ import torch
 
 from surgformer.checkpoints import load_module
 from surgformer.config import run_cli
+from surgformer.errors import ConfigError
 from surgformer.tasks.base import Exportable, TaskModule, trace
 
 
@@ -33,8 +34,15 @@ def main(argv=None) -> None:
     p.add_argument("--ckpt", required=True)
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    export_torchscript(load_module(a.ckpt), a.out)
-    print(f"written {a.out}")
+    out = Path(a.out)
+    blocked = next((d for d in out.parents if d.exists() and not d.is_dir()), None)
+    if blocked is not None or out.is_dir():
+        raise ConfigError(f"--out {out}: " + (f"{blocked} is a file, not a folder" if blocked else "a folder; name "
+                                              "the file to write (e.g. model.pt)"))
+    module = load_module(a.ckpt)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    export_torchscript(module, out)
+    print(f"written {out}")
 
 
 __all__ = ["Exportable", "example_inputs", "export_torchscript", "trace"]

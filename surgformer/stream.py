@@ -167,6 +167,8 @@ def replay(args) -> int:
         while lines and not lines[-1].strip():
             lines.pop()  # trailing blank lines are not rows
         lines = list(_rows(lines))
+    if not lines:
+        raise DataError(f"{args.replay}: no usable frame (0 rows, 0 bad)")
     labels = None
     for flag, need in (("recognizer", "gesture"), ("predictor", "future")):
         if getattr(args, flag) and need not in s.needs:
@@ -239,9 +241,8 @@ def _replay(args, s, lines, labels, recog, pred, out_file) -> int:
     lat = np.array(latencies) if latencies else np.array([math.nan])
     print(f"{n} frames, {len(latencies)} outputs, {bad} bad frames skipped; latency per output "
           f"p50 {np.percentile(lat, 50):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms")
-    if n == 0 or bad == n:
-        print(f"error: {args.replay}: no usable frame ({n} rows, {bad} bad)", file=sys.stderr)
-        return 1
+    if n == 0 or bad == n:  # a data error, as the readers' (exit 2)
+        raise DataError(f"{args.replay}: no usable frame ({n} rows, {bad} bad)")
     return 0
 
 

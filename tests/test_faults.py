@@ -186,13 +186,17 @@ def test_a_skipped_frame_keeps_the_streams_clock(pred_ckpt, synthetic_root, tmp_
 
 
 @pytest.mark.slow
-def test_a_replay_with_no_usable_frame_exits_non_zero(pred_ckpt, tmp_path, capsys):
+def test_a_replay_with_no_usable_frame_is_a_data_error(pred_ckpt, tmp_path, capsys):
     f = tmp_path / "junk.txt"
     f.write_text("a b c\n\x00\x01\nnan\n")
     tr = tmp_path / "t.txt"
     tr.write_text("1 3 G1\n")
     rc, _, err = _cli("stream", ["--ckpt", pred_ckpt, "--replay", f, "--transcription", tr], capsys)
-    assert rc == 1 and "no usable frame" in err
+    assert rc == 2 and f"{f}: no usable frame (3 rows, 3 bad)" in err
+    empty = tmp_path / "empty.txt"
+    empty.write_text("")
+    rc, _, err = _cli("stream", ["--ckpt", pred_ckpt, "--replay", empty, "--transcription", tr], capsys)
+    assert rc == 2 and "no usable frame (0 rows" in err
 
 
 # 7, 10 ---------------------------------------------------------------------------------------------------------

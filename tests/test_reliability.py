@@ -396,3 +396,18 @@ def test_one_recording_under_two_names_is_noted_and_never_on_both_sides_of_a_spl
     with pytest.raises(DataError, match=f"{names[0]} and {copy} are one recording .* on both sides of the split"):
         split(names[0][-4])  # B tests B001 while its copy C006 trains
     assert split(names[2][-4]).trial_split.test  # D: both copies train, nothing leaks into the test user
+
+
+@pytest.mark.slow
+def test_a_run_with_no_logger_trains_and_records(tmp_path):
+    training.train(compose_cfg(*ONE, "logger=none", output_dir=tmp_path))
+    assert "test/acc" in json.loads((tmp_path / "metrics.json").read_text())["metrics"]
+
+
+def test_export_into_a_path_under_a_file_is_one_line(tmp_path, capsys):
+    from surgformer import export
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    assert run_cli(export.main, ["--ckpt", str(tmp_path / "none.ckpt"), "--out", str(blocker / "model.pt")]) == 2
+    assert f"--out {blocker / 'model.pt'}: {blocker} is a file, not a folder" in capsys.readouterr().err
