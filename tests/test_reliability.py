@@ -411,3 +411,11 @@ def test_export_into_a_path_under_a_file_is_one_line(tmp_path, capsys):
     blocker.write_text("x")
     assert run_cli(export.main, ["--ckpt", str(tmp_path / "none.ckpt"), "--out", str(blocker / "model.pt")]) == 2
     assert f"--out {blocker / 'model.pt'}: {blocker} is a file, not a folder" in capsys.readouterr().err
+
+
+def test_a_run_folder_under_a_file_is_one_line_naming_the_key(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    r = run_python(["train.py", f"hydra.run.dir={blocker}/run"])
+    assert r.returncode == 2 and f"hydra.run.dir={blocker}/run: {blocker} is a file, not a folder" in r.stderr
+    assert "Traceback" not in r.stderr and blocker.read_text() == "x"
