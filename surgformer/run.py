@@ -57,6 +57,10 @@ def _quiet_lightning() -> None:
 _quiet_lightning()  # 128 + SIGTERM, what a shell reports for a process stopped by SIGTERM
 
 
+class FolderInUse(ConfigError):
+    """The run folder is held by another live run: refused, and nothing of that run's is touched."""
+
+
 class Interrupted(SystemExit):
     """The run was stopped (SIGTERM: a scheduler's preemption or `kill`) before it finished."""
 
@@ -172,8 +176,8 @@ def run_folder(out: Path, resuming: bool):
         except FileExistsError:
             pid = _pid_in(lock)
             if pid is not None and pid != os.getpid() and _alive(pid):
-                raise ConfigError(f"{out} is in use by a live run (process {pid}; {lock}): choose another "
-                                  "hydra.run.dir") from None
+                raise FolderInUse(f"{out} is in use by a live run (process {pid}; {lock}): choose another "
+                                  "hydra.run.dir; nothing was written there") from None
             lock.unlink(missing_ok=True)  # a run that died without cleaning up
     else:
         raise ConfigError(f"{out}: cannot take the run folder's lock {lock}")
@@ -183,6 +187,8 @@ def run_folder(out: Path, resuming: bool):
         if (out / "metrics.json").exists() and not resuming:
             raise ConfigError(f"{out} holds a finished run (metrics.json): choose another hydra.run.dir, or add "
                               "ckpt_path=last to resume it; nothing was written there")
+        for stale in ("failed.json", "skipped.json"):  # a sweep job's earlier verdict: this attempt replaces it
+            (out / stale).unlink(missing_ok=True)
         yield out
     finally:
         lock.unlink(missing_ok=True)
@@ -389,4 +395,4 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-__all__ = ["EXIT_INTERRUPTED", "Interrupted", "build", "is_rank_zero", "train"]
+__all__ = ["EXIT_INTERRUPTED", "FolderInUse", "Interrupted", "build", "is_rank_zero", "train"]

@@ -6,6 +6,7 @@ first); 2 a configuration or data error (one line names the key or file); 143 st
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -22,7 +23,7 @@ from surgformer.config import reuse_key, user_error
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
 from surgformer.report.collect import wanted_jobs
-from surgformer.run import Interrupted, train
+from surgformer.run import FolderInUse, Interrupted, train
 
 log = logging.getLogger("surgformer")
 EXIT_USAGE = 2
@@ -43,6 +44,13 @@ def run_job(cfg: DictConfig) -> float:
         except Interrupted as e:
             print(f"surgformer: {e}", file=sys.stderr)
             raise
+        except OSError as e:
+            if e.errno != errno.ENOSPC:
+                raise
+            print(f"error: no space left on device ({e.filename or 'a checkpoint or record'}): the last complete "
+                  f"checkpoint is kept in {Path(cfg.paths.output_dir) / 'checkpoints'}; free space, then resume with "
+                  f"the same overrides plus hydra.run.dir={cfg.paths.output_dir} ckpt_path=last", file=sys.stderr)
+            raise SystemExit(1) from None
         except Exception as e:
             if (err := user_error(e)) is None:
                 raise
@@ -66,11 +74,12 @@ def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
             atomic_write_text(out / "metrics.json", json.dumps({**record, "reused_from": str(done.parent)}, indent=2))
         log.info("already done in %s: not trained again", done.parent)
         return record["metrics"][cfg.optimized_metric]
-    for stale in ("failed.json", "skipped.json"):  # this attempt replaces an earlier one's verdict
-        (out / stale).unlink(missing_ok=True)
     env = dict(os.environ)
     try:
         return train(cfg, console=False)
+    except FolderInUse as e:  # another sweep's job: its folder and verdicts are its own
+        log.error("not run: %s", e)
+        return float("nan")
     except Interrupted as e:
         (out / "failed.json").write_text(json.dumps({"error": str(e), "interrupted": True}, indent=2))
         print(f"surgformer: {e}", file=sys.stderr)
@@ -78,9 +87,11 @@ def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
     except Exception as e:  # noqa: BLE001 - one job's crash must not end the sweep
         if isinstance(err := user_error(e), ConfigError):  # e.g. a grid point whose head count does not divide
             # its width; a data error stays a failure (the data, not the grid point, needs fixing)
+            (out / "failed.json").unlink(missing_ok=True)  # this attempt's verdict replaces an earlier one's
             (out / "skipped.json").write_text(json.dumps({"reason": f"invalid configuration: {err}"}, indent=2))
             log.error("skipped, invalid configuration: %s", err)
             return float("nan")
+        (out / "skipped.json").unlink(missing_ok=True)
         (out / "failed.json").write_text(json.dumps({"error": f"{type(e).__name__}: {e}",
                                                      "traceback": traceback.format_exc()}, indent=2))
         log.exception("job failed")

@@ -3,6 +3,7 @@ copies in tmp_path, and a property-based test of every key a user sets."""
 
 import errno
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -419,3 +420,35 @@ def test_a_run_folder_under_a_file_is_one_line_naming_the_key(tmp_path):
     r = run_python(["train.py", f"hydra.run.dir={blocker}/run"])
     assert r.returncode == 2 and f"hydra.run.dir={blocker}/run: {blocker} is a file, not a folder" in r.stderr
     assert "Traceback" not in r.stderr and blocker.read_text() == "x"
+
+
+def test_a_sweep_job_whose_folder_another_run_holds_is_not_run_and_its_verdicts_are_left(tmp_path, monkeypatch):
+    from surgformer import sweep
+
+    job = tmp_path / "multirun" / "s" / "cv.fold=B"
+    job.mkdir(parents=True)
+    (job / ".lock").write_text(str(os.getppid()))  # another sweep's live job holds it
+    (job / "failed.json").write_text('{"error": "theirs"}')
+    cfg = compose_cfg(*ONE, output_dir=job)
+    assert math.isnan(sweep._run_sweep_job(cfg, job))
+    assert (job / "failed.json").read_text() == '{"error": "theirs"}' and not (job / "skipped.json").exists()
+
+
+def test_a_full_disk_in_a_plain_run_is_one_line_that_says_what_is_kept(tmp_path, monkeypatch, capsys):
+    from types import SimpleNamespace
+
+    from hydra.types import RunMode
+
+    from surgformer import sweep
+
+    def full(cfg, console=True):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "checkpoints" / "last.ckpt.tmp"))
+
+    monkeypatch.setattr(sweep, "train", full)
+    monkeypatch.setattr(sweep.HydraConfig, "get", staticmethod(lambda: SimpleNamespace(mode=RunMode.RUN)))
+    with pytest.raises(SystemExit) as e:
+        sweep.run_job(compose_cfg(*ONE, output_dir=tmp_path))
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and len(err.strip().splitlines()) == 1
+    assert "no space left on device" in err and "the last complete checkpoint is kept" in err
+    assert "ckpt_path=last" in err
