@@ -35,6 +35,8 @@ paths:
   output_dir: ${hydra:runtime.output_dir}
 
 hydra:
+  output_subdir: .hydra-pending  # Hydra's record of the job; renamed .hydra once the run is accepted (a refused
+                                 # run leaves the folder's .hydra as it was)
   run:
     dir: outputs/${task.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

@@ -8,6 +8,7 @@ import logging
 import math
 import os
 import random
+import shutil
 import sys
 import time
 import warnings
@@ -194,6 +195,22 @@ def run_folder(out: Path, resuming: bool):
         lock.unlink(missing_ok=True)
 
 
+PENDING = ".hydra-pending"  # hydra.output_subdir: where Hydra writes its record until the run is accepted
+
+
+def accept_hydra(out: Path) -> None:
+    """Hydra's record of this job (config, overrides) becomes the folder's .hydra: the run was accepted."""
+    pending = out / PENDING
+    if pending.is_dir():
+        shutil.rmtree(out / ".hydra", ignore_errors=True)
+        os.replace(pending, out / ".hydra")
+
+
+def discard_hydra(out: Path) -> None:
+    """A refused run's Hydra record goes: the folder's own .hydra stays as it was."""
+    shutil.rmtree(out / PENDING, ignore_errors=True)
+
+
 def _pid_in(lock: Path) -> int | None:
     try:
         return int(lock.read_text().strip() or "x")
@@ -244,7 +261,8 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     if found is not None:
         with torch.random.fork_rng():  # the module built to compare with leaves the run's initialisation as it was
             resume = _resume_path(found, configured_module(cfg, seed), identity)
-    if is_rank_zero():
+    if is_rank_zero():  # every check that can refuse the run has passed: now its records are written
+        accept_hydra(out)
         OmegaConf.save(cfg, out / "config.yaml", resolve=True)
     module, dm = build(cfg, seed)
     module.data_identity = identity  # kept in every checkpoint: what a resume must read again

@@ -23,7 +23,7 @@ from surgformer.config import reuse_key, user_error
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
 from surgformer.report.collect import wanted_jobs
-from surgformer.run import FolderInUse, Interrupted, train
+from surgformer.run import FolderInUse, Interrupted, accept_hydra, discard_hydra, train
 
 log = logging.getLogger("surgformer")
 EXIT_USAGE = 2
@@ -38,32 +38,42 @@ def run_job(cfg: DictConfig) -> float:
     global started
     started = True
     hc = HydraConfig.get()
+    out = Path(cfg.paths.output_dir)
     if hc.mode != RunMode.MULTIRUN:
         try:
-            return train(cfg)
-        except Interrupted as e:
-            print(f"surgformer: {e}", file=sys.stderr)
-            raise
-        except OSError as e:
-            if e.errno != errno.ENOSPC:
-                raise
-            print(f"error: no space left on device ({e.filename or 'a checkpoint or record'}): the last complete "
-                  f"checkpoint is kept in {Path(cfg.paths.output_dir) / 'checkpoints'}; free space, then resume with "
-                  f"the same overrides plus hydra.run.dir={cfg.paths.output_dir} ckpt_path=last", file=sys.stderr)
-            raise SystemExit(1) from None
-        except Exception as e:
-            if (err := user_error(e)) is None:
-                raise
-            print(f"error: {err}", file=sys.stderr)
-            raise SystemExit(EXIT_USAGE) from None
+            return _plain_run(cfg)
+        finally:
+            discard_hydra(out)  # left only by a refused run (an accepted one renamed it .hydra)
     _ddp_ranks_run_this_job()
-    out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     label = _name_lines(out.parent, hc)
     try:
         return _run_sweep_job(cfg, out)
     finally:
+        discard_hydra(out)
         _progress(out.parent, label, hc)
+
+
+def _plain_run(cfg: DictConfig) -> float:
+    """A run outside a multirun: a configuration or data error is one line and exit 2, a full disk one line and
+    exit 1 (what is kept said), SIGTERM exit 143."""
+    try:
+        return train(cfg)
+    except Interrupted as e:
+        print(f"surgformer: {e}", file=sys.stderr)
+        raise
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        print(f"error: no space left on device ({e.filename or 'a checkpoint or record'}): the last complete "
+              f"checkpoint is kept in {Path(cfg.paths.output_dir) / 'checkpoints'}; free space, then resume with "
+              f"the same overrides plus hydra.run.dir={cfg.paths.output_dir} ckpt_path=last", file=sys.stderr)
+        raise SystemExit(1) from None
+    except Exception as e:
+        if (err := user_error(e)) is None:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE) from None
 
 
 def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
@@ -73,6 +83,7 @@ def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
         if done.parent.resolve() != out.resolve():  # never overwrite the record that is reused
             atomic_write_text(out / "metrics.json", json.dumps({**record, "reused_from": str(done.parent)}, indent=2))
         log.info("already done in %s: not trained again", done.parent)
+        accept_hydra(out)
         return record["metrics"][cfg.optimized_metric]
     env = dict(os.environ)
     try:
@@ -81,16 +92,19 @@ def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
         log.error("not run: %s", e)
         return float("nan")
     except Interrupted as e:
+        accept_hydra(out)
         (out / "failed.json").write_text(json.dumps({"error": str(e), "interrupted": True}, indent=2))
         print(f"surgformer: {e}", file=sys.stderr)
         raise
     except Exception as e:  # noqa: BLE001 - one job's crash must not end the sweep
         if isinstance(err := user_error(e), ConfigError):  # e.g. a grid point whose head count does not divide
             # its width; a data error stays a failure (the data, not the grid point, needs fixing)
+            accept_hydra(out)  # the report labels the skipped job by its overrides
             (out / "failed.json").unlink(missing_ok=True)  # this attempt's verdict replaces an earlier one's
             (out / "skipped.json").write_text(json.dumps({"reason": f"invalid configuration: {err}"}, indent=2))
             log.error("skipped, invalid configuration: %s", err)
             return float("nan")
+        accept_hydra(out)
         (out / "skipped.json").unlink(missing_ok=True)
         (out / "failed.json").write_text(json.dumps({"error": f"{type(e).__name__}: {e}",
                                                      "traceback": traceback.format_exc()}, indent=2))

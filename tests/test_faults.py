@@ -325,3 +325,33 @@ def test_a_binary_transcription_is_summarised():
     labels, issues = parse_transcription("t.txt", text, 50)
     (issue,) = issues
     assert "lines unreadable" in issue.message and "first at line 1" in issue.message and not labels.any()
+
+
+@pytest.mark.slow
+def test_a_refused_run_leaves_every_file_of_its_folder_as_it_was(tmp_path):
+    """Refused at each check (a finished run, a resume of another configuration, a folder in use): every file
+    of the run folder, Hydra's .hydra/ and config.yaml included, is byte-identical afterwards."""
+    import os
+
+    from tests.conftest import TINY
+
+    run = tmp_path / "run"
+    args = ["train.py", *TINY, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
+            "trainer.limit_train_batches=2", "trainer.limit_test_batches=1", "trainer.enable_progress_bar=false",
+            f"hydra.run.dir={run}"]
+    assert run_python(args).returncode == 0 and (run / ".hydra" / "overrides.yaml").is_file()
+
+    def files():
+        return {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+
+    def refused(extra, why):
+        before = files()
+        r = run_python([*args, *extra])
+        assert r.returncode == 2 and why in r.stderr, r.stderr[-500:]
+        assert files() == before
+
+    refused([], "holds a finished run")
+    (run / "metrics.json").unlink()  # as if stopped: its checkpoint kept
+    refused(["data.arm=psm", "ckpt_path=last"], "arm: 'mtm' there, 'psm' here")
+    (run / ".lock").write_text(str(os.getpid()))  # this live process holds it
+    refused(["ckpt_path=last"], "in use by a live run")

@@ -91,7 +91,7 @@ class GesturePrediction(GestureTask):
     def resolve(self, options):
         head = self.HEAD if options.head == "auto" else options.head
         if head != "duration" and options.next_weight:  # a classifier head has no next-gesture output to learn
-            log.info("task.options.next_weight left off: it trains the duration head")
+            log.debug("task.options.next_weight left off: it trains the duration head")
             options = dataclasses.replace(options, next_weight=0.0)
         return dataclasses.replace(options, head=head)  # what was built, not what was asked
 
