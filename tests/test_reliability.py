@@ -452,3 +452,42 @@ def test_a_full_disk_in_a_plain_run_is_one_line_that_says_what_is_kept(tmp_path,
     assert e.value.code == 1 and len(err.strip().splitlines()) == 1
     assert "no space left on device" in err and "the last complete checkpoint is kept" in err
     assert "ckpt_path=last" in err
+
+
+def test_implausible_readings_are_repaired_like_nan_rows_naming_file_line_and_column(task_copy, tmp_path):
+    """A finite 1e30 in metres would ruin its feature's normalisation: it is a bad row, named and repaired."""
+    import numpy as np
+
+    root, task, names = task_copy
+    path = _kin(root, task, names[0])
+    lines = path.read_text().splitlines()
+    row = lines[9].split()
+    row[0] = "1e30"
+    lines[9] = " ".join(row)
+    path.write_text("\n".join(lines) + "\n")
+    data = load_task(root, task, use_cache=False)
+    issue = next(i for i in data.issues if i.path == str(path))
+    assert issue.line == 10 and issue.action == "repaired" and "implausible value 1e+30 in column 1" in issue.message
+    trial = next(t for t in data.trials if t.name == names[0])
+    assert np.abs(trial.kinematics[:, 0]).max() < 10  # interpolated from its neighbours
+
+
+def test_a_table_row_with_a_zero_quaternion_or_an_implausible_value_is_dropped_and_named(tmp_path):
+    import numpy as np
+
+    from surgformer.data.table import parse_table
+    from surgformer.data.table_map import TableSpec
+    from surgformer.data.write import default_columns
+
+    cols = default_columns()
+    spec = TableSpec.from_config({"columns": {"psm_left": cols["psm_left"]}})
+    head = ["time", *[c for cs in cols["psm_left"].values() for c in ([cs] if isinstance(cs, str) else cs)]]
+    good = ["0.1", "0.2", "0.3", "0", "0", "0", "1", "0", "0", "0", "0", "0", "0", "0.5"]
+    rows = [[f"{i / 30:.4f}", *good] for i in range(40)]
+    rows[5][4:8] = ["0", "0", "0", "0"]  # a quaternion of zero norm
+    rows[9][1] = "1e30"  # a position no tool reaches
+    body = "\n".join(",".join(r) for r in [head, *rows]) + "\n"
+    kin, issues, _ = parse_table("rec.csv", body.encode(), spec, max_bad_fraction=0.1)
+    said = {i.line: i.message for i in issues}
+    assert "quaternion of zero norm" in said[7] and "implausible pos value 1e+30" in said[11]
+    assert np.abs(kin[:, 38 + 3:38 + 12].reshape(-1, 3, 3) - np.eye(3)).max() < 1e-5  # the dropped rows: not read

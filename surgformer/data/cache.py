@@ -14,7 +14,7 @@ import numpy as np
 from surgformer.data.schema import Issue
 from surgformer.files import atomic_write_text
 
-CACHE_VERSION = "v2"
+CACHE_VERSION = "v3"  # bump when a parser's output changes: older entries are not read
 def default_cache_dir() -> Path:
     env = os.environ.get("SURGFORMER_CACHE")
     if env:

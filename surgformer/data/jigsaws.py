@@ -21,7 +21,17 @@ from pathlib import Path
 import numpy as np
 
 from surgformer.data.cache import CACHE_VERSION, cached_parse, default_cache_dir
-from surgformer.data.schema import FLOAT32_MAX, N_CLASSES, N_COLS, DataError, Issue, TaskData, Trial
+from surgformer.data.schema import (
+    FIELDS,
+    FLOAT32_MAX,
+    N_CLASSES,
+    N_COLS,
+    DataError,
+    Issue,
+    TaskData,
+    Trial,
+    plausible_limits,
+)
 
 _NAME = re.compile(r"^(?P<task>.+)_(?P<user>[A-Z])(?P<trial>\d{3})\.txt$")
 
@@ -29,9 +39,9 @@ _NAME = re.compile(r"^(?P<task>.+)_(?P<user>[A-Z])(?P<trial>\d{3})\.txt$")
 # ---------------------------------------------------------------- kinematics
 
 def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> tuple[np.ndarray, list[Issue]]:
-    """Parse a 76-column kinematics file. Bad rows (wrong column count, non-numeric, NaN/inf) are filled by
-    linear interpolation along time so frame numbers stay aligned with the transcription; more than
-    `max_bad_fraction` bad rows, or an empty file, raises DataError."""
+    """Parse a 76-column kinematics file. Bad rows (wrong column count, non-numeric, NaN/inf, a value beyond
+    PLAUSIBLE) are filled by linear interpolation along time so frame numbers stay aligned with the
+    transcription; more than `max_bad_fraction` bad rows, or an empty file, raises DataError."""
     lines = data.split(b"\n")
     while lines and not lines[-1].strip():
         lines.pop()  # trailing blank lines are not rows
@@ -44,10 +54,18 @@ def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> 
         arr, issues = _parse_slow(path, lines)
     with np.errstate(invalid="ignore"):
         huge = np.isfinite(arr) & (np.abs(arr) > FLOAT32_MAX)  # finite here, but inf once stored as float32
-    bad = ~np.isfinite(arr).all(axis=1) | huge.any(axis=1)
+        far = np.isfinite(arr) & ~huge & (np.abs(arr) > plausible_limits()[: arr.shape[1]])  # e.g. 1e30 in metres
+    bad = ~np.isfinite(arr).all(axis=1) | huge.any(axis=1) | far.any(axis=1)
     for start, end in _runs(np.flatnonzero(bad)):
         if not any(i.line is not None and start + 1 <= i.line <= end + 1 for i in issues):
-            what = "value beyond float32's range (|x| > 3.4e38)" if huge[start].any() else "non-finite value (NaN/inf)"
+            if huge[start].any():
+                what = "value beyond float32's range (|x| > 3.4e38)"
+            elif far[start].any():
+                c = int(np.flatnonzero(far[start])[0])
+                what = (f"implausible value {arr[start, c]:.3g} in column {c + 1} (a {_field(c)} reading beyond "
+                        f"±{plausible_limits()[c]:g})")
+            else:
+                what = "non-finite value (NaN/inf)"
             issues.append(Issue(path, start + 1, _rows(start, end) + what, "repaired"))
     if bad.all():  # whatever max_bad_fraction allows: nothing to interpolate from
         first = issues[0]
@@ -65,6 +83,12 @@ def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> 
         issues = [Issue(i.path, i.line, i.message + "; filled by interpolation from neighbouring rows", i.action)
                   for i in issues]
     return arr.astype(np.float32), issues
+
+
+def _field(c: int) -> str:
+    names = {"pos": "position (m)", "rot": "rotation matrix", "vel": "linear velocity (m/s)",
+             "angvel": "angular velocity (rad/s)", "grip": "gripper angle (rad)"}
+    return next(names[f] for f, cols in FIELDS.items() if c % 19 in cols)
 
 
 def _parse_fast(body: bytes, n_rows: int) -> np.ndarray | None:

@@ -21,6 +21,9 @@ POSITION_COLS = {"mtm": [0, 1, 2, 19, 20, 21], "psm": [38, 39, 40, 57, 58, 59]}
 M_TO_MM = 1000.0  # positions are stored in metres; every position the project shows or predicts is in mm
 # the 19 columns of one manipulator (0-based within it), by what they hold
 FIELDS = {"pos": range(0, 3), "rot": range(3, 12), "vel": range(12, 15), "angvel": range(15, 18), "grip": range(18, 19)}
+# the largest magnitude a reading of each field can physically have (positions in metres, rotation matrix entries,
+# m/s, rad/s, gripper rad): a value beyond is a corrupted reading, repaired or refused like NaN
+PLAUSIBLE = {"pos": 10.0, "rot": 1.5, "vel": 100.0, "angvel": 1000.0, "grip": 100.0}
 # data.features: which columns the models read. group: the 38 of data.arm's two manipulators (the paper);
 # dipietro: their tooltip positions, linear velocities and gripper angles (14; DiPietro et al. 2016);
 # both: all 76 (MTM and PSM)
@@ -134,3 +137,12 @@ class TaskData:
                 lines.append(f"{action} ({len(issues)}):")
                 lines += [f"  {i}" for i in issues]
         return "\n".join(lines)
+
+
+def plausible_limits() -> np.ndarray:
+    """[76] the largest plausible magnitude of each column (PLAUSIBLE, by field, for the four manipulators)."""
+    out = np.zeros(N_COLS)
+    for m in range(4):
+        for f, cols in FIELDS.items():
+            out[[19 * m + c for c in cols]] = PLAUSIBLE[f]
+    return out

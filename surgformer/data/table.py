@@ -26,7 +26,7 @@ import numpy as np
 from surgformer.data.cache import CACHE_VERSION, cached_parse, default_cache_dir
 from surgformer.data.jigsaws import parse_transcription
 from surgformer.data.rotations import angular_velocity, quat_to_matrix
-from surgformer.data.schema import N_COLS, DataError, Issue, TaskData, Trial, feature_columns
+from surgformer.data.schema import N_COLS, PLAUSIBLE, DataError, Issue, TaskData, Trial, feature_columns
 from surgformer.data.table_map import MANIPULATORS, UNITS, TableSpec
 
 HZ = 30
@@ -108,6 +108,9 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
     for i in np.flatnonzero(bad)[:20]:
         col = names[int(np.flatnonzero(~np.isfinite(arr[i]))[0])]
         issues.append(Issue(path, lines[i], f"column {col!r}: not a finite number; {where} dropped", "repaired"))
+    for i, what in implausible_rows(arr, names, spec, bad):  # readings no sensor gives: dropped like NaN rows
+        bad[i] = True
+        issues.append(Issue(path, lines[i], f"{what}; {where} dropped", "repaired"))
     t = arr[:, 0] * UNITS[spec.time_unit]
     keep = ~bad
     last = -math.inf
@@ -151,6 +154,29 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
         kin[:, base + 18] = take["grip"][:, 0] if "grip" in take else 0.0
     user = next(iter(users), None)
     return kin.astype(np.float32), issues, {"t0": float(t[0]), "user": user}
+
+
+def implausible_rows(arr: np.ndarray, names: list[str], spec: TableSpec, bad: np.ndarray) -> list[tuple[int, str]]:
+    """(row, what) for the finite rows holding a value beyond PLAUSIBLE for its field, or a quaternion of
+    (near) zero norm, which no rotation has."""
+    col = {n: j for j, n in enumerate(names)}
+    out = {}
+    for fields in spec.columns.values():
+        for f, cs in (fields or {}).items():
+            cs = [cs] if isinstance(cs, str) else cs
+            idx = [col[c] for c in cs if c in col]
+            if not idx:
+                continue
+            v = arr[:, idx]
+            with np.errstate(invalid="ignore"):
+                far = (np.abs(v) > PLAUSIBLE.get(f, 1.5)).any(1) & ~bad
+            for i in np.flatnonzero(far):
+                out.setdefault(int(i), f"column {cs[int(np.argmax(np.abs(v[i])))]!r}: implausible {f} value "
+                                       f"{np.abs(v[i]).max():.3g} (beyond ±{PLAUSIBLE.get(f, 1.5):g})")
+            if f == "quat":
+                for i in np.flatnonzero((np.linalg.norm(v, axis=1) < 1e-6) & ~bad):
+                    out.setdefault(int(i), f"columns {', '.join(map(repr, cs))}: a quaternion of zero norm")
+    return sorted(out.items())
 
 
 def _rotations(grid, t, arr, col, fields) -> np.ndarray:
