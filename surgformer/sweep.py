@@ -22,8 +22,9 @@ from omegaconf import DictConfig, OmegaConf
 from surgformer.config import reuse_key, user_error
 from surgformer.errors import ConfigError
 from surgformer.files import atomic_write_text
+from surgformer.folders import FolderInUse, accept_hydra, discard_hydra
 from surgformer.report.collect import wanted_jobs
-from surgformer.run import FolderInUse, Interrupted, accept_hydra, discard_hydra, train
+from surgformer.run import Interrupted, train
 
 log = logging.getLogger("surgformer")
 EXIT_USAGE = 2

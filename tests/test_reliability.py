@@ -104,7 +104,9 @@ def test_a_finished_or_live_run_folder_is_refused(tmp_path):
 def test_a_stale_lock_is_taken_over(tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     (tmp_path / ".lock").write_text(dead.stdout.strip())  # a run that died without cleaning up
-    with training.run_folder(tmp_path, False):
+    from surgformer.folders import run_folder
+
+    with run_folder(tmp_path, False):
         assert (tmp_path / ".lock").read_text() == str(os.getpid())
     assert not (tmp_path / ".lock").exists()
 

@@ -207,10 +207,10 @@ def test_replay_summarises_a_file_of_the_wrong_layout_and_refuses_what_it_cannot
     wrong = tmp_path / "wrong.txt"  # every row short of columns: a file of another layout
     wrong.write_text("\n".join(" ".join(r.split()[:40]) for r in src.read_text().splitlines()[:200]) + "\n")
     capsys.readouterr()
-    assert run_cli(stream.main, ["--ckpt", str(ckpts["gesture_recog"]), "--replay", str(wrong), "--quiet"]) == 1
-    err = capsys.readouterr().err
+    assert run_cli(stream.main, ["--ckpt", str(ckpts["gesture_recog"]), "--replay", str(wrong), "--quiet"]) == 2
+    err = capsys.readouterr().err  # no usable frame: a data error
     assert len(err.splitlines()) <= 8, err  # five lines, a count, the verdict
-    assert "... and 195 more bad frames skipped" in err
+    assert "... and 195 more bad frames skipped" in err and "no usable frame (200 rows, 200 bad)" in err
     recog, pred = str(ckpts["gesture_recog"]), str(ckpts["gesture_pred"])
     assert run_cli(stream.main, ["--ckpt", recog, "--replay", str(src), "--recognizer", recog]) == 2
     binary = tmp_path / "t.txt"

@@ -16,7 +16,7 @@ from tests.conftest import CONF, REPO, TINY, compose_cfg, run_python
 PKG = REPO / "surgformer"
 # lower layers first: a module may import its own layer and the layers before it, never one after it
 LAYERS = [("errors", "files"), ("data", "metrics", "segmental", "plots", "paper", "forecasts"), ("models",), ("tasks",),
-          ("regimes",), ("config", "checkpoints", "export", "callbacks"),
+          ("regimes",), ("config", "checkpoints", "export", "callbacks", "folders"),
           ("run", "evaluate", "stream", "cascade", "baselines", "report", "bench", "annotate"), ("sweep",)]
 
 

@@ -225,9 +225,9 @@ def _load_kinematics_cached(path: Path, cache: Path | None, max_bad_fraction: fl
 
 def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike | None = None,
               use_cache: bool = True, max_bad_fraction: float = 0.05) -> TaskData:
-    """Every trial of `task` under `root` (the JIGSAWS layout), each defect an Issue naming file and line. Kept
-    whole: one pass over the folder in the order a reader checks it (files, pairs, meta, official split), each
-    step adding to the same issue list."""
+    """Every trial of `task` under `root` (the JIGSAWS layout), each defect an Issue naming file and line.
+    Kept whole: one pass over the folder in the order a reader checks it (files, pairs, meta, official split),
+    each step adding to the same issue list."""
     root = Path(root).expanduser()
     tdir = root / task
     kin_dir, tr_dir = tdir / "kinematics" / "AllGestures", tdir / "transcriptions"
