@@ -88,6 +88,15 @@ def task_copy(tmp_path, synthetic_root):
     return tmp_path, task, names
 
 
+def set_value(path: Path, row: int, col: int, token: str) -> None:
+    """Write `token` into a whitespace-separated kinematics file at 0-based row `row`, column `col`."""
+    lines = path.read_text().splitlines()
+    values = lines[row].split()
+    values[col] = token
+    lines[row] = " ".join(values)
+    path.write_text("\n".join(lines) + "\n")
+
+
 def compose_cfg(*overrides: str, output_dir: Path | None = None):
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose("train", overrides=list(overrides), return_hydra_config=False)

@@ -16,7 +16,7 @@ import surgformer.run as training
 from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.data.jigsaws import load_task, parse_transcription
 from surgformer.errors import ConfigError
-from tests.conftest import REPO, TINY, compose_cfg, run_python
+from tests.conftest import REPO, TINY, compose_cfg, run_python, set_value
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
 ONE = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
@@ -73,18 +73,14 @@ def test_a_value_beyond_float32_is_a_bad_row_and_a_bad_frame(task_copy):
 
     root, task, names = task_copy
     path = _kin(root, task, names[1])
-    lines = path.read_text().splitlines()
-    row = lines[12].split()
-    row[3] = "1e39"
-    lines[12] = " ".join(row)
-    path.write_text("\n".join(lines) + "\n")
+    set_value(path, 12, 3, "1e39")
     data = load_task(root, task, use_cache=False)
     (issue,) = [i for i in data.issues if i.path.endswith(f"{names[1]}.txt")]
     assert issue.line == 13 and "beyond float32's range" in issue.message and issue.action == "repaired"
     trial = next(t for t in data.trials if t.name == names[1])
     assert np.isfinite(trial.kinematics).all()
     with pytest.raises(FrameError, match="float32 range in column 4"):
-        check_frame([float(v) for v in row])
+        check_frame([float(v) for v in path.read_text().splitlines()[12].split()])
 
 
 @pytest.mark.slow

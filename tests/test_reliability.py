@@ -21,7 +21,7 @@ from surgformer.data.jigsaws import load_task
 from surgformer.data.schema import DataError
 from surgformer.errors import ConfigError
 from surgformer.sweep import find_done
-from tests.conftest import CONF, TINY, compose_cfg, run_python
+from tests.conftest import CONF, TINY, compose_cfg, run_python, set_value
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
 ONE = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
@@ -462,11 +462,7 @@ def test_implausible_readings_are_repaired_like_nan_rows_naming_file_line_and_co
 
     root, task, names = task_copy
     path = _kin(root, task, names[0])
-    lines = path.read_text().splitlines()
-    row = lines[9].split()
-    row[0] = "1e30"
-    lines[9] = " ".join(row)
-    path.write_text("\n".join(lines) + "\n")
+    set_value(path, 9, 0, "1e30")
     data = load_task(root, task, use_cache=False)
     issue = next(i for i in data.issues if i.path == str(path))
     assert issue.line == 10 and issue.action == "repaired" and "implausible value 1e+30 in column 1" in issue.message
