@@ -258,10 +258,11 @@ def code_version() -> str:
     return f"{__version__}+{h.hexdigest()[:12]}"
 
 
-def reuse_key(cfg: DictConfig) -> dict[str, str]:
+def reuse_key(cfg: DictConfig, fingerprint: str | None = None) -> dict[str, str]:
     """What a re-run sweep compares before reusing an earlier job's result: the resolved config, the data it
-    reads and the code that trains it (all three in metrics.json)."""
-    return {"config_hash": config_hash(cfg), "data_fingerprint": data_fingerprint(cfg.data),
+    reads and the code that trains it (all three in metrics.json); `fingerprint`: the data's, where the caller
+    has hashed it already (it reads every byte of the data)."""
+    return {"config_hash": config_hash(cfg), "data_fingerprint": fingerprint or data_fingerprint(cfg.data),
             "code_version": code_version()}
 
 

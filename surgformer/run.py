@@ -252,7 +252,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         "seed": seed, "metrics": metrics,
         "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,
         "tested_checkpoint": "best" if use_best else "last", "wall_time_s": round(time.time() - t0, 2),
-        **reuse_key(cfg), "model": cfg.model.get("name", "transformer"),
+        **reuse_key(cfg, module.data_identity["fingerprint"]), "model": cfg.model.get("name", "transformer"),
         "regime": module.REGIME, "n_params": sum(p.numel() for p in module.parameters()),
         "headline": module.headline(), "direction": cfg.task.direction,
         "monitor": cfg.task.monitor, "validation": val, "data_issues": data_issues,

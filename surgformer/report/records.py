@@ -25,7 +25,6 @@ from surgformer.files import atomic_write_text
 FIELDS = ("title", "data", "command", "machine", "date", "commit", "columns", "rows")
 MARK = re.compile(r"<!-- record: (?P<name>[\w-]+)(?P<opts>[^>]*?) -->\n.*?<!-- /record -->", re.S)
 OPTIONS = re.compile(r"<!-- options: (?P<task>\w+) -->\n.*?<!-- /options -->", re.S)  # a task's options table
-DOCS = ("README.md",)  # and every docs/*.md
 
 
 def load(folder: str | Path) -> dict[str, dict]:
@@ -117,7 +116,7 @@ def update(folder: str | Path, root: str | Path = ".", check: bool = False) -> l
             raise ValueError(f"{doc}: the marker names no record results/{name}.json")
         return f"<!-- record: {name}{opts} -->\n{block(name, records[name], opts)}\n<!-- /record -->"
 
-    for doc in [root / DOCS[0], *sorted((root / "docs").glob("*.md"))]:
+    for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
         if not doc.is_file():
             continue
         text = doc.read_text()
