@@ -10,7 +10,6 @@ with and without cached keys/values.
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import platform
 import tempfile
@@ -19,9 +18,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import lightning as L
-import numpy as np
 import torch
 
+from surgformer.bench_streaming import bench_ensemble_training, bench_streaming, streaming_tables
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.data.jigsaws import load_task
 from surgformer.data.synthetic import ensure_synthetic
@@ -133,75 +132,6 @@ def peak_mm_flops(n: int = 2048) -> float:
     return 2 * n**3 / t
 
 
-def _online_modules(cache: str) -> dict:
-    """The whole-trial online models at their config defaults (conf/model/*.yaml), as 10 Hz recognisers; MS-TCN
-    also as ensembles of 3 (a recogniser's and traj_pred's default) and as a 5-mode trajectory model that streams
-    its covering paths."""
-    import yaml
-
-    out = {}
-    for name in ("mstcn", "long_transformer", "trial_lstm"):
-        cfg = yaml.safe_load((REPO / "conf" / "model" / f"{name}.yaml").read_text())
-        torch.manual_seed(0)
-        out[f"gesture_recog, {name} (online, 10 Hz)"] = make_module("gesture_recog", model=cfg, hz=10, arm="psm").eval()
-        if name == "mstcn":  # an ensemble's work per frame: its members', still bounded
-            out["gesture_recog, mstcn x3 ensemble (online, 10 Hz)"] = make_module(
-                "gesture_recog", model=cfg, hz=10, arm="psm", ensemble=3).eval()
-            out["traj_pred, mstcn x3 ensemble (the default, 10 Hz)"] = make_module(
-                "traj_pred", model=cfg, hz=10, arm="psm", ensemble=3, relative=True, damped=True).eval()
-            # 5 modes: the covering paths (hypotheses=cover, Lloyd's algorithm in numpy) are work done each frame
-            out["traj_pred, mstcn, 5 modes, hypotheses=cover (10 Hz)"] = make_module(
-                "traj_pred", model=cfg, hz=10, arm="psm", relative=True, damped=True, modes=5,
-                hypotheses="cover").eval()
-    return out
-
-
-def bench_streaming(cache: str, frames: int = 900) -> dict:
-    """Per-frame latency of Streamer.step at batch 1 on one thread, on the longest synthetic trial (frames that
-    give an output; a 10 Hz model gives one every third frame): each task's window model (paper settings) and the
-    whole-trial online recognisers (their work per frame is bounded: it does not grow with the trial)."""
-    from surgformer.stream import Streamer
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    trial = max(load_task(ensure_synthetic(cache), "Suturing", cache_dir=cache).trials,
-                key=lambda t: len(t.kinematics))  # the longest: the most frames to take percentiles over
-    modules = {task: _module_and_data(task, cache)[0] for task in TASKS} | _online_modules(cache)
-    out = {}
-    try:
-        for label, module in modules.items():
-            s = Streamer(module)
-
-            def inputs(i, s=s):  # frame i's true gesture and (trajectory) the next second's gestures
-                fut = trial.labels[i + 3: i + 3 + 3 * s.spec.pred: 3]
-                return {"gesture": int(trial.labels[i]), "future": fut if len(fut) == s.spec.pred else None}
-
-            for i, frame in enumerate(trial.kinematics[:60]):  # warm-up: TorchScript optimises on early calls
-                s.step(frame, **inputs(i))
-            s.reset()
-            s.frames = 0
-            lat = []
-            gc.collect()
-            gc.disable()  # as a real-time loop would: no cyclic-GC pause inside a frame (refcounting still frees)
-            n = module.stream_frames(len(trial.kinematics), frames)
-            for i, frame in enumerate(trial.kinematics[:n]):
-                kw = inputs(i)
-                t = time.perf_counter()
-                r = s.step(frame, **kw)
-                if r is not None:
-                    lat.append((time.perf_counter() - t) * 1000)
-            gc.enable()
-            lat = np.array(lat)
-            half = len(lat) // 2  # the trial's second half against its first: flat if the work is bounded
-            out[label] = {"outputs": len(lat), "p50_ms": round(float(np.percentile(lat, 50)), 3),
-                          "p99_ms": round(float(np.percentile(lat, 99)), 3),
-                          "p50_late_over_early": round(float(np.median(lat[half:]) / np.median(lat[:half])), 2)}
-    finally:
-        gc.enable()
-        torch.set_num_threads(threads)
-    return out
-
-
 def bench_decoding(cache: str, windows: int = 1280, batch_sizes=(64, 256)) -> list[dict]:
     """Greedy autoregressive decoding of the same test windows with cached keys/values and with every prefix
     recomputed, at the training batch size and at a larger evaluation batch (the cache saves O(T^2) compute,
@@ -254,6 +184,16 @@ def bench_sweep(cache: str, epochs: int) -> dict:
                          "train_wall_s": round(sum(train_wall) / max(len(train_wall), 1), 1)}}
 
 
+def machine() -> str:
+    return (f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch "
+            f"{torch.__version__}, python {platform.python_version()}")
+
+
+def window_modules(cache: str) -> dict:
+    """Each task's window model at the paper's settings (what the streaming table's first rows stream)."""
+    return {task: _module_and_data(task, cache)[0] for task in TASKS}
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m surgformer.bench", description=__doc__)
     p.add_argument("--out", default=str(REPO / "bench"))
@@ -266,11 +206,12 @@ def main(argv=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     if a.only == "streaming":
         with tempfile.TemporaryDirectory() as cache:
-            part = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "streaming":
-                    bench_streaming(cache)}
+            part = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "machine": machine(),
+                    "streaming": bench_streaming(cache, window_modules(cache)),
+                    "ensemble_training": bench_ensemble_training(cache)}
         (out / "streaming.json").write_text(json.dumps(part, indent=2))
-        (out / "streaming.md").write_text("\n".join([f"streaming, {part['date']}", "",
-                                                      *streaming_table(part["streaming"]), ""]))
+        (out / "streaming.md").write_text("\n".join([f"# streaming ({part['date']}; {part['machine']})", "",
+                                                      *streaming_tables(part), ""]))
         print((out / "streaming.md").read_text())
         return
     with tempfile.TemporaryDirectory() as cache:
@@ -281,25 +222,18 @@ def main(argv=None) -> None:
         ensure_synthetic(cache)
         training = [bench_training(t, cache, a.batches) for t in TASKS]
         decoding = bench_decoding(cache)
-        streaming = bench_streaming(cache)
+        streaming = bench_streaming(cache, window_modules(cache))
+        ensembles = bench_ensemble_training(cache)
         peak = peak_mm_flops()
         sweep = bench_sweep(cache, a.sweep_epochs) if a.sweep_epochs else None
-    results = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-               "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
-                          f"torch {torch.__version__}, python {platform.python_version()}",
+    results = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "machine": machine(),
                "data": data, "training": training, "recognition_decoding": decoding, "streaming": streaming,
-               "peak_mm_GFLOP_per_s": round(peak / 1e9, 1)}
+               "ensemble_training": ensembles, "peak_mm_GFLOP_per_s": round(peak / 1e9, 1)}
     if sweep:
         results["sweep"] = sweep
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(render(results))
     print(render(results))
-
-
-def streaming_table(streaming: dict) -> list[str]:
-    return ["| model | outputs | p50 ms | p99 ms | late / early |", "|---|---|---|---|---|"] + [
-        f"| {t} | {v['outputs']} | {v['p50_ms']} | {v['p99_ms']} | {v.get('p50_late_over_early', '')} |"
-        for t, v in streaming.items()]
 
 
 def render(r: dict) -> str:
@@ -319,10 +253,7 @@ def render(r: dict) -> str:
               f"{t['lightning_over_plain']} | {t['train_GFLOP_per_s']} | {t['train_GFLOP_per_s'] / peak:.1%} |"
               for t in r["training"]]
     lines += ["", f"Machine limit: a 2048x2048 float32 torch.mm runs at {peak} GFLOP/s in the same run.", "",
-              "Streaming, batch 1, one thread (Streamer.step per frame that gives an output; 30 Hz frame period "
-              "33 ms; target p99 < 2 ms for recognition); the last column is the median latency of the trial's "
-              "second half over its first (about 1: the work per frame does not grow with the trial):", "",
-              *streaming_table(r["streaming"])]
+              *streaming_tables(r)]
     lines += ["", "Recognition inference, greedy autoregressive decoding of T_obs steps, cached keys/values versus "
               "recomputing every prefix (target >= 3x, identical labels):", "",
               "| T_obs | batch | windows | cached windows/s | recompute windows/s | speedup | identical labels |",

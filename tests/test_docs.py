@@ -48,7 +48,7 @@ def test_docs_and_configs_speak_of_the_project_not_of_its_history():
     files = [*DOCS, *REPO.glob("conf/**/*.yaml")]
     for path in files:
         text = path.read_text()
-        for pattern in (r"[Ss]ession", r"\b[Ii]ssue \d+", r"\bruns/"):
+        for pattern in (r"\b[Ss]ession", r"\b[Ii]ssue \d+", r"\bruns/"):
             assert not re.search(pattern, text), f"{path.relative_to(REPO)}: {pattern}"
 
 

@@ -1,5 +1,6 @@
-"""Ensembles (`ensemble=K`): K identical members equal one model, members train alone, the ensemble averages
-posteriors / forecasts, streams as it scores offline, and a run records every member's scores."""
+"""Ensembles (`ensemble=K`): one stacked network that equals its K members run separately (outputs and gradients),
+K identical members equal one model, the ensemble averages posteriors / forecasts, streams as it scores offline,
+loads the checkpoints of ensembles kept side by side, and a run records every member's scores."""
 
 import json
 
@@ -41,8 +42,8 @@ def test_k_identical_members_equal_one_member(task):
     torch.manual_seed(0)
     one = make_module(task, model=MSTCN, hz=10, arm="psm", **TASKS[task]).eval()
     three = make_module(task, model=MSTCN, hz=10, arm="psm", ensemble=3, **TASKS[task]).eval()
-    for member in three.net.members:
-        member.load_state_dict(one.net.state_dict())
+    for i in range(3):
+        three.net.load_member(i, one.net.state_dict())
     b = _batch(one)
     torch.testing.assert_close(_outputs(three, b), _outputs(one, b), atol=1e-5, rtol=1e-5)
 
@@ -86,26 +87,63 @@ def test_an_ensemble_of_mixtures_is_one_mixture_of_all_their_modes():
     torch.testing.assert_close(m.point_path(paths, logw), mean, atol=1e-5, rtol=1e-5)
     # K identical members: the same mixture density as one of them (its modes M times, at 1/M the weight)
     one = make_module("traj_pred", model=MSTCN, hz=10, arm="psm", **opts).eval()
-    for member in m.net.members:
-        member.load_state_dict(one.net.state_dict())
+    for i in range(2):
+        m.net.load_member(i, one.net.state_dict())
     with torch.no_grad():
         torch.testing.assert_close(m.loss(b), one.loss(b), atol=1e-4, rtol=1e-5)
         torch.testing.assert_close(m.trial_paths(b)[-1], one.trial_paths(b)[-1], atol=1e-5, rtol=1e-5)
 
 
-def test_each_member_learns_from_its_own_outputs_only():
-    torch.manual_seed(0)
-    m = make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=2)
+@pytest.mark.parametrize("task, lookahead", [(t, 0.0) for t in TASKS] + [("gesture_recog", 0.3)])
+def test_the_stacked_ensemble_equals_its_members_run_separately(task, lookahead):
+    """One network of K members (grouped convolutions): given K single models' weights, its outputs are theirs
+    and one training pass gives the sum of their losses and each member exactly its own model's gradients."""
+    torch.manual_seed(3)
+    model = dict(MSTCN, lookahead_s=lookahead)
+    singles = [make_module(task, model=model, hz=10, arm="psm", **TASKS[task]) for _ in range(3)]
+    m = make_module(task, model=model, hz=10, arm="psm", ensemble=3, **TASKS[task])
+    assert m.net.stack is not None and m.net.members is None  # one network, not three modules
+    for i, one in enumerate(singles):
+        m.net.load_member(i, one.net.state_dict())
+        for name, v in one.named_parameters():  # the task's own parameters (e.g. the hold prior) are shared
+            if not name.startswith("net."):
+                v.data.copy_(dict(m.named_parameters())[name])
     b = _batch(m)
-    losses = []
-    for i in range(2):
+    m.eval()
+    for i, one in enumerate(singles):
         with m.net.member(i):
-            losses.append(m.loss(b))
-    m.zero_grad()
-    losses[0].backward()
-    grads = [[p.grad for p in member.parameters()] for member in m.net.members]
-    assert all(g is not None and g.abs().sum() > 0 for g in grads[0][:2])
-    assert all(g is None for g in grads[1])  # member 0's loss moves member 0 alone
+            torch.testing.assert_close(_outputs(m, b), _outputs(one.eval(), b), atol=1e-5, rtol=1e-5)
+    m.train()
+    for one in singles:
+        one.train()
+    torch.manual_seed(0)
+    with m.net.each():
+        from surgformer.tasks.base import repeat_batch
+        loss = m.loss(repeat_batch(b, 3)) * 3
+    loss.backward()
+    separate = [one.loss(b) for one in singles]
+    for s in separate:
+        s.backward()
+    torch.testing.assert_close(loss, sum(separate), atol=1e-4, rtol=1e-5)
+    for i, one in enumerate(singles):
+        for name, p in one.net.named_parameters():
+            stacked = dict(m.net.stack.named_parameters())[name].grad.chunk(3)[i]
+            torch.testing.assert_close(stacked, p.grad, atol=1e-5, rtol=1e-4)
+
+
+def test_an_ensemble_checkpoint_of_separate_members_loads_into_the_stacked_network():
+    """Ensembles were K modules side by side (net.members.<k>.<key>): such a state dict loads, converted."""
+    torch.manual_seed(4)
+    singles = [make_module("gesture_recog", model=MSTCN, hz=10, arm="psm").eval() for _ in range(2)]
+    m = make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=2).eval()
+    old = {k: v for k, v in m.state_dict().items() if not k.startswith("net.")}
+    for i, one in enumerate(singles):
+        old |= {f"net.members.{i}.{k}": v for k, v in one.net.state_dict().items()}
+    m.load_state_dict(old)
+    b = _batch(m)
+    for i, one in enumerate(singles):
+        with m.net.member(i):
+            torch.testing.assert_close(_outputs(m, b), _outputs(one, b), atol=1e-6, rtol=1e-6)
 
 
 def test_ensembles_refuse_what_they_cannot_average():

@@ -28,7 +28,7 @@ MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
 def _model(name, causal, d_in=7, d_out=5):
     torch.manual_seed(0)
     return build_trial_model({"name": name, "causal": causal, **MODELS[name]}, d_in, d_out, hz=10,
-                             refine=lambda y: y.softmax(-1)).eval()
+                             refine="softmax").eval()
 
 
 @pytest.mark.parametrize("name", list(MODELS))

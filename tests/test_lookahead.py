@@ -18,7 +18,7 @@ MODELS = {"mstcn": {"stages": 2, "layers": 4, "width": 16, "dropout": 0.0},
 def _net(name, lookahead_s, seed=0):
     torch.manual_seed(seed)
     cfg = {"name": name, "causal": True, "lookahead_s": lookahead_s, **MODELS[name]}
-    return build_trial_model(cfg, 7, 5, hz=10, refine=lambda y: y.softmax(-1)).eval()
+    return build_trial_model(cfg, 7, 5, hz=10, refine="softmax").eval()
 
 
 @pytest.mark.parametrize("name", list(MODELS))

@@ -5,7 +5,8 @@ commit, and each row's figures, per fold where kept), rendered into the docs' ta
     python -m surgformer.report --tables results --check  # exit 1 where a doc differs from its records
     python -m surgformer.report SWEEP --record results/NAME.json --row ID --label "..."   # a sweep as a row
 
-`<!-- options: TASK -->` ... `<!-- /options -->` is filled with the task's options (its dataclass) the same way.
+`<!-- options: TASK -->` ... `<!-- /options -->` is filled with the task's options (its dataclass) the same way,
+`<!-- bench: streaming -->` ... `<!-- /bench -->` with the streaming benchmark's line (bench/streaming.json).
 A doc marks where a table goes with `<!-- record: NAME -->` ... `<!-- /record -->`; `<!-- record: NAME
 rows=a,b columns=test/acc,test/trial/edit -->` (on one line or more) shows only those rows and columns, one
 number per cell (README's small tables)."""
@@ -18,12 +19,14 @@ import math
 import platform
 import re
 import subprocess
+import textwrap
 from pathlib import Path
 
 from surgformer.files import atomic_write_text
 
 FIELDS = ("title", "data", "command", "machine", "date", "commit", "columns", "rows")
 MARK = re.compile(r"<!-- record: (?P<name>[\w-]+)(?P<opts>[^>]*?) -->\n.*?<!-- /record -->", re.S)
+BENCH = re.compile(r"<!-- bench: streaming -->\n.*?<!-- /bench -->", re.S)  # README's line from bench/streaming.json
 OPTIONS = re.compile(r"<!-- options: (?P<task>\w+) -->\n.*?<!-- /options -->", re.S)  # a task's options table
 
 
@@ -122,11 +125,23 @@ def update(folder: str | Path, root: str | Path = ".", check: bool = False) -> l
         text = doc.read_text()
         new = MARK.sub(lambda m, doc=doc: fill(m, doc), text)
         new = OPTIONS.sub(options_table, new)
+        new = BENCH.sub(lambda m: bench_line(root, m.group(0)), new)
         if new != text:
             changed.append(doc)
             if not check:
                 atomic_write_text(doc, new)
     return changed
+
+
+def bench_line(root: Path, text: str) -> str:
+    """README's streaming line from bench/streaming.json (`make bench`); as it stands where there is none."""
+    from surgformer.bench_streaming import summary_line
+
+    path = root / "bench" / "streaming.json"
+    if not path.is_file():
+        return text
+    rec = json.loads(path.read_text())
+    return f"<!-- bench: streaming -->\n{textwrap.fill(summary_line(rec), 110)}\n<!-- /bench -->"
 
 
 def options_table(m) -> str:

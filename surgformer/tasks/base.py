@@ -157,15 +157,22 @@ class TaskModule(L.LightningModule):
 
     def normalise_frame(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A raw 76-column frame -> (normalised model features, normalised tooltip positions)."""
-        if not hasattr(self, "_frame_cols"):  # built once: this runs on every streamed frame
-            self._frame_cols = (torch.tensor(self.columns), torch.tensor(POSITION_COLS[self.hparams.arm]))
+        exporting = torch.compiler.is_exporting()  # a graph export's tensors must not be kept
+        if exporting or not hasattr(self, "_frame_cols"):  # built once: this runs on every streamed frame
             n_task = self.n_feat - len(self.columns)  # a pooled model's task indicator: this is its target task
-            self._task_code = torch.eye(n_task)[0] if n_task else None
-        k = frame[..., self._frame_cols[0]]  # [..., 76]: a frame or a trial
-        if self._task_code is not None:
-            k = torch.cat([k, self._task_code.expand(*k.shape[:-1], -1)], -1)
+            cols = (torch.tensor(self.columns), torch.tensor(POSITION_COLS[self.hparams.arm]),
+                    torch.eye(n_task)[0] if n_task else None)
+            if exporting:
+                return self._normalised(frame, *cols)
+            self._frame_cols = cols
+        return self._normalised(frame, *self._frame_cols)
+
+    def _normalised(self, frame, feature_cols, position_cols, task_code):
+        k = frame[..., feature_cols]  # [..., 76]: a frame or a trial
+        if task_code is not None:
+            k = torch.cat([k, task_code.expand(*k.shape[:-1], -1)], -1)
         k = (k - self.feat_mean) / self.feat_std
-        p = (frame[..., self._frame_cols[1]] * M_TO_MM - self.pos_mean) / self.pos_std
+        p = (frame[..., position_cols] * M_TO_MM - self.pos_mean) / self.pos_std
         return k, p
 
     def onehot(self, g: torch.Tensor) -> torch.Tensor:
@@ -180,15 +187,16 @@ class TaskModule(L.LightningModule):
             return batch
         return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
+    def train_loss(self, batch) -> torch.Tensor:
+        """The loss a training step minimises; an ensemble's is the sum of its members' (one pass: member k reads
+        copy k of the batch and learns from its own outputs only)."""
+        if not isinstance(self.net, Ensemble):
+            return self.loss(batch)
+        with self.net.each():
+            return self.loss(repeat_batch(batch, len(self.net))) * len(self.net)
+
     def training_step(self, batch, batch_idx):
-        if isinstance(self.net, Ensemble):  # each member learns from its own outputs, as if trained alone
-            losses = []
-            for i in range(len(self.net)):
-                with self.net.member(i):
-                    losses.append(self.loss(batch))
-            loss = torch.stack(losses).sum()
-        else:
-            loss = self.loss(batch)
+        loss = self.train_loss(batch)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"training loss became {float(loss)} at step {self.global_step} (epoch "
                                      f"{self.current_epoch}): check the data for extreme values, or lower the "
@@ -230,6 +238,12 @@ class TaskModule(L.LightningModule):
     def on_load_checkpoint(self, checkpoint):
         if "rng_torch" in checkpoint:
             torch.set_rng_state(checkpoint["rng_torch"])
+
+
+def repeat_batch(batch: dict, k: int) -> dict:
+    """A trial batch K times over (rows block by block); every loss is a mean over rows, so its value on this
+    batch is the mean of the K members' losses."""
+    return {key: v.repeat(k, *[1] * (v.dim() - 1)) if torch.is_tensor(v) else v * k for key, v in batch.items()}
 
 
 def ce_sum(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

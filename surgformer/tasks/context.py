@@ -6,6 +6,16 @@ from __future__ import annotations
 import torch
 
 
+def prefix_max(x: torch.Tensor) -> torch.Tensor:
+    """Running maximum along dim 1 of [B,T] integers; for graph export (ONNX has no cummax) by doubling shifts,
+    exact up to 2**24 samples."""
+    if not (torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting()):
+        return x.cummax(1).values
+    for i in (2**j for j in range(24)):
+        x = torch.maximum(x, torch.cat([torch.zeros_like(x[:, :1]).expand(-1, i), x], 1)[:, : x.shape[1]])
+    return x
+
+
 def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: int) -> torch.Tensor:
     """What makes durations learnable, from the labels up to each frame only: [B,T] -> [B,T,2C+2] = onehot of
     the current gesture, onehot of the gesture before it (zeros before the second segment), seconds the current
@@ -14,7 +24,7 @@ def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: in
     t = torch.arange(T, device=g.device).expand(B, T)
     change = torch.ones_like(g, dtype=torch.bool)
     change[:, 1:] = g[:, 1:] != g[:, :-1]
-    seg_start = torch.where(change, t, torch.zeros_like(t)).cummax(1).values
+    seg_start = prefix_max(torch.where(change, t, torch.zeros_like(t)))
     has_prev = seg_start > 0
     prev = g.gather(1, (seg_start - 1).clamp(min=0))
     eye = torch.eye(n_classes, device=g.device)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import torch
 
 from surgformer import plots
 from surgformer.files import atomic_write_text
@@ -58,8 +57,3 @@ class GestureTask(TaskModule):
             figures[f"test/{self.NAME}_{name}"] = plots.gesture_timeline(shown, tr["hz"], f"{name}: {what}")
         atomic_write_text(out / "trials.json", json.dumps({n: tr["metrics"] for n, tr in trials.items()}, indent=2))
         return metrics, figures
-
-
-def class_probabilities(y: torch.Tensor) -> torch.Tensor:
-    """MS-TCN's refinement input: the previous stage's class probabilities."""
-    return y.softmax(-1)

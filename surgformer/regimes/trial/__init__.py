@@ -23,7 +23,7 @@ class TrialRegime:
     """Mixed in before a task: the whole-trial model, its data, optimiser, kept outputs and streaming."""
 
     REGIME = "trial"
-    REFINE = None  # what an MS-TCN refinement stage reads of the previous stage's output (None: the output)
+    REFINE = None  # what an MS-TCN refinement stage reads of the previous output: None (it), "softmax"
 
     def trial_dims(self) -> tuple[int, int]:
         """Input and output width per frame."""

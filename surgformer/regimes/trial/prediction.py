@@ -188,7 +188,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     def export_forward(self, k, g, mask):
         """(k [B,T,F], g [B,T], mask [B,T]) -> log-probabilities [B,T,T_pred,16] of the frames each row's
         forecast covers."""
-        batch = {"k": k, "mask": mask, "start": torch.zeros(len(k), dtype=torch.long)}
+        batch = {"k": k, "mask": mask, "start": torch.zeros_like(k[:, 0, 0], dtype=torch.long)}
         return self.trial_logprobs(batch, g)[-1]
 
     def stream_frame_input(self, state, k, p, gesture=None, future=None):

@@ -12,7 +12,7 @@ from surgformer import segmental
 from surgformer.errors import ConfigError
 from surgformer.models.ensemble import mean_posterior
 from surgformer.regimes.trial import TrialRegime
-from surgformer.tasks.gestures import class_probabilities, hold, window_accuracy
+from surgformer.tasks.gestures import hold, window_accuracy
 from surgformer.tasks.recognition import GestureRecognition
 
 
@@ -21,7 +21,7 @@ class TrialRecognition(TrialRegime, GestureRecognition):
     MS-TCN's truncated smoothing loss (task.options.smoothing). Outputs are held to 30 Hz and scored on the
     window models' windows."""
 
-    REFINE = staticmethod(class_probabilities)
+    REFINE = "softmax"  # an MS-TCN refinement stage reads the previous stage's class probabilities
 
     def trial_dims(self):
         return self.n_feat, self.n_classes
@@ -120,6 +120,11 @@ class TrialRecognition(TrialRegime, GestureRecognition):
 
     def stream_frame_input(self, state, k, p, gesture=None, future=None):
         return k[None]
+
+    def step_outputs(self, y):
+        """An exported streaming step's outputs (surgformer.export --step): logits and posterior, unfiltered."""
+        y = self.restrict(y)
+        return y, y.softmax(-1)
 
     def stream_output(self, y, state):
         y = self.restrict(y)
