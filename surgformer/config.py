@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from surgformer.data.cache import default_cache_dir
 from surgformer.data.datamodule import input_width, load_data, pool_list
@@ -59,10 +59,26 @@ def check_root(data) -> None:
 CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.features": ("group", "dipietro", "both"),
            "data.source": ("synthetic", "jigsaws", "table"), "cv.name": ("louo", "loso", "holdout", "all"),
            "data.pool_mode": ("joint", "finetune")}
-RANGES = {"data.max_bad_fraction": (0.0, 1.0), "model.dropout": (0.0, 0.999), "optim.lr": (1e-12, None),
-          "optim.lr_factor": (1e-12, None), "optim.weight_decay": (0.0, None), "optim.warmup": (1, None),
-          "cv.train_frac": (1e-9, 0.999), "data.finetune_frac": (0.0, 1.0), "ensemble": (1, None),
-          "seed": (0, 2**32 - 1), "cv.val_frac": (0.0, 0.999), "data.t_obs": (1e-9, None), "data.t_pred": (1e-9, None)}
+POSITIVE, COUNT, TINY = (1, None), (0, None), 1e-12  # a whole number >= 1; >= 0; the least positive real
+# every numeric key of every config group: (lowest, highest or None) allowed; NaN and inf are refused for all, a
+# list's elements are each in range (tests/test_reliability.py enumerates the composed configs against this)
+RANGES = {"seed": (0, 2**32 - 1), "ensemble": POSITIVE, "task.d_enc": POSITIVE, "task.d_dec": POSITIVE,
+          "data.max_bad_fraction": (0.0, 1.0), "data.finetune_frac": (0.0, 1.0), "data.t_obs": (TINY, None),
+          "data.t_pred": (TINY, None), "data.hz": (1, 30), "data.batch_size": POSITIVE, "data.num_workers": COUNT,
+          "data.trials_per_batch": POSITIVE, "data.crop_s": (TINY, None), "data.augment.rotate_deg": (0.0, 180.0),
+          "data.augment.scale": (0.0, 0.999), "data.augment.time_warp": (0.0, 0.999),
+          "data.synthetic.max_seconds": (TINY, None), "data.synthetic.seed": (0, 2**32 - 1),
+          "data.synthetic.trials_per_user": POSITIVE, "data.table.max_gap_s": (0.0, None),
+          "cv.train_frac": (1e-9, 0.999), "cv.val_frac": (0.0, 0.999),
+          "optim.lr": (TINY, None), "optim.lr_factor": (TINY, None), "optim.weight_decay": (0.0, None),
+          "optim.warmup": POSITIVE, "optim.eps": (1e-30, None), "optim.betas": (0.0, 0.999999),
+          "trainer.max_epochs": POSITIVE, "trainer.log_every_n_steps": POSITIVE,
+          "trainer.num_sanity_val_steps": (-1, None), "trainer.limit_train_batches": (0, None),
+          "trainer.limit_val_batches": (0, None), "trainer.limit_test_batches": (0, None),
+          **{f"model.{k}": POSITIVE for k in ("N", "channels", "d_ff", "d_model", "h_dec", "h_enc", "heads",
+                                              "hidden", "kernel", "layers", "levels", "stages", "width")},
+          "model.dropout": (0.0, 0.999), "model.lookahead_s": (0.0, None), "model.window_s": (TINY, None)}
+LISTS = ("optim.betas",)  # the ranged keys that take a list of numbers (each element ranged)
 
 
 # keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;
@@ -99,6 +115,24 @@ def documented_default(cfg: DictConfig, key: str):
     for part in key.split("."):
         node = node[part]
     return node
+
+
+def check_ranges(cfg: DictConfig) -> None:
+    """Every ranged key (RANGES) a number in its range (each element of a list key), finite: else a ConfigError."""
+    for key, (lo, hi) in RANGES.items():
+        value = OmegaConf.select(cfg, key)
+        if isinstance(value, (list, ListConfig)) != (key in LISTS) and value is not None:
+            raise ConfigError(f"{key} must be " + ("a list of numbers" if key in LISTS else "a number") +
+                              f", got {value!r}")
+        for v in value if key in LISTS else [value]:
+            if v is None or (isinstance(v, str) and "${" in v):
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"{key} must be a number, got {value!r}")
+            if not math.isfinite(v) or v < lo or (hi is not None and v > hi):
+                top = "inf" if hi is None else hi if isinstance(hi, int) else f"{hi:g}"
+                raise ConfigError(f"{key} must be in [{lo:g}, {top}]" + (" (each)" if v is not value else "") +
+                                  f", got {value!r}")
 
 
 def check_types(cfg: DictConfig) -> None:
@@ -139,12 +173,7 @@ def check_types(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if value is not None and value not in choices:
             raise ConfigError(f"{key} must be one of {', '.join(choices)}, got {value!r}")
-    for key, (lo, hi) in RANGES.items():
-        value = OmegaConf.select(cfg, key)
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and (
-                value < lo or (hi is not None and value > hi)):
-            top = "inf" if hi is None else hi if isinstance(hi, int) else f"{hi:g}"
-            raise ConfigError(f"{key} must be in [{lo:g}, {top}], got {value!r}")
+    check_ranges(cfg)
 
     ref = _reference(cfg)
     try:

@@ -5,6 +5,7 @@ import errno
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -16,12 +17,12 @@ from hypothesis import strategies as st
 
 import surgformer.run as training
 from surgformer.checkpoints import AtomicCheckpointIO, check_checkpoint_file
-from surgformer.config import check_types, reuse_key, run_cli
+from surgformer.config import FREE, check_types, reuse_key, run_cli
 from surgformer.data.jigsaws import load_task
 from surgformer.data.schema import DataError
 from surgformer.errors import ConfigError
 from surgformer.sweep import find_done
-from tests.conftest import CONF, TINY, compose_cfg, run_python, set_value
+from tests.conftest import CONF, REPO, TINY, compose_cfg, run_python, set_value
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
 ONE = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
@@ -401,6 +402,25 @@ def test_one_recording_under_two_names_is_noted_and_never_on_both_sides_of_a_spl
     assert split(names[2][-4]).trial_split.test  # D: both copies train, nothing leaks into the test user
 
 
+def test_a_near_identical_copy_is_one_recording_and_another_trial_of_its_length_is_not(task_copy):
+    """Re-saved with 5 digits and a little noise, a recording is still the same one; another recording cut to the
+    same number of frames is not."""
+    import numpy as np
+
+    root, task, names = task_copy
+    kin = root / task / "kinematics/AllGestures"
+    x = np.loadtxt(kin / f"{names[0]}.txt")
+    noisy = x + np.random.default_rng(0).normal(0, 1e-5, x.shape) * (x.std(0) + 1e-9)
+    np.savetxt(kin / f"{names[0][:-4]}C006.txt", noisy, fmt="%.5e")
+    other = np.loadtxt(kin / f"{names[1]}.txt")
+    np.savetxt(kin / f"{names[0][:-4]}C007.txt", np.resize(other, x.shape), fmt="%.9e")  # same length, not a copy
+    for name in ("C006", "C007"):
+        shutil.copy(root / task / "transcriptions" / f"{names[0]}.txt",
+                    root / task / "transcriptions" / f"{names[0][:-4]}{name}.txt")
+    data = load_task(root, task, use_cache=False)
+    assert data.copies() == [[names[0], f"{names[0][:-4]}C006"]]
+
+
 @pytest.mark.slow
 def test_a_run_with_no_logger_trains_and_records(tmp_path):
     training.train(compose_cfg(*ONE, "logger=none", output_dir=tmp_path))
@@ -489,3 +509,105 @@ def test_a_table_row_with_a_zero_quaternion_or_an_implausible_value_is_dropped_a
     said = {i.line: i.message for i in issues}
     assert "quaternion of zero norm" in said[7] and "implausible pos value 1e+30" in said[11]
     assert np.abs(kin[:, 38 + 3:38 + 12].reshape(-1, 3, 3) - np.eye(3)).max() < 1e-5  # the dropped rows: not read
+
+
+def _numeric_keys() -> dict[str, tuple[object, object]]:
+    """Every numeric key of every composed config (each model, data source, cv and task), with a config that has
+    it and its default; keys whose default is null but take a number are named in RANGES."""
+    from omegaconf import OmegaConf
+
+    conf = REPO / "conf"
+    groups = [[f"model={p.stem}"] for p in sorted((conf / "model").glob("*.yaml"))]
+    groups += [[f"data={p.stem}", "data.root=/nowhere"] for p in sorted((conf / "data").glob("*.yaml"))]
+    groups += [[f"cv={p.stem}"] for p in sorted((conf / "cv").glob("*.yaml"))]
+    groups += [[f"task={t}"] for t in ("gesture_recog", "gesture_pred", "traj_pred")]
+    found = {}
+
+    def walk(node, cfg, prefix=""):
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                walk(v, cfg, key + ".")
+            elif (isinstance(v, (int, float)) and not isinstance(v, bool)) or (
+                    isinstance(v, list) and v and all(isinstance(x, float) for x in v)):
+                found.setdefault(key, (cfg, v))
+
+    for overrides in groups:
+        cfg = compose_cfg(*overrides)
+        c = OmegaConf.to_container(cfg)
+        for skip in ("hydra", "paths", "callbacks", "logger"):
+            c.pop(skip, None)
+        c["task"].pop("options")  # the task's dataclass ranges them (tests/test_options.py)
+        walk(c, cfg)
+    return found
+
+
+NUMERIC = _numeric_keys()
+
+
+def test_every_numeric_key_has_a_range():
+    """A numeric key added to conf/ without a range in config.RANGES (or the free-form list) fails here."""
+    from surgformer.config import RANGES
+
+    assert {"model.width", "data.augment.scale", "optim.betas", "trainer.max_epochs", "cv.val_frac"} <= set(NUMERIC)
+    unranged = sorted(k for k in NUMERIC if k not in RANGES and k not in FREE)
+    assert not unranged, f"numeric keys with no range in surgformer/config.py RANGES: {unranged}"
+
+
+@pytest.mark.parametrize("key", sorted(k for k in NUMERIC if k not in FREE))
+def test_every_numeric_key_refuses_nan_inf_out_of_range_strings_and_lists_naming_it(key):
+    from omegaconf import OmegaConf
+
+    from surgformer.config import RANGES
+
+    base, default = NUMERIC[key]
+    lo, hi = RANGES[key]
+    for value in (math.nan, math.inf, -math.inf, -1, 0, "abc", [1], lo - 1, (hi or 0) + 1, 2**40):
+        inside = isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= (hi or math.inf)
+        if isinstance(default, list):  # a list key: each element in range, anything else refused
+            value = [value] * len(default)
+        cfg = base.copy()
+        OmegaConf.update(cfg, key, value, force_add=True)
+        if inside:
+            continue  # in range: whether the model or Lightning takes it is theirs to say (other tests)
+        with pytest.raises(ConfigError, match=re.escape(key)):
+            check_types(cfg)
+
+
+def test_a_reading_far_outside_the_training_users_range_is_a_repaired_bad_row_and_many_refuse_the_recording(
+        task_copy):
+    """Finite and within a sensor's plausible magnitude, but 50 times beyond anything the training users recorded:
+    named with its recording, line and column and interpolated; a recording mostly like that is refused."""
+    from surgformer.data.datamodule import TrialDataModule
+    from surgformer.data.windows import WindowSpec
+
+    root, task, names = task_copy
+    test = names[0]  # fold B's test user
+    path = _kin(root, task, test)
+    rows = path.read_text().splitlines()
+    cols = rows[100].split()
+    column = 38 + 12  # psm_left_vx (m/s): well within the 100 m/s plausible limit
+    cols[column] = "20.0"
+    rows[100] = " ".join(cols)
+    path.write_text("\n".join(rows) + "\n")
+
+    def setup():
+        dm = TrialDataModule(WindowSpec(0, 10, 10), root=str(root), task=task, source="jigsaws", hz=10, arm="psm",
+                             cv={"name": "louo", "fold": test[-4], "val_frac": 0.0}, use_cache=False)
+        dm.setup()
+        return dm
+
+    dm = setup()
+    said = [i for i in dm.data.issues if "training users' range" in i.message]
+    assert len(said) == 1 and said[0].path == test and said[0].line == 101 and f"column {column + 1}" in said[0].message
+    trial = dm.data.trials[[t.name for t in dm.data.trials].index(test)]
+    assert abs(trial.kinematics[100, column]) < 1.0  # interpolated from its neighbours
+    # the test user's recording in other units throughout (x1000): the training users' range says so, by name
+    import numpy as np
+
+    x = np.loadtxt(path)
+    x[:, 38:76] *= 1000.0
+    x[:, [38 + 3 + k for k in range(9)] + [57 + 3 + k for k in range(9)]] /= 1000.0  # rotations stay rotations
+    np.savetxt(path, np.clip(x, -9.0, 9.0), fmt="%.6e")  # under the plausible limits: only the range can tell
+    with pytest.raises(DataError, match=f"{test}: .* rows are far outside the training users' range"):
+        setup()

@@ -341,3 +341,21 @@ def test_a_damaged_expectation_is_rebuilt_from_multirun_yaml_or_named_never_empt
     assert json.loads((sweep / "expected_jobs.json").read_text()) == [{"cv.fold": f} for f in "BCD"]
     (sweep / "expected_jobs.json").write_text('{"not": "a list"}')
     assert len(collect(sweep)) == 3
+
+
+def test_a_damaged_job_record_of_its_overrides_is_named_not_read_as_the_defaults(tmp_path):
+    """Read as "no overrides", a damaged .hydra/overrides.yaml would label its fold with the default configuration."""
+    import pytest
+
+    sweep = tmp_path / "s"
+    for fold in "BC":
+        done = sweep / f"cv.fold={fold}"
+        (done / ".hydra").mkdir(parents=True)
+        (done / ".hydra" / "overrides.yaml").write_text(f"- cv.fold={fold}\n- model.N=2\n")
+        (done / "metrics.json").write_text(json.dumps({"task": "gesture_pred", "fold": fold,
+                                                       "metrics": {"test/acc": .5}}))
+    assert {j.config for j in collect(sweep)} == {"model.N=2"}
+    for damage in (b"- cv.fold=C\n- [model.N=2\n", b"not: a list\n", b"\x00\xff\xfe"):
+        (sweep / "cv.fold=C" / ".hydra" / "overrides.yaml").write_bytes(damage)
+        with pytest.raises(ValueError, match=r"cv.fold=C/.hydra/overrides.yaml: damaged"):
+            collect(sweep)

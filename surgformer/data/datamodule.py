@@ -11,6 +11,7 @@ from torch.utils.data import DataLoader
 
 from surgformer.data.cache import default_cache_dir
 from surgformer.data.jigsaws import load_task
+from surgformer.data.outliers import repair_far
 from surgformer.data.schema import DataError, TaskData, feature_columns, feature_width
 from surgformer.data.synthetic import ensure_synthetic
 from surgformer.data.table import check_mapped, load_table
@@ -109,16 +110,28 @@ class WindowDataModule(L.LightningDataModule):
             self.data.issues = self.data.issues + d.issues
         tasks = [self.data, *self.pooled.values()]
         self.task_of = np.concatenate([np.full(len(d.trials), j) for j, d in enumerate(tasks)]).astype(int)  # per trial
-        self.seqs = Sequences.from_trials([t for d in tasks for t in d.trials], self.arm, self.hz, self.features)
-        if self.n_task_cols:  # the task indicator: which task each frame is from (the target's is column 0)
-            frames = np.repeat(self.task_of, np.diff(self.seqs.offsets))
-            self.seqs.feats = np.concatenate([self.seqs.feats, np.eye(self.n_task_cols, dtype=np.float32)[frames]], 1)
+        trials = [t for d in tasks for t in d.trials]
+        self.seqs = self.sequences(trials)
         self.trial_split, self.split = self.make_split()
+        if self.trial_split is not None:  # readings no training trial comes near: bad rows, as the reader's NaN rows
+            t = self.trial_split
+            columns = [c for c, _, _ in feature_columns(self.arm, self.features)]
+            far = repair_far(trials, [*t.train, *t.val, *t.pool], columns, self.load_kw["max_bad_fraction"])
+            if far:
+                self.data.issues = self.data.issues + far
+                self.seqs = self.sequences(trials)  # the same lengths: the split's windows stand
         for part in ("train", "test") if self.has_test else ("train",):
             if len(getattr(self.split, part)) == 0:
                 raise DataError(f"{self.split.description}: no {part} window of {self.spec.span} samples at "
                                 f"{self.hz} Hz (trials too short?)")
         self.make_sets()
+
+    def sequences(self, trials) -> Sequences:
+        seqs = Sequences.from_trials(trials, self.arm, self.hz, self.features)
+        if self.n_task_cols:  # the task indicator: which task each frame is from (the target's is column 0)
+            frames = np.repeat(self.task_of, np.diff(seqs.offsets))
+            seqs.feats = np.concatenate([seqs.feats, np.eye(self.n_task_cols, dtype=np.float32)[frames]], 1)
+        return seqs
 
     def refuse_copies_across(self, t: TrialSplit) -> None:
         """A recording under two names must not train the fold that tests it: DataError naming both."""
@@ -126,8 +139,8 @@ class WindowDataModule(L.LightningDataModule):
         for names in self.data.copies():
             parts = {side.get(n) for n in names} - {None}
             if "test" in parts and parts - {"test"}:
-                raise DataError(f"{' and '.join(names)} are one recording (identical kinematics) on both sides of "
-                                f"the split ({t.description}): remove the copy from the data folder")
+                raise DataError(f"{' and '.join(names)} are one recording (identical or near-identical kinematics) on "
+                                f"both sides of the split ({t.description}): remove the copy from the data folder")
 
     def make_split(self) -> tuple[TrialSplit | None, Split]:
         seqs, cv = self.seqs, self.cv

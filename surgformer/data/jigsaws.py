@@ -302,8 +302,8 @@ def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike |
                         f"problems found:\n" + "\n".join(f"  {i}" for i in issues))
     data = TaskData(root, task, trials, unlabelled, issues)
     for names in data.copies():  # the split refuses to put them on both sides (TrialDataModule, WindowDataModule)
-        data.issues.append(Issue(str(kin_dir), None, f"identical kinematics under {len(names)} names: "
-                                 f"{', '.join(names)}: one recording?", "note"))
+        data.issues.append(Issue(str(kin_dir), None, f"identical (or near-identical) kinematics under {len(names)} "
+                                 f"names: {', '.join(names)}: one recording?", "note"))
     _check_official_split(data)
     return data
 

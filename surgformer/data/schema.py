@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -106,12 +105,26 @@ class TaskData:
     def users(self) -> list[str]:
         return sorted({t.user for t in self.trials})
 
-    def copies(self) -> list[list[str]]:
-        """Groups of trials whose kinematics are identical (one recording under several names), by name."""
+    def copies(self, tolerance: float = 1e-3) -> list[list[str]]:
+        """Groups of trials that are one recording under several names, by name: identical kinematics, or the same
+        number of frames with every column within `tolerance` of its spread (RMS difference over the column's
+        standard deviation: a copy re-saved with fewer digits, a value edited, a little noise added)."""
         by = {}
-        for t in self.trials:
-            by.setdefault(hashlib.sha1(np.ascontiguousarray(t.kinematics).tobytes()).hexdigest(), []).append(t.name)
-        return [names for names in by.values() if len(names) > 1]
+        for i, t in enumerate(self.trials):
+            by.setdefault(len(t.kinematics), []).append(i)
+        groups = {i: {i} for i in range(len(self.trials))}
+        for same in (ix for ix in by.values() if len(ix) > 1):
+            for a, i in enumerate(same):
+                x = self.trials[i].kinematics
+                scale = x.std(0) + 1e-12
+                for j in same[a + 1:]:
+                    d = np.sqrt(np.mean((x - self.trials[j].kinematics) ** 2, 0)) / scale
+                    if np.all(d <= tolerance):
+                        merged = groups[i] | groups[j]
+                        for k in merged:
+                            groups[k] = merged
+        unique = {id(g): sorted(g) for g in groups.values() if len(g) > 1}
+        return [[self.trials[k].name for k in g] for g in sorted(unique.values())]
 
     def summary(self) -> str:
         per_user = Counter(t.user for t in self.trials)

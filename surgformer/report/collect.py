@@ -34,12 +34,22 @@ class Job:
 
 
 def overrides(job_dir: Path) -> dict[str, str]:
+    """A job's command-line overrides (Hydra's .hydra/overrides.yaml; none where the job has no record). A damaged
+    file is a ValueError naming it: read as "no overrides" it would label the fold with the default configuration."""
     path = job_dir / ".hydra" / "overrides.yaml"
+    if not path.is_file():
+        return {}
     try:
-        items = yaml.safe_load(path.read_text()) if path.is_file() else []
-    except (OSError, yaml.YAMLError):
-        items = []
-    return dict(item.lstrip("+~").split("=", 1) for item in items or [] if isinstance(item, str) and "=" in item)
+        items = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise ValueError(f"{path}: damaged ({type(e).__name__}): restore it, or remove the job folder to run the job "
+                         "again") from None
+    if items is None:
+        return {}
+    if not isinstance(items, list) or not all(isinstance(i, str) and "=" in i for i in items):
+        raise ValueError(f"{path}: damaged (expected a list of key=value overrides, as Hydra writes): restore it, or "
+                         "remove the job folder to run the job again")
+    return dict(item.lstrip("+~").split("=", 1) for item in items)
 
 
 def expected_jobs(config) -> list[dict[str, str]]:
