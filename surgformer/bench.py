@@ -20,7 +20,8 @@ from pathlib import Path
 import lightning as L
 import torch
 
-from surgformer.bench_streaming import bench_ensemble_training, bench_streaming, streaming_tables
+from surgformer.bench_streaming import REPO, bench_ensemble_training, bench_streaming, mm_flops, streaming_tables
+from surgformer.bench_streaming import timed as _timed
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.data.jigsaws import load_task
 from surgformer.data.synthetic import ensure_synthetic
@@ -28,17 +29,7 @@ from surgformer.data.windows import Sequences
 from surgformer.paper import paper_setting
 from surgformer.regimes import TASKS, make_module
 
-REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data" / "jigsaws"
-
-
-def _timed(fn, repeat: int = 1):
-    best, out = float("inf"), None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
 
 
 def bench_data(root: Path, task: str) -> dict:
@@ -125,13 +116,6 @@ def _train_step_flops(module, batch) -> int:
     return fc.get_total_flops()
 
 
-def peak_mm_flops(n: int = 2048) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    torch.mm(a, b)
-    t, _ = _timed(lambda: torch.mm(a, b), 5)
-    return 2 * n**3 / t
-
-
 def bench_decoding(cache: str, windows: int = 1280, batch_sizes=(64, 256)) -> list[dict]:
     """Greedy autoregressive decoding of the same test windows with cached keys/values and with every prefix
     recomputed, at the training batch size and at a larger evaluation batch (the cache saves O(T^2) compute,
@@ -194,13 +178,21 @@ def window_modules(cache: str) -> dict:
     return {task: _module_and_data(task, cache)[0] for task in TASKS}
 
 
+def write_streaming(out: Path, part: dict) -> None:
+    """bench/streaming.{json,md}: the streaming part of a run (README's streaming line is made from the json)."""
+    (out / "streaming.json").write_text(json.dumps(part, indent=2))
+    (out / "streaming.md").write_text("\n".join([f"# streaming ({part['date']}; {part['machine']})", "",
+                                                  *streaming_tables(part), ""]))
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m surgformer.bench", description=__doc__)
     p.add_argument("--out", default=str(REPO / "bench"))
     p.add_argument("--batches", type=int, default=200, help="training batches per timed epoch (0: a whole epoch)")
     p.add_argument("--sweep-epochs", type=int, default=2, help="epochs per job in the LOUO sweep timing (0: skip)")
     p.add_argument("--only", choices=("streaming",), help="measure this part alone (written to "
-                                                         "<out>/streaming.json and .md; results.* untouched)")
+                                                         "<out>/streaming.json and .md, which a whole run writes "
+                                                         "too; results.* untouched)")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -209,9 +201,7 @@ def main(argv=None) -> None:
             part = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "machine": machine(),
                     "streaming": bench_streaming(cache, window_modules(cache)),
                     "ensemble_training": bench_ensemble_training(cache)}
-        (out / "streaming.json").write_text(json.dumps(part, indent=2))
-        (out / "streaming.md").write_text("\n".join([f"# streaming ({part['date']}; {part['machine']})", "",
-                                                      *streaming_tables(part), ""]))
+        write_streaming(out, part)
         print((out / "streaming.md").read_text())
         return
     with tempfile.TemporaryDirectory() as cache:
@@ -224,13 +214,14 @@ def main(argv=None) -> None:
         decoding = bench_decoding(cache)
         streaming = bench_streaming(cache, window_modules(cache))
         ensembles = bench_ensemble_training(cache)
-        peak = peak_mm_flops()
+        peak = mm_flops(2048)
         sweep = bench_sweep(cache, a.sweep_epochs) if a.sweep_epochs else None
     results = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "machine": machine(),
                "data": data, "training": training, "recognition_decoding": decoding, "streaming": streaming,
                "ensemble_training": ensembles, "peak_mm_GFLOP_per_s": round(peak / 1e9, 1)}
     if sweep:
         results["sweep"] = sweep
+    write_streaming(out, {k: results[k] for k in ("date", "machine", "streaming", "ensemble_training")})
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(render(results))
     print(render(results))

@@ -25,23 +25,25 @@ from surgformer.regimes import make_module
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _timed(fn, repeat: int = 1):
-    best = float("inf")
+def timed(fn, repeat: int = 1):
+    """(the fastest of `repeat` calls' seconds, the last call's result); bench.py times with it too."""
+    best, out = float("inf"), None
     for _ in range(repeat):
         t = time.perf_counter()
-        fn()
+        out = fn()
         best = min(best, time.perf_counter() - t)
-    return best
+    return best, out
+
+
+def mm_flops(n: int, calls: int = 1) -> float:
+    """FLOP/s of an n x n float32 torch.mm at the current thread count (the fastest of 5 timings of `calls`)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    return calls * 2 * n**3 / timed(lambda: [torch.mm(a, b) for _ in range(calls)], 5)[0]
 
 
 def _default(name: str) -> dict:
     return yaml.safe_load((REPO / "conf" / "model" / f"{name}.yaml").read_text())
-
-
-def single_thread_matmul_flops(n: int = 256) -> float:
-    """FLOP/s of an n x n float32 torch.mm on one thread: the throughput a per-output floor is set against."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    return 20 * 2 * n**3 / _timed(lambda: [torch.mm(a, b) for _ in range(20)], 5)
 
 
 def macs_per_output(module) -> float:
@@ -149,7 +151,7 @@ def bench_streaming(cache: str, window_modules: dict, frames: int = 900) -> dict
     modules = window_modules | online_modules()
     out = {}
     try:
-        flops = single_thread_matmul_flops()
+        flops = mm_flops(256, calls=20)  # one thread: the throughput a per-output floor is set against
         for label, module in modules.items():
             s = Streamer(module)
 
@@ -196,7 +198,7 @@ def bench_ensemble_training(cache: str, k: int = 3, epochs: int = 2) -> dict:
                     module.train_loss(batch).backward()
                     opt.step()
 
-            out[members] = _timed(epoch, epochs)
+            out[members], _ = timed(epoch, epochs)
     finally:
         torch.set_num_threads(threads)
     return {"members": k, "one_model_epoch_s": round(out[1], 2), "ensemble_epoch_s": round(out[k], 2),

@@ -99,7 +99,7 @@ class StreamStep(nn.Module):
         k, _ = self.m.normalise_frame(frame)
         y, states = self.step(k, n, list(states))
         if self.k > 1:
-            y = self.m.net._join(y.view(1, self.k, -1).permute(1, 0, 2))
+            y = self.m.net.join_columns(y)
         return (*self.m.step_outputs(y), *states)
 
     def fresh(self) -> list[torch.Tensor]:

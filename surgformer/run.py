@@ -93,16 +93,17 @@ def configured_module(cfg: DictConfig, seed: int):
                        options=task_options(cfg))
 
 
-def data_identity(cfg: DictConfig) -> dict:
+def data_identity(cfg: DictConfig, fingerprint: str | None = None) -> dict:
     """What a run learns from, besides its settings: the data (where, which task, pooled tasks, its content
-    fingerprint) and the split (cross-validation, fold, validation share)."""
+    fingerprint: `fingerprint` where the caller has hashed it already) and the split (cross-validation, fold,
+    validation share)."""
     from surgformer.config import data_fingerprint
 
     d = cfg.data
     return {"task": d.task, "source": d.get("source", "synthetic"),
             "root": str(Path(d.root).expanduser().resolve()) if d.get("root") else None,
             "pool": OmegaConf.to_container(d.pool) if OmegaConf.is_config(d.get("pool")) else d.get("pool"),
-            "fingerprint": data_fingerprint(d), "cv": cfg.cv.name, "fold": str(cfg.cv.get("fold")),
+            "fingerprint": fingerprint or data_fingerprint(d), "cv": cfg.cv.name, "fold": str(cfg.cv.get("fold")),
             "val_frac": cfg.cv.get("val_frac")}
 
 
@@ -155,7 +156,7 @@ def _callbacks_and_loggers(cfg: DictConfig, has_val: bool):
     return callbacks, loggers
 
 
-def train(cfg: DictConfig, console: bool = True) -> float:
+def train(cfg: DictConfig, console: bool = True, fingerprint: str | None = None) -> float:
     """One run; `console=False` (a sweep's job) leaves the closing headline to the sweep's progress line."""
     t0 = time.time()
     metric_name = cfg.get("optimized_metric")
@@ -163,17 +164,18 @@ def train(cfg: DictConfig, console: bool = True) -> float:
         raise ConfigError("optimized_metric is not set: name the test metric that train() returns")
     check_types(cfg)  # before anything is built or written: `model.causal=no` is an error, not a true string
     with run_folder(Path(cfg.paths.output_dir), cfg.get("ckpt_path") is not None) as out:
-        return _train(cfg, out, t0, metric_name, console)
+        return _train(cfg, out, t0, metric_name, console, fingerprint)
 
 
-def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: bool) -> float:
+def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: bool,
+           fingerprint: str | None = None) -> float:
     """One run's steps in the order they must happen: seed, checkpoint check, build, fit, test, analyse, record.
     Kept whole: the steps share the trainer, module, data module and the record they fill."""
     seed = cfg.seed if cfg.seed is not None else random.randrange(2**31)  # None = random, 0 is a seed
     L.seed_everything(seed, workers=True, verbose=False)
     # a missing, damaged or foreign checkpoint is refused before anything is read or written
     found = _checkpoint_file(cfg.ckpt_path, out / "checkpoints") if cfg.get("ckpt_path") is not None else None
-    identity = data_identity(cfg)
+    identity = data_identity(cfg, fingerprint)
     resume = None
     if found is not None:
         with torch.random.fork_rng():  # the module built to compare with leaves the run's initialisation as it was

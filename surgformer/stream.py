@@ -241,7 +241,7 @@ def _replay(args, s, lines, labels, recog, pred, out_file) -> int:
     lat = np.array(latencies) if latencies else np.array([math.nan])
     print(f"{n} frames, {len(latencies)} outputs, {bad} bad frames skipped; latency per output "
           f"p50 {np.percentile(lat, 50):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms")
-    if n == 0 or bad == n:  # a data error, as the readers' (exit 2)
+    if bad == n:  # a data error, as the readers' (exit 2); an empty file was refused before the replay
         raise DataError(f"{args.replay}: no usable frame ({n} rows, {bad} bad)")
     return 0
 

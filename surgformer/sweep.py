@@ -78,7 +78,8 @@ def _plain_run(cfg: DictConfig) -> float:
 
 
 def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
-    done = find_done(out.parent.parent, reuse_key(cfg)) if cfg.get("reuse", True) else None  # <root>/<sweep>/<job>
+    key = reuse_key(cfg) if cfg.get("reuse", True) else None  # hashes every byte of the data: once, handed on
+    done = find_done(out.parent.parent, key) if key else None  # <root>/<sweep>/<job>
     if done is not None:
         record = json.loads(done.read_text())
         if done.parent.resolve() != out.resolve():  # never overwrite the record that is reused
@@ -88,7 +89,7 @@ def _run_sweep_job(cfg: DictConfig, out: Path) -> float:
         return record["metrics"][cfg.optimized_metric]
     env = dict(os.environ)
     try:
-        return train(cfg, console=False)
+        return train(cfg, console=False, fingerprint=key and key["data_fingerprint"])
     except FolderInUse as e:  # another sweep's job: its folder and verdicts are its own
         log.error("not run: %s", e)
         return float("nan")

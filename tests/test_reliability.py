@@ -418,7 +418,7 @@ def test_a_near_identical_copy_is_one_recording_and_another_trial_of_its_length_
         shutil.copy(root / task / "transcriptions" / f"{names[0]}.txt",
                     root / task / "transcriptions" / f"{names[0][:-4]}{name}.txt")
     data = load_task(root, task, use_cache=False)
-    assert data.copies() == [[names[0], f"{names[0][:-4]}C006"]]
+    assert data.copies == [[names[0], f"{names[0][:-4]}C006"]]
 
 
 @pytest.mark.slow
@@ -558,7 +558,7 @@ def test_every_numeric_key_has_a_range():
 def test_every_numeric_key_refuses_nan_inf_out_of_range_strings_and_lists_naming_it(key):
     from omegaconf import OmegaConf
 
-    from surgformer.config import RANGES
+    from surgformer.config import RANGES, check_ranges
 
     base, default = NUMERIC[key]
     lo, hi = RANGES[key]
@@ -568,8 +568,9 @@ def test_every_numeric_key_refuses_nan_inf_out_of_range_strings_and_lists_naming
             value = [value] * len(default)
         cfg = base.copy()
         OmegaConf.update(cfg, key, value, force_add=True)
-        if inside:
-            continue  # in range: whether the model or Lightning takes it is theirs to say (other tests)
+        if inside:  # the range takes it (whether the model or Lightning does is theirs to say: other tests)
+            check_ranges(cfg)
+            continue
         with pytest.raises(ConfigError, match=re.escape(key)):
             check_types(cfg)
 

@@ -136,7 +136,7 @@ class WindowDataModule(L.LightningDataModule):
     def refuse_copies_across(self, t: TrialSplit) -> None:
         """A recording under two names must not train the fold that tests it: DataError naming both."""
         side = {self.seqs.names[i]: part for part in ("train", "val", "test") for i in getattr(t, part)}
-        for names in self.data.copies():
+        for names in self.data.copies:
             parts = {side.get(n) for n in names} - {None}
             if "test" in parts and parts - {"test"}:
                 raise DataError(f"{' and '.join(names)} are one recording (identical or near-identical kinematics) on "

@@ -76,13 +76,18 @@ def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> 
             first = issues[0]
             raise DataError(f"{path}: {int(bad.sum())} of {len(arr)} rows are unusable (more than "
                             f"{max_bad_fraction:.0%}); first at line {first.line}: {first.message}")
-        good = np.flatnonzero(~bad)
-        rows = np.flatnonzero(bad)
-        for c in range(N_COLS):
-            arr[rows, c] = np.interp(rows, good, arr[good, c])
+        fill_rows(arr, bad, range(N_COLS))
         issues = [Issue(i.path, i.line, i.message + "; filled by interpolation from neighbouring rows", i.action)
                   for i in issues]
     return arr.astype(np.float32), issues
+
+
+def fill_rows(arr: np.ndarray, bad: np.ndarray, columns) -> None:
+    """The rows marked `bad` of `arr` [rows, cols], in place: each column linearly interpolated along time from
+    the good rows (the reader's repair; also the data module's for readings far outside the training range)."""
+    good, rows = np.flatnonzero(~bad), np.flatnonzero(bad)
+    for c in columns:
+        arr[rows, c] = np.interp(rows, good, arr[good, c])
 
 
 def _field(c: int) -> str:
@@ -301,7 +306,7 @@ def load_task(root: str | os.PathLike, task: str, cache_dir: str | os.PathLike |
         raise DataError(f"{tdir}: no usable labelled trial (kinematics and transcription pair); "
                         f"problems found:\n" + "\n".join(f"  {i}" for i in issues))
     data = TaskData(root, task, trials, unlabelled, issues)
-    for names in data.copies():  # the split refuses to put them on both sides (TrialDataModule, WindowDataModule)
+    for names in data.copies:  # the split refuses to put them on both sides (TrialDataModule, WindowDataModule)
         data.issues.append(Issue(str(kin_dir), None, f"identical (or near-identical) kinematics under {len(names)} "
                                  f"names: {', '.join(names)}: one recording?", "note"))
     _check_official_split(data)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from surgformer.data.jigsaws import _rows, _runs
+from surgformer.data.jigsaws import _rows, _runs, fill_rows
 from surgformer.data.schema import DataError, Issue, Trial
 
 FAR = 20.0  # spans of the training users' central 99.8% beyond which a reading is no recording's
@@ -44,7 +44,5 @@ def repair_far(trials: list[Trial], train: list[int], columns: list[int], max_ba
             raise DataError(f"{t.name}: {int(bad.sum())} of {len(bad)} rows are far outside the training users' "
                             f"range (more than {max_bad_fraction:.0%}); first at line {i.line}: "
                             f"{i.message.split('; filled')[0]}: check its units and columns")
-        good, rows = np.flatnonzero(~bad), np.flatnonzero(bad)
-        for c in columns:
-            t.kinematics[rows, c] = np.interp(rows, good, t.kinematics[good, c])
+        fill_rows(t.kinematics, bad, columns)
     return issues

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ M_TO_MM = 1000.0  # positions are stored in metres; every position the project s
 FIELDS = {"pos": range(0, 3), "rot": range(3, 12), "vel": range(12, 15), "angvel": range(15, 18), "grip": range(18, 19)}
 # the largest magnitude a reading of each field can physically have (positions in metres, rotation matrix entries,
 # m/s, rad/s, gripper rad): a value beyond is a corrupted reading, repaired or refused like NaN
+COPY_TOLERANCE = 1e-3  # TaskData.copies: two recordings this close in every column are one
 PLAUSIBLE = {"pos": 10.0, "rot": 1.5, "vel": 100.0, "angvel": 1000.0, "grip": 100.0}
 # data.features: which columns the models read. group: the 38 of data.arm's two manipulators (the paper);
 # dipietro: their tooltip positions, linear velocities and gripper angles (14; DiPietro et al. 2016);
@@ -105,9 +107,10 @@ class TaskData:
     def users(self) -> list[str]:
         return sorted({t.user for t in self.trials})
 
-    def copies(self, tolerance: float = 1e-3) -> list[list[str]]:
+    @cached_property  # asked by the reader (a note) and by every split (the refusal): worked out once
+    def copies(self) -> list[list[str]]:
         """Groups of trials that are one recording under several names, by name: identical kinematics, or the same
-        number of frames with every column within `tolerance` of its spread (RMS difference over the column's
+        number of frames with every column within COPY_TOLERANCE of its spread (RMS difference over the column's
         standard deviation: a copy re-saved with fewer digits, a value edited, a little noise added)."""
         by = {}
         for i, t in enumerate(self.trials):
@@ -119,7 +122,7 @@ class TaskData:
                 scale = x.std(0) + 1e-12
                 for j in same[a + 1:]:
                     d = np.sqrt(np.mean((x - self.trials[j].kinematics) ** 2, 0)) / scale
-                    if np.all(d <= tolerance):
+                    if np.all(d <= COPY_TOLERANCE):
                         merged = groups[i] | groups[j]
                         for k in merged:
                             groups[k] = merged

@@ -81,7 +81,7 @@ class Ensemble(nn.Module):
                 mask = mask[: len(x)]
             outs = self.stack(x, mask)
             listed = isinstance(outs, (list, tuple))
-            outs = [y.view(*y.shape[:2], K, -1).permute(2, 0, 1, 3) for y in (outs if listed else [outs])]
+            outs = [self._by_member(y) for y in (outs if listed else [outs])]
         else:
             xs = [x] * K if shared else x.chunk(K)
             masks = [mask] * K if shared else mask.chunk(K)
@@ -102,22 +102,24 @@ class Ensemble(nn.Module):
             return ([y.flatten(0, 1) for y in outs] if isinstance(outs, list) else outs.flatten(0, 1))
         return self._join(self._outputs(x, mask, shared=True))
 
+    def _by_member(self, y: torch.Tensor) -> torch.Tensor:
+        """A stacked network's output [..., K*d_out] (member k's columns block k) -> [K, ..., d_out]."""
+        return y.unflatten(-1, (self.k, -1)).movedim(-2, 0)
+
+    def join_columns(self, y: torch.Tensor) -> torch.Tensor:
+        """A stacked network's output [..., K*d_out] -> what one model gives (member `only`'s, or combined)."""
+        return self._join(self._by_member(y))
+
     def stream_state(self) -> list:
         return self.stack.stream_state() if self.stack is not None else [m.stream_state() for m in self.members]
 
     def stream_step(self, x: torch.Tensor, state: list):
         """One sample through every member (stacked: one call for all of them)."""
         if self.stack is not None:
-            y = self.stack.stream_step(x, state)  # [1, K*d_out]
-            return self._join(y.view(1, self.k, -1).permute(1, 0, 2))
+            return self.join_columns(self.stack.stream_step(x, state))
         return self._join(torch.stack([m.stream_step(x, s) for m, s in zip(self.members, state)]))
 
-    # -- one member's weights, as a single model's state dict (tests, conversion)
-    def member_state(self, i: int) -> dict:
-        if self.stack is None:
-            return self.members[i].state_dict()
-        return {k: v.chunk(self.k)[i].clone() for k, v in self.stack.state_dict().items()}
-
+    # -- one member's weights from a single model's state dict (tests: members given the same weights)
     def load_member(self, i: int, state: dict) -> None:
         if self.stack is None:
             self.members[i].load_state_dict(state)
