@@ -33,10 +33,11 @@ import numpy as np
 import torch
 
 from surgformer import forecasts
+from surgformer.calibrate import run_test
 from surgformer.checkpoints import finished_runs, load_run
 from surgformer.config import run_cli
 from surgformer.errors import ConfigError
-from surgformer.evaluate import apply_options, key_values, run_test
+from surgformer.evaluate import apply_options, key_values
 from surgformer.files import atomic_write_text
 from surgformer.metrics import trajectory_errors
 from surgformer.tasks.gestures import hold

@@ -100,7 +100,17 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
         raise CheckpointError(f"{path}: its weights do not fit a {meta['task']} model of its own settings "
                               f"(missing {sorted(missing)}, unexpected {sorted(unexpected)})")
     module.layout = meta.get("table")  # the recordings' column map, when trained on data=table
+    module.use_calibrated(meta.get("calibrated") or {})  # the test-time options its validation trials chose
     return module.eval()
+
+
+def record_calibration(folder: Path, values: dict) -> None:
+    """The test-time options a run chose on its validation trials, written into each of its checkpoints (the
+    weights untouched), so whatever loads one (evaluate, stream, annotate, export) uses them."""
+    for path in sorted(Path(folder).glob("*.ckpt")):
+        ckpt = read_checkpoint(path)
+        ckpt.setdefault("surgformer", {})["calibrated"] = values
+        atomic_write(path, lambda tmp, ckpt=ckpt: torch.save(ckpt, tmp))
 
 
 def trained_folder(run: str | Path) -> Path:

@@ -1,14 +1,16 @@
 """Test finished runs again, with other test-time settings and the current metrics, without training:
 
     python -m surgformer.evaluate SWEEP_OR_RUN --out DIR [beam=4] [start=zeros] [filter=hmm] [--split val]
+                                  [--calibrate]
 
 Every run under SWEEP_OR_RUN (a folder with metrics.json and checkpoints/) is loaded from the checkpoint it was
 tested with and tested on its own test split (`--split val`: on its validation trials, to choose an option
 without looking at the test user); the options (the test-time fields of the task's options: for the
 autoregressive recogniser `beam` and `start` = random | zeros, for whole-trial recognisers `filter` = none | hmm
 and `filter_weight`)
-change only decoding. An ensemble's members are scored alone too (metrics.json `members`, on the split asked
-for). Each run writes DIR/<run name>[,options]/metrics.json (plus
+change only decoding; a run is tested with the values it chose on its validation trials (surgformer/calibrate.py)
+unless given others, and `--calibrate` chooses them again. An ensemble's members are scored alone too
+(metrics.json `members`, on the split asked for). Each run writes DIR/<run name>[,options]/metrics.json (plus
 trials.json and plots), so `DIR/report.md` aggregates the folds like any sweep and sits beside the original
 sweep's report.
 """
@@ -20,8 +22,7 @@ import json
 import sys
 from pathlib import Path
 
-import lightning as L
-
+from surgformer.calibrate import calibrate, run_test
 from surgformer.checkpoints import finished_runs, load_run, trained_folder
 from surgformer.config import job_dir, run_cli
 from surgformer.errors import ConfigError
@@ -41,29 +42,17 @@ def apply_options(module, options: dict[str, str]) -> None:
         module.set_test_option(key, value)
 
 
-def run_test(module, dm, split: str = "test") -> dict[str, float]:
-    """The module's own test loop on dm's test split (its outputs stay in module.test_outputs()); split="val":
-    on the run's validation trials instead (choosing test-time options without looking at the test user)."""
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, accelerator="cpu")
-    if split == "val":
-        if not len(dm.sets["val"]):
-            raise ConfigError("this run has no validation trials (cv.val_frac=0)")
-        trainer.test(module, dataloaders=dm.val_dataloader(), verbose=False)
-    else:
-        trainer.test(module, datamodule=dm, verbose=False)
-    return module.final_test_metrics
-
-
 def on_split(metrics: dict, split: str) -> dict:
     """Test-loop metrics named for the split they were scored on (test/acc -> val/acc on the validation trials)."""
     return {k.replace("test/", f"{split}/", 1): v for k, v in metrics.items()}
 
 
-def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "test") -> dict:
+def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "test",
+                 recalibrate: bool = False) -> dict:
     from surgformer.run import analyse, score_members
 
     module, rec, dm = load_run(run)
+    calibration = calibrate(module, dm, force=True) if recalibrate else rec.get("calibration")
     apply_options(module, options)
     out.mkdir(parents=True, exist_ok=True)
     if split == "val":  # the validation trials' metrics and whole-trial scores, named val/
@@ -74,6 +63,7 @@ def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "te
         metrics.update(analyse(module, dm, out)[0])
     record = {**{k: v for k, v in rec.items() if k not in ("metrics", "reused_from", "wall_time_s")},
               "metrics": metrics, "evaluated_from": str(run), "test_options": options, "evaluated_on": split,
+              "calibration": calibration,
               # an ensemble's members alone, on the same split: one model against the ensemble, on validation too
               "members": score_members(module, lambda: on_split(run_test(module, dm, split), split))}
     if split == "val":
@@ -112,13 +102,17 @@ def main(argv=None) -> None:
     p.add_argument("--split", choices=("test", "val"), default="test",
                    help="val: score the runs' validation trials (training users), to choose options without the "
                         "test user")
+    p.add_argument("--calibrate", action="store_true",
+                   help="choose the test-time options again on each run's validation trials (surgformer/calibrate.py) "
+                        "before the options given")
     a = p.parse_intermixed_args(argv)
     options = key_values(a.options)
     runs = finished_runs(a.runs)
     if not runs:
         raise ConfigError(f"{a.runs}: no finished run (metrics.json beside checkpoints/, or reused from one)")
     for run in runs:
-        rec = evaluate_run(run, Path(a.out) / folder_name(run.name, options), options, a.split)
+        name = folder_name(run.name, options | ({"calibrated": "yes"} if a.calibrate else {}))
+        rec = evaluate_run(run, Path(a.out) / name, options, a.split, a.calibrate)
         print(run.name, {k: round(v, 4) for k, v in rec["metrics"].items() if k.startswith(("test/", "val/"))
                          and "by_gesture" not in k})
     from surgformer.report import write_report

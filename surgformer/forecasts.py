@@ -104,6 +104,23 @@ def survival_baseline(durations: dict[int, np.ndarray], current: np.ndarray, ela
     return rem, p
 
 
+def hazards(durations: dict[int, np.ndarray], n_classes: int, size: int) -> np.ndarray:
+    """[C, size]: per gesture, the chance h(x) that a segment ends with its x-th sample given that it lasted
+    that far, from the training segments' durations D: (#{D = x} + h0) / (#{D >= x} + 1), pulled toward h0 = 1 /
+    the mean duration where few segments lasted x (the geometric hazard; h(x) for x >= size: h(size - 1)). The
+    survival baseline's curve: a segment that has lasted e samples goes on past step j with chance
+    prod_{i <= j} (1 - h(e + i))."""
+    every = np.concatenate([d for d in durations.values()]) if durations else np.ones(1)
+    out = np.empty((n_classes, size))
+    x = np.arange(size)
+    for g in range(n_classes):
+        d = np.round(durations.get(g, every)).astype(int)
+        h0 = 1.0 / max(d.mean(), 1.0)
+        ends, alive = np.bincount(d, minlength=size)[:size], (d[None] >= x[:, None]).sum(1)
+        out[g] = (ends + h0) / (alive + 1.0)
+    return np.clip(out, 1e-4, 1 - 1e-4)
+
+
 def mean_durations(durations: dict[int, np.ndarray], n_classes: int) -> np.ndarray:
     """Each gesture's mean segment duration in samples (inf for a gesture never seen)."""
     return np.array([durations[g].mean() if g in durations else np.inf for g in range(n_classes)])

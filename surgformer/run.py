@@ -20,7 +20,8 @@ from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from surgformer.checkpoints import AtomicCheckpointIO, check_checkpoint_file
+from surgformer.calibrate import calibrate
+from surgformer.checkpoints import AtomicCheckpointIO, check_checkpoint_file, read_checkpoint, record_calibration
 from surgformer.config import check_config, check_types, reuse_key, task_options
 from surgformer.data.datamodule import input_width
 from surgformer.errors import ConfigError
@@ -188,9 +189,9 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     data_issues = [str(i) for i in dm.data.issues if i.action != "note"]
     fixed = {a: len({i.path for i in dm.data.issues if i.action == a}) for a in ("repaired", "skipped")}
     if data_issues:
+        how = f"--table {out / 'config.yaml'}" if cfg.data.source == "table" else f"--task {dm.task}"
         log.warning("data: %d files repaired, %d skipped: see metrics.json (data_issues) or python -m "
-                    "surgformer.data %s --task %s", fixed["repaired"], fixed["skipped"], dm.root or "(synthetic)",
-                    dm.task)
+                    "surgformer.data %s %s", fixed["repaired"], fixed["skipped"], dm.root or "synthetic", how)
     log.info("%s on %s (%s, %d Hz): %s; %s", cfg.task.name, dm.where, dm.arm, dm.hz,
              dm.description, ", ".join(f"{k} {v}" for k, v in dm.sizes.items()))
     has_val = dm.sizes["val"] > 0
@@ -215,9 +216,14 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         val = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
         if use_best:
             val[cfg.task.monitor] = float(checkpoint.best_model_score)
-        members = None
+        members, calibration = None, {}
         if dm.has_test:
-            trainer.test(module, datamodule=dm, ckpt_path="best" if use_best else None, verbose=False)
+            if use_best:  # the weights tested are the ones calibrated
+                module.load_state_dict(read_checkpoint(checkpoint.best_model_path)["state_dict"])
+            calibration = calibrate(module, dm)
+            if module.calibrated:
+                record_calibration(out / "checkpoints", module.calibrated)
+            trainer.test(module, datamodule=dm, verbose=False)
             members = score_members(module, lambda: tested(trainer, module, dm))
     except SIGTERMException:
         raise Interrupted(f"stopped by SIGTERM in epoch {trainer.current_epoch + 1} of {trainer.max_epochs}: no "
@@ -258,6 +264,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         "regime": module.REGIME, "n_params": sum(p.numel() for p in module.parameters()),
         "headline": module.headline(), "direction": cfg.task.direction,
         "monitor": cfg.task.monitor, "validation": val, "data_issues": data_issues,
+        "calibration": calibration, "rivals": {k: list(v) for k, v in module.RIVALS.items()},
     }
     if not dm.has_test:
         record.update(final=True, headline=[k for k in metrics if k != "val/loss"][:6],

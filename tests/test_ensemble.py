@@ -207,8 +207,8 @@ def test_a_run_records_the_ensemble_and_each_member(tmp_path):
     rec = json.loads((tmp_path / "metrics.json").read_text())
     assert rec["ensemble"] == 2 and len(rec["members"]) == 2
     assert all("test/acc" in m for m in rec["members"]) and rec["members"][0] != rec["members"][1]
+    from surgformer.calibrate import run_test
     from surgformer.checkpoints import load_run
-    from surgformer.evaluate import run_test
 
     module, _, dm = load_run(tmp_path)  # the checkpoint rebuilds the ensemble: its test is the recorded one
     assert len(module.net) == 2

@@ -30,8 +30,10 @@ def _flat(d, prefix=""):
 @pytest.mark.parametrize("task", ["gesture_recog", "gesture_pred", "traj_pred"])
 def test_each_tasks_config_is_the_one_before_but_for_the_retired_options(task):
     """tests/golden/config_<task>.yaml: `python train.py --cfg job task=<task>` before the options became
-    dataclasses. Since, the retired options are gone and the one test-time option the module kept as a hidden
-    attribute (correction_scale) is a field; every other key and value is the same."""
+    dataclasses. Since, the retired options are gone, the one test-time option the module kept as a hidden
+    attribute (correction_scale) is a field, and the forecasts start from their baselines and calibrate themselves
+    (baseline_prior, calibrate; grammar_weight 0: the prior holds the grammar); every other key and value is
+    the same."""
     import yaml
     from omegaconf import OmegaConf
 
@@ -40,5 +42,8 @@ def test_each_tasks_config_is_the_one_before_but_for_the_retired_options(task):
     before = _flat(yaml.safe_load((Path(__file__).parent / "golden" / f"config_{task}.yaml").read_text()))
     now = _flat(OmegaConf.to_container(compose_cfg(f"task={task}")))
     assert set(before) - set(now) <= RETIRED and set(before) & RETIRED == set(before) - set(now)
-    assert set(now) - set(before) <= {"task.options.correction_scale", "callbacks.epoch_log.monitor"}
-    assert {k: v for k, v in now.items() if k in before} == {k: v for k, v in before.items() if k in now}
+    assert set(now) - set(before) <= {"task.options.correction_scale", "callbacks.epoch_log.monitor",
+                                      "task.options.calibrate", "task.options.baseline_prior"}
+    changed = {"task.options.grammar_weight": 0.0} if task == "gesture_pred" else {}
+    assert {k: changed.get(k, v) for k, v in before.items() if k in now} == {
+        k: v for k, v in now.items() if k in before}

@@ -193,8 +193,8 @@ def test_whole_trial_recogniser_scores_at_30_hz_on_the_window_models_windows(tmp
     cfg = compose_cfg(*TINY, "model=mstcn", "data.hz=10", *[f"model.{k}={v}" for k, v in MODELS["mstcn"].items()],
                       "trainer.max_epochs=1", "trainer.enable_progress_bar=false", output_dir=tmp_path)
     training.train(cfg)
+    from surgformer.calibrate import run_test
     from surgformer.checkpoints import load_run
-    from surgformer.evaluate import run_test
 
     module, rec, dm = load_run(tmp_path)
     metrics = run_test(module, dm)

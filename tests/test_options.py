@@ -69,7 +69,8 @@ def test_test_time_options_are_the_marked_fields_and_are_checked_like_the_config
     from surgformer.regimes import make_module
 
     m = make_module("gesture_pred", model={"name": "mstcn", "stages": 1, "layers": 2, "width": 8}, hz=10)
-    assert set(m.OPTIONS.test_time()) == {"switch_margin", "change_temperature", "pace_prior_s", "grammar_weight"}
+    assert set(m.OPTIONS.test_time()) == {"switch_margin", "change_temperature", "pace_prior_s", "grammar_weight",
+                                          "correction_scale"}
     m.set_test_option("pace_prior_s", "inf")  # infinity is this option's "no stretch"
     assert math.isinf(m.options.pace_prior_s) and m.hparams["options"]["pace_prior_s"] == math.inf
     for key, bad, message in (("switch_margin", "1", r"in \[0, 1\)"), ("grammar_weight", "nan", "finite"),

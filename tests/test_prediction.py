@@ -99,7 +99,7 @@ def test_grammar_weight_multiplies_the_next_gesture_by_the_training_grammar():
     dm = _dm(np.zeros((20, 6)), labels, obs=3, pred=3)
     small = {"name": "mstcn", "stages": 1, "layers": 2, "width": 8, "dropout": 0.0}
     m = make_module("gesture_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, head="duration",
-                    grammar_weight=2.0, hold_prior=False)
+                    grammar_weight=2.0, hold_prior=False, baseline_prior=False)
     dm.feat_norm = SimpleNamespace(mean=np.zeros(m.n_feat), std=np.ones(m.n_feat))
     dm.pos_norm = SimpleNamespace(mean=np.zeros(6), std=np.ones(6))
     m.fit_to(dm)
@@ -120,9 +120,9 @@ def test_grammar_weight_multiplies_the_next_gesture_by_the_training_grammar():
     y = torch.zeros(1, 3 + C)
     y[0, 3 + 3], y[0, 3 + 2] = 1.0, 0.0
     y[0, 3 + 4:] = -1.0
-    assert m.stream_output(y, {"g": [1], "kept": {}})["gesture_after"] == 2
+    assert m.stream_output(y, {"g": [1], "since": 0, "kept": {}})["gesture_after"] == 2
     m.options = replace(m.options, grammar_weight=0.0)
-    assert m.stream_output(y, {"g": [1], "kept": {}})["gesture_after"] == 3
+    assert m.stream_output(y, {"g": [1], "since": 0, "kept": {}})["gesture_after"] == 3
     with pytest.raises(ConfigError, match="grammar_weight"):
         m.set_test_option("grammar_weight", "-1")
     # a window model's next gesture is read the same way (forecast_scores), so evaluate may set it there too
@@ -447,7 +447,7 @@ def test_the_duration_head_streams_what_comes_next_and_reads_time_to_change_from
              "length": length, "start": torch.zeros(B, dtype=torch.long)}
     with torch.no_grad():
         y = m.trial_outputs(batch)[-1][0, 40]
-        out = m.stream_output(y[None], {"g": [1], "kept": {}})
+        out = m.stream_output(y[None], {"g": [1], "since": 40, "kept": {}})
     assert y.shape == (P + C,)
     q = y[P: P + C].clone()
     q[1] = float("-inf")

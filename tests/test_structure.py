@@ -17,7 +17,8 @@ PKG = REPO / "surgformer"
 # lower layers first: a module may import its own layer and the layers before it, never one after it
 LAYERS = [("errors", "files"), ("data", "metrics", "segmental", "plots", "paper", "forecasts"), ("models",), ("tasks",),
           ("regimes",), ("config", "checkpoints", "export", "callbacks", "folders"),
-          ("run", "evaluate", "stream", "cascade", "baselines", "report", "bench", "bench_streaming", "annotate"),
+          ("run", "calibrate", "evaluate", "stream", "cascade", "baselines", "report", "bench", "bench_streaming",
+           "annotate"),
           ("sweep",)]
 
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
 import surgformer.run as training
 from surgformer.annotate import main as annotate
@@ -265,3 +266,50 @@ def test_a_louo_sweep_over_recordings_finds_their_users(both, tmp_path):
     before = data_fingerprint(by_column)
     (tmp_path / "Suturing_B001.labels.csv").write_text("start,end,gesture\n0,1,G1\n")
     assert data_fingerprint(by_column) != before  # an edited label table is new data: no stale reuse
+
+
+def test_a_recording_without_timestamps_reads_at_its_stated_rate(both, tmp_path):
+    """data.table.hz: row k at k / hz s. A 60 Hz recording with its time column removed reads as with it."""
+    d, data = both
+    src = write_table(data.trials[0], tmp_path / "timed", hz=60)
+    with open(src) as f:
+        rows = list(csv.reader(f))
+    (tmp_path / "bare").mkdir()
+    with open(tmp_path / "bare" / src.name, "w", newline="") as f:
+        csv.writer(f).writerows([r[1:] for r in rows])  # the time column dropped
+    (tmp_path / "bare" / (src.stem + ".labels.csv")).write_text((src.parent / (src.stem + ".labels.csv")).read_text())
+    timed = load_table(tmp_path / "timed", "Suturing", MAP, use_cache=False).trials[0]
+    bare = load_table(tmp_path / "bare", "Suturing", {**MAP, "hz": 60}, use_cache=False).trials[0]
+    # (the written timestamps have 6 decimals: the same samples to float precision)
+    assert np.allclose(timed.kinematics, bare.kinematics, atol=1e-5) and (timed.labels == bare.labels).all()
+    with pytest.raises(DataError, match="no column 'time'"):  # without hz the time column is required
+        load_table(tmp_path / "bare", "Suturing", MAP, use_cache=False)
+    with pytest.raises(DataError, match="data.table.hz must be a sampling rate"):
+        TableSpec.from_config({**MAP, "hz": -3})
+
+
+def test_a_column_map_replaces_the_preset_and_its_hints_name_it(tmp_path):
+    one = {"psm_left": {"pos": ["x", "y", "z"], "vel": ["vx", "vy", "vz"]}}
+    cfg = compose_cfg("data=table", f"data.root={tmp_path}",
+                      "data.table.columns={psm_left:{pos:[x,y,z],vel:[vx,vy,vz]}}")
+    table = OmegaConf.to_container(cfg.data.table, resolve=True)
+    assert table["columns"] == one  # nothing of the preset's four manipulators merged in
+    assert set(TableSpec.from_config(table).columns) == {"psm_left"}
+    assert TableSpec.from_config({"columns": "synthetic"}).columns == TableSpec.from_config(MAP).columns
+    with pytest.raises(DataError, match="names no preset"):
+        TableSpec.from_config({"columns": "dvrk"})
+    # a missing velocity column: the fix is to leave velocity out (it is derived), not to drop the body
+    err = TableSpec.from_config({"columns": one}).missing("rec.csv", ["time", "x", "y", "z"], ":1")
+    assert "set data.table.columns.psm_left.vel=null if it is not recorded (then derived from the positions)" \
+        in str(err)
+    err = TableSpec.from_config({"columns": one}).missing("rec.csv", ["time", "vx", "vy", "vz"], ":1")
+    assert "set data.table.columns.psm_left=null if that body is not recorded" in str(err)
+
+
+def test_a_label_table_without_its_recording_is_named(both, tmp_path):
+    d, data = both
+    write_table(data.trials[0], tmp_path)
+    (tmp_path / "Suturing_Z009.labels.csv").write_text("start,end,gesture\n0,1,G1\n")
+    tab = load_table(tmp_path, "Suturing", MAP, use_cache=False)
+    (issue,) = [i for i in tab.issues if "Z009" in i.path]
+    assert issue.action == "skipped" and "a label table without its recording (no Suturing_Z009.*" in issue.message

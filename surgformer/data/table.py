@@ -94,16 +94,24 @@ def _read_parquet(path: str, data: bytes, spec: TableSpec):
     return arr, list(range(1, table.num_rows + 1)), [], users
 
 
-def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float = 0.05):
-    """One recording -> (kinematics float32 [frames at 30 Hz, 76], issues, info: t0 (s), user)."""
+def _rows(path: str, data: bytes, spec: TableSpec):
+    """The file's rows (the time column first: with data.table.hz, a row's place in the file at that rate), their
+    line (row) numbers, the issues, the user column's values, and what a row is called."""
     read = _read_parquet if path.endswith(".parquet") else _read_csv
     arr, lines, issues, users = read(path, data, spec)
-    where = "row" if read is _read_parquet else "line"
+    if spec.hz:
+        arr = np.c_[(np.asarray(lines, float) - (lines[0] if lines else 0)) / spec.hz / UNITS[spec.time_unit], arr]
+    return arr, lines, issues, users, "row" if read is _read_parquet else "line"
+
+
+def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float = 0.05):
+    """One recording -> (kinematics float32 [frames at 30 Hz, 76], issues, info: t0 (s), user)."""
+    arr, lines, issues, users, where = _rows(path, data, spec)
     if len(users) > 1:
         (u0, _), (u1, no) = list(users.items())[:2]
         raise DataError(f"{path}:{no}: user column {spec.user!r} changes from {u0!r} to {u1!r} (one recording, "
                         "one surgeon)")
-    names = spec.needed[: arr.shape[1]]
+    names = ([spec.time] if spec.hz else []) + spec.needed[: arr.shape[1]]
     bad = ~np.isfinite(arr).all(1)
     for i in np.flatnonzero(bad)[:20]:
         col = names[int(np.flatnonzero(~np.isfinite(arr[i]))[0])]
@@ -325,6 +333,11 @@ def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str |
             issues.append(Issue(str(path.stem + spec.labels), None, "label table labels no frame: unlabelled",
                                 "skipped"))
             unlabelled.append(trial)
+    stems = {p.stem for p in files}
+    for lab in sorted(root.glob("*" + spec.labels)) if spec.labels else []:
+        if (stem := lab.name[: -len(spec.labels)]) not in stems:
+            issues.append(Issue(str(lab), None, f"a label table without its recording (no {stem}.* matching "
+                                                f"data.table.files={spec.files!r}): not read", "skipped"))
     if not trials:
         raise DataError(f"{root}: no usable labelled recording (a table and its {spec.labels} label table); "
                         "problems found:\n" + "\n".join(f"  {i}" for i in issues))

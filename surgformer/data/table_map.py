@@ -14,6 +14,8 @@ MANIPULATORS = ("mtm_left", "mtm_right", "psm_left", "psm_right")
 OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
 WIDTHS = {"pos": 3, "rot": 9, "quat": 4, "vel": 3, "angvel": 3, "grip": 1}
 UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+DERIVED = {"vel": "derived from the positions", "angvel": "derived from the rotations", "grip": "0",
+           "rot": "the identity", "quat": "the identity"}  # what a field left out becomes
 
 
 @dataclass(frozen=True)
@@ -28,6 +30,7 @@ class TableSpec:
     pattern: str = r"(?P<user>[A-Za-z]+)(?P<trial>\d+)$"
     labels: str | None = ".labels.csv"
     max_gap_s: float = 0.5
+    hz: float | None = None  # recordings without a time column: sampled at this rate (row k at k / hz)
 
     @classmethod
     def from_config(cls, d: dict | None) -> TableSpec:
@@ -36,7 +39,13 @@ class TableSpec:
         if unknown:
             raise DataError(f"data.table.{unknown[0]} is not a key of data.table "
                             f"(its keys: {', '.join(cls.__dataclass_fields__)})")
-        spec = cls(**{**d, "columns": _columns(d.get("columns"))})
+        cols = d.get("columns")
+        if isinstance(cols, str):  # a preset's name: the whole map (a map given instead replaces it)
+            if cols not in PRESETS:
+                raise DataError(f"data.table.columns={cols!r} names no preset (presets: {', '.join(PRESETS)}); "
+                                "or give the map: {psm_left: {pos: [x, y, z], ...}, ...}")
+            cols = PRESETS[cols]()
+        spec = cls(**{**d, "columns": _columns(cols)})
         if spec.time_unit not in UNITS:
             raise DataError(f"data.table.time_unit must be one of {', '.join(UNITS)}, got {spec.time_unit!r}")
         try:
@@ -46,14 +55,18 @@ class TableSpec:
         if spec.user is None and "user" not in groups:
             raise DataError(f"data.table.pattern {spec.pattern!r} has no (?P<user>...) group and data.table.user "
                             "names no column: where does a recording's surgeon come from?")
+        if spec.hz is not None and (isinstance(spec.hz, bool) or not isinstance(spec.hz, (int, float))
+                                    or not 0 < spec.hz < 1e5):
+            raise DataError(f"data.table.hz must be a sampling rate in Hz (or null: read data.table.time), got "
+                            f"{spec.hz!r}")
         if not spec.max_gap_s > 0:
             raise DataError(f"data.table.max_gap_s must be positive seconds, got {spec.max_gap_s!r}")
         return spec
 
     @property
     def needed(self) -> list[str]:
-        """Every column read, the timestamp first (and the user column, where there is one, last)."""
-        names = [self.time] + [c for m in self.columns.values() for f in m.values() for c in f]
+        """Every column read, the timestamp first (none with `hz`), the user column (where there is one) last."""
+        names = ([] if self.hz else [self.time]) + [c for m in self.columns.values() for f in m.values() for c in f]
         return names + ([self.user] if self.user else [])
 
     def missing(self, path: str, header: list[str], line: str = "") -> DataError | None:
@@ -66,8 +79,10 @@ class TableSpec:
             for f, cs in fields.items():
                 key.update({c: f"data.table.columns.{m}.{f}" for c in cs})
         c = absent[0]
-        hint = f"; set data.table.columns.{key[c].split('.')[3]}=null if it is not recorded" if "columns" in key[c] \
-            else ""
+        field = key[c].split(".")
+        hint = "" if "columns" not in key[c] else (
+            f"; set {key[c]}=null if it is not recorded (then {DERIVED[field[4]]})" if field[4] in DERIVED else
+            f"; set data.table.columns.{field[3]}=null if that body is not recorded")
         return DataError(f"{path}{line}: no column {c!r} ({key[c]} names it{hint}; {len(absent)} mapped column(s) "
                          f"absent; the file has {', '.join(header[:6])}{' ...' if len(header) > 6 else ''})")
 
@@ -110,6 +125,16 @@ def _columns(cols) -> dict:
     return out
 
 
+def default_columns() -> dict:
+    """The column map of the files `python -m surgformer.data --write-table` writes (preset `synthetic`)."""
+    return {m: {"pos": [f"{m}_{a}" for a in "xyz"], "quat": [f"{m}_q{a}" for a in "xyzw"],
+                "vel": [f"{m}_v{a}" for a in "xyz"], "angvel": [f"{m}_w{a}" for a in "xyz"], "grip": f"{m}_grip"}
+            for m in MANIPULATORS}
+
+
+PRESETS = {"synthetic": default_columns}  # data.table.columns=<name>
+
+
 def layout(table: str | None, modules=()) -> TableSpec | None:
     """The layout new recordings are read in: --table's map, else the one the (first) model was trained on."""
     if table:
@@ -119,8 +144,8 @@ def layout(table: str | None, modules=()) -> TableSpec | None:
 
 
 def table_config(path: str) -> dict:
-    """A data.table mapping from a YAML file (its keys, or a data config holding `table:`); 'default': the one in
-    conf/data/table.yaml (what write_table writes)."""
+    """A data.table mapping from a YAML file (its keys, a data config holding `table:`, or a run's config.yaml);
+    'default': the one in conf/data/table.yaml (what write_table writes)."""
     from omegaconf import OmegaConf
 
     from surgformer.files import CONF
@@ -132,6 +157,8 @@ def table_config(path: str) -> dict:
         d = OmegaConf.to_container(OmegaConf.load(file), resolve=True)
     except Exception as e:  # OmegaConf's and YAML's own error kinds
         raise DataError(f"{file}: not a readable YAML mapping ({str(e).splitlines()[0][:100]})") from None
+    if isinstance(d, dict) and isinstance(d.get("data"), dict):  # a run's config.yaml
+        d = d["data"]
     d = d.get("table", d) if isinstance(d, dict) else d
     if not isinstance(d, dict):
         raise DataError(f"{file}: expected a data.table mapping (files, time, columns, ...)")

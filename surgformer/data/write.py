@@ -11,7 +11,7 @@ import numpy as np
 from surgformer.data.rotations import matrix_to_quat
 from surgformer.data.schema import Trial
 from surgformer.data.table import HZ
-from surgformer.data.table_map import MANIPULATORS
+from surgformer.data.table_map import MANIPULATORS, default_columns  # noqa: F401 (the files' map)
 
 
 def write_table(trial: Trial, out: Path, hz: float = 100.0, jitter: float = 0.0, drop: float = 0.0,
@@ -64,10 +64,3 @@ def write_table(trial: Trial, out: Path, hz: float = 100.0, jitter: float = 0.0,
                 rows.append(f"{start + s / HZ:.6f},{start + e / HZ:.6f},G{trial.labels[s]}")
         (out / f"{trial.name}.labels.csv").write_text("\n".join(rows) + "\n")
     return path
-
-
-def default_columns() -> dict:
-    """The column map of write_table's files (and conf/data/table.yaml's default)."""
-    return {m: {"pos": [f"{m}_{a}" for a in "xyz"], "quat": [f"{m}_q{a}" for a in "xyzw"],
-                "vel": [f"{m}_v{a}" for a in "xyz"], "angvel": [f"{m}_w{a}" for a in "xyz"], "grip": f"{m}_grip"}
-            for m in MANIPULATORS}

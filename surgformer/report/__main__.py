@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from surgformer.report import NoSweep, compare, paper_tables, write_report
 
@@ -31,6 +32,8 @@ def main(argv=None) -> int:
     p.add_argument("--row", help="with --record: the row's id (a row of that id is replaced)")
     p.add_argument("--label", help="with --record: the row's label in the table")
     p.add_argument("--command", help="with --record: the command that made the sweep")
+    p.add_argument("--rivals", action="store_true", help="with --record: the sweep's forecast metrics against "
+                                                          "their best baselines, one row each (--label: its title)")
     a = p.parse_args(argv)
     shown = a.metrics.split(",") if a.metrics else None
     from surgformer.report import records
@@ -43,6 +46,10 @@ def main(argv=None) -> int:
             return 1 if a.check and changed else 0
         if not a.sweep_dir:
             p.error("a multirun folder, or --tables DIR")
+        if a.record and a.rivals:
+            records.record_rivals(a.sweep_dir[0], a.record, a.label or Path(a.record).stem, a.command or "")
+            print(f"recorded {a.sweep_dir[0]} against its baselines in {a.record}")
+            return 0
         if a.record:
             if not a.row or not a.label:
                 p.error("--record needs --row ID and --label TEXT")

@@ -23,6 +23,13 @@ def headline(record: dict) -> list[str]:
                   if k.startswith(("test/", "baseline/")) and "by_gesture" not in k)
 
 
+def rivals(task: str | None) -> dict:
+    """The task's forecast metrics and the baselines each must beat, for a record written before it said."""
+    from surgformer.tasks import TASKS
+
+    return {k: list(v) for k, v in getattr(TASKS.get(task), "RIVALS", {}).items()}
+
+
 def _per_fold(by_fold: dict[str, list[Job]], value) -> dict[str, float]:
     """fold -> mean over its jobs (seeds) of value(job); a fold where a job lacks the value is left out."""
     out = {}
@@ -54,7 +61,8 @@ def aggregate(jobs: list[Job]) -> list[dict]:
                "folds": sorted(by_fold), "n_folds": len(by_fold), "n_seeds": max(len(js) for js in by_fold.values()),
                "headline": headline(first), "direction": first.get("direction"), "monitor": first.get("monitor"),
                "mean": {}, "std": {}, "folds_of": {}, "val": None, "val_folds": {},
-               "n_params": first.get("n_params"), "pool": first.get("pool"), "ensemble": first.get("ensemble") or 1}
+               "n_params": first.get("n_params"), "pool": first.get("pool"), "ensemble": first.get("ensemble") or 1,
+               "rivals": first.get("rivals") or rivals(first.get("task"))}
         for m in metrics:
             row["folds_of"][m] = _per_fold(by_fold, lambda j, m=m: j.record["metrics"].get(m))
             if row["folds_of"][m]:

@@ -75,3 +75,23 @@ def pairs_table(rows: list[dict], names: list[str], metrics: list[str], monitor:
                     p, name = compare(m, a["folds_of"][m], b["folds_of"][m])
                     lines.append(f"| {names[j]} vs {names[i]} | {name} | {describe(p)} |")
     return lines
+
+
+def versus_best(row: dict) -> list[dict]:
+    """Each forecast metric of an aggregated row against its best baseline (the task's `rivals` in metrics.json:
+    metric -> the baselines it must beat; the one with the better mean over folds is compared), fold by fold:
+    [{metric, baseline, model, base (their means), paired}]. Kept in the order the task lists them."""
+    out = []
+    for metric, names in (row.get("rivals") or {}).items():
+        model = row["folds_of"].get(metric)
+        rest = metric.removeprefix("test/")
+        found = {n: row["folds_of"].get(f"baseline/{n}/{rest}") for n in names}
+        found = {n: v for n, v in found.items() if v}
+        if not model or not found:
+            continue
+        lower = lower_is_better(metric)
+        mean = {n: sum(v.values()) / len(v) for n, v in found.items()}
+        name = (min if lower else max)(mean, key=mean.get)
+        out.append({"metric": metric, "baseline": name, "model": sum(model.values()) / len(model),
+                    "base": mean[name], "paired": paired(found[name], model, lower)})
+    return out

@@ -4,6 +4,7 @@ commit, and each row's figures, per fold where kept), rendered into the docs' ta
     python -m surgformer.report --tables results          # rewrite the marked tables of README.md and docs/
     python -m surgformer.report --tables results --check  # exit 1 where a doc differs from its records
     python -m surgformer.report SWEEP --record results/NAME.json --row ID --label "..."   # a sweep as a row
+    python -m surgformer.report SWEEP --record results/NAME.json --rivals --label TITLE  # against the baselines
 
 `<!-- options: TASK -->` ... `<!-- /options -->` is filled with the task's options (its dataclass) the same way,
 `<!-- bench: streaming -->` ... `<!-- /bench -->` with the streaming benchmark's line (bench/streaming.json).
@@ -195,4 +196,38 @@ def record_sweep(sweep: str | Path, path: str | Path, row: str, label: str, comm
                command=command or rec["command"])
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(rec, indent=1) + "\n")
+    return rec
+
+
+def record_rivals(sweep: str | Path, path: str | Path, title: str, command: str) -> dict:
+    """A forecast sweep (one configuration, one job per fold) against the best baseline of each metric
+    (report/paired.versus_best) as the record at `path`: one row per metric, the model's and the baseline's mean
+    over folds and their paired difference."""
+    from surgformer.report.aggregate import aggregate
+    from surgformer.report.collect import collect
+    from surgformer.report.paired import versus_best
+
+    rows = aggregate(collect(sweep))
+    if len(rows) != 1 or not versus_best(rows[0]):
+        raise ValueError(f"{sweep}: needs one configuration of a task with rivals (gesture_pred, traj_pred), "
+                         f"found {len(rows)}")
+    row = rows[0]
+    rec = {"title": title, "first": "metric", "data": f"{row['data_task']} ({row['arm']}), LOUO, {row['n_folds']} "
+           f"folds: {''.join(row['folds'])}", "command": command,
+           "columns": [{"key": "model", "name": "model", "format": "f3"},
+                       {"key": "baseline", "name": "best baseline", "format": "text"},
+                       {"key": "base", "name": "baseline", "format": "f3"},
+                       {"key": "paired", "name": "model - baseline [95%], folds better", "format": "f3"}],
+           "rows": [{"id": v["metric"], "label": v["metric"].removeprefix("test/"),
+                     "values": {"model": round(v["model"], 6), "baseline": v["baseline"], "base": round(v["base"], 6),
+                                "paired": {"d": round(v["paired"]["mean"], 6), "lo": round(v["paired"]["lo"], 6),
+                                           "hi": round(v["paired"]["hi"], 6), "better": v["paired"]["better"],
+                                           "of": v["paired"]["n"], "verdict": v["paired"]["verdict"]}},
+                     "per_fold": {"model": row["folds_of"][v["metric"]],
+                                  "baseline": row["folds_of"][f"baseline/{v['baseline']}/"
+                                                              f"{v['metric'].removeprefix('test/')}"]}}
+                    for v in versus_best(row)],
+           "machine": machine(), "date": datetime.date.today().isoformat(), "commit": commit()}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(Path(path), json.dumps(rec, indent=1) + "\n")
     return rec

@@ -44,6 +44,20 @@ def side_by_side(rows: list[dict]) -> list[str]:
     return lines
 
 
+def against_best(row: dict) -> list[str]:
+    """The headline of a forecast: each metric against its best baseline, fold by fold, better / tie / worse."""
+    from surgformer.report.paired import describe, versus_best
+
+    found = versus_best(row)
+    if not found or row["n_folds"] < 2:
+        return []
+    return ["Against the best baseline of each metric (model - baseline, fold by fold):", "",
+            "| metric | model | best baseline | baseline | model - baseline, mean [95% interval], folds where the "
+            "model is better: verdict |", "|---|---|---|---|---|",
+            *(f"| {v['metric']} | {v['model']:.4f} | {v['baseline']} | {v['base']:.4f} | {describe(v['paired'])} |"
+              for v in found), ""]
+
+
 def against_baselines(row: dict) -> list[str]:
     """Each headline test metric against every baseline scored the same way (baseline/<name>/<same metric>),
     fold by fold: the paired difference with its 95% interval (surgformer/report/paired.py)."""
@@ -151,6 +165,7 @@ def markdown(sweep_dir: Path, jobs: list[Job], rows: list[dict]) -> str:
             vals = [f"{row['folds_of'].get(m, {}).get(fold, NAN):.4f}" for m in cols]
             lines.append(f"| {fold} | " + " | ".join(vals) + " |")
         lines.append("")
+        lines += against_best(row)
         lines += against_baselines(row)
         lines += by_gesture(row, i)
     problems = [j for j in jobs if j.status != "done"]

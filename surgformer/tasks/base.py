@@ -12,9 +12,11 @@ module, never a task's name or a regime:
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import lightning as L
+import numpy as np
 import torch
 from torch import nn
 
@@ -22,7 +24,7 @@ from surgformer.data.schema import M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS
 from surgformer.data.windows import WindowSpec, rate_step, samples
 from surgformer.errors import ConfigError
 from surgformer.models.ensemble import Ensemble
-from surgformer.tasks.options import Options
+from surgformer.tasks.options import Options, check
 
 # TaskModule overrides transfer_batch_to_device on purpose; Lightning warns whenever a DataModule comes with it
 warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
@@ -37,6 +39,11 @@ class TaskModule(L.LightningModule):
     REFIT_STATE: tuple[str, ...] = ("class_bias",)  # buffers fitted on the training split an older checkpoint may lack
     STREAM_INPUTS: tuple[str, ...] = ()  # what a stream must give each frame besides kinematics (gesture, future)
     STAGES = ("val", "test")
+    # test-time options each run chooses on its validation trials (surgformer/calibrate.py): (option, values
+    # tried, the validation metric that chooses), in the order they are chosen
+    CALIBRATE: tuple[tuple[str, tuple, str], ...] = ()
+    # each forecast metric and the baselines it must beat (reports compare it with the best of them, fold by fold)
+    RIVALS: dict[str, tuple[str, ...]] = {}
 
     def __init__(self, options: Options | None = None, model: dict | None = None, optim: dict | None = None,
                  hz: int = 10, t_obs: float = 1.0, t_pred: float = 1.0, n_feat: int = N_FEATURES,
@@ -68,6 +75,7 @@ class TaskModule(L.LightningModule):
         # its outputs never name them (added to gesture logits outside training; zeros: no restriction)
         self.register_buffer("class_bias", torch.zeros(n_classes))
         self.outputs: dict = {}
+        self.calibrated: dict = {}  # the test-time options chosen on the validation trials (calibrate.py)
         self.init_task()
 
     def resolve(self, options: Options) -> Options:
@@ -149,6 +157,17 @@ class TaskModule(L.LightningModule):
 
     def check_test_option(self, key: str, value) -> None:
         """ConfigError for a value the option does not take (each task says which)."""
+
+    def use_calibrated(self, values: dict) -> None:
+        """The test-time options a run chose on its validation trials (a checkpoint's record), set."""
+        self.options = dataclasses.replace(self.options, **{k: check(k, v, *self.options.fields()[k])
+                                                            for k, v in values.items()})
+        self.calibrated = dict(values)
+
+    def tested_windows(self, dm) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Per window of the last test loop, the scores CALIBRATE's metrics name ({metric: [N]}, NaN where one
+        does not score a window), and the windows' last observed samples [N] (global index)."""
+        raise NotImplementedError
 
     def restrict(self, logits: torch.Tensor) -> torch.Tensor:
         """Gesture logits [..., C] limited to the target task's gestures (pooled training); as is in training,
@@ -234,6 +253,8 @@ class TaskModule(L.LightningModule):
             checkpoint["surgformer"]["data"] = self.data_identity
         if getattr(self, "layout", None):
             checkpoint["surgformer"]["table"] = self.layout
+        if self.calibrated:
+            checkpoint["surgformer"]["calibrated"] = self.calibrated
 
     def on_load_checkpoint(self, checkpoint):
         if "rng_torch" in checkpoint:

@@ -22,6 +22,7 @@ log = logging.getLogger("surgformer")
 HEADS = ("auto", "classifier", "duration")  # auto: the regime's (duration for whole-trial models)
 TIME_CAP_S = 10  # time to change is scored up to this many seconds (a longer gesture counts as 10 s)
 KEPT_DURATIONS = 512  # training segments' durations kept per gesture in the checkpoint (more: as many quantiles)
+HAZARD_SAMPLES = 512  # the duration prior's hazard per gesture up to this many samples (longer: the last one's)
 
 
 def futures(x: torch.Tensor, steps: int) -> torch.Tensor:
@@ -56,6 +57,10 @@ def mixture_logprobs(out: torch.Tensor, current: torch.Tensor, steps: int, tempe
 class PredictionOptions(Options):
     TASK = "gesture_pred"
 
+    baseline_prior: bool = option(True, "duration head: start from the training users' statistics: the log-"
+                                  "frequency of each gesture after the current one is added to the next-gesture "
+                                  "logits, the logit of their duration hazard to the change logits; untrained, "
+                                  "the model forecasts as the survival baseline and the grammar")
     hold_prior: bool = option(True, "start from \"the current gesture goes on\": a learnt bonus on its logit "
                               "(classifier) or a learnt offset against the chance it ends (duration head)")
     head: str = option("auto", "duration (per future step the chance the current gesture has ended, and which "
@@ -70,29 +75,43 @@ class PredictionOptions(Options):
     pace_prior_s: float = option(16.0, "time to change past the horizon and the pace baseline: the training users' "
                                  "durations stretched by the surgeon's pace so far, with this many seconds of "
                                  "prior at pace 1 (inf: no stretch)", lo=0.0, inf=True, test_time=True)
-    grammar_weight: float = option(3.0, "the next gesture from the model's chances times the training users' "
-                                   "transition frequencies to this power (0: the model's alone)", lo=0.0,
-                                   test_time=True)
+    grammar_weight: float = option(0.0, "the next gesture from the model's chances times the training users' "
+                                   "transition frequencies to this power (0: the model's alone, which with "
+                                   "baseline_prior starts from them)", lo=0.0, test_time=True)
+    correction_scale: float = option(1.0, "baseline_prior, test time: what the head learnt on top of the training "
+                                     "users' hazard and transitions times this (1: the model's own, 0: the "
+                                     "baselines' alone)", lo=0.0, hi=1.0, test_time=True)
+    calibrate: bool = option(True, "after training, choose the test-time options on the run's validation trials "
+                             "(surgformer/calibrate.py); false: keep the values set here")
 
 
 class GesturePrediction(GestureTask):
     """K[t+1..t+T_obs] and the current gestures -> the gestures of the next T_pred samples; its options are
-    PredictionOptions. The current gestures are ground truth here (the paper's row); the cascade feeds the
-    recogniser's estimates. Test time: `switch_margin`, `grammar_weight` w (next gesture by q(c) P(c |
-    current)^w), `change_temperature` (mixture_logprobs' T; training sees 1, so it is not learnt away) and
-    `pace_prior_s`."""
+    PredictionOptions (the test-time ones chosen per run on its validation trials: CALIBRATE). The current
+    gestures are ground truth here (the paper's row); the cascade feeds the recogniser's estimates."""
 
     NAME = "gesture_pred"
     OPTIONS = PredictionOptions
     HEAD = "classifier"  # what head=auto builds (the whole-trial regime's: duration)
     STREAM_INPUTS = ("gesture",)
-    REFIT_STATE = GestureTask.REFIT_STATE + ("durations", "transitions")
+    REFIT_STATE = GestureTask.REFIT_STATE + ("durations", "transitions", "hazard_logit")
+    RIVALS = {"test/acc": ("previous_gesture", "grammar"), "test/change/acc": ("previous_gesture", "grammar"),
+              "test/next/acc": ("grammar",), "test/time_to_change/mae_s": ("survival", "survival_median", "pace"),
+              "test/change_prob/ece": ("survival",)}
+    # calibrate.py: (option, values tried, the validation metric that chooses), in this order
+    CALIBRATE = (("correction_scale", (0.0, 0.25, 0.5, 0.75, 1.0), "nll"),
+                 ("change_temperature", (0.5, 0.75, 1.0, 1.5, 2.0, 3.0), "change_prob/nll"),
+                 ("switch_margin", (0.0, 0.2, 0.4, 0.6, 0.8, 0.9), "acc"),
+                 ("grammar_weight", (0.0, 0.5, 1.0, 2.0, 3.0), "next/acc"),
+                 ("pace_prior_s", (4.0, 16.0, 64.0, float("inf")), "time_to_change/mae_s"))
 
     def resolve(self, options):
         head = self.HEAD if options.head == "auto" else options.head
         if head != "duration" and options.next_weight:  # a classifier head has no next-gesture output to learn
             log.debug("task.options.next_weight left off: it trains the duration head")
             options = dataclasses.replace(options, next_weight=0.0)
+        if head != "duration" and options.baseline_prior:  # the prior is the duration head's start
+            options = dataclasses.replace(options, baseline_prior=False)
         return dataclasses.replace(options, head=head)  # what was built, not what was asked
 
     @property
@@ -103,11 +122,16 @@ class GesturePrediction(GestureTask):
         super().init_task()
         # not in the paper: a learned bonus on the last observed gesture's logit, so the model starts from
         # "the current gesture goes on" (a strong baseline 1 s ahead) and learns when it ends
-        self.hold = nn.Parameter(torch.tensor(4.0)) if self.options.hold_prior else None
+        # (with the duration prior the offset starts at 0: the prior is already "the gesture goes on" as long as
+        # the training users' gestures went on)
+        self.hold = nn.Parameter(torch.tensor(0.0 if self.options.baseline_prior else 4.0)) if self.options.hold_prior \
+            else None
         # the training users' segment durations per gesture (samples, NaN-padded): the stream's time to change
         self.register_buffer("durations", torch.full((self.n_classes, KEPT_DURATIONS), float("nan")))
         # how often each gesture followed each one on the training users: the grammar_weight prior on what next
         self.register_buffer("transitions", torch.zeros(self.n_classes, self.n_classes))
+        # baseline_prior: the logit of the training users' duration hazard per gesture and samples lasted
+        self.register_buffer("hazard_logit", torch.zeros(self.n_classes, HAZARD_SAMPLES))
 
     def fit_to(self, dm):
         super().fit_to(dm)
@@ -118,6 +142,15 @@ class GesturePrediction(GestureTask):
             if len(d) > KEPT_DURATIONS:
                 d = np.quantile(d, (np.arange(KEPT_DURATIONS) + 0.5) / KEPT_DURATIONS)
             self.durations[g, : len(d)] = torch.from_numpy(np.sort(d).astype(np.float32))
+        h = forecasts.hazards(durations, self.n_classes, HAZARD_SAMPLES)
+        self.hazard_logit.copy_(torch.from_numpy(np.log(h / (1 - h))))
+
+    def prior_logits(self, g: torch.Tensor, since: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """baseline_prior: gestures g [...] that have lasted `since` samples before -> the training users' hazard
+        logits of the next T_pred steps [..., T_pred] and next-gesture log-frequencies [..., C] (+0.5 counts)."""
+        x = (since[..., None] + torch.arange(1, self.spec.pred + 1, device=g.device)).clamp(max=HAZARD_SAMPLES - 1)
+        counts = self.transitions[g] + 0.5
+        return self.hazard_logit[g[..., None], x], (counts / counts.sum(-1, keepdim=True)).log()
 
     def next_prior(self, current: np.ndarray) -> np.ndarray:
         """[N] current gestures -> [N, C] w log P(next = c | current) by the training users' transitions (half a
@@ -134,9 +167,8 @@ class GesturePrediction(GestureTask):
         return ["test/acc", "baseline/previous_gesture/acc", "baseline/grammar/acc", "baseline/majority/acc",
                 "test/change/acc", "baseline/previous_gesture/change/acc", "baseline/grammar/change/acc",
                 "test/next/acc", "baseline/grammar/next/acc", "test/time_to_change/mae_s",
-                "baseline/survival/time_to_change/mae_s", "baseline/survival_median/time_to_change/mae_s",
-                "baseline/pace/time_to_change/mae_s", "test/change_prob/ece",
-                "baseline/survival/change_prob/ece", *self.segmental_headline()]
+                *(f"baseline/{b}/time_to_change/mae_s" for b in ("survival", "survival_median", "pace")),
+                "test/change_prob/ece", "baseline/survival/change_prob/ece", *self.segmental_headline()]
 
     def timeline_title(self) -> str:
         return (f"prediction {self.spec.pred / self.hz:g} s ahead, online (latest forecast of each frame) and "
@@ -223,29 +255,42 @@ class GesturePrediction(GestureTask):
         """Forecast metrics of windows `w` (test_windows) from their forecast distributions [N, T_pred, C]
         (`decided`: what labels are read from; `raw`: the model's own), and the reliability diagram's points.
         `view` (current gestures, samples each has lasted, pace) is what the model was fed: the truth by default,
-        a recogniser's estimates in the cascade; the targets are the truth. Time to change needs a survival
-        curve: the duration head gives it (over its horizon; past it, the training users'
-        survival curve stretched to the surgeon's pace), a classifier head does not (its per-step marginals may
-        leave and return to the current gesture)."""
+        a recogniser's estimates in the cascade; the targets are the truth (window_scores)."""
+        s = self.window_scores(dm, w, decided, raw, view)
+        out = {f"test/{k}": float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in s.items()
+               if k in ("change/acc", "next/acc", "time_to_change/mae_s")}
+        out["test/change/windows"] = int(np.isfinite(s["change/acc"]).sum())
+        out["test/change_prob/ece"], points = forecasts.ece(s["p_change"], w["remaining"] <= dm.spec.pred)
+        return out, points
+
+    def tested_windows(self, dm) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        starts, decided, raw = self.window_probs(dm)  # (window_scores of the last test loop's windows)
+        w = self.test_windows(dm, starts)
+        return self.window_scores(dm, w, decided, raw), w["t"]
+
+    def window_scores(self, dm, w: dict, decided, raw, view: tuple | None = None) -> dict[str, np.ndarray]:
+        """Each window's scores [N] (NaN where a metric does not score it): all steps' accuracy, the change
+        windows' (those whose gesture changes in the horizon), the next gesture's (a next gesture in the trial),
+        the chance of a change within the horizon (p_change) and its log loss, and time to change (duration head:
+        it needs a survival curve; a classifier head's per-step marginals may leave and return to the current
+        gesture, so its chance of a change is the largest per-step chance of another gesture, a lower bound)."""
         P = dm.spec.pred
         cur, since, pace = (w["current"], w["elapsed"], w["pace"]) if view is None else view
-        idx = np.arange(len(cur))
-        out = {}
-        out["test/change/acc"], out["test/change/windows"] = forecasts.change_accuracy(decided.argmax(-1), w["target"],
-                                                                                     w["current"])
-        has_next = w["next"] != forecasts.NONE
+        hit = (decided.argmax(-1) == w["target"]).mean(1)
         nxt = forecasts.next_from_probs(raw, cur, self.next_prior(cur))
-        out["test/next/acc"] = float((nxt == w["next"])[has_next].mean())
-        stay = raw[idx, :, cur]  # [N, P] P(g_{t+j} = current)
+        stay = raw[np.arange(len(cur)), :, cur]  # [N, P] P(g_{t+j} = current)
+        p_change = 1 - stay[:, -1] if self.head == "duration" else (1 - stay).max(1)
+        changed, q = w["remaining"] <= P, np.clip(p_change, 1e-6, 1 - 1e-6)
+        true_p = np.take_along_axis(raw, w["target"][..., None], -1)[..., 0]  # [N, P]: the truth's chance
+        changes = forecasts.change_mask(w["target"], w["current"])
+        out = {"acc": hit, "nll": -np.log(true_p.clip(1e-9, 1)).sum(1), "change/acc": np.where(changes, hit, np.nan),
+               "next/acc": np.where(w["next"] != forecasts.NONE, nxt == w["next"], np.nan), "p_change": p_change,
+               "change_prob/nll": -np.where(changed, np.log(q), np.log(1 - q))}
         if self.head == "duration":  # S_j: the chance it has not ended by step j
             cap = TIME_CAP_S * self.hz  # the model sees only T_pred: past it, the stretched training durations
             rem = forecasts.time_to_change(stay, cur, since, pace, self.training_segments(dm)[1], cap)
-            out["test/time_to_change/mae_s"] = float(np.abs(rem - np.minimum(w["remaining"], cap)).mean() / self.hz)
-            p_change = 1 - stay[:, -1]
-        else:  # a lower bound: the largest per-step chance of another gesture
-            p_change = (1 - stay).max(1)
-        out["test/change_prob/ece"], points = forecasts.ece(p_change, w["remaining"] <= P)
-        return out, points
+            out["time_to_change/mae_s"] = np.abs(rem - np.minimum(w["remaining"], cap)) / self.hz
+        return out
 
     def analyse(self, dm, out):
         metrics, figures = super().analyse(dm, out)

@@ -44,6 +44,8 @@ class TrajectoryOptions(Options):
                         "(mode)", choices=POINTS, test_time=True)
     correction_scale: float = option(1.0, "whole-trial models, test time: the learnt correction to the guess times "
                                      "this (1: the model's own, 0: the guess alone)", lo=0.0, hi=1.0, test_time=True)
+    calibrate: bool = option(True, "after training, choose the test-time options on the run's validation trials "
+                             "(surgformer/calibrate.py); false: keep the values set here")
 
 
 class TrajectoryPrediction(TaskModule):
@@ -57,6 +59,7 @@ class TrajectoryPrediction(TaskModule):
     NAME = "traj_pred"
     OPTIONS = TrajectoryOptions
     STREAM_INPUTS = ("gesture", "future")
+    RIVALS = {m: ("damped_velocity", "constant_velocity") for m in ("test/fde", "test/ade")}
 
     def init_task(self):
         super().init_task()
@@ -70,6 +73,17 @@ class TrajectoryPrediction(TaskModule):
     @property
     def modes(self) -> int:
         return self.options.modes
+
+    @property
+    def CALIBRATE(self):  # calibrate.py: the correction's shrinkage toward the guess; K modes: the point forecast
+        return (("correction_scale", (0.0, 0.25, 0.5, 0.75, 1.0), "fde"),) + (
+            (("point", POINTS, "fde"),) if self.modes > 1 else ())
+
+    def tested_windows(self, dm):
+        """The last test loop's windows' FDE (mm, both tooltips' mean) and their last observed samples."""
+        o = self.window_outputs()
+        fde = tooltip_distance(torch.from_numpy(o["pred"]), torch.from_numpy(o["true"])).mean(-1).numpy()
+        return {"fde": fde}, dm.seqs.offsets[o["trial"]] + o["t"] + dm.spec.obs - 1
 
     def best_of_k(self, modes: np.ndarray, logw: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The K paths (and log weights) best-of-K reads from a mixture in mm, an ensemble's M x K modes too."""

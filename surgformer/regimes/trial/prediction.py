@@ -31,6 +31,21 @@ def next_gestures(g: torch.Tensor, length: torch.Tensor) -> tuple[torch.Tensor, 
     return nxt, torch.minimum(after, length[:, None]) - t
 
 
+def elapsed(g: torch.Tensor) -> torch.Tensor:
+    """[B,T] labels -> [B,T] the samples each frame's gesture had lasted before it in its row (0 at a segment's
+    first frame), as forecasts.segments_of counts them: exact up to pred.HAZARD_SAMPLES, at least that beyond
+    (all the duration prior reads). The segment's first frame is the latest within that many frames, found by
+    doubling (ONNX has no cumulative maximum)."""
+    t = torch.arange(g.shape[-1], device=g.device).expand_as(g)
+    far = -pred.HAZARD_SAMPLES
+    start = torch.where(F.pad(g[..., 1:] != g[..., :-1], (1, 0), value=True), t, far)
+    k = 1
+    while k < pred.HAZARD_SAMPLES:
+        start = torch.maximum(start, F.pad(start, (k, 0), value=far)[..., : start.shape[-1]])
+        k *= 2
+    return t - start
+
+
 class TrialPrediction(TrialRegime, GesturePrediction):
     """At every frame t, from the kinematics and the gestures of the trial so far (with how long the current
     one has lasted, the one before it and the trial's progress), G[t+1..t+T_pred]; `head=auto` is the duration
@@ -72,13 +87,20 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         g = batch["g"] if g is None else g
         return [self.logprobs(y, g) for y in self.trial_outputs(batch, g)]
 
-    def logprobs(self, y: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    def logprobs(self, y: torch.Tensor, g: torch.Tensor, since: torch.Tensor | None = None) -> torch.Tensor:
+        """[..., d_out] outputs and current gestures g [...] -> [..., T_pred, C]. `since`: the samples each
+        current gesture had lasted before (default: counted along g's last axis, a trial's frames)."""
         P = self.spec.pred
         if self.head == "duration":  # hold_prior: a learned offset that makes "the gesture goes on" the start
             hazard = y[..., :P] if self.hold is None else y[..., :P] - self.hold
+            nxt = y[..., P: P + self.n_classes]
+            if self.options.baseline_prior:  # the training users' hazard and transitions; the head: the correction
+                h0, q0 = self.prior_logits(g, elapsed(g) if since is None else since)
+                s = 1.0 if self.training else self.options.correction_scale  # shrunk toward them at test time
+                hazard, nxt = h0 + s * hazard, q0 + s * nxt
             # a test-time calibration, never trained against
             T = 1.0 if self.training else self.options.change_temperature
-            return mixture_logprobs(torch.cat([hazard, self.restrict(y[..., P: P + self.n_classes])], -1), g, P, T)
+            return mixture_logprobs(torch.cat([hazard, self.restrict(nxt)], -1), g, P, T)
         logits = self.restrict(y.unflatten(-1, (P, self.n_classes)))
         if self.hold is not None:
             logits = logits + self.hold * self.onehot(g)[..., None, :]
@@ -102,7 +124,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         has, P, C = nxt >= 0, self.spec.pred, self.n_classes
         w = self.options.next_weight
         if w and has.any():
-            lq = [pred.next_logprobs(self.restrict(y[..., P: P + C]), g) for y in ys]
+            q0 = self.prior_logits(g, elapsed(g))[1] if self.options.baseline_prior else 0.0
+            lq = [pred.next_logprobs(self.restrict(y[..., P: P + C] + q0), g) for y in ys]
             loss = loss + w * sum(-q.gather(-1, nxt.clamp(min=0)[..., None])[..., 0][has].mean() for q in lq)
         return loss
 
@@ -205,14 +228,16 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         return torch.cat([k, x])[None]
 
     def stream_output(self, y, state):
-        g = torch.tensor(state["g"])
-        logp, P, C = self.logprobs(y, g), self.spec.pred, self.n_classes
+        g, since = torch.tensor(state["g"]), torch.tensor([state["since"]])
+        logp, P, C = self.logprobs(y, g, since), self.spec.pred, self.n_classes
         lp = self.decide(logp, g)[0]
         out = {"future_gestures": lp.argmax(-1).numpy(), "probs": lp.exp().numpy()}
         if self.head != "duration":
             return out
         # what comes next however far off, and when, as forecast_scores reads the curve
-        log_q = pred.next_logprobs(self.restrict(y[..., P: P + C]), g)[0].numpy()
+        q0, s = (self.prior_logits(g, since)[1], self.options.correction_scale) if self.options.baseline_prior \
+            else (0.0, 1.0)
+        log_q = pred.next_logprobs(self.restrict(q0 + s * y[..., P: P + C]), g)[0].numpy()
         out["gesture_after"] = int((log_q + self.next_prior(state["g"])[0]).argmax())
         if state["kept"]:  # (an older checkpoint kept no training durations)
             stay = logp[0, :, state["g"][0]].exp().numpy()[None]

@@ -17,7 +17,8 @@ class WindowPrediction(WindowRegime, GesturePrediction):
     """K[t+1..t+T_obs] and current G[t+1..t+T_obs] -> future G[t+T_obs+1..t+T_obs+T_pred], one pass (the
     paper); `head=auto` is the classifier (a window has no duration to read)."""
 
-    DURATION_ONLY = ("switch_margin", "change_temperature", "pace_prior_s")  # test-time options it has no use for
+    # the test-time options it has no use for
+    DURATION_ONLY = ("switch_margin", "change_temperature", "pace_prior_s", "correction_scale")
 
     def resolve(self, options):
         if options.head == "duration":
