@@ -9,7 +9,8 @@ without looking at the test user); the options (the test-time fields of the task
 autoregressive recogniser `beam` and `start` = random | zeros, for whole-trial recognisers `filter` = none | hmm
 and `filter_weight`)
 change only decoding; a run is tested with the values it chose on its validation trials (surgformer/calibrate.py)
-unless given others, and `--calibrate` chooses them again. An ensemble's members are scored alone too
+unless given others, and `--calibrate` chooses them again (from the values the run was configured with, those
+given replacing them). An ensemble's members are scored alone too
 (metrics.json `members`, on the split asked for). Each run writes DIR/<run name>[,options]/metrics.json (plus
 trials.json and plots), so `DIR/report.md` aggregates the folds like any sweep and sits beside the original
 sweep's report.
@@ -52,8 +53,13 @@ def evaluate_run(run: Path, out: Path, options: dict[str, str], split: str = "te
     from surgformer.run import analyse, score_members
 
     module, rec, dm = load_run(run)
-    calibration = calibrate(module, dm, force=True) if recalibrate else rec.get("calibration")
-    apply_options(module, options)
+    if recalibrate:  # from the options it was trained with, those given set first: what calibration starts from
+        module.use_calibrated({})
+        apply_options(module, options)
+        calibration = calibrate(module, dm, force=True)
+    else:
+        calibration = rec.get("calibration")
+        apply_options(module, options)
     out.mkdir(parents=True, exist_ok=True)
     if split == "val":  # the validation trials' metrics and whole-trial scores, named val/
         metrics = {**run_test(module, dm, "val"), **analyse(module, dm, out)[0]}

@@ -181,6 +181,10 @@ def test_the_calibrated_values_travel_with_the_checkpoint_to_evaluate_and_the_st
     stored = evaluate_run(run, tmp_path / "stored", {})
     given = evaluate_run(run, tmp_path / "given", {"switch_margin": "0.0", "change_temperature": "0.75"})
     assert stored["metrics"] == pytest.approx(given["metrics"])
+    # evaluate --calibrate chooses again, from the values the run was configured with, those given replacing them
+    again = evaluate_run(run, tmp_path / "again", {"switch_margin": "0.9"}, recalibrate=True)
+    assert again["calibration"]["switch_margin"]["set"] == 0.9
+    assert again["calibration"]["change_temperature"]["set"] == 1.0  # the configured value, not the stored 0.75
     # calibrate=false: the values set, nothing recorded
     off = tmp_path / "off"
     training.train(compose_cfg(*TINY, *ONE, "task=gesture_pred", "task.options.calibrate=false", output_dir=off),

@@ -32,8 +32,8 @@ def test_each_tasks_config_is_the_one_before_but_for_the_retired_options(task):
     """tests/golden/config_<task>.yaml: `python train.py --cfg job task=<task>` before the options became
     dataclasses. Since, the retired options are gone, the one test-time option the module kept as a hidden
     attribute (correction_scale) is a field, and the forecasts start from their baselines and calibrate themselves
-    (baseline_prior, calibrate; grammar_weight 0: the prior holds the grammar); every other key and value is
-    the same."""
+    (baseline_prior, calibrate; the test-time options start neutral: no margin, temperature 1, grammar_weight 0
+    as the prior holds the grammar); every other key and value is the same."""
     import yaml
     from omegaconf import OmegaConf
 
@@ -44,6 +44,7 @@ def test_each_tasks_config_is_the_one_before_but_for_the_retired_options(task):
     assert set(before) - set(now) <= RETIRED and set(before) & RETIRED == set(before) - set(now)
     assert set(now) - set(before) <= {"task.options.correction_scale", "callbacks.epoch_log.monitor",
                                       "task.options.calibrate", "task.options.baseline_prior"}
-    changed = {"task.options.grammar_weight": 0.0} if task == "gesture_pred" else {}
+    changed = {"task.options.grammar_weight": 0.0, "task.options.switch_margin": 0.0,
+               "task.options.change_temperature": 1.0} if task == "gesture_pred" else {}
     assert {k: changed.get(k, v) for k, v in before.items() if k in now} == {
         k: v for k, v in now.items() if k in before}

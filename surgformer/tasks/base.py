@@ -159,9 +159,11 @@ class TaskModule(L.LightningModule):
         """ConfigError for a value the option does not take (each task says which)."""
 
     def use_calibrated(self, values: dict) -> None:
-        """The test-time options a run chose on its validation trials (a checkpoint's record), set."""
-        self.options = dataclasses.replace(self.options, **{k: check(k, v, *self.options.fields()[k])
-                                                            for k, v in values.items()})
+        """The test-time options a run chose on its validation trials (a checkpoint's record), set over the ones it
+        was configured with ({}: those alone)."""
+        configured = {k: v for k, v in self.hparams["options"].items() if k in self.options.fields()}
+        chosen = {k: check(k, v, *self.options.fields()[k]) for k, v in values.items()}
+        self.options = dataclasses.replace(self.options, **{**configured, **chosen})
         self.calibrated = dict(values)
 
     def tested_windows(self, dm) -> tuple[dict[str, np.ndarray], np.ndarray]:

@@ -66,9 +66,9 @@ class PredictionOptions(Options):
     head: str = option("auto", "duration (per future step the chance the current gesture has ended, and which "
                        "gesture comes next; whole-trial models) | classifier (each future step's gesture) | auto: "
                        "duration for whole-trial models, classifier for window models", choices=HEADS)
-    switch_margin: float = option(0.8, "whole-trial models: predict a change only where its probability beats the "
+    switch_margin: float = option(0.0, "whole-trial models: predict a change only where its probability beats the "
                                   "current gesture's by this much (0: argmax)", lo=0.0, below=1.0, test_time=True)
-    change_temperature: float = option(1.5, "duration head: the logit of the chance of a change by each step is "
+    change_temperature: float = option(1.0, "duration head: the logit of the chance of a change by each step is "
                                        "divided by this (1: as trained; > 1 softens it)", above=0.0, test_time=True)
     next_weight: float = option(1.0, "duration head: weight of also learning, at every frame, which gesture comes "
                                 "next however far off (0: only from changes inside the horizon)", lo=0.0)
