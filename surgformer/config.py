@@ -14,6 +14,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from surgformer.data import folds
 from surgformer.data.cache import default_cache_dir
 from surgformer.data.datamodule import input_width, load_data, pool_list
 from surgformer.data.schema import DataError, feature_width
@@ -57,7 +58,8 @@ def check_root(data) -> None:
 
 
 CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.features": ("group", "dipietro", "both"),
-           "data.source": ("synthetic", "jigsaws", "table"), "cv.name": ("louo", "loso", "holdout", "all"),
+           "data.source": ("synthetic", "jigsaws", "table"),
+           "cv.name": ("louo", "loso", "files", "group_kfold", "holdout", "all"),
            "data.pool_mode": ("joint", "finetune")}
 POSITIVE, COUNT, TINY = (1, None), (0, None), 1e-12  # a whole number >= 1; >= 0; the least positive real
 # every numeric key of every config group: (lowest, highest or None) allowed; NaN and inf are refused for all, a
@@ -70,7 +72,7 @@ RANGES = {"seed": (0, 2**32 - 1), "ensemble": POSITIVE, "task.d_enc": POSITIVE, 
           "data.synthetic.max_seconds": (TINY, None), "data.synthetic.seed": (0, 2**32 - 1),
           "data.synthetic.trials_per_user": POSITIVE, "data.table.max_gap_s": (0.0, None),
           "data.table.hz": (TINY, 1e5),
-          "cv.train_frac": (1e-9, 0.999), "cv.val_frac": (0.0, 0.999),
+          "cv.train_frac": (1e-9, 0.999), "cv.val_frac": (0.0, 0.999), "cv.k": (2, 10_000),
           "optim.lr": (TINY, None), "optim.lr_factor": (TINY, None), "optim.weight_decay": (0.0, None),
           "optim.warmup": POSITIVE, "optim.eps": (1e-30, None), "optim.betas": (0.0, 0.999999),
           "trainer.max_epochs": POSITIVE, "trainer.log_every_n_steps": POSITIVE,
@@ -296,8 +298,6 @@ def reuse_key(cfg: DictConfig, fingerprint: str | None = None) -> dict[str, str]
             "code_version": code_version()}
 
 
-# ---------------------------------------------------------------- resolvers
-
 def _configured_data(data: DictConfig):
     d = OmegaConf.to_container(data, resolve=True)
     check_root(d)
@@ -313,6 +313,12 @@ def louo_users(data: DictConfig) -> str:
 def loso_trials(data: DictConfig) -> str:
     """Resolver for LOSO sweeps: the trial numbers (JIGSAWS' super trials) present in the configured data."""
     return ",".join(str(n) for n in sorted({t.number for t in _configured_data(data).trials}))
+
+
+def cv_folds(cv: DictConfig, data: DictConfig) -> str:
+    """Resolver for sweep=folds: the folds cv=files or cv=group_kfold defines on the configured data."""
+    c = OmegaConf.to_container(cv, resolve=True)
+    return ",".join(folds.fold_names(c, [t.user for t in _configured_data(data).trials]))
 
 
 def unique_dir(base: str) -> str:
@@ -342,8 +348,8 @@ def divisors(d: int) -> str:
     return ",".join(str(k) for k in range(1, int(d) + 1) if int(d) % k == 0)
 
 
-RESOLVERS = {"louo_users": louo_users, "loso_trials": loso_trials, "unique_dir": unique_dir, "divisors": divisors,
-             "job_dir": job_dir, "feature_width": feature_width, "input_width": input_width,
+RESOLVERS = {"louo_users": louo_users, "loso_trials": loso_trials, "cv_folds": cv_folds, "unique_dir": unique_dir,
+             "divisors": divisors, "job_dir": job_dir, "feature_width": feature_width, "input_width": input_width,
              "sum": lambda *xs: sum(int(x) for x in xs)}
 
 

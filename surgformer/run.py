@@ -255,7 +255,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     record = {
         "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
         "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name,
-        "fold": str(cfg.cv.fold) if cfg.cv.name in ("louo", "loso") else None,
+        "fold": str(cfg.cv.fold) if cfg.cv.name in ("louo", "loso", "files", "group_kfold") else None,
         "split": dm.description, "pool": dm.pool_record, "ensemble": module.ensemble, "members": members,
         "seed": seed, "metrics": metrics,
         "windows": dm.sizes, "epochs": trainer.current_epoch, "global_step": trainer.global_step,

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from surgformer.data import folds
 from surgformer.data.cache import default_cache_dir
 from surgformer.data.jigsaws import load_task
 from surgformer.data.outliers import repair_far
@@ -26,6 +27,7 @@ from surgformer.data.windows import (
     WindowDataset,
     WindowSpec,
     holdout_split,
+    listed_split,
     trial_split,
 )
 
@@ -153,12 +155,20 @@ class WindowDataModule(L.LightningDataModule):
             split = Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description,
                           pool=seqs.starts(self.spec.span, t.pool))
             return t, split
+        if cv["name"] in ("files", "group_kfold"):  # folds as the dataset lists them, or K groups of users
+            n = len(self.data.trials)
+            test, val, what = folds.members(cv, seqs.names[:n], seqs.users[:n])
+            t = listed_split(seqs, test, val, cv.get("val_frac", 0.0), self.seed, n, what)
+            self.refuse_copies_across(t)
+            return t, Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description,
+                            pool=seqs.starts(self.spec.span, t.pool))
         if cv["name"] == "holdout":
             if self.pool:
                 raise DataError("data.pool needs whole trials kept apart by user (cv=louo, loso or all), not "
                                 "cv=holdout's shuffled windows")
             return None, holdout_split(seqs, self.spec, cv.get("train_frac", 0.7), cv.get("val_frac", 0.0), self.seed)
-        raise DataError(f"cv.name must be 'louo', 'loso', 'holdout' or 'all', got {cv['name']!r}")
+        raise DataError(f"cv.name must be 'louo', 'loso', 'files', 'group_kfold', 'holdout' or 'all', got "
+                        f"{cv['name']!r}")
 
     def pool_trials(self, t: TrialSplit) -> dict[str, int]:
         """The training trials each task gives: the target's and, after it, each pooled task's."""

@@ -164,6 +164,27 @@ def _split_target(seqs: Sequences, by: str, fold: str, val_frac: float, seed: in
     return TrialSplit(train, val, test, f"{what} ({len(test)} trials), {len(train)} train / {len(val)} val trials")
 
 
+def listed_split(seqs: Sequences, test: list[int], val: list[int] | None, val_frac: float, seed: int, n: int,
+                 what: str) -> TrialSplit:
+    """A fold given by its test trials (and, where listed, its validation trials), of the first `n` (the target
+    task's): the test users' other trials neither train nor validate (a user is on one side); validation trials
+    are drawn from the rest as in LOUO where none are listed; the pooled tasks' trials of other users train."""
+    test_users = {seqs.users[i] for i in test}
+    rest = [i for i in range(n) if seqs.users[i] not in test_users]
+    if val is None:
+        n_val = min(len(rest) - 1, int(round(val_frac * len(rest)))) if val_frac > 0 else 0
+        val = sorted(np.random.default_rng(seed).permutation(rest)[:n_val].tolist())
+    elif bad := sorted({seqs.users[i] for i in val} & test_users):
+        raise DataError(f"{what}: its validation list names test users {bad}")
+    train = [i for i in rest if i not in set(val)]
+    if not train:
+        raise DataError(f"{what}: no training trial is left")
+    t = TrialSplit(train, sorted(val), sorted(test), f"{what}: test {', '.join(seqs.names[i] for i in sorted(test))}; "
+                                                     f"{len(train)} train / {len(val)} val trials")
+    t.pool = [i for i in range(n, len(seqs.names)) if seqs.users[i] not in test_users]
+    return t
+
+
 def leave_out_split(seqs: Sequences, spec: WindowSpec, by: str, fold: str, val_frac: float, seed: int) -> Split:
     """The windows of `trial_split`'s trials."""
     t = trial_split(seqs, by, fold, val_frac, seed)
