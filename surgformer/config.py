@@ -305,20 +305,16 @@ def _configured_data(data: DictConfig):
                      d.get("max_bad_fraction", 0.05), d.get("source", "synthetic"), d.get("table"))
 
 
-def louo_users(data: DictConfig) -> str:
-    """Resolver for LOUO sweeps: the users present in the configured data, as a Hydra choice list."""
-    return ",".join(_configured_data(data).users)
+def _sweep_values(what: str):
+    """A resolver for a sweep over folds (conf/sweep/: louo, loso, folds): its cv.fold values on the configured
+    data (surgformer/data/folds.py)."""
+    def resolve(data: DictConfig, cv: DictConfig | None = None) -> str:
+        c = OmegaConf.to_container(cv, resolve=True) if cv is not None else {}
+        return folds.sweep_values(what, _configured_data(data).trials, c)
+    return resolve
 
 
-def loso_trials(data: DictConfig) -> str:
-    """Resolver for LOSO sweeps: the trial numbers (JIGSAWS' super trials) present in the configured data."""
-    return ",".join(str(n) for n in sorted({t.number for t in _configured_data(data).trials}))
-
-
-def cv_folds(cv: DictConfig, data: DictConfig) -> str:
-    """Resolver for sweep=folds: the folds cv=files or cv=group_kfold defines on the configured data."""
-    c = OmegaConf.to_container(cv, resolve=True)
-    return ",".join(folds.fold_names(c, [t.user for t in _configured_data(data).trials]))
+louo_users, loso_trials, cv_folds = (_sweep_values(w) for w in ("louo", "loso", "folds"))
 
 
 def unique_dir(base: str) -> str:

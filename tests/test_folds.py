@@ -84,3 +84,36 @@ def test_sweep_folds_sweeps_the_folds_cv_defines(synthetic_root, tmp_path):
     assert OmegaConf.to_container(f.hydra.sweeper.params, resolve=True) == {"cv.fold": "x,y"}
     with pytest.raises(Exception, match="sweep=folds sweeps cv=files or cv=group_kfold"):
         OmegaConf.to_container(louo.hydra.sweeper.params, resolve=True)
+
+
+def test_file_name_fields_are_kept_and_can_be_left_out_in_turn(tmp_path):
+    """P016_balloon1: user P016, trial 1, condition balloon (the pattern's other named group), kept with the trial;
+    cv.by=condition leaves one condition out; sweep=louo sweeps the conditions."""
+    from surgformer.config import louo_users
+    from surgformer.data.jigsaws import load_task
+    from surgformer.data.synthetic import write_synthetic
+    from surgformer.data.table import load_table
+    from surgformer.data.table_map import default_columns
+    from surgformer.data.write import write_table
+
+    write_synthetic(tmp_path / "j", seed=0, task="Suturing", users="BCD", trials_per_user=2, max_seconds=8.0)
+    rec = tmp_path / "rec"
+    for t in load_task(tmp_path / "j", "Suturing", use_cache=False).trials:
+        name = f"P0{ord(t.user) - 50:02d}_{'balloon' if t.number == 1 else 'tissue'}{t.number}"
+        src = write_table(t, rec, hz=30)
+        src.rename(rec / f"{name}.csv")
+        (rec / f"{t.name}.labels.csv").rename(rec / f"{name}.labels.csv")
+    table = {"columns": default_columns(), "pattern": r"(?P<user>P\d+)_(?P<condition>[a-z]+)(?P<trial>\d+)$"}
+    data = load_table(rec, "Balloon", table, use_cache=False)
+    first = data.trials[0]
+    assert (first.user, first.number, first.fields) == ("P016", 1, {"condition": "balloon"})
+    kw = dict(root=str(rec), task="Balloon", source="table", table=table, arm="psm", hz=10, seed=1, use_cache=False)
+    dm = WindowDataModule(SPEC, cv={"name": "louo", "by": "condition", "fold": "tissue", "val_frac": 0.0}, **kw)
+    dm.setup()
+    assert {dm.seqs.names[i].split("_")[1][:-1] for i in dm.trial_split.test} == {"tissue"}
+    assert {dm.seqs.names[i].split("_")[1][:-1] for i in dm.trial_split.train} == {"balloon"}
+    assert "leave one condition out: test condition tissue" in dm.description
+    cfg = OmegaConf.create({"source": "table", "root": str(rec), "task": "Balloon", "table": table})
+    assert louo_users(cfg, OmegaConf.create({"by": "condition"})) == "balloon,tissue"
+    with pytest.raises(DataError, match="cv.by='site'.*no such field"):
+        WindowDataModule(SPEC, cv={"name": "louo", "by": "site", "fold": "x", "val_frac": 0.0}, **kw).setup()

@@ -121,7 +121,7 @@ def test_defects_are_named_by_file_and_line_and_the_rest_is_read(tmp_path):
     # a header without a mapped column names the key that maps it
     _csv(tmp_path / "bad.csv", ["time", "x", "y", "surgeon"], [[0, 0, 0, "S1"]])
     with pytest.raises(DataError, match=r"bad.csv:1: no column 'z' \(data.table.columns.psm_left.pos names it; set "
-                                        r"data.table.columns.psm_left=null if it is not recorded"):
+                                        r"data.table.columns.psm_left=null if that body is not recorded"):
         parse_table(str(tmp_path / "bad.csv"), (tmp_path / "bad.csv").read_bytes(), spec)
     _csv(tmp_path / "two.csv", ["time", "x", "y", "z", "surgeon"], [[0, 0, 0, 0, "S1"], [10, 0, 0, 0, "S2"]])
     with pytest.raises(DataError, match="two.csv:3: user column 'surgeon' changes from 'S1' to 'S2'"):

@@ -3,4 +3,6 @@
 name: group_kfold
 k: 5
 fold: 1
+by: user                     # what a fold leaves out: user, or a file-name field (data.table.pattern's named
+                             # group, e.g. condition): every recording with that value
 val_frac: 0.1                # fraction of the training users' trials held out (whole trials) for validation

@@ -5,4 +5,4 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      cv.fold: ${cv_folds:${cv},${data}}
+      cv.fold: ${cv_folds:${data},${cv}}

@@ -8,4 +8,4 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      cv.fold: ${louo_users:${data}}
+      cv.fold: ${louo_users:${data},${cv}}

@@ -147,8 +147,8 @@ class WindowDataModule(L.LightningDataModule):
     def make_split(self) -> tuple[TrialSplit | None, Split]:
         seqs, cv = self.seqs, self.cv
         if cv["name"] in ("louo", "loso", "all"):
-            t = trial_split(seqs, {"louo": "user", "loso": "trial"}.get(cv["name"], "all"), str(cv.get("fold")),
-                            cv.get("val_frac", 0.0), self.seed, n=len(self.data.trials))
+            by = {"louo": cv.get("by", "user"), "loso": "trial"}.get(cv["name"], "all")
+            t = trial_split(seqs, by, str(cv.get("fold")), cv.get("val_frac", 0.0), self.seed, n=len(self.data.trials))
             self.refuse_copies_across(t)
             if self.pool:
                 t.description += f"; pooled: {self.pool_description(t)}"
@@ -157,7 +157,7 @@ class WindowDataModule(L.LightningDataModule):
             return t, split
         if cv["name"] in ("files", "group_kfold"):  # folds as the dataset lists them, or K groups of users
             n = len(self.data.trials)
-            test, val, what = folds.members(cv, seqs.names[:n], seqs.users[:n])
+            test, val, what = folds.members(cv, seqs.names[:n], seqs.groups(cv.get("by", "user"), n))
             t = listed_split(seqs, test, val, cv.get("val_frac", 0.0), self.seed, n, what)
             self.refuse_copies_across(t)
             return t, Split(*(seqs.starts(self.spec.span, p) for p in (t.train, t.val, t.test)), t.description,

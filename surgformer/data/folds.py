@@ -20,6 +20,16 @@ from surgformer.data.schema import DataError
 SUFFIXES = (".txt", ".csv", ".parquet")
 
 
+def sweep_values(what: str, trials, cv: dict) -> str:
+    """What a sweep runs cv.fold over, as a Hydra choice list: louo: every user (or cv.by's file-name field value);
+    loso: every trial number; folds: the folds of cv=files or cv=group_kfold."""
+    by = cv.get("by", "user")
+    groups = [t.user if by == "user" else str(t.fields.get(by)) for t in trials]
+    if what == "loso":
+        return ",".join(str(n) for n in sorted({t.number for t in trials}))
+    return ",".join(sorted(set(groups)) if what == "louo" else fold_names(cv, groups))
+
+
 def fold_names(cv: dict, users: list[str]) -> list[str]:
     """The folds cv defines (a sweep over them: sweep=folds), in order."""
     if cv.get("name") not in ("files", "group_kfold"):

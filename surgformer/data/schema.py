@@ -67,6 +67,7 @@ class Trial:
     skill: str | None = None
     grs: int | None = None
     stem: str | None = None  # a recording's file name (data=table); JIGSAWS names are <task>_<user><number>
+    fields: dict = field(default_factory=dict)  # the file name's other fields (data.table.pattern's)
 
     @property
     def name(self) -> str:

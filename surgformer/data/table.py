@@ -319,7 +319,8 @@ def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str |
             continue
         count[user] = count.get(user, 0) + 1
         trial_no = found.groupdict().get("trial") if found else None
-        trial = Trial(task, user, int(trial_no) if trial_no else count[user], kin, None, stem=path.stem)
+        extra = {k: v for k, v in (found.groupdict() if found else {}).items() if k not in ("user", "trial") and v}
+        trial = Trial(task, user, int(trial_no) if trial_no else count[user], kin, None, stem=path.stem, fields=extra)
         found = labels_beside(path, spec, info, len(kin))
         if found is None:
             unlabelled.append(trial)

@@ -71,6 +71,18 @@ class Sequences:
     names: list[str]
     users: list[str]
     numbers: list[int]  # the trial number of each name (B003 -> 3): JIGSAWS' super trial
+    fields: list[dict] | None = None  # each trial's file-name fields (condition, site, ...: data.table.pattern)
+
+    def groups(self, by: str, n: int | None = None) -> list[str]:
+        """The first n trials' (default: all) users (by="user") or file-name field `by`; a DataError where a trial
+        lacks it."""
+        if by == "user":
+            return list(self.users[:n])
+        fields = (self.fields or [{} for _ in self.names])[:n]
+        if missing := [n for n, f in zip(self.names, fields) if by not in f]:
+            raise DataError(f"cv.by={by!r}: {missing[0]} has no such field (fields come from the file name's named "
+                            f"groups, data.table.pattern; this one has {', '.join(fields[0]) or 'none'})")
+        return [f[by] for f in fields]
 
     @classmethod
     def from_trials(cls, trials: list[Trial], arm: str, hz: int, features: str = "group") -> Sequences:
@@ -84,6 +96,7 @@ class Sequences:
             names=[t.name for t in trials],
             users=[t.user for t in trials],
             numbers=[t.number for t in trials],
+            fields=[dict(t.fields) for t in trials],
         )
 
     def rows(self, i: int) -> slice:
@@ -129,15 +142,17 @@ class TrialSplit:
 
 
 def trial_split(seqs: Sequences, by: str, fold: str, val_frac: float, seed: int, n: int | None = None) -> TrialSplit:
-    """LOUO (by="user": test every trial of user `fold`) or LOSO (by="trial": test every user's trial number
-    `fold`, JIGSAWS' super trial out: the surgeons are seen in training, the test trials are not). Validation
+    """LOUO (by="user": test every trial of user `fold`; by a file-name field: every trial with that value) or
+    LOSO (by="trial": test every user's trial number `fold`, JIGSAWS' super trial out: the surgeons are seen in
+    training, the test trials are not). Validation
     trials are whole trials of the training users, drawn by `seed`. by="all": every trial trains (a final model,
     no test trial). Only the first `n` trials (default: all) are split, the target task's; the rest (the pooled
     tasks', data.pool) train, less the test user's under LOUO: a surgeon never seen, in any task."""
     n_all = len(seqs.names)
     n = n_all if n is None else n
     t = _split_target(seqs, by, fold, val_frac, seed, n)
-    t.pool = [i for i in range(n, n_all) if by != "user" or seqs.users[i] != str(fold)]
+    left_out = (seqs.users if by == "user" else [f.get(by) for f in seqs.fields or [{}] * n_all])
+    t.pool = [i for i in range(n, n_all) if by in ("trial", "all") or left_out[i] != str(fold)]
     return t
 
 
@@ -148,9 +163,9 @@ def _split_target(seqs: Sequences, by: str, fold: str, val_frac: float, seed: in
         val, train = sorted(perm[:n_val].tolist()), sorted(perm[n_val:].tolist())
         return TrialSplit(train, val, [], f"every labelled trial: {len(train)} train / {len(val)} val trials, "
                                           "no test user")
-    groups = [str(g) for g in (seqs.users if by == "user" else seqs.numbers)[:n]]
+    groups = [str(g) for g in (seqs.numbers[:n] if by == "trial" else seqs.groups(by, n))]
     present = sorted(set(groups), key=lambda g: (len(g), g))  # numerically for trial numbers
-    kind = "user" if by == "user" else "trial number"
+    kind = "trial number" if by == "trial" else by
     if str(fold) not in present:
         raise DataError(f"cv.fold={fold!r} is not a {kind} of this data; {kind}s present: {present}")
     fold = str(fold)
@@ -160,7 +175,8 @@ def _split_target(seqs: Sequences, by: str, fold: str, val_frac: float, seed: in
     n_val = min(len(rest) - 1, int(round(val_frac * len(rest)))) if val_frac > 0 else 0
     perm = np.random.default_rng(seed).permutation(rest)
     val, train = sorted(perm[:n_val].tolist()), sorted(perm[n_val:].tolist())
-    what = f"LOUO: test user {fold}" if by == "user" else f"LOSO: test trial {fold} of every user"
+    what = f"LOSO: test trial {fold} of every user" if by == "trial" else f"LOUO: test user {fold}" if by == "user" \
+        else f"leave one {by} out: test {by} {fold}"
     return TrialSplit(train, val, test, f"{what} ({len(test)} trials), {len(train)} train / {len(val)} val trials")
 
 
