@@ -8,9 +8,11 @@ Parquet recording (data=table: read with the column map the model was trained wi
 folder of them (unlabelled recordings are the main use; where a transcription sits in the JIGSAWS layout beside
 the file, or a label table beside a table recording, the scores against it are added). For every recording DIR
 holds:
-  <name>.txt             a transcription in JIGSAWS's format ("start end G<k>", 1-based 30 Hz frames, inclusive)
+  <name>.txt             a transcription in JIGSAWS's format ("start end G<k>", 1-based 30 Hz frames, inclusive;
+                         a table's counted from its first row: unusable first rows stay unlabelled frames)
   <name>.confidence.txt  the same segments with the mean posterior of the chosen gesture over each one
-  <name>.posteriors.csv  per-frame posteriors (frame, and for a table its time on the recording's clock, G0..G15)
+  <name>.posteriors.csv  per-frame posteriors (frame, and for a table its time on the recording's clock, then the
+                         gestures the model learnt)
   <name>.png             the timeline (and the ground truth, where there is one)
   <name>.forecast.csv    with --pred (and --traj): at every frame the predictor samples, the estimated current
                          gesture, the next one it predicts within its horizon and in how many seconds (empty:
@@ -37,11 +39,12 @@ from surgformer import plots, segmental
 from surgformer.checkpoints import CheckpointError, finished_runs, load_module, trained_folder
 from surgformer.config import run_cli
 from surgformer.data.jigsaws import parse_transcription
-from surgformer.data.schema import N_CLASSES, DataError
+from surgformer.data.schema import DataError
 from surgformer.data.table import SUFFIXES, labels_beside, read_any
 from surgformer.data.table_map import UNITS, TableSpec, layout
 from surgformer.files import atomic_write_text
 from surgformer.stream import Pipeline, Streamer
+from surgformer.tasks.recognition import UNSEEN
 
 HZ = 30
 
@@ -79,16 +82,27 @@ def transcription_of(kin: Path) -> Path | None:
     return cand if kin.parent.name == "AllGestures" and cand.is_file() else None
 
 
-def transcription(labels: np.ndarray, probs: np.ndarray) -> tuple[str, str]:
+def transcription(labels: np.ndarray, probs: np.ndarray, lead: int = 0) -> tuple[str, str]:
     """JIGSAWS transcription lines of the labelled segments (class 0, no gesture, is left out, as in the
-    release), and the same lines with each segment's mean posterior of its gesture."""
+    release), and the same lines with each segment's mean posterior of its gesture; frames counted from the
+    recording's first row, `lead` unusable frames before the first labelled one."""
     lines, conf = [], []
     for g, s, e in segmental.segments(labels):
         if g <= 0:
             continue
-        lines.append(f"{s + 1} {e} G{g}")
-        conf.append(f"{s + 1} {e} G{g} {float(np.nanmean(probs[s:e, g])):.3f}")
+        lines.append(f"{s + 1 + lead} {e + lead} G{g}")
+        conf.append(f"{s + 1 + lead} {e + lead} G{g} {float(np.nanmean(probs[s:e, g])):.3f}")
     return "\n".join(lines) + "\n", "\n".join(conf) + "\n"
+
+
+def seen_gestures(modules) -> list[int]:
+    """The gestures any of the recognisers learnt (their training users performed): the posteriors' columns."""
+    seen = set()
+    for m in modules:
+        prior = getattr(m, "log_prior", None)
+        seen |= set(range(m.n_classes)) if prior is None or not (prior > UNSEEN).any() else set(
+            np.flatnonzero(prior.cpu().numpy() > UNSEEN).tolist())
+    return sorted(seen)
 
 
 def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
@@ -142,16 +156,22 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
                         f"only from a whole window of {max(m.spec.obs * m.rate_step for m in modules)} frames)")
     labels = np.where(known, np.nan_to_num(probs).argmax(1), segmental.NONE)
     name = path.stem
-    text, conf = transcription(labels, probs)
+    # a table's frames on the recording's own clock: its unusable first (last) rows kept as unlabelled frames
+    first, last = info.get("span", (info.get("t0", 0.0), info.get("t0", 0.0) + (len(kin) - 1) / HZ))
+    lead = int(round((info.get("t0", first) - first) * HZ))
+    frames = range(-lead, max(len(kin), int(round((last - info.get("t0", first)) * HZ)) + 1))
+    text, conf = transcription(labels, probs, lead)
     atomic_write_text(out / f"{name}.txt", text)
     atomic_write_text(out / f"{name}.confidence.txt", conf)
     clock = [] if "t0" not in info else [f"time_{spec.time_unit}"]  # a table: where each frame is in the file
+    seen = seen_gestures(modules)
     with open(out / f"{name}.posteriors.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["frame", *clock, *(f"G{g}" for g in range(N_CLASSES))])
-        for i, p in enumerate(probs):
+        w.writerow(["frame", *clock, *(f"G{g}" for g in seen)])
+        for i in frames:
             t = [f"{(info['t0'] + i / HZ) / UNITS[spec.time_unit]:.6f}"] if clock else []
-            w.writerow([i + 1, *t, *("" if np.isnan(v) else f"{v:.4f}" for v in p)])
+            p = probs[i, seen] if 0 <= i < len(probs) else np.full(len(seen), np.nan)
+            w.writerow([i + 1 + lead, *t, *("" if np.isnan(v) else f"{v:.4f}" for v in p)])
     rows, scores, shown = summary_rows(name, labels), {}, {"estimate": labels}
     truth = transcription_of(path)
     found = labels_beside(path, spec, info, len(kin)) if truth is None else \
@@ -161,7 +181,7 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
         scores = segmental.trial_metrics(labels, true)
         shown["ground truth"] = true
     if pipe is not None:
-        rows_f = forecasts(labels, kin, pipe)
+        rows_f = [dict(r, frame=r["frame"] + lead) for r in forecasts(labels, kin, pipe)]
         with open(out / f"{name}.forecast.csv", "w", newline="") as f:
             w = csv.DictWriter(f, list(rows_f[0]) if rows_f else ["frame"])
             w.writeheader()

@@ -3,6 +3,7 @@ resampled to 30 Hz and JIGSAWS's columns; trained, annotated and streamed like t
 
 import csv
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -313,3 +314,33 @@ def test_a_label_table_without_its_recording_is_named(both, tmp_path):
     tab = load_table(tmp_path, "Suturing", MAP, use_cache=False)
     (issue,) = [i for i in tab.issues if "Z009" in i.path]
     assert issue.action == "skipped" and "a label table without its recording (no Suturing_Z009.*" in issue.message
+
+
+def test_annotate_writes_a_recordings_own_frame_numbers_and_its_learnt_gestures(tmp_path):
+    """A 30 Hz table whose first 30 rows are unusable: the transcription's frames count from the file's first row
+    (those rows stay unlabelled), so a boundary at row 91 is frame 91; the posteriors list the gestures learnt."""
+    import torch
+
+    from surgformer.annotate import annotate as annotate_one
+
+    n = 150
+    g = np.r_[[2] * 90, [5] * 60]  # the gesture of each row: G5 from row 91 (1-based)
+    x = g * 0.01
+    x[:30] = np.nan  # the first 30 rows unusable: dropped by the reader
+    _csv(tmp_path / "rec.csv", ["time", "x", "y", "z"], [[i / 30, x[i], 0, 0] for i in range(n)])
+    spec = TableSpec.from_config({"columns": {"psm_left": {"pos": ["x", "y", "z"]}}})
+
+    class Reads:  # a recogniser that reads the gesture off the psm_left x position
+        n_classes, spec, rate_step = 16, SimpleNamespace(obs=1), 1
+        log_prior = torch.full((16,), -100.0).index_fill_(0, torch.tensor([2, 5]), -1.0)
+
+        def frame_posteriors(self, kin):
+            return np.eye(16)[np.round(kin[:, 38] / 0.01).astype(int)]
+
+    annotate_one([Reads()], tmp_path / "rec.csv", tmp_path, 0.5, spec)
+    assert (tmp_path / "rec.txt").read_text().split("\n")[:2] == ["31 90 G2", "91 150 G5"]
+    with open(tmp_path / "rec.posteriors.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["frame", "time_s", "G2", "G5"] and len(rows) == 1 + n
+    assert rows[1][:2] == ["1", "0.000000"] and rows[1][2:] == ["", ""]  # an unusable first row: unlabelled
+    assert rows[91][0] == "91" and rows[91][2:] == ["0.0000", "1.0000"]

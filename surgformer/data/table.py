@@ -31,7 +31,7 @@ from surgformer.data.table_map import MANIPULATORS, UNITS, TableSpec
 
 HZ = 30
 # JIGSAWS's order of the 76 columns: four manipulators of 19 (pos 3, rot 9, vel 3, angvel 3, grip 1)
-TABLE_VERSION = 1  # bump when parse_table's output changes: cached parses of older versions are not used
+TABLE_VERSION = 2  # bump when parse_table's output changes: cached parses of older versions are not used
 # ---------------------------------------------------------------- reading one table
 
 def _read_csv(path: str, data: bytes, spec: TableSpec) -> tuple[np.ndarray, list[int], list[Issue], dict]:
@@ -105,7 +105,8 @@ def _rows(path: str, data: bytes, spec: TableSpec):
 
 
 def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float = 0.05):
-    """One recording -> (kinematics float32 [frames at 30 Hz, 76], issues, info: t0 (s), user)."""
+    """One recording -> (kinematics float32 [frames at 30 Hz, 76], issues, info: t0 (s, the first usable row's
+    time), user, span (s, the first and last row's times, usable or not))."""
     arr, lines, issues, users, where = _rows(path, data, spec)
     if len(users) > 1:
         (u0, _), (u1, no) = list(users.items())[:2]
@@ -137,6 +138,7 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
         first = min(issues, key=lambda i: i.line or 0)
         raise DataError(f"{path}: {n_bad} of {total} rows are unusable (more than {max_bad_fraction:.0%}); first "
                         f"at {where} {first.line}: {first.message}")
+    clock = t[np.isfinite(t)]  # the recording's own span, its unusable first and last rows included
     t, arr, lines = t[keep], arr[keep], [n for n, k in zip(lines, keep) if k]
     gaps = np.flatnonzero(np.diff(t) > spec.max_gap_s)
     for i in gaps[:5]:
@@ -161,7 +163,8 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
         kin[:, base + 15:base + 18] = take["angvel"] if "angvel" in take else angular_velocity(rot, HZ)
         kin[:, base + 18] = take["grip"][:, 0] if "grip" in take else 0.0
     user = next(iter(users), None)
-    return kin.astype(np.float32), issues, {"t0": float(t[0]), "user": user}
+    span = (float(clock[0]), float(clock[-1]))
+    return kin.astype(np.float32), issues, {"t0": float(t[0]), "user": user, "span": span}
 
 
 def implausible_rows(arr: np.ndarray, names: list[str], spec: TableSpec, bad: np.ndarray) -> list[tuple[int, str]]:
