@@ -39,7 +39,7 @@ from surgformer import plots, segmental
 from surgformer.checkpoints import CheckpointError, finished_runs, load_module, trained_folder
 from surgformer.config import run_cli
 from surgformer.data.jigsaws import parse_transcription
-from surgformer.data.schema import DataError
+from surgformer.data.schema import N_CLASSES, DataError
 from surgformer.data.table import SUFFIXES, labels_beside, read_any
 from surgformer.data.table_map import UNITS, TableSpec, layout
 from surgformer.files import atomic_write_text
@@ -82,16 +82,19 @@ def transcription_of(kin: Path) -> Path | None:
     return cand if kin.parent.name == "AllGestures" and cand.is_file() else None
 
 
-def transcription(labels: np.ndarray, probs: np.ndarray, lead: int = 0) -> tuple[str, str]:
+def transcription(labels: np.ndarray, probs: np.ndarray, lead: int = 0, names: list[str] | None = None
+                  ) -> tuple[str, str]:
     """JIGSAWS transcription lines of the labelled segments (class 0, no gesture, is left out, as in the
     release), and the same lines with each segment's mean posterior of its gesture; frames counted from the
-    recording's first row, `lead` unusable frames before the first labelled one."""
+    recording's first row, `lead` unusable frames before the first labelled one; `names`: the dataset's label
+    names by class (default G<k>)."""
+    names = names or [f"G{k}" for k in range(N_CLASSES)]
     lines, conf = [], []
     for g, s, e in segmental.segments(labels):
         if g <= 0:
             continue
-        lines.append(f"{s + 1 + lead} {e + lead} G{g}")
-        conf.append(f"{s + 1 + lead} {e + lead} G{g} {float(np.nanmean(probs[s:e, g])):.3f}")
+        lines.append(f"{s + 1 + lead} {e + lead} {names[g]}")
+        conf.append(f"{s + 1 + lead} {e + lead} {names[g]} {float(np.nanmean(probs[s:e, g])):.3f}")
     return "\n".join(lines) + "\n", "\n".join(conf) + "\n"
 
 
@@ -105,13 +108,14 @@ def seen_gestures(modules) -> list[int]:
     return sorted(seen)
 
 
-def summary_rows(name: str, labels: np.ndarray) -> list[dict]:
+def summary_rows(name: str, labels: np.ndarray, names: list[str] | None = None) -> list[dict]:
+    names = names or [f"G{k}" for k in range(N_CLASSES)]
     n, runs = len(labels), segmental.segments(labels)
     rows = []
     for g in sorted(set(labels.tolist()) - {segmental.NONE}):
         segs = [(s, e) for gg, s, e in runs if gg == g]
         total = sum(e - s for s, e in segs) / HZ
-        rows.append({"recording": name, "gesture": f"G{g}", "segments": len(segs), "total_s": round(total, 2),
+        rows.append({"recording": name, "gesture": names[g], "segments": len(segs), "total_s": round(total, 2),
                      "mean_s": round(total / len(segs), 2), "share": round(total * HZ / n, 4)})
     return rows
 
@@ -160,19 +164,20 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
     first, last = info.get("span", (info.get("t0", 0.0), info.get("t0", 0.0) + (len(kin) - 1) / HZ))
     lead = int(round((info.get("t0", first) - first) * HZ))
     frames = range(-lead, max(len(kin), int(round((last - info.get("t0", first)) * HZ)) + 1))
-    text, conf = transcription(labels, probs, lead)
+    names = spec.names() if spec is not None else None  # the dataset's label names (a table's map)
+    text, conf = transcription(labels, probs, lead, names)
     atomic_write_text(out / f"{name}.txt", text)
     atomic_write_text(out / f"{name}.confidence.txt", conf)
     clock = [] if "t0" not in info else [f"time_{spec.time_unit}"]  # a table: where each frame is in the file
     seen = seen_gestures(modules)
     with open(out / f"{name}.posteriors.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["frame", *clock, *(f"G{g}" for g in seen)])
+        w.writerow(["frame", *clock, *((names or [f"G{k}" for k in range(N_CLASSES)])[g] for g in seen)])
         for i in frames:
             t = [f"{(info['t0'] + i / HZ) / UNITS[spec.time_unit]:.6f}"] if clock else []
             p = probs[i, seen] if 0 <= i < len(probs) else np.full(len(seen), np.nan)
             w.writerow([i + 1 + lead, *t, *("" if np.isnan(v) else f"{v:.4f}" for v in p)])
-    rows, scores, shown = summary_rows(name, labels), {}, {"estimate": labels}
+    rows, scores, shown = summary_rows(name, labels, names), {}, {"estimate": labels}
     truth = transcription_of(path)
     found = labels_beside(path, spec, info, len(kin)) if truth is None else \
         parse_transcription(str(truth), truth.read_text(errors="replace"), len(kin))

@@ -115,7 +115,7 @@ def test_defects_are_named_by_file_and_line_and_the_rest_is_read(tmp_path):
     assert "column 'x': not a finite number; line dropped" in msgs[12]
     assert "timestamp 190 is not after the previous row's" in msgs[22]
     assert "0.61 s since the previous sample (line 51); interpolated across" in msgs[52]  # a gap: bridged, and said
-    assert info == {"t0": 0.0, "user": "S1"}
+    assert info == {"t0": 0.0, "user": "S1", "span": (0.0, 1.99)}  # span: the first and last row, usable or not
     # x moves 1 mm per 10 ms: 0.1 m/s, so the derived velocity; psm_left is columns 39-57
     assert len(kin) == int(1.99 * 30) + 1 and np.allclose(kin[:, 38], 0.1 * np.arange(len(kin)) / 30, atol=1e-7)
     assert np.allclose(kin[:, 12 + 38], 0.1, atol=1e-5) and not kin[:, :38].any()  # the MTMs: not recorded
@@ -136,7 +136,7 @@ def test_defects_are_named_by_file_and_line_and_the_rest_is_read(tmp_path):
     text = data.summary()
     assert "bad.csv:1: no column 'z'" in text and "two.csv:3: user column" in text
     assert "S1_1.labels.csv:3: expected 'start end G<k>'" in text
-    assert "S1_1.labels.csv:4: unknown gesture id G19" in text
+    assert "S1_1.labels.csv:4: unknown label 'G19' on 1 row(s) (the labels: G1..G15" in text
 
 
 def test_the_column_map_is_checked_key_by_key():
@@ -344,3 +344,44 @@ def test_annotate_writes_a_recordings_own_frame_numbers_and_its_learnt_gestures(
     assert rows[0] == ["frame", "time_s", "G2", "G5"] and len(rows) == 1 + n
     assert rows[1][:2] == ["1", "0.000000"] and rows[1][2:] == ["", ""]  # an unusable first row: unlabelled
     assert rows[91][0] == "91" and rows[91][2:] == ["0.0000", "1.0000"]
+
+
+def test_labels_as_the_dataset_writes_them(tmp_path):
+    """Frame-numbered label tables (0-based, end inclusive, no header, whitespace) with the dataset's own names
+    and a background label: idle is class 0 (as unlabelled frames), reach 1, grasp 2; an unknown label is said
+    once however many rows carry it; annotate writes the names back."""
+    import torch
+
+    from surgformer.annotate import annotate as annotate_one
+
+    n = 150
+    _csv(tmp_path / "P1_a1.csv", ["x", "y", "z"], [[i * 1e-3, 0, 0] for i in range(n)])
+    (tmp_path / "P1_a1.labels.csv").write_text("0 29 idle\n30 89 reach\n90 149 grasp\n")
+    table = {"columns": {"psm_left": {"pos": ["x", "y", "z"]}}, "hz": 30, "gestures": ["reach", "grasp"],
+             "background": "idle", "label_frames": 0, "label_end": "inclusive"}
+    (t,) = load_table(tmp_path, "T", table, use_cache=False).trials
+    assert (t.labels[:30] == 0).all() and (t.labels[30:90] == 1).all() and (t.labels[90:] == 2).all()
+    # 1-based, end exclusive, a label the dataset does not have on two rows: one message
+    (tmp_path / "P1_a1.labels.csv").write_text("1 31 idle\n31 91 reach\n91 121 wave\n121 151 wave\n")
+    data = load_table(tmp_path, "T", {**table, "label_frames": 1, "label_end": "exclusive"}, use_cache=False)
+    (t,) = data.trials
+    assert (t.labels[30:90] == 1).all() and (t.labels[90:] == 0).all()
+    (issue,) = [i for i in data.issues if "wave" in i.message]
+    assert issue.line == 3 and "unknown label 'wave' on 2 row(s) (the labels: reach, grasp" in issue.message
+    with pytest.raises(DataError, match="label_frames: frame-numbered label tables need the recordings' rate"):
+        TableSpec.from_config({**table, "hz": None})
+    with pytest.raises(DataError, match="gestures must list 1 to 15 different label names"):
+        TableSpec.from_config({**table, "gestures": ["a", "a"]})
+
+    class Reads:  # a recogniser that reads the class off the position: reach, then grasp
+        n_classes, spec, rate_step = 16, SimpleNamespace(obs=1), 1
+        log_prior = torch.full((16,), -100.0).index_fill_(0, torch.tensor([0, 1, 2]), -1.0)
+
+        def frame_posteriors(self, kin):
+            return np.eye(16)[np.where(kin[:, 38] < 0.09, 1, 2)]
+
+    (tmp_path / "out").mkdir()
+    annotate_one([Reads()], tmp_path / "P1_a1.csv", tmp_path / "out", 0.5, TableSpec.from_config(table))
+    assert (tmp_path / "out" / "P1_a1.txt").read_text().split("\n")[:2] == ["1 90 reach", "91 150 grasp"]
+    with open(tmp_path / "out" / "P1_a1.posteriors.csv") as f:
+        assert next(csv.reader(f)) == ["frame", "time_s", "idle", "reach", "grasp"]

@@ -14,9 +14,15 @@ table:
   time_unit: s               # s | ms | us | ns
   user: null                 # a column naming the surgeon; null: the file name's (?P<user>...) in pattern
   pattern: (?P<user>[A-Za-z]+)(?P<trial>\d+)$   # searched in the file name (no suffix): user and trial number
-  labels: .labels.csv        # segment labels beside each recording, <name><labels>: start,end,gesture
-                             # (times in time_unit, end exclusive; G3 or 3); null: every recording unlabelled
+  labels: .labels.csv        # segment labels beside each recording, <name><labels>: start,end,gesture (CSV or
+                             # whitespace); null: every recording unlabelled
   max_gap_s: 0.5             # a longer gap between samples is reported (and interpolated across)
+  gestures: null             # the dataset's label names in class order ([reach, grasp, ...]: classes 1, 2, ...);
+                             # null: JIGSAWS's G1..G15 (or 1..15)
+  background: null           # the label that means no gesture (G0, idle): class 0, like unlabelled frames
+  label_frames: null         # label tables in frame numbers (start end label) of this base, 0 or 1, at data.table.hz;
+                             # null: times in time_unit
+  label_end: exclusive       # a segment's end frame or time: exclusive | inclusive
   hz: null                   # recordings without a time column: their sampling rate (row k at k / hz s)
   columns: synthetic         # the column map: a preset (synthetic: what --write-table writes) or your own map, which
                              # replaces it whole. Per body: pos [x, y, z] (m); rot (9 matrix entries) or quat

@@ -8,7 +8,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from surgformer.data.schema import DataError
+from surgformer.data.schema import N_CLASSES, DataError
 
 MANIPULATORS = ("mtm_left", "mtm_right", "psm_left", "psm_right")
 OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
@@ -31,6 +31,10 @@ class TableSpec:
     labels: str | None = ".labels.csv"
     max_gap_s: float = 0.5
     hz: float | None = None  # recordings without a time column: sampled at this rate (row k at k / hz)
+    gestures: list | None = None  # the dataset's label names in class order (class k + 1); null: G1..G15
+    background: str | None = None  # the label of no gesture (class 0, e.g. G0 or idle)
+    label_frames: int | None = None  # label tables in frame numbers of this base (0 or 1) at hz; null: times
+    label_end: str = "exclusive"  # a segment's end: exclusive | inclusive
 
     @classmethod
     def from_config(cls, d: dict | None) -> TableSpec:
@@ -59,6 +63,17 @@ class TableSpec:
                                     or not 0 < spec.hz < 1e5):
             raise DataError(f"data.table.hz must be a sampling rate in Hz (or null: read data.table.time), got "
                             f"{spec.hz!r}")
+        if spec.gestures is not None and (not isinstance(spec.gestures, (list, tuple)) or not 1 <= len(
+                spec.gestures) < N_CLASSES or len(set(map(str, spec.gestures))) != len(spec.gestures)):
+            raise DataError(f"data.table.gestures must list 1 to {N_CLASSES - 1} different label names (class 1, 2, "
+                            f"...; the background label goes in data.table.background), got {spec.gestures!r}")
+        if spec.label_frames not in (None, 0, 1) or spec.label_end not in ("exclusive", "inclusive"):
+            raise DataError("data.table.label_frames must be null (times), 0 or 1 (the first frame's number) and "
+                            f"data.table.label_end exclusive or inclusive, got {spec.label_frames!r}, "
+                            f"{spec.label_end!r}")
+        if spec.label_frames is not None and not spec.hz:
+            raise DataError("data.table.label_frames: frame-numbered label tables need the recordings' rate, "
+                            "data.table.hz")
         if not spec.max_gap_s > 0:
             raise DataError(f"data.table.max_gap_s must be positive seconds, got {spec.max_gap_s!r}")
         return spec
@@ -85,6 +100,25 @@ class TableSpec:
             f"; set data.table.columns.{field[3]}=null if that body is not recorded")
         return DataError(f"{path}{line}: no column {c!r} ({key[c]} names it{hint}; {len(absent)} mapped column(s) "
                          f"absent; the file has {', '.join(header[:6])}{' ...' if len(header) > 6 else ''})")
+
+    def class_of(self, label: str) -> int | None:
+        """A label's class: 0 for the background, k + 1 for gestures[k] (or JIGSAWS's G<k>); None: unknown."""
+        if self.background is not None and label == str(self.background):
+            return 0
+        if self.gestures:
+            names = [str(g) for g in self.gestures]
+            return names.index(label) + 1 if label in names else None
+        return self.jigsaws_class(label)
+
+    @staticmethod
+    def jigsaws_class(label: str) -> int | None:
+        g = label.upper().removeprefix("G")
+        return int(g) if g.isdigit() and 1 <= int(g) < N_CLASSES else None
+
+    def names(self) -> list[str]:
+        """Each class's name as this dataset writes it (0: the background, or G0)."""
+        base = [str(self.background) if self.background is not None else "G0"]
+        return base + ([str(g) for g in self.gestures] if self.gestures else [f"G{k}" for k in range(1, N_CLASSES)])
 
     @property
     def mapped(self) -> set[str]:
