@@ -290,7 +290,8 @@ def main(argv=None) -> None:
     p.add_argument("--pred-where", help="the same for the prediction sweep")
     p.add_argument("--traj-where", help="the same for the trajectory sweep")
     p.add_argument("--pred-options", default="", help="key=value[,...]: the predictor's test-time options, e.g. "
-                                                      "switch_margin=0.5 (chosen on validation trials)")
+                                                      "switch_margin=0.5 (default: the values each run chose on its "
+                                                      "validation trials)")
     p.add_argument("--traj-options", default="", help="the same for the trajectory model, e.g. hypotheses=cover")
     p.add_argument("options", nargs="*", help="the recogniser's test-time decoding, e.g. beam=4 start=zeros")
     a = p.parse_intermixed_args(argv)

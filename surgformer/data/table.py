@@ -106,7 +106,8 @@ def _rows(path: str, data: bytes, spec: TableSpec):
 
 def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float = 0.05):
     """One recording -> (kinematics float32 [frames at 30 Hz, 76], issues, info: t0 (s, the first usable row's
-    time), user, span (s, the first and last row's times, usable or not))."""
+    time), user, span (s, the first and last row's times, usable or not)). Kept whole: the row checks in the
+    order a reader meets them, each defect named with its line as it is found."""
     arr, lines, issues, users, where = _rows(path, data, spec)
     if len(users) > 1:
         (u0, _), (u1, no) = list(users.items())[:2]

@@ -42,7 +42,7 @@ class TaskModule(L.LightningModule):
     # test-time options each run chooses on its validation trials (surgformer/calibrate.py): (option, values
     # tried, the validation metric that chooses), in the order they are chosen
     CALIBRATE: tuple[tuple[str, tuple, str], ...] = ()
-    # each forecast metric and the baselines it must beat (reports compare it with the best of them, fold by fold)
+    # each forecast metric and the baselines it must beat (reports: against the best of them, fold by fold)
     RIVALS: dict[str, tuple[str, ...]] = {}
 
     def __init__(self, options: Options | None = None, model: dict | None = None, optim: dict | None = None,
@@ -159,16 +159,15 @@ class TaskModule(L.LightningModule):
         """ConfigError for a value the option does not take (each task says which)."""
 
     def use_calibrated(self, values: dict) -> None:
-        """The test-time options a run chose on its validation trials (a checkpoint's record), set over the ones it
-        was configured with ({}: those alone)."""
+        """The options it was configured with, and over them the test-time ones its validation trials chose."""
         configured = {k: v for k, v in self.hparams["options"].items() if k in self.options.fields()}
         chosen = {k: check(k, v, *self.options.fields()[k]) for k, v in values.items()}
         self.options = dataclasses.replace(self.options, **{**configured, **chosen})
         self.calibrated = dict(values)
 
     def tested_windows(self, dm) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        """Per window of the last test loop, the scores CALIBRATE's metrics name ({metric: [N]}, NaN where one
-        does not score a window), and the windows' last observed samples [N] (global index)."""
+        """The last test loop's windows: CALIBRATE's metrics per window ({metric: [N]}, NaN: not scored), last
+        observed samples [N]."""
         raise NotImplementedError
 
     def restrict(self, logits: torch.Tensor) -> torch.Tensor:
