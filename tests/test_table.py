@@ -385,3 +385,43 @@ def test_labels_as_the_dataset_writes_them(tmp_path):
     assert (tmp_path / "out" / "P1_a1.txt").read_text().split("\n")[:2] == ["1 90 reach", "91 150 grasp"]
     with open(tmp_path / "out" / "P1_a1.posteriors.csv") as f:
         assert next(csv.reader(f)) == ["frame", "time_s", "idle", "reach", "grasp"]
+
+
+def test_euler_angles_in_either_convention_and_rotation_jumps():
+    from surgformer.data.rotations import euler_to_matrix
+
+    rx = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])  # 90 degrees about x
+    ry = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]])  # 90 degrees about y
+    assert np.allclose(euler_to_matrix(np.array([[90.0, 0, 0]]), "xyz")[0], rx)
+    assert np.allclose(euler_to_matrix(np.array([[90.0, 90, 0]]), "xyz")[0], ry @ rx)  # fixed axes: x first
+    assert np.allclose(euler_to_matrix(np.array([[90.0, 90, 0]]), "XYZ")[0], rx @ ry)  # moving axes
+    a = np.random.default_rng(0).uniform(-np.pi, np.pi, (20, 3))
+    assert np.allclose(euler_to_matrix(a, "XYZ", degrees=False), euler_to_matrix(a[:, ::-1], "zyx", degrees=False))
+    # a recording's yaw sweeping through +-180 degrees (a wrap, no jump), then one turn of 120 degrees in a sample
+    n = 60
+    yaw = np.r_[np.linspace(170, 190, 30), np.linspace(190, 200, 30)]
+    yaw = (yaw + 180) % 360 - 180
+    yaw[45:] += 120
+    rows = [[i / 30, 0, 0, 0, 0, 0, yaw[i]] for i in range(n)]
+    table = {"columns": {"psm_left": {"pos": ["x", "y", "z"], "euler": ["r", "p", "yaw"]}}, "euler": "xyz"}
+    with_q = {"columns": {"psm_left": {"pos": ["x", "y", "z"], "quat": ["qx", "qy", "qz", "qw"]}}}
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        _csv(Path(d) / "e.csv", ["time", "x", "y", "z", "r", "p", "yaw"], rows)
+        q = np.c_[np.zeros((n, 2)), np.sin(np.radians(yaw) / 2), np.cos(np.radians(yaw) / 2)]
+        _csv(Path(d) / "q.csv", ["time", "x", "y", "z", "qx", "qy", "qz", "qw"],
+             [[i / 30, 0, 0, 0, *q[i]] for i in range(n)])
+        kin_e, issues, _ = parse_table(str(Path(d) / "e.csv"), (Path(d) / "e.csv").read_bytes(),
+                                       TableSpec.from_config(table))
+        kin_q, _, _ = parse_table(str(Path(d) / "q.csv"), (Path(d) / "q.csv").read_bytes(),
+                                  TableSpec.from_config(with_q))
+    assert np.allclose(kin_e[:, 41:50], kin_q[:, 41:50], atol=1e-5)  # the same rotations, the wrap included
+    (jump,) = [i for i in issues if "turns" in i.message]
+    assert jump.line == 47 and "psm_left turns 120 degrees since the previous sample (line 46)" in jump.message
+    with pytest.raises(DataError, match="data.table.euler must name three axes"):
+        TableSpec.from_config({**table, "euler": "xYz"})
+    with pytest.raises(DataError, match="give one of rot"):
+        TableSpec.from_config({"columns": {"psm_left": {"pos": ["x", "y", "z"], "euler": ["a", "b", "c"],
+                                                        "quat": ["a", "b", "c", "d"]}}})

@@ -23,8 +23,11 @@ table:
   label_frames: null         # label tables in frame numbers (start end label) of this base, 0 or 1, at data.table.hz;
                              # null: times in time_unit
   label_end: exclusive       # a segment's end frame or time: exclusive | inclusive
+  euler: xyz                 # Euler angle columns (a body's `euler: [a, b, c]`): the axes in order, lowercase about
+                             # the fixed axes, uppercase about the moving ones (scipy's names: xyz, ZYX, ...)
+  euler_unit: deg            # deg | rad
   hz: null                   # recordings without a time column: their sampling rate (row k at k / hz s)
   columns: synthetic         # the column map: a preset (synthetic: what --write-table writes) or your own map, which
-                             # replaces it whole. Per body: pos [x, y, z] (m); rot (9 matrix entries) or quat
-                             # [x, y, z, w]; vel, angvel (derived when left out); grip (0 when left out); a body set
+                             # replaces it whole. Per body: pos [x, y, z] (m); rot (9 matrix entries), quat
+                             # [x, y, z, w] or euler [3 angles]; vel, angvel (derived when left out); grip (0 when left out); a body set
                              # to null is not recorded (docs/data.md)

@@ -24,7 +24,7 @@ FIELDS = {"pos": range(0, 3), "rot": range(3, 12), "vel": range(12, 15), "angvel
 # the largest magnitude a reading of each field can physically have (positions in metres, rotation matrix entries,
 # m/s, rad/s, gripper rad): a value beyond is a corrupted reading, repaired or refused like NaN
 COPY_TOLERANCE = 1e-3  # TaskData.copies: two recordings this close in every column are one
-PLAUSIBLE = {"pos": 10.0, "rot": 1.5, "vel": 100.0, "angvel": 1000.0, "grip": 100.0}
+PLAUSIBLE = {"pos": 10.0, "rot": 1.5, "vel": 100.0, "angvel": 1000.0, "grip": 100.0, "euler": 1e4}
 # data.features: which columns the models read. group: the 38 of data.arm's two manipulators (the paper);
 # dipietro: their tooltip positions, linear velocities and gripper angles (14; DiPietro et al. 2016);
 # both: all 76 (MTM and PSM)

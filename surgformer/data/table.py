@@ -25,13 +25,14 @@ import numpy as np
 
 from surgformer.data.cache import CACHE_VERSION, cached_parse, default_cache_dir
 from surgformer.data.jigsaws import parse_transcription
-from surgformer.data.rotations import angular_velocity, quat_to_matrix
+from surgformer.data.rotations import angular_velocity, euler_to_matrix, matrix_to_quat, quat_to_matrix, turn_angles
 from surgformer.data.schema import N_COLS, PLAUSIBLE, DataError, Issue, TaskData, Trial, feature_columns
 from surgformer.data.table_map import MANIPULATORS, UNITS, TableSpec
 
 HZ = 30
 # JIGSAWS's order of the 76 columns: four manipulators of 19 (pos 3, rot 9, vel 3, angvel 3, grip 1)
-TABLE_VERSION = 2  # bump when parse_table's output changes: cached parses of older versions are not used
+MAX_TURN_RAD_S = 50.0  # faster than any wrist turns (about 8 turns a second)
+TABLE_VERSION = 3  # bump when parse_table's output changes: cached parses of older versions are not used
 # ---------------------------------------------------------------- reading one table
 
 def _read_csv(path: str, data: bytes, spec: TableSpec) -> tuple[np.ndarray, list[int], list[Issue], dict]:
@@ -145,6 +146,7 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
     for i in gaps[:5]:
         issues.append(Issue(path, lines[i + 1], f"{t[i + 1] - t[i]:.2f} s since the previous sample ({where} "
                                                 f"{lines[i]}); interpolated across", "repaired"))
+    issues += rotation_jumps(path, t, arr, lines, names, spec, where)
     grid = t[0] + np.arange(int(math.floor((t[-1] - t[0]) * HZ + 1e-3)) + 1) / HZ  # timestamps are rounded
     if len(grid) < 2:
         raise DataError(f"{path}: the recording spans {t[-1] - t[0]:.3f} s, less than two 30 Hz frames")
@@ -157,7 +159,7 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
         base = 19 * k
         take = {f: np.stack([np.interp(grid, t, arr[:, col[c]]) for c in cs], 1) for f, cs in fields.items()
                 if f not in ("quat", "rot")}
-        rot = _rotations(grid, t, arr, col, fields)
+        rot = _rotations(grid, t, arr, col, fields, spec)
         kin[:, base:base + 3] = take["pos"]
         kin[:, base + 3:base + 12] = rot.reshape(len(grid), 9)
         kin[:, base + 12:base + 15] = take["vel"] if "vel" in take else np.gradient(take["pos"], 1 / HZ, axis=0)
@@ -191,11 +193,28 @@ def implausible_rows(arr: np.ndarray, names: list[str], spec: TableSpec, bad: np
     return sorted(out.items())
 
 
-def _rotations(grid, t, arr, col, fields) -> np.ndarray:
-    """[frames, 3, 3] rotations on the grid: quaternions along the shorter arc, normalised (nlerp); matrices
-    entry by entry, then the nearest rotation (SVD); identity where neither is mapped."""
-    if "quat" in fields:
-        q = arr[:, [col[c] for c in fields["quat"]]]
+def rotation_jumps(path, t, arr, lines, names, spec: TableSpec, where: str) -> list[Issue]:
+    """A body whose orientation turns faster than MAX_TURN_RAD_S from one sample to the next (no hand or tool
+    does; a wrapped angle converted by hand, a swapped column): named with the line, at most five a body."""
+    col, out = {n: j for j, n in enumerate(names)}, []
+    for m, fields in spec.columns.items():
+        if not {"rot", "quat", "euler"} & set(fields) or len(t) < 2:
+            continue
+        r = _rotations(t, t, arr, col, fields, spec)  # at the samples themselves
+        rate = turn_angles(r) / np.diff(t)
+        for i in np.flatnonzero(rate > MAX_TURN_RAD_S)[:5]:
+            out.append(Issue(path, lines[i + 1], f"{m} turns {math.degrees(turn_angles(r[i:i + 2])[0]):.0f} "
+                                                 f"degrees since the previous sample ({where} {lines[i]}): a "
+                                                 "wrapped or mislabelled angle?", "note"))
+    return out
+
+
+def _rotations(grid, t, arr, col, fields, spec: TableSpec) -> np.ndarray:
+    """[frames, 3, 3] rotations on the grid: quaternions (and Euler angles) along the shorter arc, normalised
+    (nlerp); matrices entry by entry, then the nearest rotation (SVD); identity where none is mapped."""
+    if "quat" in fields or "euler" in fields:  # Euler angles: as quaternions (a wrapped angle is no jump)
+        q = arr[:, [col[c] for c in fields["quat"]]] if "quat" in fields else matrix_to_quat(euler_to_matrix(
+            arr[:, [col[c] for c in fields["euler"]]], spec.euler, spec.euler_unit == "deg"))
         q /= np.linalg.norm(q, axis=1, keepdims=True).clip(1e-12)
         flip = np.cumprod(np.r_[1.0, np.sign(np.einsum("ij,ij->i", q[1:], q[:-1]) + 1e-12)])
         q = q * flip[:, None]  # q and -q are one rotation: keep neighbours on the same side
@@ -327,7 +346,7 @@ def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str |
             what = {"vel": "linear velocity (derived from positions)",
                     "angvel": "angular velocity (derived from rotations)", "grip": "gripper angle (0)"}
             absent = [w for f, w in what.items() if f not in fields]
-            if "rot" not in fields and "quat" not in fields:
+            if not {"rot", "quat", "euler"} & set(fields):
                 absent = ["rotation (identity)"] + [w.replace("derived from rotations", "0") for w in absent]
             if absent:
                 issues.append(Issue(str(root), None, f"data.table.columns.{m} maps no {', '.join(absent)}", "note"))

@@ -12,10 +12,10 @@ from surgformer.data.schema import N_CLASSES, DataError
 
 MANIPULATORS = ("mtm_left", "mtm_right", "psm_left", "psm_right")
 OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
-WIDTHS = {"pos": 3, "rot": 9, "quat": 4, "vel": 3, "angvel": 3, "grip": 1}
+WIDTHS = {"pos": 3, "rot": 9, "quat": 4, "euler": 3, "vel": 3, "angvel": 3, "grip": 1}
 UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 DERIVED = {"vel": "derived from the positions", "angvel": "derived from the rotations", "grip": "0",
-           "rot": "the identity", "quat": "the identity"}  # what a field left out becomes
+           "rot": "the identity", "quat": "the identity", "euler": "the identity"}  # what a field left out becomes
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,8 @@ class TableSpec:
     background: str | None = None  # the label of no gesture (class 0, e.g. G0 or idle)
     label_frames: int | None = None  # label tables in frame numbers of this base (0 or 1) at hz; null: times
     label_end: str = "exclusive"  # a segment's end: exclusive | inclusive
+    euler: str = "xyz"  # the `euler` columns' convention: the axes, lowercase extrinsic, uppercase intrinsic
+    euler_unit: str = "deg"  # deg | rad
 
     @classmethod
     def from_config(cls, d: dict | None) -> TableSpec:
@@ -74,6 +76,12 @@ class TableSpec:
         if spec.label_frames is not None and not spec.hz:
             raise DataError("data.table.label_frames: frame-numbered label tables need the recordings' rate, "
                             "data.table.hz")
+        e = str(spec.euler)
+        if len(e) != 3 or not (set(e) <= set("xyz") or set(e) <= set("XYZ")) or e[0].lower() == e[1].lower() or \
+                e[1].lower() == e[2].lower() or spec.euler_unit not in ("deg", "rad"):
+            raise DataError("data.table.euler must name three axes, all lowercase (about the fixed axes) or all "
+                            f"uppercase (the moving ones), no axis twice in a row (xyz, ZYX, zxz), and "
+                            f"data.table.euler_unit deg or rad; got {spec.euler!r}, {spec.euler_unit!r}")
         if not spec.max_gap_s > 0:
             raise DataError(f"data.table.max_gap_s must be positive seconds, got {spec.max_gap_s!r}")
         return spec
@@ -153,8 +161,9 @@ def _columns(cols) -> dict:
             got[f] = names
         if "pos" not in got:
             raise DataError(f"data.table.columns.{m} must name its position columns (pos: [x, y, z])")
-        if "rot" in got and "quat" in got:
-            raise DataError(f"data.table.columns.{m}: give rot (9 matrix entries) or quat (x, y, z, w), not both")
+        if sum(f in got for f in ("rot", "quat", "euler")) > 1:
+            raise DataError(f"data.table.columns.{m}: give one of rot (9 matrix entries), quat (x, y, z, w) or euler "
+                            "(3 angles, data.table.euler's convention)")
         out[m] = got
     return out
 
