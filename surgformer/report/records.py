@@ -199,6 +199,11 @@ def record_sweep(sweep: str | Path, path: str | Path, row: str, label: str, comm
     return rec
 
 
+SHOWN = {"test/acc": "all steps", "test/change/acc": "change windows", "test/next/acc": "next gesture",
+         "test/time_to_change/mae_s": "time to change, s", "test/change_prob/ece": "ECE of a change",
+         "test/fde": "FDE mm", "test/ade": "ADE mm"}  # a forecast metric's name in the tables
+
+
 def record_rivals(sweep: str | Path, path: str | Path, title: str, command: str) -> dict:
     """A forecast sweep (one configuration, one job per fold) against the best baseline of each metric
     (report/paired.versus_best) as the record at `path`: one row per metric, the model's and the baseline's mean
@@ -218,7 +223,7 @@ def record_rivals(sweep: str | Path, path: str | Path, title: str, command: str)
                        {"key": "baseline", "name": "best baseline", "format": "text"},
                        {"key": "base", "name": "baseline", "format": "f3"},
                        {"key": "paired", "name": "model - baseline [95%], folds better", "format": "f3"}],
-           "rows": [{"id": v["metric"], "label": v["metric"].removeprefix("test/"),
+           "rows": [{"id": v["metric"], "label": SHOWN.get(v["metric"], v["metric"].removeprefix("test/")),
                      "values": {"model": round(v["model"], 6), "baseline": v["baseline"], "base": round(v["base"], 6),
                                 "paired": {"d": round(v["paired"]["mean"], 6), "lo": round(v["paired"]["lo"], 6),
                                            "hi": round(v["paired"]["hi"], 6), "better": v["paired"]["better"],
