@@ -243,3 +243,22 @@ def test_versus_over_folders_fills_a_top_level_key(tmp_path):
     from surgformer.report.versus import _configured
 
     assert _configured(tmp_path / "single" / "cv.fold=B", "model") is None  # model=...: a group, no value
+
+
+def test_each_forecast_metric_is_judged_against_its_best_baseline():
+    """The better baseline by the mean over folds is the one compared (hold over the grammar here), fold by fold;
+    a record written before `rivals` existed takes them from its task."""
+    from surgformer.report.paired import versus_best
+    from surgformer.report.render import against_best
+
+    folds = {"B": (0.90, 0.88, 0.70), "C": (0.86, 0.85, 0.72), "D": (0.91, 0.88, 0.66), "E": (0.89, 0.87, 0.70)}
+    jobs = [Job(f"cv.fold={f}", "done", {"cv.fold": f}, {"fold": f, "task": "gesture_pred", "metrics": {
+        "test/acc": m, "baseline/previous_gesture/acc": h, "baseline/grammar/acc": g}}) for f, (m, h, g) in
+        folds.items()]
+    (row,) = aggregate(jobs)
+    assert row["rivals"]["test/acc"] == ["previous_gesture", "grammar"]  # from the task: the record had none
+    (v,) = versus_best(row)
+    assert v["baseline"] == "previous_gesture" and v["base"] == pytest.approx(0.87)
+    assert v["paired"]["mean"] == pytest.approx(0.02) and v["paired"]["better"] == 4 and v["paired"]["verdict"] == \
+        "better"
+    assert "| test/acc | 0.8900 | previous_gesture | 0.8700 |" in "\n".join(against_best(row))

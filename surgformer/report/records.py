@@ -217,7 +217,7 @@ def record_rivals(sweep: str | Path, path: str | Path, title: str, command: str)
         raise ValueError(f"{sweep}: needs one configuration of a task with rivals (gesture_pred, traj_pred), "
                          f"found {len(rows)}")
     row = rows[0]
-    rec = {"title": title, "first": "metric", "data": f"{row['data_task']} ({row['arm']}), LOUO, {row['n_folds']} "
+    rec = {"title": title, "first": f"{row['data_task']}, {row['task']}", "data": f"{row['data_task']} ({row['arm']}), LOUO, {row['n_folds']} "
            f"folds: {''.join(row['folds'])}", "command": command,
            "columns": [{"key": "model", "name": "model", "format": "f3"},
                        {"key": "baseline", "name": "best baseline", "format": "text"},
