@@ -47,8 +47,8 @@ def main(argv=None) -> int:
         if not a.sweep_dir:
             p.error("a multirun folder, or --tables DIR")
         if a.record and a.rivals:
-            records.record_rivals(a.sweep_dir[0], a.record, a.label or Path(a.record).stem, a.command or "")
-            print(f"recorded {a.sweep_dir[0]} against its baselines in {a.record}")
+            records.record_rivals(a.sweep_dir, a.record, a.label or Path(a.record).stem, a.command or "")
+            print(f"recorded {', '.join(a.sweep_dir)} against its baselines in {a.record}")
             return 0
         if a.record:
             if not a.row or not a.label:

@@ -204,21 +204,30 @@ SHOWN = {"test/acc": "all steps", "test/change/acc": "change windows", "test/nex
          "test/fde": "FDE mm", "test/ade": "ADE mm"}  # a forecast metric's name in the tables
 
 
-def record_rivals(sweep: str | Path, path: str | Path, title: str, command: str) -> dict:
-    """A forecast sweep (one configuration, one job per fold) against the best baseline of each metric
-    (report/paired.versus_best) as the record at `path`: one row per metric, the model's and the baseline's mean
-    over folds and their paired difference."""
+def record_rivals(sweeps, path: str | Path, title: str, command: str) -> dict:
+    """A forecast sweep (one configuration, one job per fold; or several sweeps of it that split the folds
+    between them) against the best baseline of each metric (report/paired.versus_best) as the record at `path`:
+    one row per metric, the model's and the baseline's mean over folds and their paired difference."""
     from surgformer.report.aggregate import aggregate
     from surgformer.report.collect import collect
     from surgformer.report.paired import versus_best
 
-    rows = aggregate(collect(sweep))
+    dirs = [sweeps] if isinstance(sweeps, (str, Path)) else list(sweeps)
+    jobs = [j for d in dirs for j in collect(d) if j.status == "done"]
+    if len(dirs) > 1:  # one configuration run as several sweeps: pooled by fold, each fold once
+        folds = [j.overrides.get("cv.fold") for j in jobs]
+        if len(set(folds)) != len(folds):
+            raise ValueError(f"{', '.join(map(str, dirs))}: a fold appears in more than one of them")
+        for j in jobs:
+            j.overrides = {"cv.fold": j.overrides.get("cv.fold")}
+    rows = aggregate(jobs)
     if len(rows) != 1 or not versus_best(rows[0]):
-        raise ValueError(f"{sweep}: needs one configuration of a task with rivals (gesture_pred, traj_pred), "
-                         f"found {len(rows)}")
+        raise ValueError(f"{', '.join(map(str, dirs))}: needs one configuration of a task with rivals (gesture_pred, "
+                         f"traj_pred), found {len(rows)}")
     row = rows[0]
-    rec = {"title": title, "first": f"{row['data_task']}, {row['task']}", "data": f"{row['data_task']} ({row['arm']}), LOUO, {row['n_folds']} "
-           f"folds: {''.join(row['folds'])}", "command": command,
+    rec = {"title": title, "first": f"{row['data_task']}, {row['task']}",
+           "data": f"{row['data_task']} ({row['arm']}), LOUO, {row['n_folds']} folds: {''.join(row['folds'])}",
+           "command": command,
            "columns": [{"key": "model", "name": "model", "format": "f3"},
                        {"key": "baseline", "name": "best baseline", "format": "text"},
                        {"key": "base", "name": "baseline", "format": "f3"},
