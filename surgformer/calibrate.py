@@ -99,8 +99,10 @@ def calibrate(module, dm, force: bool = False) -> dict:
                        **{k: p[k] for k in ("mean", "lo", "hi", "verdict", "n")}}
     module.calibrated = {k: r["value"] for k, r in record.items()}
     module.outputs = {}
-    log.info("calibrated on %d validation trials (stretches of %g s): %s", len(dm.trial_split.val), BLOCK_S,
-             "; ".join(describe(k, r) for k, r in record.items()))
+    on = f"{len(dm.trial_split.val)} validation trials" if dm.trial_split is not None else \
+        f"{len(dm.split.val)} validation windows"  # cv=holdout: shuffled windows, not whole trials
+    log.info("calibrated on %s (stretches of %g s): %s", on, BLOCK_S, "; ".join(describe(k, r) for k, r in
+                                                                             record.items()))
     if module.options != start:
         log.debug("options before calibration: %s", start)
     return record
