@@ -154,6 +154,11 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
     for i in issues:
         print(f"warning: {i}", file=sys.stderr)
     probs = np.mean([m.frame_posteriors(kin) for m in modules], 0)
+    seen = seen_gestures(modules)
+    unseen = np.setdiff1d(np.arange(probs.shape[1]), seen)
+    if unseen.size:  # a gesture no training user performed is never named: the rest renormalised
+        probs[:, unseen] = 0.0
+        probs /= probs.sum(1, keepdims=True)
     known = ~np.isnan(probs).any(1)
     if not known.any():  # nothing written for it: a recording shorter than the model's window
         raise DataError(f"{path}: {len(kin)} usable frames, too short for the model (a window model labels a frame "
@@ -169,7 +174,6 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
     atomic_write_text(out / f"{name}.txt", text)
     atomic_write_text(out / f"{name}.confidence.txt", conf)
     clock = [] if "t0" not in info else [f"time_{spec.time_unit}"]  # a table: where each frame is in the file
-    seen = seen_gestures(modules)
     with open(out / f"{name}.posteriors.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["frame", *clock, *((names or [f"G{k}" for k in range(N_CLASSES)])[g] for g in seen)])
@@ -183,7 +187,7 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
         parse_transcription(str(truth), truth.read_text(errors="replace"), len(kin))
     if found is not None:
         true = found[0]
-        scores = segmental.trial_metrics(labels, true)
+        scores = segmental.trial_metrics(labels, true, 0 if spec is not None and spec.background is not None else None)
         shown["ground truth"] = true
     if pipe is not None:
         rows_f = [dict(r, frame=r["frame"] + lead) for r in forecasts(labels, kin, pipe)]
@@ -191,7 +195,7 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
             w = csv.DictWriter(f, list(rows_f[0]) if rows_f else ["frame"])
             w.writeheader()
             w.writerows(rows_f)
-    fig = plots.gesture_timeline(shown, HZ, f"{name}: {len(modules)} model(s)")
+    fig = plots.gesture_timeline(shown, HZ, f"{name}: {len(modules)} model(s)", names)
     fig.savefig(out / f"{name}.png", dpi=100)
     plt.close(fig)
     return rows, scores

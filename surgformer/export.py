@@ -32,7 +32,8 @@ from surgformer.errors import ConfigError
 from surgformer.models.ensemble import Ensemble
 from surgformer.models.lookahead import Lookahead
 from surgformer.models.mstcn import MSTCN, FusedStep, PureStep
-from surgformer.tasks.base import Exportable, TaskModule, trace
+from surgformer.tasks.base import TaskModule
+from surgformer.tasks.traced import Exportable, trace
 
 COMPONENTS = ["x", "y", "z", *(f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)), "vx", "vy", "vz", "wx", "wy", "wz",
               "grip"]  # the 19 columns of one manipulator, in order

@@ -19,34 +19,35 @@ _TAB20 = plt.get_cmap("tab20").colors
 COLORS = ListedColormap([_TAB20[i] for i in list(range(0, 20, 2)) + list(range(1, 20, 2))][:N_CLASSES])
 
 
-def gesture_timeline(rows: dict[str, np.ndarray], hz: int, title: str):
+def gesture_timeline(rows: dict[str, np.ndarray], hz: int, title: str, names: list[str] | None = None):
     """One row per labelling (estimates on top, the ground truth last), as in the paper's figures; one colour a
-    gesture. Frames labelled -1 (no estimate, e.g. before the first full window) are left white."""
-    names = list(rows)
-    grid = np.ma.masked_less(np.stack([np.asarray(rows[k], dtype=float) for k in names]), 0)
+    gesture, named as the dataset names it (`names`: class k's; G<k> by default). Frames labelled -1 (no
+    estimate, e.g. before the first full window) are left white."""
+    kinds = list(rows)
+    grid = np.ma.masked_less(np.stack([np.asarray(rows[k], dtype=float) for k in kinds]), 0)
     n = grid.shape[1]
-    fig, ax = plt.subplots(figsize=(12, 0.6 + 0.55 * len(names)))
+    fig, ax = plt.subplots(figsize=(12, 0.6 + 0.55 * len(kinds)))
     ax.imshow(grid, aspect="auto", cmap=COLORS, vmin=-0.5, vmax=N_CLASSES - 0.5, interpolation="nearest",
-              extent=(0, n / hz, len(names) - 0.5, -0.5))
-    ax.set_yticks(range(len(names)), names)
+              extent=(0, n / hz, len(kinds) - 0.5, -0.5))
+    ax.set_yticks(range(len(kinds)), kinds)
     ax.set_xlabel("time (s)")
     ax.set_title(title)
-    present = sorted({int(g) for k in names for g in np.unique(rows[k]) if g >= 0})
-    ax.legend(handles=[Patch(color=COLORS(g), label=f"G{g}") for g in present], loc="upper left",
+    present = sorted({int(g) for k in kinds for g in np.unique(rows[k]) if g >= 0})
+    ax.legend(handles=[Patch(color=COLORS(g), label=names[g] if names else f"G{g}") for g in present], loc="upper left",
               bbox_to_anchor=(1.0, 1.0), fontsize=7, frameon=False)
     fig.tight_layout()
     return fig
 
 
 def per_gesture_errors(gestures: list[int], bars: dict[str, list[float]], counts: list[int], metric: str,
-                       title: str):
+                       title: str, names: list[str] | None = None):
     """Bars of a trajectory error per gesture being performed: the model beside its baselines (one bar each)."""
     fig, ax = plt.subplots(figsize=(max(5, 0.25 * len(bars) * len(gestures) + 2), 3.2))
     x, w = np.arange(len(gestures)), 0.8 / len(bars)
     colours = ["tab:red", "tab:gray", "tab:blue", "tab:green", "tab:orange"]
     for i, (name, values) in enumerate(bars.items()):
         ax.bar(x + (i - (len(bars) - 1) / 2) * w, values, w, label=name, color=colours[i % len(colours)])
-    ax.set_xticks(x, [f"G{g}\n(n={c})" for g, c in zip(gestures, counts)], fontsize=8)
+    ax.set_xticks(x, [f"{names[g] if names else f'G{g}'}\n(n={c})" for g, c in zip(gestures, counts)], fontsize=8)
     ax.set_ylabel(f"{metric} (mm)")
     ax.set_title(title)
     ax.legend(fontsize=7)

@@ -7,7 +7,10 @@ A model scores windows; researchers judge recognisers on whole trials. Each test
   offline  the probabilities of every window output covering f are averaged (uses later frames).
 Metrics per trial, then the mean over trials: frame accuracy, edit score (segmental Levenshtein distance,
 normalised: Lea et al. 2016) and F1@{10,25,50} (segment IoU thresholds, as in MS-TCN, Farha & Gall 2019).
-All are fractions in [0, 1] and count every class, including 0 (frames in no transcription segment).
+All are fractions in [0, 1] and count every class, including 0 (frames in no transcription segment). Where a
+dataset declares a label of no gesture (data.table.background, class 0) each is also given without it, as
+MS-TCN's evaluation does with its `bg_class` (`..._no_bg`): accuracy on the frames of a gesture, edit and F1
+over the gesture segments alone.
 """
 
 from __future__ import annotations
@@ -28,9 +31,14 @@ def segments(labels) -> list[tuple[int, int, int]]:
     return [(int(y[s]), int(s), int(e)) for s, e in zip(starts, ends)]
 
 
-def edit_score(pred, true) -> float:
-    """1 - Levenshtein(segment labels of pred, of true) / the longer segment count; 1.0 for two empty inputs."""
-    p, t = [s[0] for s in segments(pred)], [s[0] for s in segments(true)]
+def _kept(labels, background: int | None) -> list[tuple[int, int, int]]:
+    return [s for s in segments(labels) if s[0] != background]
+
+
+def edit_score(pred, true, background: int | None = None) -> float:
+    """1 - Levenshtein(segment labels of pred, of true) / the longer segment count; 1.0 for two empty inputs.
+    background: its segments are left out of both."""
+    p, t = [s[0] for s in _kept(pred, background)], [s[0] for s in _kept(true, background)]
     if not p and not t:
         return 1.0
     d = np.arange(len(t) + 1, dtype=np.int64)
@@ -41,10 +49,10 @@ def edit_score(pred, true) -> float:
     return 1.0 - float(d[len(t)]) / max(len(p), len(t))
 
 
-def f1_at(pred, true, overlap: float) -> float:
+def f1_at(pred, true, overlap: float, background: int | None = None) -> float:
     """F1 of segments: a predicted segment is a hit if its IoU with a not yet matched true segment of the same
-    label is at least `overlap`; 1.0 for two empty inputs."""
-    p, t = segments(pred), segments(true)
+    label is at least `overlap`; 1.0 for two empty inputs. background: its segments are left out of both."""
+    p, t = _kept(pred, background), _kept(true, background)
     if not p and not t:
         return 1.0
     matched = np.zeros(len(t), dtype=bool)
@@ -75,16 +83,22 @@ def frame_labels(frames: np.ndarray, probs: np.ndarray, n_frames: int) -> tuple[
     return online, offline
 
 
-def trial_metrics(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
-    """Metrics of one trial on the frames that have an estimate."""
+def trial_metrics(pred: np.ndarray, true: np.ndarray, background: int | None = None) -> dict[str, float]:
+    """Metrics of one trial on the frames that have an estimate; with `background`, also without it."""
     keep = pred != NONE
     p, t = pred[keep], true[keep]
     out = {"frame_acc": float((p == t).mean()) if p.size else float("nan"), "edit": edit_score(p, t)}
     out.update({f"f1@{round(k * 100)}": f1_at(p, t, k) for k in OVERLAPS})
+    if background is not None:
+        fg = t != background
+        out["frame_acc_no_bg"] = float((p[fg] == t[fg]).mean()) if fg.any() else float("nan")
+        out["edit_no_bg"] = edit_score(p, t, background)
+        out.update({f"f1@{round(k * 100)}_no_bg": f1_at(p, t, k, background) for k in OVERLAPS})
     return out
 
 
-def whole_trials(outputs: dict[str, np.ndarray], seqs, first_output: int) -> tuple[dict, dict]:
+def whole_trials(outputs: dict[str, np.ndarray], seqs, first_output: int,
+                 background: int | None = None) -> tuple[dict, dict]:
     """Per-trial labels and metrics from a gesture task's test outputs (keys trial, t, probs [W,T,C]).
     first_output: output step 0 of a window lies this many samples after its first observed sample
     (recognition 0, prediction T_obs). Returns ({trial name: {labels...}}, {metric: mean over trials})."""
@@ -97,7 +111,7 @@ def whole_trials(outputs: dict[str, np.ndarray], seqs, first_output: int) -> tup
         online, offline = frame_labels(frames, outputs["probs"][sel], n)
         true = seqs.labels[seqs.rows(i)]
         m = {f"{mode}/{k}": v for mode, lab in (("online", online), ("offline", offline))
-             for k, v in trial_metrics(lab, true).items()}
+             for k, v in trial_metrics(lab, true, background).items()}
         trials[seqs.names[i]] = {"online": online, "offline": offline, "true": true, "metrics": m}
         rows.append(m)
     mean = {f"test/trial/{k}": float(np.nanmean([r[k] for r in rows])) for k in rows[0]} if rows else {}

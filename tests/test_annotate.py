@@ -43,10 +43,14 @@ def test_a_final_model_annotates_a_folder_and_its_transcriptions_read_back(synth
         n = len((data / "kinematics" / "AllGestures" / f"{name}.txt").read_text().splitlines())
         labels, issues = parse_transcription(name, (out / f"{name}.txt").read_text(), n)
         assert issues == []  # the reader reads our transcription back as valid
+        header = (out / f"{name}.posteriors.csv").read_text().split("\n", 1)[0].split(",")
+        classes = np.array([int(h.removeprefix("G")) for h in header[1:]])  # the gestures the model learnt
         probs = np.genfromtxt(out / f"{name}.posteriors.csv", delimiter=",", skip_header=1)[:, 1:]
-        assert probs.shape == (n, 16) and np.allclose(probs.sum(1), 1, atol=1e-3)
-        labelled = probs.argmax(1) > 0
-        assert (labels[labelled] == probs.argmax(1)[labelled]).all()
+        assert probs.shape == (n, len(classes)) and 1 < len(classes) < 16
+        assert np.allclose(probs.sum(1), 1, atol=1e-3)  # the gestures it never saw carry no probability
+        best = classes[probs.argmax(1)]
+        labelled = best > 0
+        assert (labels[labelled] == best[labelled]).all()
         conf = [float(line.split()[3]) for line in (out / f"{name}.confidence.txt").read_text().splitlines()]
         assert len(conf) == len((out / f"{name}.txt").read_text().splitlines()) and all(0 <= c <= 1 for c in conf)
         assert (out / f"{name}.png").stat().st_size > 0

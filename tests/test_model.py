@@ -1,13 +1,15 @@
 """The Transformer: shapes, look-ahead mask, cached decoding, head checks, the Noam schedule."""
 
+import dataclasses
 import math
 
 import pytest
 import torch
 
 from surgformer.errors import ConfigError
+from surgformer.models.ensemble import Ensemble
 from surgformer.models.transformer import Transformer, sinusoidal
-from surgformer.regimes import make_module
+from surgformer.regimes import make_module, module_class
 from surgformer.regimes.window import noam
 
 
@@ -71,15 +73,38 @@ def test_invalid_head_counts_are_refused(kw, name):
 
 
 def test_task_dimensions_follow_spec():
-    assert make_module("gesture_recog", hz=30).dims() == (38, 16, 16)
-    assert make_module("gesture_pred", hz=10).dims() == (38, 16, 16)
-    assert make_module("traj_pred", hz=10, model={"h_enc": 6, "h_dec": 11}).dims() == (54, 22, 6)
+    assert (m := make_module("gesture_recog", hz=30)).dims(m.shape) == (38, 16, 16)
+    assert (m := make_module("gesture_pred", hz=10)).dims(m.shape) == (38, 16, 16)
+    assert (m := make_module("traj_pred", hz=10, model={"h_enc": 6, "h_dec": 11})).dims(m.shape) == (54, 22, 6)
     with pytest.raises(ConfigError, match="h_dec=4 must divide its model width 22"):
         make_module("traj_pred", hz=10, model={"h_enc": 6, "h_dec": 4})
     with pytest.raises(ConfigError, match="same number of samples"):
         make_module("gesture_pred", hz=10, t_obs=1.0, t_pred=2.0)
     with pytest.raises(ConfigError, match="causal"):  # the paper's autoregressive decoder needs its causal mask
         make_module("gesture_recog", hz=30, model={"causal": False}, decoder="autoregressive")
+
+
+@pytest.mark.parametrize("task,model", [("gesture_recog", {}), ("gesture_pred", {"name": "mstcn"}),
+                                        ("traj_pred", {"name": "mstcn"})])
+def test_a_module_is_handed_its_finished_network(task, model):
+    """The regime builds the network from the planned shape; the task module takes it as it is, and with it the
+    options as built (head=auto made concrete) and, for an ensemble, its own combination of the members."""
+    cls = module_class(task, model)
+    shape = cls.plan(cls.OPTIONS(), model=model, hz=10)
+    net = cls.build_net(shape)
+    m = cls(net, shape, arm="psm")
+    assert m.net is net and m.options is shape.options and m.spec == shape.spec
+    assert m.hparams["options"] == shape.options.as_dict() and m.hparams["hz"] == 10
+    if task == "gesture_pred":
+        assert shape.options.head == "duration"  # what the whole-trial regime builds for head=auto
+    if model:
+        k3 = cls.plan(cls.OPTIONS(), model=model, hz=10, ensemble=3)
+        ens = cls.build_net(k3)
+        assert isinstance(ens, Ensemble) and ens.combine is None
+        assert cls(ens, k3).net.combine.__func__ is cls.combine_members
+    with pytest.raises(TypeError, match="takes"):
+        cls(net, dataclasses.replace(shape, options=module_class("gesture_recog" if task != "gesture_recog"
+                                                                 else "traj_pred", model).OPTIONS()))
 
 
 def test_noam_schedule():

@@ -323,7 +323,7 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
     y = one.net(one.trial_inputs(batch), batch["mask"])[-1]
     before = torch.cat([batch["p"][:, :1], batch["p"][:, :-1]], 1)
     today = batch["p"][:, :, None] + one.guess(batch["p"], before) + y.unflatten(-1, (3, 6))
-    assert one.trial_dims()[1] == 18 and torch.allclose(one.trial_paths(batch)[-1], today)
+    assert one.trial_dims(one.shape)[1] == 18 and torch.allclose(one.trial_paths(batch)[-1], today)
     # correction_scale (test time) shrinks the learnt correction toward the damped guess: 0 is the guess itself
     one.set_test_option("correction_scale", "0.25")
     guess = batch["p"][:, :, None] + one.guess(batch["p"], before)
@@ -334,7 +334,7 @@ def test_trajectory_modes_one_is_todays_model_and_k_modes_a_mixture():
         one.set_test_option("correction_scale", "1.5")
     k3 = make_module("traj_pred", model=small, hz=10, arm="psm", t_obs=0.3, t_pred=0.3, modes=3, point="mode",
                      hypotheses="top")
-    assert k3.trial_dims()[1] == 3 * (3 * 6 + 1 + 3)
+    assert k3.trial_dims(k3.shape)[1] == 3 * (3 * 6 + 1 + 3)
     paths, logw, log_sigma = k3.trial_modes(batch)[-1]
     assert paths.shape == (B, T, 3, 3, 6) and logw.shape == (B, T, 3) and log_sigma.shape == (B, T, 3, 3)
     assert torch.allclose(logw.exp().sum(-1), torch.ones(B, T))

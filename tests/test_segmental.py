@@ -38,6 +38,18 @@ def test_f1_at_overlaps():
     assert f1_at([4, 4, 4], [5, 5, 5], 0.1) == 0.0  # all wrong
 
 
+def test_scored_with_and_without_the_background():
+    """A declared background (class 0): also scored on the gesture frames and segments alone (MS-TCN's bg_class)."""
+    true = np.array([0, 0, 1, 1, 1, 0, 0, 2, 2])
+    pred = np.array([1, 1, 1, 1, 1, 0, 2, 2, 2])
+    assert "frame_acc_no_bg" not in trial_metrics(pred, true)  # JIGSAWS: no background declared, as before
+    m = trial_metrics(pred, true, background=0)
+    assert m["frame_acc"] == pytest.approx(6 / 9) and m["frame_acc_no_bg"] == 1.0
+    assert m["edit"] == pytest.approx(0.75) and m["edit_no_bg"] == 1.0  # segments [1, 0, 2] vs [0, 1, 0, 2]
+    assert m["f1@50_no_bg"] == 1.0 and m["f1@50"] < 1.0  # IoU 3/5 and 2/3 once the background is left out
+    assert edit_score([0, 0, 1], [1, 0, 0], background=0) == 1.0 and edit_score([0, 0, 1], [1, 0, 0]) == 0.0
+
+
 def test_frame_labels_online_and_offline():
     # 3 windows of 2 outputs over 4 frames: frames (0,1), (1,2), (2,3)
     frames = np.array([[0, 1], [1, 2], [2, 3]])

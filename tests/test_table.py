@@ -349,7 +349,7 @@ def test_annotate_writes_a_recordings_own_frame_numbers_and_its_learnt_gestures(
 def test_labels_as_the_dataset_writes_them(tmp_path):
     """Frame-numbered label tables (0-based, end inclusive, no header, whitespace) with the dataset's own names
     and a background label: idle is class 0 (as unlabelled frames), reach 1, grasp 2; an unknown label is said
-    once however many rows carry it; annotate writes the names back."""
+    once however many rows carry it; annotate writes the names back and scores with and without the background."""
     import torch
 
     from surgformer.annotate import annotate as annotate_one
@@ -381,10 +381,25 @@ def test_labels_as_the_dataset_writes_them(tmp_path):
             return np.eye(16)[np.where(kin[:, 38] < 0.09, 1, 2)]
 
     (tmp_path / "out").mkdir()
-    annotate_one([Reads()], tmp_path / "P1_a1.csv", tmp_path / "out", 0.5, TableSpec.from_config(table))
+    (tmp_path / "P1_a1.labels.csv").write_text("0 29 idle\n30 89 reach\n90 149 grasp\n")
+    _, scores = annotate_one([Reads()], tmp_path / "P1_a1.csv", tmp_path / "out", 0.5, TableSpec.from_config(table))
+    # idle's 30 frames read as reach: wrong with the background, not counted without it
+    assert scores["frame_acc"] == pytest.approx(0.8) and scores["frame_acc_no_bg"] == 1.0
+    assert scores["edit"] == pytest.approx(2 / 3) and scores["edit_no_bg"] == scores["f1@50_no_bg"] == 1.0
     assert (tmp_path / "out" / "P1_a1.txt").read_text().split("\n")[:2] == ["1 90 reach", "91 150 grasp"]
     with open(tmp_path / "out" / "P1_a1.posteriors.csv") as f:
         assert next(csv.reader(f)) == ["frame", "time_s", "idle", "reach", "grasp"]
+
+
+def test_a_module_names_the_datasets_classes_and_its_background():
+    """What the plots and the trial scores read: the column map's names, class 0 its declared background."""
+    from surgformer.regimes import make_module
+
+    m = make_module("gesture_recog", model={"name": "mstcn", "stages": 1, "layers": 2, "width": 4}, hz=10)
+    assert m.class_names[:3] == ["G0", "G1", "G2"] and m.background is None
+    m.layout = TableSpec.from_config({"columns": {"psm_left": {"pos": ["x", "y", "z"]}}, "hz": 30,
+                                      "gestures": ["reach", "grasp"], "background": "idle"}).as_dict()
+    assert m.class_names == ["idle", "reach", "grasp"] and m.background == 0
 
 
 def test_euler_angles_in_either_convention_and_rotation_jumps():

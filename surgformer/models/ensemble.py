@@ -34,12 +34,12 @@ def _stacked(members: list[nn.Module]) -> nn.Module | None:
 class Ensemble(nn.Module):
     REGIME = "trial"
 
-    def __init__(self, members: list[nn.Module], combine):
+    def __init__(self, members: list[nn.Module], combine=None):
         super().__init__()
         self.k = len(members)
         self.stack = _stacked(members)
         self.members = nn.ModuleList(members) if self.stack is None else None
-        self.combine = combine  # [member outputs [..., d_out]] -> one output [..., d_out]
+        self.combine = combine  # [member outputs [..., d_out]] -> one output [..., d_out]; the task sets it
         self.only: int | None = None
         self.separate = False
         self._register_load_state_dict_pre_hook(self._convert)

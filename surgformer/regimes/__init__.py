@@ -23,13 +23,15 @@ def module_class(task: str, model: dict | None) -> type[TaskModule]:
     return MODULES[model_regime(model or {})][task]
 
 
-SETUP = {"model", "optim", "hz", "t_obs", "t_pred", "n_feat", "n_classes", "seed", "arm", "features", "ensemble"}
+PLAN = {"model", "hz", "t_obs", "t_pred", "n_feat", "n_classes", "ensemble"}  # what the network is built from
+SETUP = PLAN | {"optim", "seed", "arm", "features"}
 
 
 def make_module(task: str, options: Options | dict | None = None, **setup) -> TaskModule:
-    """The task's module for `setup["model"]` (the paper's window Transformer when none is given). `options`: the
-    task's options object, or a dict of them (checked); a script or test may also name options beside the setup
-    (`make_module("gesture_pred", hz=10, head="duration")`)."""
+    """The task's module for `setup["model"]` (the paper's window Transformer when none is given): the options
+    resolved and the window planned, the regime's network built from them, the module handed the finished
+    network. `options`: the task's options object, or a dict of them (checked); a script or test may also name
+    options beside the setup (`make_module("gesture_pred", hz=10, head="duration")`)."""
     cls = module_class(task, setup.get("model"))
     if not isinstance(options, Options):
         loose = {k: setup.pop(k) for k in list(setup) if k in cls.OPTIONS.fields()}
@@ -37,7 +39,8 @@ def make_module(task: str, options: Options | dict | None = None, **setup) -> Ta
     unknown = sorted(set(setup) - SETUP)
     if unknown:
         cls.OPTIONS.parse({unknown[0]: None})  # names it as a misspelt option
-    return cls(options=options, **setup)
+    shape = cls.plan(options, **{k: setup.pop(k) for k in PLAN if k in setup})
+    return cls(cls.build_net(shape), shape, **setup)
 
 
 __all__ = ["MODULES", "TASKS", "make_module", "module_class"]

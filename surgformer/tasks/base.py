@@ -2,7 +2,7 @@
 for analysis and the normalisation buffers that checkpoints carry.
 
 A task owns what is its own (targets, losses, metrics, baselines, test analysis, headline); what differs
-between a window model and a whole-trial model lives in surgformer/regimes/ (window.py, trial.py), whose
+between a window model and a whole-trial model lives in surgformer/regimes/ (window/, trial/), whose
 classes combine a regime with each task (`surgformer.regimes.make_module`). The rest of the package asks the
 module, never a task's name or a regime:
   make_datamodule   the data it reads (regime)            loss / evaluate   training loss; metrics (task x regime)
@@ -21,10 +21,12 @@ import torch
 from torch import nn
 
 from surgformer.data.schema import M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS, feature_columns
+from surgformer.data.table_map import TableSpec
 from surgformer.data.windows import WindowSpec, rate_step, samples
 from surgformer.errors import ConfigError
 from surgformer.models.ensemble import Ensemble
 from surgformer.tasks.options import Options, check
+from surgformer.tasks.shape import Shape
 
 # TaskModule overrides transfer_batch_to_device on purpose; Lightning warns whenever a DataModule comes with it
 warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
@@ -45,40 +47,47 @@ class TaskModule(L.LightningModule):
     # each forecast metric and the baselines it must beat (reports: against the best of them, fold by fold)
     RIVALS: dict[str, tuple[str, ...]] = {}
 
-    def __init__(self, options: Options | None = None, model: dict | None = None, optim: dict | None = None,
-                 hz: int = 10, t_obs: float = 1.0, t_pred: float = 1.0, n_feat: int = N_FEATURES,
-                 n_classes: int = N_CLASSES, seed: int = 0, arm: str = "mtm", features: str = "group",
-                 ensemble: int = 1):
+    def __init__(self, net: nn.Module, shape: Shape, optim: dict | None = None, seed: int = 0, arm: str = "mtm",
+                 features: str = "group"):
+        """`net`: the finished network, built from `shape` by the regime (`surgformer.regimes.make_module`)."""
         super().__init__()
-        if options is None:
-            options = self.OPTIONS()
-        if type(options) is not self.OPTIONS:
-            raise TypeError(f"{type(self).__name__} takes {self.OPTIONS.__name__}, got {type(options).__name__}")
-        if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
-            raise ConfigError(f"ensemble must be a whole number of members >= 1, got {ensemble!r}")
-        self.model_cfg = dict(model or {})
+        if type(shape.options) is not self.OPTIONS:
+            raise TypeError(f"{type(self).__name__} takes {self.OPTIONS.__name__}, got {type(shape.options).__name__}")
+        self.shape, self.options, self.spec = shape, shape.options, shape.spec
+        self.model_cfg = dict(shape.model)
         self.optim = {"warmup": 2000, "lr_factor": 1.0, "betas": (0.9, 0.98), "eps": 1e-9, "lr": 5e-4,
                       "weight_decay": 0.0, **(optim or {})}
-        self.n_feat, self.n_classes, self.hz = n_feat, n_classes, hz
-        self.ensemble = ensemble  # K > 1: the regime builds K models side by side (surgformer/models/ensemble.py)
-        self.options = self.resolve(options)  # what is built: a regime's choice for "auto", checked against it
-        self.save_hyperparameters(ignore=["options"])
-        self.hparams["options"] = self.options.as_dict()
-        self.spec = self.window(hz, t_obs, t_pred)
-        self.net = self.build_net()
+        self.n_feat, self.n_classes, self.hz = shape.n_feat, shape.n_classes, shape.hz
+        self.ensemble = shape.ensemble  # K > 1: K models side by side (surgformer/models/ensemble.py)
+        self.save_hyperparameters(ignore=["net", "shape"])
+        self.hparams.update(shape.setup())
+        self.net = net
+        if isinstance(net, Ensemble):  # the task's combination of its members' outputs (it may read its priors)
+            net.combine = self.combine_members
         self.metrics = nn.ModuleDict({s: nn.ModuleDict(self.make_metrics()) for s in self.STAGES})
         # normalisation of the training split, set by train() and saved in every checkpoint
-        for name, dim in (("feat_mean", n_feat), ("feat_std", n_feat), ("pos_mean", 6), ("pos_std", 6)):
+        for name, dim in (("feat_mean", self.n_feat), ("feat_std", self.n_feat), ("pos_mean", 6), ("pos_std", 6)):
             self.register_buffer(name, torch.zeros(dim) if "mean" in name else torch.ones(dim))
-        self.register_buffer("eye", torch.eye(n_classes), persistent=False)  # onehot by row lookup: one op
+        self.register_buffer("eye", torch.eye(self.n_classes), persistent=False)  # onehot by row lookup: one op
         # pooled training (data.pool): large negative for the gestures the target task's training trials lack, so
         # its outputs never name them (added to gesture logits outside training; zeros: no restriction)
-        self.register_buffer("class_bias", torch.zeros(n_classes))
+        self.register_buffer("class_bias", torch.zeros(self.n_classes))
         self.outputs: dict = {}
         self.calibrated: dict = {}  # the test-time options chosen on the validation trials (calibrate.py)
         self.init_task()
 
-    def resolve(self, options: Options) -> Options:
+    @classmethod
+    def plan(cls, options: Options | None = None, model: dict | None = None, hz: int = 10, t_obs: float = 1.0,
+             t_pred: float = 1.0, n_feat: int = N_FEATURES, n_classes: int = N_CLASSES, ensemble: int = 1) -> Shape:
+        """What this task's network is built from: the options as built and the window, checked."""
+        if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
+            raise ConfigError(f"ensemble must be a whole number of members >= 1, got {ensemble!r}")
+        options = cls.resolve(cls.OPTIONS() if options is None else options, ensemble)
+        return Shape(options, cls.window(hz, t_obs, t_pred), dict(model or {}), hz, t_obs, t_pred, n_feat,
+                     n_classes, ensemble)
+
+    @classmethod
+    def resolve(cls, options: Options, ensemble: int) -> Options:
         """The options as this task and regime build them (e.g. head=auto made concrete); ConfigError for a
         combination the regime cannot build. Runs before the network is built."""
         return options
@@ -95,7 +104,9 @@ class TaskModule(L.LightningModule):
                               f"must give the same number of samples ({spec.obs} vs {spec.pred})")
         return spec
 
-    def build_net(self) -> nn.Module:
+    @classmethod
+    def build_net(cls, shape: Shape) -> nn.Module:
+        """The network (the regime's model at the task's widths) for a planned module."""
         raise NotImplementedError
 
     def loss(self, batch) -> torch.Tensor:
@@ -127,6 +138,17 @@ class TaskModule(L.LightningModule):
     def columns(self) -> list[int]:
         """The 76-column kinematics columns the model reads, in order."""
         return [c for c, _, _ in feature_columns(self.hparams.arm, self.hparams.get("features", "group"))]
+
+    @property
+    def class_names(self) -> list[str]:
+        """Each class's name as the dataset writes it (data.table.gestures / background; JIGSAWS: G0..G15)."""
+        layout = getattr(self, "layout", None)
+        return TableSpec.from_config(layout).names() if layout else [f"G{k}" for k in range(self.n_classes)]
+
+    @property
+    def background(self) -> int | None:
+        """Class 0 where the dataset declares a label of no gesture (scored also without it), else None."""
+        return 0 if (getattr(self, "layout", None) or {}).get("background") is not None else None
 
     @property
     def rate_step(self) -> int:
@@ -271,29 +293,3 @@ def repeat_batch(batch: dict, k: int) -> dict:
 def ce_sum(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Cross-entropy summed over the decoded steps, averaged over the batch."""
     return torch.nn.functional.cross_entropy(logits.transpose(1, 2), target, reduction="sum") / len(target)
-
-
-class Exportable(nn.Module):
-    """A task module's export_forward as a plain module (what TorchScript traces)."""
-
-    def __init__(self, module: TaskModule):
-        super().__init__()
-        self.m = module.eval()
-
-    def forward(self, *inputs):
-        return self.m.export_forward(*inputs)
-
-
-def trace(module: TaskModule, batch: int = 2, optimize: bool = False) -> torch.jit.ScriptModule:
-    """TorchScript of the task's forward (recognition: its autoregressive decoding, unrolled over T_obs).
-    optimize: freeze the weights in and let TorchScript fold them (inference only; ~10% faster at batch 1)."""
-    module._jit_is_scripting = True  # Lightning's switch that keeps trace from touching `.trainer`
-    try:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*optimize_for_inference.*is deprecated.*")
-            traced = torch.jit.trace(Exportable(module), module.export_inputs(batch), check_trace=False)
-            if optimize:
-                traced = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
-    finally:
-        module._jit_is_scripting = False
-    return traced

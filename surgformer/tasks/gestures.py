@@ -54,6 +54,7 @@ class GestureTask(TaskModule):
         figures = {}
         for name, tr in trials.items():
             shown = {k: v for k, v in tr.items() if k not in ("metrics", "hz")}
-            figures[f"test/{self.NAME}_{name}"] = plots.gesture_timeline(shown, tr["hz"], f"{name}: {what}")
+            figures[f"test/{self.NAME}_{name}"] = plots.gesture_timeline(shown, tr["hz"], f"{name}: {what}",
+                                                                        self.class_names)
         atomic_write_text(out / "trials.json", json.dumps({n: tr["metrics"] for n, tr in trials.items()}, indent=2))
         return metrics, figures

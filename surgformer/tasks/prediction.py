@@ -6,7 +6,6 @@ the gesture context is in surgformer/tasks/context.py, how each regime reads, de
 from __future__ import annotations
 
 import dataclasses
-import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +17,6 @@ from surgformer import forecasts, plots
 from surgformer.tasks.gestures import GestureTask
 from surgformer.tasks.options import Options, option
 
-log = logging.getLogger("surgformer")
 HEADS = ("auto", "classifier", "duration")  # auto: the regime's (duration for whole-trial models)
 TIME_CAP_S = 10  # time to change is scored up to this many seconds (a longer gesture counts as 10 s)
 KEPT_DURATIONS = 512  # training segments' durations kept per gesture in the checkpoint (more: as many quantiles)
@@ -105,13 +103,11 @@ class GesturePrediction(GestureTask):
                  ("grammar_weight", (0.0, 0.5, 1.0, 2.0, 3.0), "next/acc"),
                  ("pace_prior_s", (4.0, 16.0, 64.0, float("inf")), "time_to_change/mae_s"))
 
-    def resolve(self, options):
-        head = self.HEAD if options.head == "auto" else options.head
-        if head != "duration" and options.next_weight:  # a classifier head has no next-gesture output to learn
-            log.debug("task.options.next_weight left off: it trains the duration head")
-            options = dataclasses.replace(options, next_weight=0.0)
-        if head != "duration" and options.baseline_prior:  # the prior is the duration head's start
-            options = dataclasses.replace(options, baseline_prior=False)
+    @classmethod
+    def resolve(cls, options, ensemble):
+        head = cls.HEAD if options.head == "auto" else options.head
+        if head != "duration":  # both train or start the duration head: a classifier has neither
+            options = dataclasses.replace(options, next_weight=0.0, baseline_prior=False)
         return dataclasses.replace(options, head=head)  # what was built, not what was asked
 
     @property

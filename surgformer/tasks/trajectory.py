@@ -139,7 +139,7 @@ class TrajectoryPrediction(TaskModule):
 
     def analyse(self, dm, out):
         o = self.window_outputs()
-        metrics, fig = per_gesture(o, dm, float(self.damping))
+        metrics, fig = per_gesture(o, dm, float(self.damping), self.class_names)
         figures = {f"test/{self.NAME}_errors_by_gesture": fig}
         if "modes" in o:  # the forecast's own uncertainty, on the same windows as the baselines'
             k = self.modes
@@ -237,7 +237,7 @@ def fit_damping(dm) -> float:
     return float(DAMPING_GRID[int(np.argmin(fde))])
 
 
-def per_gesture(o: dict, dm, damping: float) -> tuple[dict, object]:
+def per_gesture(o: dict, dm, damping: float, names: list[str]) -> tuple[dict, object]:
     """Trajectory errors at the last predicted step, by the gesture performed then, beside the trivial
     baselines (the paper's planned ablation: which gestures are hard to forecast): MAE/RMSE of d and FDE."""
     held, true = torch.from_numpy(o["held"]).double(), torch.from_numpy(o["true"]).double()
@@ -262,5 +262,5 @@ def per_gesture(o: dict, dm, damping: float) -> tuple[dict, object]:
                                               f"baseline/by_gesture/G{g}/{name}/") + "fde"] for g in rows]
             for name in guesses}
     fig = plots.per_gesture_errors(rows, bars, [metrics[f"test/by_gesture/G{g}/windows"] for g in rows], "FDE",
-                                   "trajectory error at the last predicted step, by gesture performed")
+                                   "trajectory error at the last predicted step, by gesture performed", names)
     return metrics, fig

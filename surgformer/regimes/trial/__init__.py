@@ -25,19 +25,24 @@ class TrialRegime:
     REGIME = "trial"
     REFINE = None  # what an MS-TCN refinement stage reads of the previous output: None (it), "softmax"
 
-    def trial_dims(self) -> tuple[int, int]:
+    @classmethod
+    def trial_dims(cls, shape) -> tuple[int, int]:
         """Input and output width per frame."""
         raise NotImplementedError
 
-    def build_net(self):
-        ahead = lookahead_samples(self.model_cfg, self.hz)  # None: offline
-        if self.ONLINE_ONLY and ahead != 0:
-            raise ConfigError(f"{self.NAME} forecasts frames it has not seen: its whole-trial model must be "
+    @classmethod
+    def build_net(cls, shape):
+        if cls.ONLINE_ONLY and lookahead_samples(shape.model, shape.hz) != 0:  # None: offline
+            raise ConfigError(f"{cls.NAME} forecasts frames it has not seen: its whole-trial model must be "
                               "causal (model.causal=true, model.lookahead_s=0)")
-        self.lookahead = ahead or 0  # samples each label comes late (model.lookahead_s; 0 online or offline)
-        d_in, d_out = self.trial_dims()
-        nets = [build_trial_model(self.model_cfg, d_in, d_out, self.hz, self.REFINE) for _ in range(self.ensemble)]
-        return nets[0] if len(nets) == 1 else Ensemble(nets, self.combine_members)
+        d_in, d_out = cls.trial_dims(shape)
+        nets = [build_trial_model(shape.model, d_in, d_out, shape.hz, cls.REFINE) for _ in range(shape.ensemble)]
+        return nets[0] if len(nets) == 1 else Ensemble(nets)
+
+    @property
+    def lookahead(self) -> int:
+        """Samples each label comes late (model.lookahead_s; 0 online or offline)."""
+        return lookahead_samples(self.model_cfg, self.hz) or 0
 
     def combine_members(self, outs: list[torch.Tensor]) -> torch.Tensor:
         """An ensemble's output from its members' (each [..., d_out]), in the same layout."""

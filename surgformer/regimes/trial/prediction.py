@@ -53,15 +53,17 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     HEAD = "duration"
 
-    def resolve(self, options):
-        options = super().resolve(options)
-        if self.ensemble > 1 and options.head != "duration":
+    @classmethod
+    def resolve(cls, options, ensemble):
+        options = super().resolve(options, ensemble)
+        if ensemble > 1 and options.head != "duration":
             raise ConfigError("ensemble > 1 for gesture_pred needs task.options.head=duration (the default)")
         return options
 
-    def trial_dims(self):
-        P, C = self.spec.pred, self.n_classes
-        return self.n_feat + 2 * C + 2, (P + C if self.head == "duration" else P * C)
+    @classmethod
+    def trial_dims(cls, shape):
+        P, C = shape.spec.pred, shape.n_classes
+        return shape.n_feat + 2 * C + 2, (P + C if shape.options.head == "duration" else P * C)
 
     def make_metrics(self):
         return {"acc": MeanMetric()}
@@ -168,7 +170,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
             online, offline = segmental.frame_labels(frames, v["probs"][t], n)
             true = dm.seqs.labels[dm.seqs.rows(i)]
             m = {f"{mode}/{k}": val for mode, lab in (("online", online), ("offline", offline))
-                 for k, val in segmental.trial_metrics(lab, true).items()}
+                 for k, val in segmental.trial_metrics(lab, true, self.background).items()}
             out[dm.seqs.names[i]] = {"online": online, "offline": offline, "ground truth": true, "metrics": m,
                                      "hz": dm.hz}
         return out

@@ -23,8 +23,9 @@ class TrialRecognition(TrialRegime, GestureRecognition):
 
     REFINE = "softmax"  # an MS-TCN refinement stage reads the previous stage's class probabilities
 
-    def trial_dims(self):
-        return self.n_feat, self.n_classes
+    @classmethod
+    def trial_dims(cls, shape):
+        return shape.n_feat, shape.n_classes
 
     def combine_members(self, outs):
         return mean_posterior(outs)  # the members' frame posteriors, averaged
@@ -92,7 +93,7 @@ class TrialRecognition(TrialRegime, GestureRecognition):
         for t, v in sorted(self.test_outputs().items()):
             true = dm.data.trials[t].labels
             labels = hold(v["probs"].argmax(-1), self.rate_step, len(true))
-            metrics = {f"{mode}/{k}": val for k, val in segmental.trial_metrics(labels, true).items()}
+            metrics = {f"{mode}/{k}": val for k, val in segmental.trial_metrics(labels, true, self.background).items()}
             out[dm.seqs.names[t]] = {mode: labels, "ground truth": true, "metrics": metrics, "hz": 30}
         return out
 

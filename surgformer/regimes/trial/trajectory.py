@@ -26,9 +26,10 @@ class TrialTrajectory(TrialRegime, TrajectoryPrediction):
     `hypotheses` (K modes; test time too): which K paths best-of-K scores and the stream gives
     (TrajectoryPrediction.best_of_k: K covering the mixture, or its K most likely modes)."""
 
-    def trial_dims(self):
-        P, C, K = self.spec.pred, self.n_classes, self.modes
-        return self.n_feat + 6 + C + P * C, P * 6 if K == 1 else K * self.mode_width
+    @classmethod
+    def trial_dims(cls, shape):
+        P, C, K = shape.spec.pred, shape.n_classes, shape.options.modes
+        return shape.n_feat + 6 + C + P * C, P * 6 if K == 1 else K * (P * 6 + 1 + P)
 
     @property
     def mode_width(self) -> int:

@@ -20,7 +20,7 @@ from surgformer import segmental
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.errors import ConfigError
 from surgformer.models import build_window_model
-from surgformer.tasks.base import Exportable, trace
+from surgformer.tasks.traced import Exportable, trace
 
 log = logging.getLogger("surgformer")
 
@@ -38,22 +38,25 @@ class WindowRegime:
     ALIGNED = False  # the LSTM/TCN baselines tag each input step (recognition) rather than forecast
     FIRST_OUTPUT = 0  # output step 0 lies this many samples after the window's first observed one
 
-    def dims(self) -> tuple[int, int, int]:
+    @classmethod
+    def dims(cls, shape) -> tuple[int, int, int]:
         """Encoder, decoder and output widths."""
         raise NotImplementedError
 
-    def build_net(self):
-        if self.ensemble > 1:
-            raise ConfigError(f"ensemble={self.ensemble} needs a whole-trial model (model=mstcn, the default, or "
+    @classmethod
+    def build_net(cls, shape):
+        if shape.ensemble > 1:
+            raise ConfigError(f"ensemble={shape.ensemble} needs a whole-trial model (model=mstcn, the default, or "
                               "another; docs/tasks.md): a window model is one network, set ensemble=1")
-        d_enc, d_dec, d_out = self.dims()
-        return build_window_model(self.model_cfg, d_enc, d_dec, d_out, max(self.spec.obs, self.spec.pred, 1),
-                                  aligned=self.ALIGNED)
+        d_enc, d_dec, d_out = cls.dims(shape)
+        return build_window_model(shape.model, d_enc, d_dec, d_out, max(shape.spec.obs, shape.spec.pred, 1),
+                                  aligned=cls.ALIGNED)
 
     def check_widths(self, d_enc: int, d_dec: int) -> None:
         """task.d_enc / d_dec (what head-count grids divide) must be what this model builds."""
-        if self.dims()[:2] != (d_enc, d_dec):
-            raise ConfigError(f"task.d_enc/d_dec = {d_enc}/{d_dec} but {self.NAME} builds {self.dims()[:2]}")
+        built = self.dims(self.shape)[:2]
+        if built != (d_enc, d_dec):
+            raise ConfigError(f"task.d_enc/d_dec = {d_enc}/{d_dec} but {self.NAME} builds {built}")
 
     def make_datamodule(self, cv: dict, seed: int, **data):
         if any(v for v in (data.pop("augment", None) or {}).values()):  # the task's default: not for windows
@@ -67,7 +70,7 @@ class WindowRegime:
         opt = torch.optim.Adam(self.parameters(), lr=1.0, betas=tuple(o["betas"]), eps=o["eps"],
                                weight_decay=o["weight_decay"],
                                foreach=True)  # one fused update per step also on CPU (the default is per tensor)
-        d_dec = self.dims()[1]
+        d_dec = self.dims(self.shape)[1]
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: o["lr_factor"] * noam(s + 1, d_dec, o["warmup"]))
         # the lr is logged by LearningRateMonitor at Lightning's logging interval under this name (a self.log
         # every step costs ~0.7 ms of Lightning bookkeeping, 3% of a recognition step)
@@ -86,7 +89,7 @@ class WindowRegime:
     def trial_labels(self, dm) -> dict[str, dict]:
         """Gesture tasks: online (window ending at each frame) and offline (windows averaged) labels per trial,
         at the model's rate."""
-        trials, _ = segmental.whole_trials(self.test_outputs(), dm.seqs, self.FIRST_OUTPUT)
+        trials, _ = segmental.whole_trials(self.test_outputs(), dm.seqs, self.FIRST_OUTPUT, self.background)
         return {name: {"online": tr["online"], "offline": tr["offline"], "ground truth": tr["true"],
                        "metrics": tr["metrics"], "hz": dm.hz} for name, tr in trials.items()}
 

@@ -20,10 +20,11 @@ class WindowPrediction(WindowRegime, GesturePrediction):
     # the test-time options it has no use for
     DURATION_ONLY = ("switch_margin", "change_temperature", "pace_prior_s", "correction_scale")
 
-    def resolve(self, options):
+    @classmethod
+    def resolve(cls, options, ensemble):
         if options.head == "duration":
             raise ConfigError("task.options.head=duration needs a whole-trial model (model=mstcn, ...)")
-        return super().resolve(options)
+        return super().resolve(options, ensemble)
 
     def check_test_option(self, key, value):
         if key in self.DURATION_ONLY:
@@ -33,8 +34,9 @@ class WindowPrediction(WindowRegime, GesturePrediction):
     def FIRST_OUTPUT(self) -> int:
         return self.spec.obs
 
-    def dims(self):
-        return self.n_feat, self.n_classes, self.n_classes
+    @classmethod
+    def dims(cls, shape):
+        return shape.n_feat, shape.n_classes, shape.n_classes
 
     def make_metrics(self):
         return gesture_metrics(self.n_classes)

@@ -45,8 +45,9 @@ class WindowRecognition(WindowRegime, GestureRecognition):
         """Beam search applies where labels are fed back: the parallel decoder and the taggers decode in one pass."""
         return self.options.beam if self.autoregressive else 1
 
-    def dims(self):
-        return self.n_feat, self.n_classes, self.n_classes
+    @classmethod
+    def dims(cls, shape):
+        return shape.n_feat, shape.n_classes, shape.n_classes
 
     def make_metrics(self):
         extra = {"acc_teacher_forced": MulticlassAccuracy(self.n_classes, average="micro")} if self.autoregressive \

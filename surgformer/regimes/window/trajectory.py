@@ -18,7 +18,8 @@ class WindowTrajectory(WindowRegime, TrajectoryPrediction):
     """[K, onehot G][t+1..t+T_obs] and [P[t+1..t+T_obs], onehot G[t+T_obs+1..]] -> P[t+T_obs+1..t+T_obs+T_pred]
     (the paper). `relative`: positions relative to the last observed one, in the encoder's kinematics too."""
 
-    def resolve(self, options):
+    @classmethod
+    def resolve(cls, options, ensemble):
         if options.modes != 1:
             raise ConfigError("task.options.modes > 1 (several hypotheses of the path) needs a whole-trial model "
                               "(model=mstcn, ...): the paper's window Transformer decodes one path")
@@ -28,8 +29,9 @@ class WindowTrajectory(WindowRegime, TrajectoryPrediction):
         if key in ("correction_scale", "point", "hypotheses"):
             raise ConfigError(f"{key} changes the whole-trial trajectory models, not a window model")
 
-    def dims(self):
-        return self.n_feat + self.n_classes, 6 + self.n_classes, 6
+    @classmethod
+    def dims(cls, shape):
+        return shape.n_feat + shape.n_classes, 6 + shape.n_classes, 6
 
     def make_metrics(self):
         return {"rmse": MeanSquaredError(squared=False, num_outputs=8), "mae": MeanAbsoluteError(num_outputs=8),
