@@ -69,3 +69,13 @@ def test_a_sweep_becomes_a_row_with_its_folds(tmp_path):
     records.record_sweep(tmp_path / "sweep", out, "default", "again")  # the same id: replaced, not added
     assert [r["label"] for r in json.loads(out.read_text())["rows"]] == ["again"]
     assert "mine" in records.load(out.parent)
+    # a row with a role (the bold default), remade from two sweeps that split the folds: in place, role kept
+    rec = json.loads(out.read_text())
+    rec["rows"] = [{**rec["rows"][0], "role": "default"}, {"id": "hold", "label": "hold", "values": {}}]
+    out.write_text(json.dumps(rec))
+    job = tmp_path / "more" / "cv.fold=E"
+    (job / "checkpoints").mkdir(parents=True)
+    (job / "metrics.json").write_text(json.dumps({"fold": "E", "headline": [], "metrics": {"test/acc": 0.6}}))
+    rows = records.record_sweep([tmp_path / "sweep", tmp_path / "more"], out, "default", "the default")["rows"]
+    assert [r["id"] for r in rows] == ["default", "hold"] and rows[0]["role"] == "default"
+    assert rows[0]["folds"] == ["B", "C", "D", "E"] and rows[0]["values"]["test/acc"][0] == pytest.approx(0.75)

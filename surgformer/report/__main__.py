@@ -53,8 +53,8 @@ def main(argv=None) -> int:
         if a.record:
             if not a.row or not a.label:
                 p.error("--record needs --row ID and --label TEXT")
-            records.record_sweep(a.sweep_dir[0], a.record, a.row, a.label, a.command)
-            print(f"recorded {a.sweep_dir[0]} as row {a.row} of {a.record}")
+            records.record_sweep(a.sweep_dir, a.record, a.row, a.label, a.command)
+            print(f"recorded {', '.join(a.sweep_dir)} as row {a.row} of {a.record}")
             return 0
         if a.compare:
             print(compare(a.sweep_dir, a.folds))

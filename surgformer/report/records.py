@@ -169,14 +169,16 @@ def machine() -> str:
             f"{platform.python_version()}" + (", CUDA" if torch.cuda.is_available() else ", CPU"))
 
 
-def record_sweep(sweep: str | Path, path: str | Path, row: str, label: str, command: str | None = None) -> dict:
-    """A sweep's jobs (one per fold) as the row `row` of the record at `path` (made if absent; a row of that id
-    replaced): every column's metric as mean and sample sd over folds, and each fold's value."""
+def record_sweep(sweeps, path: str | Path, row: str, label: str, command: str | None = None) -> dict:
+    """A sweep's jobs (one per fold; or several sweeps' that split the folds between them) as the row `row` of
+    the record at `path` (made if absent; a row of that id replaced, its role kept): every column's metric as
+    mean and sample sd over folds, and each fold's value."""
     from surgformer.checkpoints import finished_runs
 
-    jobs = [json.loads((r / "metrics.json").read_text()) for r in finished_runs(sweep)]
+    sweeps = [sweeps] if isinstance(sweeps, (str, Path)) else list(sweeps)
+    jobs = [json.loads((r / "metrics.json").read_text()) for s in sweeps for r in finished_runs(s)]
     if not jobs:
-        raise ValueError(f"{sweep}: no finished runs to record")
+        raise ValueError(f"{', '.join(map(str, sweeps))}: no finished runs to record")
     path = Path(path)
     rec = json.loads(path.read_text()) if path.is_file() else {
         "title": path.stem, "data": f"{jobs[0]['data_task']}, {jobs[0]['cv']}", "command": command or "",
@@ -191,7 +193,10 @@ def record_sweep(sweep: str | Path, path: str | Path, row: str, label: str, comm
             values[c["key"]] = [round(mean, 6), round(sd, 6)]
             per_fold[c["key"]] = {f: round(m[c["key"]], 6) for f, m in folds.items() if c["key"] in m}
     new = {"id": row, "label": label, "folds": sorted(folds), "values": values, "per_fold": per_fold}
-    rec["rows"] = [r for r in rec["rows"] if r["id"] != row] + [new]
+    old = next((r for r in rec["rows"] if r["id"] == row), None)
+    if old is not None and "role" in old:
+        new["role"] = old["role"]
+    rec["rows"] = [new if r is old else r for r in rec["rows"]] + ([new] if old is None else [])
     rec.update(machine=machine(), date=datetime.date.today().isoformat(), commit=commit(),
                command=command or rec["command"])
     path.parent.mkdir(parents=True, exist_ok=True)
