@@ -171,7 +171,7 @@ def test_the_calibrated_values_travel_with_the_checkpoint_to_evaluate_and_the_st
     training.train(compose_cfg(*TINY, *ONE, "task=gesture_pred", output_dir=run), console=False)
     rec = json.loads((run / "metrics.json").read_text())
     chosen = {k: v["value"] for k, v in rec["calibration"].items()}
-    assert set(chosen) == {"change_temperature", "switch_margin", "grammar_weight", "pace_prior_s"}
+    assert set(chosen) == {"correction_scale", "change_temperature", "switch_margin", "grammar_weight", "pace_prior_s"}
     ckpt = run / "checkpoints" / "last.ckpt"
     assert read_checkpoint(ckpt)["surgformer"]["calibrated"] == chosen
     # a value set by hand in the checkpoint is what every reader uses

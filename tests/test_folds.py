@@ -8,6 +8,7 @@ from omegaconf import OmegaConf
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.data.schema import DataError
 from surgformer.data.windows import WindowSpec
+from surgformer.errors import ConfigError
 from tests.conftest import CONF
 
 SPEC = WindowSpec(0, 10, 10)
@@ -115,5 +116,5 @@ def test_file_name_fields_are_kept_and_can_be_left_out_in_turn(tmp_path):
     assert "leave one condition out: test condition tissue" in dm.description
     cfg = OmegaConf.create({"source": "table", "root": str(rec), "task": "Balloon", "table": table})
     assert louo_users(cfg, OmegaConf.create({"by": "condition"})) == "balloon,tissue"
-    with pytest.raises(DataError, match="cv.by='site'.*no such field"):
+    with pytest.raises(ConfigError, match="cv.by=.site..*no such field"):
         WindowDataModule(SPEC, cv={"name": "louo", "by": "site", "fold": "x", "val_frac": 0.0}, **kw).setup()

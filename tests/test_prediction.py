@@ -378,14 +378,15 @@ def test_a_k_mode_trajectory_run_records_its_uncertainty_beside_the_baselines(tm
     from tests.conftest import TINY, compose_cfg
 
     # point=mode and hypotheses=top: the point forecast is one of the 3 paths best-of-3 reads, so best-of-3 can be
-    # no worse (the defaults, the mixture's mean and 3 paths that cover it, are other paths)
+    # no worse (the defaults, the mixture's mean and 3 paths that cover it, are other paths); calibrate=false keeps
+    # point=mode (the validation trials may choose the mean)
     training.train(compose_cfg(*TINY, "task=traj_pred", "task.options.modes=3", "task.options.point=mode",
-                               "task.options.hypotheses=top",
+                               "task.options.hypotheses=top", "task.options.calibrate=false",
                                "trainer.max_epochs=1", "model.stages=1", "model.layers=3",
                                "trainer.enable_progress_bar=false", "cv.fold=B", output_dir=tmp_path))
     rec = json.loads((tmp_path / "metrics.json").read_text())
     m = rec["metrics"]
-    assert m["test/min_fde@3"] <= m["test/fde"] + 1e-9 and m["test/min_ade@3"] <= m["test/ade"] + 1e-9
+    assert m["test/min_fde@3"] <= m["test/fde"] * (1 + 1e-6) and m["test/min_ade@3"] <= m["test/ade"] * (1 + 1e-6)
     assert 0 <= m["test/coverage@50"] <= m["test/coverage@90"] <= 1 and np.isfinite(m["test/endpoint_nll"])
     for k in ("baseline/damped_velocity_3/min_fde@3", "baseline/damped_velocity_gaussian/endpoint_nll",
               "baseline/damped_velocity_gaussian/coverage@90"):

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from surgformer.data.schema import DataError, Trial
+from surgformer.errors import ConfigError
 
 RAW_HZ = 30
 
@@ -75,12 +76,12 @@ class Sequences:
 
     def groups(self, by: str, n: int | None = None) -> list[str]:
         """The first n trials' (default: all) users (by="user") or file-name field `by`; a DataError where a trial
-        lacks it."""
+        lacks it (cv.by names what the file names do not hold: a ConfigError)."""
         if by == "user":
             return list(self.users[:n])
         fields = (self.fields or [{} for _ in self.names])[:n]
         if missing := [n for n, f in zip(self.names, fields) if by not in f]:
-            raise DataError(f"cv.by={by!r}: {missing[0]} has no such field (fields come from the file name's named "
+            raise ConfigError(f"cv.by={by!r}: {missing[0]} has no such field (fields come from the file name's named "
                             f"groups, data.table.pattern; this one has {', '.join(fields[0]) or 'none'})")
         return [f[by] for f in fields]
 
