@@ -265,6 +265,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         "headline": module.headline(), "direction": cfg.task.direction,
         "monitor": cfg.task.monitor, "validation": val, "data_issues": data_issues,
         "calibration": calibration, "rivals": {k: list(v) for k, v in module.RIVALS.items()},
+        "gesture_names": module.class_names,  # class k's name as the dataset writes it (reports' labels)
     }
     if not dm.has_test:
         record.update(final=True, headline=[k for k in metrics if k != "val/loss"][:6],

@@ -359,3 +359,14 @@ def test_a_damaged_job_record_of_its_overrides_is_named_not_read_as_the_defaults
         (sweep / "cv.fold=C" / ".hydra" / "overrides.yaml").write_bytes(damage)
         with pytest.raises(ValueError, match=r"cv.fold=C/.hydra/overrides.yaml: damaged"):
             collect(sweep)
+
+
+def test_the_report_names_gestures_as_the_dataset_does(tmp_path):
+    """Runs on a dataset with its own label names (data.table.gestures) record them; the report shows them."""
+    names = ["idle", "reach", *[f"x{k}" for k in range(2, 16)]]
+    for fold in "BC":
+        _fake_job(tmp_path, "traj_psm", fold, {"test/by_gesture/G1/mae_d": 2.0, "test/by_gesture/G1/windows": 10})
+        path = tmp_path / "paper_traj_psm" / f"cv.fold={fold}" / "metrics.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), "gesture_names": names}))
+    text = write_report(tmp_path / "paper_traj_psm")[0].read_text()
+    assert "| reach | 10 | 2.000 |" in text and "| G1 |" not in text

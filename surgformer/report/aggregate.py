@@ -62,7 +62,7 @@ def aggregate(jobs: list[Job]) -> list[dict]:
                "headline": headline(first), "direction": first.get("direction"), "monitor": first.get("monitor"),
                "mean": {}, "std": {}, "folds_of": {}, "val": None, "val_folds": {},
                "n_params": first.get("n_params"), "pool": first.get("pool"), "ensemble": first.get("ensemble") or 1,
-               "rivals": first.get("rivals") or rivals(first.get("task"))}
+               "rivals": first.get("rivals") or rivals(first.get("task")), "gesture_names": first.get("gesture_names")}
         for m in metrics:
             row["folds_of"][m] = _per_fold(by_fold, lambda j, m=m: j.record["metrics"].get(m))
             if row["folds_of"][m]:

@@ -88,6 +88,12 @@ def by_gesture_png(i: int) -> str:
 BASELINES = ("constant_position", "constant_velocity", "damped_velocity")
 
 
+def gesture_name(row: dict, g: str) -> str:
+    """A by-gesture key's gesture (G3) as the dataset names it (the runs' gesture_names), else as it is."""
+    names = row.get("gesture_names")
+    return names[int(g[1:])] if names and int(g[1:]) < len(names) else g
+
+
 def by_gesture(row: dict, i: int) -> list[str]:
     """Trajectory error by the gesture performed at the predicted step, mean over folds (plot: plot_by_gesture)."""
     gs, m = gestures(row), row["mean"]
@@ -96,7 +102,7 @@ def by_gesture(row: dict, i: int) -> list[str]:
     lines = ["By gesture performed at the last predicted step (mean over folds; mm):", "",
              "| gesture | windows | MAE d | RMSE d | constant position MAE d |", "|---|---|---|---|---|"]
     for g in gs:
-        lines.append(f"| {g} | {m.get(f'test/by_gesture/{g}/windows', 0):.0f} | "
+        lines.append(f"| {gesture_name(row, g)} | {m.get(f'test/by_gesture/{g}/windows', 0):.0f} | "
                      f"{m.get(f'test/by_gesture/{g}/mae_d', NAN):.3f} | "
                      f"{m.get(f'test/by_gesture/{g}/rmse_d', NAN):.3f} | "
                      f"{m.get(f'baseline/by_gesture/{g}/constant_position/mae_d', NAN):.3f} |")
@@ -106,7 +112,7 @@ def by_gesture(row: dict, i: int) -> list[str]:
                   + " |", "|---|---|" + "---|" * len(BASELINES)]
         for g in gs:
             base = " | ".join(f"{m.get(f'baseline/by_gesture/{g}/{b}/fde', NAN):.3f}" for b in BASELINES)
-            lines.append(f"| {g} | {m.get(f'test/by_gesture/{g}/fde', NAN):.3f} | {base} |")
+            lines.append(f"| {gesture_name(row, g)} | {m.get(f'test/by_gesture/{g}/fde', NAN):.3f} | {base} |")
     shown = "FDE" if any(f"test/by_gesture/{g}/fde" in m for g in gs) else "MAE d"
     return lines + ["", f"![{shown} by gesture]({by_gesture_png(i)})", ""]
 
@@ -126,7 +132,8 @@ def plot_by_gesture(sweep_dir: Path, rows: list[dict]) -> None:
         fig = plots.per_gesture_errors(
             [int(g[1:]) for g in gs], bars, [round(m.get(f"test/by_gesture/{g}/windows", 0)) for g in gs],
             metric.upper().replace("_", " "),
-            f"{row['data_task']} ({row['arm']}), mean over {row['n_folds']} fold(s); n: windows per fold")
+            f"{row['data_task']} ({row['arm']}), mean over {row['n_folds']} fold(s); n: windows per fold",
+            row.get("gesture_names"))
         fig.savefig(sweep_dir / by_gesture_png(i), dpi=120)
         plots.plt.close(fig)
 
