@@ -41,6 +41,24 @@ def test_a_marker_naming_no_record_and_a_record_missing_a_field_are_errors(tmp_p
         records.load(root / "results")
 
 
+def test_joined_records_make_one_excerpt(tmp_path):
+    """A task's forecasts in one small table: the prediction's and the trajectory's rows under one head."""
+    root = _copy(tmp_path)
+    doc = root / "docs" / "results.md"
+    doc.write_text("<!-- record: np_prediction_vs_best+np_trajectory_vs_best columns=baseline,paired -->\n"
+                   "<!-- /record -->\n")
+    records.update(root / "results", root)
+    lines = doc.read_text().splitlines()
+    assert lines[1].startswith("| Needle_Passing | best baseline |") and len(lines) == 1 + 2 + 5 + 2 + 1
+    assert lines[3].startswith("| all steps |") and lines[-2].startswith("| ADE mm | damped_velocity |")
+    doc.write_text("<!-- record: np_prediction_vs_best+np_trajectory_vs_best -->\n<!-- /record -->\n")
+    with pytest.raises(ValueError, match="joined records make an excerpt"):
+        records.update(root / "results", root)
+    doc.write_text("<!-- record: np_prediction_vs_best+kt_recognition columns=baseline -->\n<!-- /record -->\n")
+    with pytest.raises(ValueError, match="need the same columns"):
+        records.update(root / "results", root)
+
+
 def test_cells_render_means_spreads_and_paired_differences():
     assert records.cell([0.755, 0.106], "pct") == "75.5 ± 10.6"
     assert records.cell({"d": -0.021, "lo": -0.041, "hi": -0.002, "better": 1, "of": 8, "verdict": "worse"},

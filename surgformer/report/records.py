@@ -10,7 +10,8 @@ commit, and each row's figures, per fold where kept), rendered into the docs' ta
 `<!-- bench: streaming -->` ... `<!-- /bench -->` with the streaming benchmark's line (bench/streaming.json).
 A doc marks where a table goes with `<!-- record: NAME -->` ... `<!-- /record -->`; `<!-- record: NAME
 rows=a,b columns=test/acc,test/trial/edit -->` (on one line or more) shows only those rows and columns, one
-number per cell (README's small tables)."""
+number per cell (README's small tables); `<!-- record: A+B ... -->` one table of several records' rows (their
+columns the same: a task's forecasts, prediction and trajectory)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from pathlib import Path
 from surgformer.files import atomic_write_text
 
 FIELDS = ("title", "data", "command", "machine", "date", "commit", "columns", "rows")
-MARK = re.compile(r"<!-- record: (?P<name>[\w-]+)(?P<opts>[^>]*?) -->\n.*?<!-- /record -->", re.S)
+MARK = re.compile(r"<!-- record: (?P<name>[\w+-]+)(?P<opts>[^>]*?) -->\n.*?<!-- /record -->", re.S)
 BENCH = re.compile(r"<!-- bench: streaming -->\n.*?<!-- /bench -->", re.S)  # README's line from bench/streaming.json
 OPTIONS = re.compile(r"<!-- options: (?P<task>\w+) -->\n.*?<!-- /options -->", re.S)  # a task's options table
 
@@ -116,9 +117,14 @@ def update(folder: str | Path, root: str | Path = ".", check: bool = False) -> l
     records, root, changed = load(folder), Path(root), []
     def fill(m, doc):
         name, opts = m.group("name"), m.group("opts")
-        if name not in records:
-            raise ValueError(f"{doc}: the marker names no record results/{name}.json")
-        return f"<!-- record: {name}{opts} -->\n{block(name, records[name], opts)}\n<!-- /record -->"
+        for part in name.split("+"):
+            if part not in records:
+                raise ValueError(f"{doc}: the marker names no record results/{part}.json")
+        if "+" in name and not re.search(r"(rows|columns)=", opts):
+            raise ValueError(f"{doc}: {name}: joined records make an excerpt (rows= or columns=): each keeps its "
+                             "own provenance in its full table")
+        rec = joined([records[p] for p in name.split("+")], f"{doc}: {name}")
+        return f"<!-- record: {name}{opts} -->\n{block(name, rec, opts)}\n<!-- /record -->"
 
     for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
         if not doc.is_file():
@@ -132,6 +138,19 @@ def update(folder: str | Path, root: str | Path = ".", check: bool = False) -> l
             if not check:
                 atomic_write_text(doc, new)
     return changed
+
+
+def joined(recs: list[dict], where: str) -> dict:
+    """Several records as one table: the first's fields, every record's rows; the same columns required. The
+    first column is named by what the records' share (their `first` up to a comma: the data task)."""
+    if len(recs) == 1:
+        return recs[0]
+    keys = [[c["key"] for c in r["columns"]] for r in recs]
+    if any(k != keys[0] for k in keys):
+        raise ValueError(f"{where}: records joined in one table need the same columns, got {keys}")
+    heads = {r.get("first", "setting").split(",")[0] for r in recs}
+    return {**recs[0], "first": heads.pop() if len(heads) == 1 else "setting",
+            "rows": [row for r in recs for row in r["rows"]]}
 
 
 def bench_line(root: Path, text: str) -> str:
