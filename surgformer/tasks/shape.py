@@ -12,7 +12,7 @@ from surgformer.tasks.options import Options
 @dataclasses.dataclass(frozen=True)
 class Shape:
     """What a task module and its network are built from, known before either exists (TaskModule.plan)."""
-    options: Options  # as built (TaskModule.resolve)
+    options: Options  # as built (TaskModule.resolve); test-time changes go to the module's own `options`
     spec: WindowSpec
     model: dict
     hz: int
