@@ -9,11 +9,13 @@ ARGS ?=
 
 # torch==2.13.0 first: a looser pin would make pip pull a multi-GB CUDA build on CPU machines. setuptools in
 # the venv itself, so the editable install needs no isolated build environment (a download and install less).
-# The stamp is newer than pyproject.toml once installed, so a second run installs nothing.
+# The stamp is newer than pyproject.toml once installed, so a second run installs nothing. --no-compile: Python
+# compiles what it imports on first use, instead of pip compiling every file of torch up front (a third of a
+# fresh install's time).
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check "torch==2.13.0" "setuptools>=64"
-	$(PY) -m pip install -q --disable-pip-version-check --no-build-isolation -e ".[dev]"
+	$(PY) -m pip install -q --no-compile --disable-pip-version-check "torch==2.13.0" "setuptools>=64"
+	$(PY) -m pip install -q --no-compile --disable-pip-version-check --no-build-isolation -e ".[dev]"
 	touch $(STAMP)
 
 install: $(STAMP)
