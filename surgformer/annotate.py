@@ -39,7 +39,7 @@ from surgformer import plots, segmental
 from surgformer.checkpoints import CheckpointError, finished_runs, load_module, trained_folder
 from surgformer.config import run_cli
 from surgformer.data.jigsaws import parse_transcription
-from surgformer.data.schema import N_CLASSES, DataError
+from surgformer.data.schema import GESTURE_NAMES, DataError
 from surgformer.data.table import SUFFIXES, labels_beside, read_any
 from surgformer.data.table_map import UNITS, TableSpec, layout
 from surgformer.files import atomic_write_text
@@ -88,7 +88,7 @@ def transcription(labels: np.ndarray, probs: np.ndarray, lead: int = 0, names: l
     release), and the same lines with each segment's mean posterior of its gesture; frames counted from the
     recording's first row, `lead` unusable frames before the first labelled one; `names`: the dataset's label
     names by class (default G<k>)."""
-    names = names or [f"G{k}" for k in range(N_CLASSES)]
+    names = names or GESTURE_NAMES
     lines, conf = [], []
     for g, s, e in segmental.segments(labels):
         if g <= 0:
@@ -109,7 +109,7 @@ def seen_gestures(modules) -> list[int]:
 
 
 def summary_rows(name: str, labels: np.ndarray, names: list[str] | None = None) -> list[dict]:
-    names = names or [f"G{k}" for k in range(N_CLASSES)]
+    names = names or GESTURE_NAMES
     n, runs = len(labels), segmental.segments(labels)
     rows = []
     for g in sorted(set(labels.tolist()) - {segmental.NONE}):
@@ -169,14 +169,14 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
     first, last = info.get("span", (info.get("t0", 0.0), info.get("t0", 0.0) + (len(kin) - 1) / HZ))
     lead = int(round((info.get("t0", first) - first) * HZ))
     frames = range(-lead, max(len(kin), int(round((last - info.get("t0", first)) * HZ)) + 1))
-    names = spec.names() if spec is not None else None  # the dataset's label names (a table's map)
+    names = spec.names() if spec is not None else GESTURE_NAMES  # the dataset's label names (a table's map)
     text, conf = transcription(labels, probs, lead, names)
     atomic_write_text(out / f"{name}.txt", text)
     atomic_write_text(out / f"{name}.confidence.txt", conf)
     clock = [] if "t0" not in info else [f"time_{spec.time_unit}"]  # a table: where each frame is in the file
     with open(out / f"{name}.posteriors.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["frame", *clock, *((names or [f"G{k}" for k in range(N_CLASSES)])[g] for g in seen)])
+        w.writerow(["frame", *clock, *(names[g] for g in seen)])
         for i in frames:
             t = [f"{(info['t0'] + i / HZ) / UNITS[spec.time_unit]:.6f}"] if clock else []
             p = probs[i, seen] if 0 <= i < len(probs) else np.full(len(seen), np.nan)

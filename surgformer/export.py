@@ -124,7 +124,8 @@ def contract(module: TaskModule, inputs: list[dict], outputs: list[dict], graph:
                           "below (positions: metres x 1000, then normalised)",
          "feature_mean": module.feat_mean.tolist(), "feature_std": module.feat_std.tolist(),
          "position_mean_mm": module.pos_mean.tolist(), "position_std_mm": module.pos_std.tolist(),
-         "gesture_names": ["none"] + [f"G{i}" for i in range(1, module.n_classes)],
+         # the dataset's names (a table's map); class 0 of a dataset that declares no background: no gesture
+         "gesture_names": module.class_names if module.background is not None else ["none", *module.class_names[1:]],
          "inputs": inputs, "outputs": outputs, "late_samples": getattr(module, "lookahead", 0)}
     if n_code:
         c["task_code"] = [1.0] + [0.0] * (n_code - 1)  # a pooled model's indicator of its target task

@@ -114,6 +114,10 @@ def test_the_cli_writes_the_contract_in_the_file_and_beside_it_and_refuses_a_ste
     assert (c["task"], c["rate_hz"], c["decimation"], c["graph"]) == ("gesture_recog", 10, 3, "window")
     assert [i["name"] for i in c["inputs"]] == ["k", "start"] and c["gesture_names"][1] == "G1"
     assert c["feature_mean"] == pytest.approx(m.feat_mean.tolist())
+    assert c["gesture_names"][0] == "none"
+    # a model trained on a dataset with its own labels exports them, its background as class 0
+    m.layout = {"columns": {"psm_left": {"pos": ["x", "y", "z"]}}, "gestures": ["reach", "grasp"], "background": "idle"}
+    assert export.contract(m, [], [], "window")["gesture_names"] == ["idle", "reach", "grasp"]
     with pytest.raises(export.ConfigError, match="without --step"):
         StreamStep(m)
 

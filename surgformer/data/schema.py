@@ -14,6 +14,7 @@ import numpy as np
 N_COLS = 76
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 N_CLASSES = 16  # 0 = frame in no transcription segment, 1..15 = G1..G15
+GESTURE_NAMES = tuple(f"G{k}" for k in range(N_CLASSES))  # each class's name where a dataset gives none
 N_FEATURES = 38  # one arm group: two manipulators x 19
 ARMS = {"mtm": slice(0, 38), "psm": slice(38, 76)}
 # xyz of the left and right tooltip of each arm group (0-based columns)

@@ -8,7 +8,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from surgformer.data.schema import N_CLASSES, DataError
+from surgformer.data.schema import GESTURE_NAMES, N_CLASSES, DataError
 
 MANIPULATORS = ("mtm_left", "mtm_right", "psm_left", "psm_right")
 OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
@@ -125,8 +125,8 @@ class TableSpec:
 
     def names(self) -> list[str]:
         """Each class's name as this dataset writes it (0: the background, or G0)."""
-        base = [str(self.background) if self.background is not None else "G0"]
-        return base + ([str(g) for g in self.gestures] if self.gestures else [f"G{k}" for k in range(1, N_CLASSES)])
+        base = [str(self.background) if self.background is not None else GESTURE_NAMES[0]]
+        return base + ([str(g) for g in self.gestures] if self.gestures else list(GESTURE_NAMES[1:]))
 
     @property
     def mapped(self) -> set[str]:

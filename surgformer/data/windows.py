@@ -75,8 +75,8 @@ class Sequences:
     fields: list[dict] | None = None  # each trial's file-name fields (condition, site, ...: data.table.pattern)
 
     def groups(self, by: str, n: int | None = None) -> list[str]:
-        """The first n trials' (default: all) users (by="user") or file-name field `by`; a DataError where a trial
-        lacks it (cv.by names what the file names do not hold: a ConfigError)."""
+        """The first n trials' (default: all) users (by="user") or file-name field `by`; a ConfigError naming cv.by
+        where a trial's file name does not hold it."""
         if by == "user":
             return list(self.users[:n])
         fields = (self.fields or [{} for _ in self.names])[:n]

@@ -245,12 +245,14 @@ def record_rivals(sweeps, path: str | Path, title: str, command: str) -> dict:
         for j in jobs:
             j.overrides = {"cv.fold": j.overrides.get("cv.fold")}
     rows = aggregate(jobs)
-    if len(rows) != 1 or not versus_best(rows[0]):
+    found = versus_best(rows[0]) if len(rows) == 1 else []
+    if not found:
         raise ValueError(f"{', '.join(map(str, dirs))}: needs one configuration of a task with rivals (gesture_pred, "
                          f"traj_pred), found {len(rows)}")
     row = rows[0]
     rec = {"title": title, "first": f"{row['data_task']}, {row['task']}",
-           "data": f"{row['data_task']} ({row['arm']}), LOUO, {row['n_folds']} folds: {''.join(row['folds'])}",
+           "data": f"{row['data_task']} ({row['arm']}), {jobs[0].record.get('cv', 'louo').upper()}, {row['n_folds']} "
+                   f"folds: {''.join(row['folds'])}",
            "command": command,
            "columns": [{"key": "model", "name": "model", "format": "f3"},
                        {"key": "baseline", "name": "best baseline", "format": "text"},
@@ -264,7 +266,7 @@ def record_rivals(sweeps, path: str | Path, title: str, command: str) -> dict:
                      "per_fold": {"model": row["folds_of"][v["metric"]],
                                   "baseline": row["folds_of"][f"baseline/{v['baseline']}/"
                                                               f"{v['metric'].removeprefix('test/')}"]}}
-                    for v in versus_best(row)],
+                    for v in found],
            "machine": machine(), "date": datetime.date.today().isoformat(), "commit": commit()}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(Path(path), json.dumps(rec, indent=1) + "\n")

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from surgformer.data.schema import M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS, feature_columns
+from surgformer.data.schema import GESTURE_NAMES, M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS, feature_columns
 from surgformer.data.table_map import TableSpec
 from surgformer.data.windows import WindowSpec, rate_step, samples
 from surgformer.errors import ConfigError
@@ -143,7 +143,7 @@ class TaskModule(L.LightningModule):
     def class_names(self) -> list[str]:
         """Each class's name as the dataset writes it (data.table.gestures / background; JIGSAWS: G0..G15)."""
         layout = getattr(self, "layout", None)
-        return TableSpec.from_config(layout).names() if layout else [f"G{k}" for k in range(self.n_classes)]
+        return TableSpec.from_config(layout).names() if layout else list(GESTURE_NAMES[: self.n_classes])
 
     @property
     def background(self) -> int | None:

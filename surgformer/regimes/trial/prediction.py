@@ -87,19 +87,30 @@ class TrialPrediction(TrialRegime, GesturePrediction):
     def trial_logprobs(self, batch, g: torch.Tensor | None = None) -> list[torch.Tensor]:
         """log-probabilities [B,T,T_pred,C] of every stage, from current gestures g (default: the batch's)."""
         g = batch["g"] if g is None else g
-        return [self.logprobs(y, g) for y in self.trial_outputs(batch, g)]
+        since = elapsed(g)  # once for every stage
+        return [self.logprobs(y, g, since) for y in self.trial_outputs(batch, g)]
+
+    def duration_logits(self, y: torch.Tensor, g: torch.Tensor, since: torch.Tensor) -> tuple[torch.Tensor,
+                                                                                            torch.Tensor]:
+        """The duration head's outputs [..., d_out] -> its change logits [..., T_pred] and next-gesture logits
+        [..., C]: the hold offset taken off, and with baseline_prior the training users' hazard and transitions
+        (gestures g that have lasted `since` samples) plus the head's correction (times correction_scale at test
+        time)."""
+        P = self.spec.pred
+        hazard = y[..., :P] if self.hold is None else y[..., :P] - self.hold
+        nxt = y[..., P: P + self.n_classes]
+        if not self.options.baseline_prior:
+            return hazard, nxt
+        h0, q0 = self.prior_logits(g, since)
+        s = 1.0 if self.training else self.options.correction_scale  # shrunk toward them at test time
+        return h0 + s * hazard, q0 + s * nxt
 
     def logprobs(self, y: torch.Tensor, g: torch.Tensor, since: torch.Tensor | None = None) -> torch.Tensor:
         """[..., d_out] outputs and current gestures g [...] -> [..., T_pred, C]. `since`: the samples each
         current gesture had lasted before (default: counted along g's last axis, a trial's frames)."""
         P = self.spec.pred
         if self.head == "duration":  # hold_prior: a learned offset that makes "the gesture goes on" the start
-            hazard = y[..., :P] if self.hold is None else y[..., :P] - self.hold
-            nxt = y[..., P: P + self.n_classes]
-            if self.options.baseline_prior:  # the training users' hazard and transitions; the head: the correction
-                h0, q0 = self.prior_logits(g, elapsed(g) if since is None else since)
-                s = 1.0 if self.training else self.options.correction_scale  # shrunk toward them at test time
-                hazard, nxt = h0 + s * hazard, q0 + s * nxt
+            hazard, nxt = self.duration_logits(y, g, elapsed(g) if since is None else since)
             # a test-time calibration, never trained against
             T = 1.0 if self.training else self.options.change_temperature
             return mixture_logprobs(torch.cat([hazard, self.restrict(nxt)], -1), g, P, T)
@@ -117,17 +128,15 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         """The negative log-likelihood of each frame's T_pred future labels, every stage; with next_weight, plus
         that weight times the next gesture's (every frame whose next gesture lies in the row).
         `outputs` / `logps`: the stages' outputs and log-probabilities where the caller has them already."""
-        g = batch["g"]
+        g, since = batch["g"], elapsed(batch["g"])
         ys = outputs if outputs is not None else self.trial_outputs(batch)
-        logps = logps if logps is not None else [self.logprobs(y, g) for y in ys]
+        logps = logps if logps is not None else [self.logprobs(y, g, since) for y in ys]
         target, ok = futures(g, self.spec.pred), self.scored(batch)
         loss = sum(-lp.gather(-1, target[..., None])[..., 0].sum(-1)[ok].mean() for lp in logps)
         nxt, _ = next_gestures(g, batch["length"])
-        has, P, C = nxt >= 0, self.spec.pred, self.n_classes
-        w = self.options.next_weight
+        has, w = nxt >= 0, self.options.next_weight
         if w and has.any():
-            q0 = self.prior_logits(g, elapsed(g))[1] if self.options.baseline_prior else 0.0
-            lq = [pred.next_logprobs(self.restrict(y[..., P: P + C] + q0), g) for y in ys]
+            lq = [pred.next_logprobs(self.restrict(self.duration_logits(y, g, since)[1]), g) for y in ys]
             loss = loss + w * sum(-q.gather(-1, nxt.clamp(min=0)[..., None])[..., 0][has].mean() for q in lq)
         return loss
 
@@ -143,7 +152,8 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def evaluate(self, batch, stage, batch_idx):
         ys = self.trial_outputs(batch)
-        logps = [self.logprobs(y, batch["g"]) for y in ys]
+        since = elapsed(batch["g"])
+        logps = [self.logprobs(y, batch["g"], since) for y in ys]
         decided = self.decide(logps[-1], batch["g"])
         labels, target = decided.argmax(-1), futures(batch["g"], self.spec.pred)
         for j, n in enumerate(batch["length"].tolist()):
@@ -231,15 +241,13 @@ class TrialPrediction(TrialRegime, GesturePrediction):
 
     def stream_output(self, y, state):
         g, since = torch.tensor(state["g"]), torch.tensor([state["since"]])
-        logp, P, C = self.logprobs(y, g, since), self.spec.pred, self.n_classes
+        logp = self.logprobs(y, g, since)
         lp = self.decide(logp, g)[0]
         out = {"future_gestures": lp.argmax(-1).numpy(), "probs": lp.exp().numpy()}
         if self.head != "duration":
             return out
         # what comes next however far off, and when, as forecast_scores reads the curve
-        q0, s = (self.prior_logits(g, since)[1], self.options.correction_scale) if self.options.baseline_prior \
-            else (0.0, 1.0)
-        log_q = pred.next_logprobs(self.restrict(q0 + s * y[..., P: P + C]), g)[0].numpy()
+        log_q = pred.next_logprobs(self.restrict(self.duration_logits(y, g, since)[1]), g)[0].numpy()
         out["gesture_after"] = int((log_q + self.next_prior(state["g"])[0]).argmax())
         if state["kept"]:  # (an older checkpoint kept no training durations)
             stay = logp[0, :, state["g"][0]].exp().numpy()[None]
