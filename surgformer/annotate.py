@@ -220,7 +220,7 @@ def main(argv=None) -> int:
     spec = layout(a.table, modules)
     if a.traj and not a.pred:
         raise CheckpointError("--traj needs --pred: the trajectory model reads the predicted future gestures")
-    # each model reads its own arm's columns of the same 76-column frames
+    # each model reads its own columns of the same frames (of the layout: 76 columns for JIGSAWS)
     pred, traj = (Streamer(load_module(checkpoints(c)[0], task), jit=False) if c else None
                   for c, task in ((a.pred, "gesture_pred"), (a.traj, "traj_pred")))
     pipe = Pipeline(None, pred, traj) if pred else None

@@ -22,6 +22,7 @@ import torch
 
 from surgformer.bench_streaming import REPO, bench_ensemble_training, bench_streaming, mm_flops, streaming_tables
 from surgformer.bench_streaming import timed as _timed
+from surgformer.data.channels import Inputs
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.data.jigsaws import load_task
 from surgformer.data.synthetic import ensure_synthetic
@@ -43,7 +44,8 @@ def bench_data(root: Path, task: str) -> dict:
     for name, cls in TASKS.items():
         hz = paper_setting(name)["hz"]
         span = cls.window(hz, 1.0, 1.0).span
-        t, n = _timed(lambda hz=hz, span=span: len(Sequences.from_trials(data.trials, "psm", hz).starts(span)), 3)
+        psm = Inputs(arm="psm")
+        t, n = _timed(lambda hz=hz, span=span, psm=psm: len(Sequences.from_trials(data.trials, psm, hz).starts(span)), 3)
         out[f"windows_{name}"] = n
         out[f"window_build_{name}_s"] = round(t, 4)
     return out

@@ -93,13 +93,13 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
                                   f"(retired: docs/results.md#tried-and-not-adopted)")
     # checkpoints from before models owned their keys carry the task's Transformer sizes for any model: drop them
     hparams["model"] = {k: v for k, v in model.items() if k == "name" or k in model_class(model).KEYS}
+    hparams.setdefault("table", meta.get("table"))  # older checkpoints keep the column map beside the weights only
     module = make_module(meta["task"], options=options, **hparams)
     missing, unexpected = module.load_state_dict(ckpt["state_dict"], strict=False)
     # a checkpoint from before a buffer was added (e.g. the recogniser's transitions) loads; load_run refits it
     if unexpected or set(missing) - set(module.REFIT_STATE):
         raise CheckpointError(f"{path}: its weights do not fit a {meta['task']} model of its own settings "
                               f"(missing {sorted(missing)}, unexpected {sorted(unexpected)})")
-    module.layout = meta.get("table")  # the recordings' column map, when trained on data=table
     module.use_calibrated(meta.get("calibrated") or {})  # the test-time options its validation trials chose
     return module.eval()
 

@@ -17,7 +17,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from surgformer.data import folds
 from surgformer.data.cache import default_cache_dir
 from surgformer.data.datamodule import input_width, load_data, pool_list
-from surgformer.data.schema import DataError, feature_width
+from surgformer.data.schema import DataError
 from surgformer.data.synthetic import ensure_synthetic
 from surgformer.data.windows import rate_step, samples
 from surgformer.errors import ConfigError
@@ -57,7 +57,7 @@ def check_root(data) -> None:
                           "and <Task>/transcriptions); without data=jigsaws the synthetic data is used")
 
 
-CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"), "data.features": ("group", "dipietro", "both"),
+CHOICES = {"test_ckpt": ("last", "best"), "data.arm": ("mtm", "psm"),
            "data.source": ("synthetic", "jigsaws", "table"),
            "cv.name": ("louo", "loso", "files", "group_kfold", "holdout", "all"),
            "data.pool_mode": ("joint", "finetune")}
@@ -70,7 +70,7 @@ RANGES = {"seed": (0, 2**32 - 1), "ensemble": POSITIVE, "task.d_enc": POSITIVE, 
           "data.trials_per_batch": POSITIVE, "data.crop_s": (TINY, None), "data.augment.rotate_deg": (0.0, 180.0),
           "data.augment.scale": (0.0, 0.999), "data.augment.time_warp": (0.0, 0.999),
           "data.synthetic.max_seconds": (TINY, None), "data.synthetic.seed": (0, 2**32 - 1),
-          "data.synthetic.trials_per_user": POSITIVE, "data.table.max_gap_s": (0.0, None),
+          "data.synthetic.trials_per_user": POSITIVE, "data.table.max_gap_s": (TINY, None),
           "data.table.hz": (TINY, 1e5), "data.table.label_frames": (0, 1),
           "cv.train_frac": (1e-9, 0.999), "cv.val_frac": (0.0, 0.999), "cv.k": (2, 10_000),
           "optim.lr": (TINY, None), "optim.lr_factor": (TINY, None), "optim.weight_decay": (0.0, None),
@@ -85,12 +85,12 @@ LISTS = ("optim.betas",)  # the ranged keys that take a list of numbers (each el
 
 
 # keys whose values are free-form or take more than one kind: a fold is a user letter or a trial number;
-# Lightning takes devices as 1, [0, 1] or "auto", precision as "32-true" or 16
-# Lightning checks trainer
+# Lightning takes (and checks) devices as 1, [0, 1] or "auto", precision as "32-true" or 16
 OWNED = ("data", "data.synthetic", "data.augment", "data.table", "cv", "task", "optim")
 FREE = ("task.options",  # the task's options dataclass checks them (task_options)
         "cv.fold", "trainer.devices", "trainer.precision", "trainer.accelerator", "trainer.strategy",
-        "data.table.columns",  # the column map: checked by its reader (surgformer/data/table.py), key by key
+        "data.table.columns", "data.table.channels",  # the column map: checked by its reader (table_map.py)
+        "data.features", "data.bodies", "data.track",  # what the model reads: checked by its input width (Inputs)
         "data.pool")  # a list of task names, checked by the data module
 
 
@@ -123,7 +123,12 @@ def documented_default(cfg: DictConfig, key: str):
 def check_ranges(cfg: DictConfig) -> None:
     """Every ranged key (RANGES) a number in its range (each element of a list key), finite: else a ConfigError."""
     for key, (lo, hi) in RANGES.items():
-        value = OmegaConf.select(cfg, key)
+        try:
+            value = OmegaConf.select(cfg, key)
+        except Exception as e:  # a resolver's error (task.d_enc reads data.table's map): the user's, by key
+            if (err := user_error(e)) is None:
+                raise
+            raise ConfigError(str(err)) from None
         if isinstance(value, (list, ListConfig)) != (key in LISTS) and value is not None:
             raise ConfigError(f"{key} must be " + ("a list of numbers" if key in LISTS else "a number") +
                               f", got {value!r}")
@@ -215,10 +220,9 @@ def check_config(cfg: DictConfig) -> None:
     positive_int("trainer.max_epochs", t.max_epochs)  # a run that trains no step records no result
     if d.get("trials_per_batch") is not None:
         positive_int("data.trials_per_batch", d.trials_per_batch)
-    for key in ("hz",):
-        if isinstance(d[key], bool) or not isinstance(d[key], int):
-            raise ConfigError(f"data.{key} must be a whole number of Hz dividing 30, got {d[key]!r}")
-        rate_step(d[key])
+    if isinstance(d.hz, bool) or not isinstance(d.hz, int):
+        raise ConfigError(f"data.hz must be a whole number of Hz dividing 30, got {d.hz!r}")
+    rate_step(d.hz)
     for key in ("t_obs", "t_pred"):
         value = d[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
@@ -345,7 +349,7 @@ def divisors(d: int) -> str:
 
 
 RESOLVERS = {"louo_users": louo_users, "loso_trials": loso_trials, "cv_folds": cv_folds, "unique_dir": unique_dir,
-             "divisors": divisors, "job_dir": job_dir, "feature_width": feature_width, "input_width": input_width,
+             "divisors": divisors, "job_dir": job_dir, "input_width": input_width,
              "sum": lambda *xs: sum(int(x) for x in xs)}
 
 
@@ -356,8 +360,8 @@ def register_resolvers() -> None:
     from hydra.core.config_store import ConfigStore
 
     for name, fn in RESOLVERS.items():
-        if not OmegaConf.has_resolver(name):
-            OmegaConf.register_new_resolver(name, fn, use_cache=True)
+        if not OmegaConf.has_resolver(name):  # input_width reads the data node: never a stale cached width
+            OmegaConf.register_new_resolver(name, fn, use_cache=name != "input_width")
     for name, task in TASKS.items():
         ConfigStore.instance().store(group="options", name=name, node=task.OPTIONS().as_dict())
 

@@ -4,10 +4,10 @@ TorchScript (`--format torchscript`, the default): the task's `export_forward` o
 LightningModule computes it (recognition logits, prediction logits, future positions in mm).
 
 ONNX (`--format onnx`): the same graph with the training normalisation inside it, so it reads raw kinematics;
-`--step` exports instead an online MS-TCN recogniser's per-sample streaming step (one raw 76-column frame, the
-sample count and the layers' buffers in; logits, probabilities and the updated buffers out). Its input contract
-(the feature columns in order, source layout, rate and decimation, normalisation, gesture names, the task, every
-input and output) is in the file's metadata (`surgformer_contract`) and in a JSON file beside it
+`--step` exports instead an online MS-TCN recogniser's per-sample streaming step (one raw frame of the layout,
+76 columns for JIGSAWS, the sample count and the layers' buffers in; logits, probabilities and the updated
+buffers out). Its input contract (the feature columns in order, source layout, rate and decimation,
+normalisation, gesture names, the task, every input and output) is in the file's metadata (`surgformer_contract`) and in a JSON file beside it
 (FILE with .json), so a program without surgformer can build valid inputs (docs/streaming.md shows one).
 """
 
@@ -26,8 +26,7 @@ from torch import nn
 
 from surgformer.checkpoints import load_module
 from surgformer.config import run_cli
-from surgformer.data.schema import M_TO_MM, N_COLS, POSITION_COLS
-from surgformer.data.table_map import MANIPULATORS
+from surgformer.data.schema import M_TO_MM
 from surgformer.errors import ConfigError
 from surgformer.models.ensemble import Ensemble
 from surgformer.models.lookahead import Lookahead
@@ -35,8 +34,6 @@ from surgformer.models.mstcn import MSTCN, FusedStep, PureStep
 from surgformer.tasks.base import TaskModule
 from surgformer.tasks.traced import Exportable, trace
 
-COMPONENTS = ["x", "y", "z", *(f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)), "vx", "vy", "vz", "wx", "wy", "wz",
-              "grip"]  # the 19 columns of one manipulator, in order
 INPUTS = {  # what each export_forward argument holds (shapes: B batch, T samples at rate_hz)
     "k": ("float32", "[B,T,F]", "raw kinematics: feature_columns in order (then task_code, if any)"),
     "mask": ("bool", "[B,T]", "true for real samples (false pads a shorter trial in a batch)"),
@@ -45,11 +42,6 @@ INPUTS = {  # what each export_forward argument holds (shapes: B batch, T sample
     "g_fut": ("int64", "[B,T_pred]", "the gestures of the T_pred samples to forecast"),
     "start": ("float32", "[B,16]", "the autoregressive decoder's start vector (surgformer.stream draws one)"),
 }
-
-
-def column_name(c: int) -> str:
-    """A 0-based column of the 76-column layout by name, e.g. 38 -> psm_left_x."""
-    return f"{MANIPULATORS[c // 19]}_{COMPONENTS[c % 19]}"
 
 
 def example_inputs(module: TaskModule, batch: int = 2) -> tuple:
@@ -79,7 +71,7 @@ class RawInputs(nn.Module):
 
 
 class StreamStep(nn.Module):
-    """An online MS-TCN recogniser's per-sample step as a pure function: (frame [1,76] raw, n [1] samples before
+    """An online MS-TCN recogniser's per-sample step as a pure function: (frame [1,width] raw, n [1] samples before
     this one, buffers) -> (logits [1,16], probabilities [1,16], buffers); an ensemble's members in one step."""
 
     def __init__(self, module: TaskModule):
@@ -109,17 +101,19 @@ class StreamStep(nn.Module):
 
 def contract(module: TaskModule, inputs: list[dict], outputs: list[dict], graph: str) -> dict:
     """What a program needs to feed the exported graph, without surgformer."""
-    cols = module.columns
-    layout = getattr(module, "layout", None)
+    inp, layout = module.inputs, module.layout
+    cols, name = inp.columns, inp.layout.name
     n_code = module.n_feat - len(cols)
     c = {"task": module.NAME, "graph": graph,
          "source_layout": ("a 76-column JIGSAWS kinematics row (columns named below; positions in metres)" if not
-                           layout else {"table map (data.table) the 76 columns were read with": layout}),
+                           layout else {f"table map (data.table) the {inp.layout.width} columns (19 a body: "
+                                        "surgformer.data.channels) were read with": layout}),
+         "layout": inp.layout.as_dict(), "width": inp.layout.width,
          "rate_hz": module.hz, "decimation": module.rate_step,
          "decimation_means": f"the model reads every {module.rate_step}th frame of a 30 Hz recording, from its "
                              "first (frames 0, {0}, {1}, ...)".format(module.rate_step, 2 * module.rate_step),
-         "feature_columns": [{"column": i, "name": column_name(i)} for i in cols],
-         "position_columns": [{"column": i, "name": column_name(i)} for i in POSITION_COLS[module.hparams.arm]],
+         "feature_columns": [{"column": i, "name": name(i)} for i in cols],
+         "position_columns": [{"column": i, "name": name(i)} for i in inp.position_columns],
          "normalisation": "inside the graph: inputs are raw; (x - mean) / std with the training split's values "
                           "below (positions: metres x 1000, then normalised)",
          "feature_mean": module.feat_mean.tolist(), "feature_std": module.feat_std.tolist(),
@@ -141,11 +135,12 @@ def export_onnx(module: TaskModule, path: str | Path, step: bool = False) -> dic
     if step:
         graph = StreamStep(module)
         states = graph.fresh()
-        args = (torch.zeros(1, N_COLS), torch.zeros(1, dtype=torch.long), *states)
+        width = module.inputs.layout.width
+        args = (torch.zeros(1, width), torch.zeros(1, dtype=torch.long), *states)
         names = ["frame", "n"] + [f"state_{i}" for i in range(len(states))]
         out_names = ["logits", "probs"] + [f"state_out_{i}" for i in range(len(states))]
-        inputs = [{"name": "frame", "dtype": "float32", "shape": [1, N_COLS], "meaning": "one raw frame, the "
-                   "76 columns of source_layout (the graph picks and normalises feature_columns)"},
+        inputs = [{"name": "frame", "dtype": "float32", "shape": [1, width], "meaning": f"one raw frame, the "
+                   f"{width} columns of source_layout (the graph picks and normalises feature_columns)"},
                   {"name": "n", "dtype": "int64", "shape": [1], "meaning": "samples streamed before this one "
                    "(0 for a trial's first; count the samples fed, not the 30 Hz frames)"}]
         inputs += [{"name": f"state_{i}", "dtype": "float32", "shape": list(s.shape), "meaning": "layer buffer: "
@@ -215,7 +210,7 @@ def main(argv=None) -> None:
         print(f"written {out}")
 
 
-__all__ = ["Exportable", "StreamStep", "column_name", "contract", "example_inputs", "export_onnx",
+__all__ = ["Exportable", "StreamStep", "contract", "example_inputs", "export_onnx",
            "export_torchscript", "trace"]
 
 

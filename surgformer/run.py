@@ -88,9 +88,9 @@ def configured_module(cfg: DictConfig, seed: int):
     return make_module(cfg.task.name, model=OmegaConf.to_container(cfg.model, resolve=True),
                        optim=OmegaConf.to_container(cfg.optim, resolve=True), hz=data["hz"], t_obs=data["t_obs"],
                        t_pred=data["t_pred"], seed=seed, arm=data["arm"], features=data.get("features", "group"),
-                       ensemble=cfg.get("ensemble", 1),
-                       n_feat=input_width(data["arm"], data.get("features", "group"), data.get("pool"),
-                                          data.get("task_input", False)),
+                       bodies=data.get("bodies"), track=data.get("track"), ensemble=cfg.get("ensemble", 1),
+                       table=data.get("table") if data.get("source") == "table" else None,
+                       n_feat=input_width(data),
                        options=task_options(cfg))
 
 

@@ -1,7 +1,8 @@
-"""Streaming inference: feed a trained model one 76-column 30 Hz kinematics frame at a time.
+"""Streaming inference: feed a trained model one 30 Hz kinematics frame at a time (76 columns
+for JIGSAWS; a table's layout: 19 a body, 1 a channel).
 
     s = Streamer.from_checkpoint("run/checkpoints/last.ckpt", task="gesture_recog", arm="psm")
-    for frame in frames:               # 76 floats each, as in a JIGSAWS kinematics row
+    for frame in frames:               # 76 floats each, as in a JIGSAWS kinematics row (s.width)
         out = s.step(frame)            # None while a window fills (and between two samples of a 10 Hz model)
 
 The streamer keeps the file's clock, the decimation to the model's rate and the training normalisation (all carried
@@ -31,7 +32,7 @@ import torch
 from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.config import run_cli
 from surgformer.data.jigsaws import parse_transcription
-from surgformer.data.schema import ARMS, FLOAT32_MAX, N_COLS, DataError
+from surgformer.data.schema import FLOAT32_MAX, N_COLS, DataError
 from surgformer.data.table import SUFFIXES, read_any
 from surgformer.data.table_map import layout
 from surgformer.forecasts import next_change
@@ -40,16 +41,16 @@ from surgformer.tasks import TaskModule
 
 
 class FrameError(ValueError):
-    """A frame that is not 76 finite numbers within float32's range."""
+    """A frame that is not the layout's number of finite numbers (76 for JIGSAWS) within float32's range."""
 
 
-def check_frame(frame) -> np.ndarray:
+def check_frame(frame, width: int = N_COLS) -> np.ndarray:
     try:
         x = np.asarray(frame, dtype=np.float64).ravel()
     except (TypeError, ValueError) as e:
         raise FrameError(f"not numeric: {e}") from None
-    if x.size != N_COLS:
-        raise FrameError(f"expected {N_COLS} numbers, got {x.size}")
+    if x.size != width:
+        raise FrameError(f"expected {width} numbers, got {x.size}")
     if not np.isfinite(x).all():
         raise FrameError(f"non-finite value in column {int(np.flatnonzero(~np.isfinite(x))[0]) + 1}")
     if (np.abs(x) > FLOAT32_MAX).any():
@@ -61,7 +62,7 @@ class Streamer:
     def __init__(self, module: TaskModule, start_seed: int = 0, jit: bool = True):
         self.m = module.eval()
         self.task, self.arm, self.spec = module.NAME, module.hparams.arm, module.spec
-        self.every, self.needs = module.rate_step, module.STREAM_INPUTS
+        self.every, self.needs, self.width = module.rate_step, module.STREAM_INPUTS, module.inputs.layout.width
         self.adapter = module.stream_adapter(jit=jit, start_seed=start_seed)
         self.frames, self.last_good = 0, None
 
@@ -83,7 +84,7 @@ class Streamer:
         trajectory model also the T_pred future gestures (`future`). Returns None until a window is full (and
         on frames between two samples of a 10 Hz model). A bad frame raises FrameError and changes nothing:
         call gap() for it to keep the stream's clock."""
-        return self._advance(check_frame(frame), gesture, future)
+        return self._advance(check_frame(frame, self.width), gesture, future)
 
     @torch.inference_mode()
     def gap(self, gesture: int | None = None, future=None) -> None:
@@ -255,7 +256,7 @@ def main(argv=None) -> int:
     p.add_argument("--table", help="a CSV/Parquet recording's column map (YAML of data.table; 'default': "
                                    "conf's); default: the one the model was trained with")
     p.add_argument("--task", choices=sorted(TASKS), help="refuse a checkpoint of another task")
-    p.add_argument("--arm", choices=sorted(ARMS), help="refuse a checkpoint of another arm")
+    p.add_argument("--arm", choices=("mtm", "psm"), help="refuse a checkpoint of another arm")
     p.add_argument("--transcription", help="ground-truth gestures for the prediction tasks' inputs")
     p.add_argument("--recognizer", help="gesture_recog checkpoint whose estimates feed a prediction model")
     p.add_argument("--predictor", help="gesture_pred checkpoint whose estimates feed a trajectory model")

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import surgformer.run as training
+from surgformer.data.channels import Inputs
 from surgformer.data.windows import Sequences
 from surgformer.errors import ConfigError
 from surgformer.regimes import make_module
@@ -190,7 +191,7 @@ def test_an_ensemble_streams_as_it_scores_offline(synthetic_root):
     torch.manual_seed(0)
     m = make_module("gesture_recog", model=MSTCN, hz=10, arm="psm", ensemble=3).eval()
     trial = first_trial(synthetic_root)
-    seqs = Sequences.from_trials([trial], "psm", 10)
+    seqs = Sequences.from_trials([trial], Inputs(arm="psm"), 10)
     s = Streamer(m)
     outs = [s.step(f) for f in trial.kinematics[: 3 * len(seqs.labels)]][::3]
     k = ((torch.from_numpy(seqs.feats) - m.feat_mean) / m.feat_std)[None]

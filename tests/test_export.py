@@ -14,7 +14,7 @@ from surgformer.regimes import make_module
 
 ort = pytest.importorskip("onnxruntime", reason="onnxruntime is the optional extra surgformer[onnx]")
 onnx = pytest.importorskip("onnx", reason="onnx is the optional extra surgformer[onnx]")
-from surgformer.export import StreamStep, column_name, export_onnx  # noqa: E402
+from surgformer.export import StreamStep, export_onnx  # noqa: E402
 
 MSTCN = {"name": "mstcn", "causal": True, "stages": 2, "layers": 3, "width": 8, "dropout": 0.0}
 
@@ -108,7 +108,7 @@ def test_the_cli_writes_the_contract_in_the_file_and_beside_it_and_refuses_a_ste
     c = json.loads((tmp_path / "w.json").read_text())
     meta = {p.key: p.value for p in onnx.load(str(tmp_path / "w.onnx")).metadata_props}
     assert json.loads(meta["surgformer_contract"]) == c
-    assert [f["name"] for f in c["feature_columns"]] == [column_name(i) for i in m.columns]
+    assert [f["name"] for f in c["feature_columns"]] == [m.inputs.layout.name(i) for i in m.inputs.columns]
     assert c["feature_columns"][0] == {"column": 38, "name": "psm_left_x"}  # the psm group, in order
     assert c["feature_columns"][-1] == {"column": 75, "name": "psm_right_grip"}
     assert (c["task"], c["rate_hz"], c["decimation"], c["graph"]) == ("gesture_recog", 10, 3, "window")
@@ -116,7 +116,8 @@ def test_the_cli_writes_the_contract_in_the_file_and_beside_it_and_refuses_a_ste
     assert c["feature_mean"] == pytest.approx(m.feat_mean.tolist())
     assert c["gesture_names"][0] == "none"
     # a model trained on a dataset with its own labels exports them, its background as class 0
-    m.layout = {"columns": {"psm_left": {"pos": ["x", "y", "z"]}}, "gestures": ["reach", "grasp"], "background": "idle"}
+    m.layout = {"columns": {f"psm_{s}": {"pos": [f"{s}{a}" for a in "xyz"]} for s in ("left", "right")},
+                "gestures": ["reach", "grasp"], "background": "idle"}
     assert export.contract(m, [], [], "window")["gesture_names"] == ["idle", "reach", "grasp"]
     with pytest.raises(export.ConfigError, match="without --step"):
         StreamStep(m)

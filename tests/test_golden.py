@@ -43,8 +43,10 @@ def test_each_tasks_config_is_the_one_before_but_for_the_retired_options(task):
     now = _flat(OmegaConf.to_container(compose_cfg(f"task={task}")))
     assert set(before) - set(now) <= RETIRED and set(before) & RETIRED == set(before) - set(now)
     assert set(now) - set(before) <= {"task.options.correction_scale", "callbacks.epoch_log.monitor",
-                                      "task.options.calibrate", "task.options.baseline_prior", "cv.by"}
+                                      "task.options.calibrate", "task.options.baseline_prior", "cv.by",
+                                      "data.bodies", "data.track"}
     changed = {"task.options.grammar_weight": 0.0, "task.options.switch_margin": 0.0,
                "task.options.change_temperature": 1.0} if task == "gesture_pred" else {}
+    changed["task.d_enc"] = now["task.d_enc"]  # the input width now reads the whole data config (its layout)
     assert {k: changed.get(k, v) for k, v in before.items() if k in now} == {
         k: v for k, v in now.items() if k in before}

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from surgformer.data.channels import Inputs
 from surgformer.data.jigsaws import load_task
 from surgformer.data.windows import Sequences, WindowDataset, WindowSpec, louo_split, rate_step
 from surgformer.tasks import TASKS
@@ -60,7 +61,7 @@ def test_louo_folds_match_official_userout_files(knot, needle):
 def test_window_counts_and_shapes(knot, task, hz):
     spec = TASKS[task].window(hz, 1.0, 1.0)
     assert spec == WindowSpec(1 if task == "gesture_recog" else 0, hz, 0 if task == "gesture_recog" else hz)
-    seqs = Sequences.from_trials(knot.trials, "psm", hz)
+    seqs = Sequences.from_trials(knot.trials, Inputs(arm="psm"), hz)
     expected = sum(max(0, -(-len(t) // rate_step(hz)) - spec.span + 1) for t in knot.trials)
     assert len(seqs.starts(spec.span)) == expected
     split = louo_split(seqs, spec, "C", 0.0, 0)
@@ -74,6 +75,7 @@ def test_window_counts_and_shapes(knot, task, hz):
 
 def test_positions_are_the_chosen_arms_tooltips_in_mm(knot):
     t = knot.trials[0]
-    np.testing.assert_allclose(t.positions_mm("psm")[:, :3], t.kinematics[:, 38:41] * 1000, rtol=1e-6)
-    np.testing.assert_allclose(t.positions_mm("mtm")[:, 3:], t.kinematics[:, 19:22] * 1000, rtol=1e-6)
-    assert t.features("psm").shape[1] == 38 and np.array_equal(t.features("mtm"), t.kinematics[:, :38])
+    psm, mtm = (Sequences.from_trials([t], Inputs(arm=a), 30) for a in ("psm", "mtm"))
+    np.testing.assert_allclose(psm.pos[:, :3], t.kinematics[:, 38:41] * 1000, rtol=1e-6)
+    np.testing.assert_allclose(mtm.pos[:, 3:], t.kinematics[:, 19:22] * 1000, rtol=1e-6)
+    assert psm.feats.shape[1] == 38 and np.array_equal(mtm.feats, t.kinematics[:, :38])

@@ -9,8 +9,8 @@ import torch
 
 import surgformer.run as training
 from surgformer import forecasts
+from surgformer.data.channels import Inputs
 from surgformer.data.jigsaws import load_task
-from surgformer.data.schema import feature_columns
 from surgformer.data.trials import Augment, Columns, augment
 from surgformer.data.windows import Sequences
 from surgformer.forecasts import time_to_change
@@ -94,8 +94,8 @@ def _trial(synthetic_root):
 
 def test_augmentation_keeps_labels_with_their_frames(synthetic_root):
     trial = _trial(synthetic_root)
-    seqs = Sequences.from_trials([trial], "psm", 10)
-    cols = Columns(feature_columns("psm", "group"))
+    seqs = Sequences.from_trials([trial], Inputs(arm="psm"), 10)
+    cols = Columns(Inputs(arm="psm").kinds)
     rng = np.random.default_rng(0)
     feats, pos, labels = augment(Augment(rotate_deg=20, scale=0.2), cols, seqs.feats, seqs.pos, seqs.labels, rng)
     assert np.array_equal(labels, seqs.labels) and not np.allclose(feats, seqs.feats)
@@ -135,7 +135,7 @@ def test_rate_conversion_keeps_labels_with_their_frames(synthetic_root):
     trial = _trial(synthetic_root)
     for hz in (30, 15, 10, 5):
         step = 30 // hz
-        seqs = Sequences.from_trials([trial], "mtm", hz)
+        seqs = Sequences.from_trials([trial], Inputs(arm="mtm"), hz)
         assert np.array_equal(seqs.labels, trial.labels[::step])  # sample k is frame k*step
         np.testing.assert_allclose(seqs.feats, trial.kinematics[::step, :38])
         back = hold(seqs.labels, step, len(trial.labels))  # each output held until the next kept frame
@@ -212,7 +212,7 @@ def _stream_equals_offline(module, trial, task_inputs):
     from surgformer.stream import Streamer
 
     s = Streamer(module)
-    seqs = Sequences.from_trials([trial], module.hparams.arm, module.hz)
+    seqs = Sequences.from_trials([trial], module.inputs, module.hz)
     n = len(seqs.labels)
     outs = []
     for i, frame in enumerate(trial.kinematics[: 3 * n]):

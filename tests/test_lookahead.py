@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from surgformer.data.channels import Inputs
 from surgformer.data.windows import Sequences
 from surgformer.errors import ConfigError
 from surgformer.models import build_trial_model
@@ -59,7 +60,7 @@ def test_a_late_recogniser_streams_each_label_l_late(synthetic_root):
                                             **MODELS["mstcn"]}, hz=10, arm="psm").eval()
     assert m.lookahead == 10
     trial = first_trial(synthetic_root)
-    seqs = Sequences.from_trials([trial], "psm", 10)
+    seqs = Sequences.from_trials([trial], Inputs(arm="psm"), 10)
     s = Streamer(m)
     outs = [s.step(f) for f in trial.kinematics[: 3 * len(seqs.labels)]][::3]
     assert all(o is None for o in outs[:10]) and all(o["late_s"] == 1.0 for o in outs[10:])

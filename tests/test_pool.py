@@ -133,7 +133,7 @@ def test_a_pooled_checkpoint_names_only_target_gestures_and_streams_as_offline(p
     assert rec["pool"]["task_input"] is True and "pooled: Knot_Tying 14 trials" in rec["split"]
 
     module, _, dm = load_run(tmp_path)
-    assert module.n_feat == len(module.columns) + 2  # the kinematics columns and one per task
+    assert module.n_feat == module.inputs.width + 2  # the kinematics columns and one per task
     allowed = set(dm.allowed_classes.tolist())
     assert 12 not in allowed and 5 in allowed
     assert (module.class_bias[sorted(allowed)] == 0).all() and module.class_bias[12] < -1e3

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from surgformer import forecasts
+from surgformer.data.channels import Inputs
 from surgformer.data.windows import Sequences, Split, WindowSpec
 from surgformer.errors import ConfigError
 from surgformer.metrics import trajectory_errors
@@ -177,14 +178,15 @@ def test_translating_a_trial_changes_no_relative_trajectory_prediction(synthetic
     torch.manual_seed(0)
     m = make_module("traj_pred", model=model, hz=10, arm="psm", relative=True, damped=True).eval()
     m.damping.fill_(0.7)
-    seqs = Sequences.from_trials([trial], "psm", 10)
+    seqs = Sequences.from_trials([trial], Inputs(arm="psm"), 10)
     m.set_normalization(SimpleNamespace(mean=seqs.feats.mean(0), std=seqs.feats.std(0) + 1e-3),
                         SimpleNamespace(mean=seqs.pos.mean(0), std=seqs.pos.std(0) + 1e-3))
     shift_m = np.array([0.031, -0.017, 0.052])  # metres, every tooltip position column of the trial
     moved = trial.kinematics.copy()
     for c in (0, 19, 38, 57):
         moved[:, c:c + 3] += shift_m
-    seqs2 = Sequences.from_trials([type(trial)(trial.task, trial.user, trial.number, moved, trial.labels)], "psm", 10)
+    moved_trial = type(trial)(trial.task, trial.user, trial.number, moved, trial.labels)
+    seqs2 = Sequences.from_trials([moved_trial], Inputs(arm="psm"), 10)
     shift = np.tile(shift_m * 1000, 2)  # mm, both tooltips
     g = torch.from_numpy(seqs.labels)
     with torch.no_grad():

@@ -9,8 +9,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from surgformer.data.channels import JIGSAWS
 from surgformer.data.jigsaws import _load_kinematics_cached, _parse_slow, parse_transcription
-from surgformer.data.schema import DataError, plausible_limits
+from surgformer.data.schema import DataError
 
 ROW = " ".join(f"{v:14.8f}" for v in np.linspace(-1, 1, 76))
 GOOD = "\n".join([ROW] * 40) + "\n"
@@ -66,7 +67,7 @@ def test_random_row_mutations(mutations, cache):
     slow, _ = _parse_slow("f.txt", text.encode().split(b"\n")[:40])
     with np.errstate(invalid="ignore"):  # rows the reader keeps: finite, within float32 and plausible
         ok = np.isfinite(slow).all(axis=1) & (np.abs(slow) <= np.minimum(np.finfo(np.float32).max,
-                                                                         plausible_limits())).all(axis=1)
+                                                                         JIGSAWS.limits())).all(axis=1)
     np.testing.assert_array_equal(arr[ok], slow[ok].astype(np.float32))
 
 

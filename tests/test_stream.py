@@ -41,7 +41,7 @@ def _trial(synthetic_root):
 
 def _offline(module, trial, hz):
     """Normalised windows of one trial as the data module builds them (from its first frame, stride 1)."""
-    seqs = Sequences.from_trials([trial], module.hparams.arm, hz)
+    seqs = Sequences.from_trials([trial], module.inputs, hz)
     k = (torch.from_numpy(seqs.feats) - module.feat_mean) / module.feat_std
     p = (torch.from_numpy(seqs.pos) - module.pos_mean) / module.pos_std
     return k, p, torch.from_numpy(seqs.labels)

@@ -140,7 +140,7 @@ def test_defects_are_named_by_file_and_line_and_the_rest_is_read(tmp_path):
 
 
 def test_the_column_map_is_checked_key_by_key():
-    for cfg, msg in [({"columns": {"psm_middle": {"pos": ["x", "y", "z"]}}}, "columns.psm_middle: not a manipulator"),
+    for cfg, msg in [({"columns": {"psm middle": {"pos": ["x", "y", "z"]}}}, "a body.s name is letters, digits and _"),
                      ({"columns": {"psm_left": {"pos": ["x", "y"]}}}, "psm_left.pos must name 3 column"),
                      ({"columns": {"psm_left": {"quat": ["a", "b", "c", "d"]}}}, "must name its position columns"),
                      ({"columns": {"psm_left": {"pos": ["x", "y", "z"], "speed": "v"}}}, "psm_left.speed: not a field"),

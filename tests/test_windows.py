@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from surgformer.data.channels import Inputs
 from surgformer.data.datamodule import WindowDataModule
 from surgformer.data.jigsaws import load_task
 from surgformer.data.schema import DataError
@@ -17,19 +18,19 @@ def data(synthetic_root):
 
 
 def test_downsampling_keeps_every_third_frame(data):
-    s10, s30 = Sequences.from_trials(data.trials, "mtm", 10), Sequences.from_trials(data.trials, "mtm", 30)
+    s10, s30 = (Sequences.from_trials(data.trials, Inputs(arm="mtm"), hz) for hz in (10, 30))
     t0 = data.trials[0]
     np.testing.assert_array_equal(s10.feats[: s10.offsets[1]], t0.kinematics[::3, :38])
     np.testing.assert_array_equal(s10.labels[: s10.offsets[1]], t0.labels[::3])
     assert s30.offsets[-1] == sum(len(t) for t in data.trials)
     with pytest.raises(DataError, match="must divide"):
-        Sequences.from_trials(data.trials, "mtm", 7)
+        Sequences.from_trials(data.trials, Inputs(arm="mtm"), 7)
     with pytest.raises(DataError, match="whole, positive number"):
         samples(1.05, 10)
 
 
 def test_windows_never_cross_trials(data):
-    seqs = Sequences.from_trials(data.trials, "psm", 10)
+    seqs = Sequences.from_trials(data.trials, Inputs(arm="psm"), 10)
     spec = WindowSpec(0, 10, 10)
     starts = seqs.starts(spec.span)
     assert (seqs.trial_of(starts) == seqs.trial_of(starts + spec.span - 1)).all()
@@ -80,13 +81,13 @@ def test_louo_has_no_leak(synthetic_root):
 
 
 def test_unknown_fold_is_an_error(data):
-    seqs = Sequences.from_trials(data.trials, "mtm", 10)
+    seqs = Sequences.from_trials(data.trials, Inputs(arm="mtm"), 10)
     with pytest.raises(DataError, match=r"cv.fold='Z'.*users present: \['B'"):
         louo_split(seqs, WindowSpec(0, 10, 10), "Z", 0.1, 0)
 
 
 def test_loso_tests_one_trial_number_of_every_user_and_trains_on_the_others(data):
-    seqs = Sequences.from_trials(data.trials, "mtm", 10)
+    seqs = Sequences.from_trials(data.trials, Inputs(arm="mtm"), 10)
     spec = WindowSpec(0, 10, 10)
     split = leave_out_split(seqs, spec, "trial", "2", 0.2, 0)
     numbers, users = np.array(seqs.numbers), np.array(seqs.users)
@@ -103,7 +104,7 @@ def test_loso_tests_one_trial_number_of_every_user_and_trains_on_the_others(data
 
 
 def test_holdout_is_the_papers_shuffled_70_30(data):
-    seqs = Sequences.from_trials(data.trials, "mtm", 10)
+    seqs = Sequences.from_trials(data.trials, Inputs(arm="mtm"), 10)
     spec = WindowSpec(0, 10, 10)
     split = holdout_split(seqs, spec, 0.7, 0.1, 0)
     n = len(seqs.starts(spec.span))

@@ -5,7 +5,11 @@ root: null                   # null = synthetic; set a folder to read a real JIG
 task: Suturing               # Suturing | Knot_Tying | Needle_Passing | any task folder in the JIGSAWS layout
 arm: mtm                     # mtm (columns 1-38) | psm (columns 39-76); trajectories are this arm's tooltips
 features: group              # group: the 38 columns of data.arm | dipietro: its tooltip positions, linear
-                             # velocities and gripper angles (14; DiPietro et al. 2016) | both: all 76 columns
+                             # velocities and gripper angles (14; DiPietro et al. 2016) | both: all 76 columns |
+                             # a list of kinds (pos, rot, vel, angvel, grip) and channels, e.g. [pos, vel, force]
+bodies: null                 # which bodies' features (glob patterns, e.g. [left_*, right_*]); null: data.arm's
+                             # two manipulators (both: all four; a table of your own bodies: all of them)
+track: null                  # the two bodies (left, right tool) whose positions traj_pred predicts; null: data.arm's
 hz: 30                       # set by the task; must divide 30
 t_obs: 1.0                   # seconds
 t_pred: 1.0                  # seconds

@@ -16,7 +16,7 @@ task:
   monitor: val/acc
   monitor_mode: max
   direction: maximize
-  d_enc: ${input_width:${data.arm},${data.features},${data.pool},${data.task_input}}
+  d_enc: ${input_width:${data}}
                              # encoder width (the features read, + the task indicator), for head-count grids
   d_dec: 16
 data:

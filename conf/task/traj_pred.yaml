@@ -18,7 +18,7 @@ task:
   monitor: val/fde
   monitor_mode: min
   direction: minimize
-  d_enc: ${sum:${input_width:${data.arm},${data.features},${data.pool},${data.task_input}},16}
+  d_enc: ${sum:${input_width:${data}},16}
                              # the kinematic features (+ the task indicator) + 16 one-hot gestures
   d_dec: 22                  # 6 positions + 16 one-hot gestures
 data:

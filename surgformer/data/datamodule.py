@@ -11,11 +11,12 @@ from torch.utils.data import DataLoader
 
 from surgformer.data import folds
 from surgformer.data.cache import default_cache_dir
+from surgformer.data.channels import JIGSAWS, Inputs
 from surgformer.data.jigsaws import load_task
 from surgformer.data.outliers import repair_far
-from surgformer.data.schema import DataError, TaskData, feature_columns, feature_width
+from surgformer.data.schema import DataError, TaskData
 from surgformer.data.synthetic import ensure_synthetic
-from surgformer.data.table import check_mapped, load_table
+from surgformer.data.table import load_table
 from surgformer.data.table_map import TableSpec
 from surgformer.data.trials import Augment, Columns, TrialDataset
 from surgformer.data.windows import (
@@ -53,9 +54,19 @@ def pool_list(pool) -> list[str]:
     return pool
 
 
-def input_width(arm: str, features: str = "group", pool=(), task_input: bool = False) -> int:
-    """What a model reads per frame: the kinematics columns plus the task indicator."""
-    return feature_width(arm, features) + task_columns(pool_list(pool), task_input)
+def inputs_of(data: dict) -> Inputs:
+    """What a model reads of a data config's recordings (their layout: a table's column map, else JIGSAWS's)."""
+    layout = TableSpec.from_config(data.get("table")).layout if data.get("source") == "table" else JIGSAWS
+    return Inputs(layout, data.get("arm", "mtm"), data.get("features", "group"), data.get("bodies"), data.get("track"))
+
+
+def input_width(data) -> int:
+    """What a model reads per frame (`data`: a data config): the kinematics columns plus the task indicator."""
+    if not isinstance(data, dict):  # the config node of a resolver, ${input_width:${data}}
+        from omegaconf import OmegaConf
+
+        data = OmegaConf.to_container(data, resolve=True)
+    return inputs_of(data).width + task_columns(pool_list(data.get("pool")), data.get("task_input", False))
 
 
 def load_data(root: str | None, task: str, cache_dir: str | None = None, use_cache: bool = True,
@@ -77,9 +88,10 @@ class WindowDataModule(L.LightningDataModule):
     def __init__(self, spec: WindowSpec, root: str | None = None, task: str = "Suturing", arm: str = "mtm",
                  hz: int = 30, batch_size: int = 64, num_workers: int = 0, cache_dir: str | None = None,
                  use_cache: bool = True, synthetic: dict | None = None, max_bad_fraction: float = 0.05,
-                 cv: dict | None = None, seed: int = 0, features: str = "group", source: str = "synthetic",
+                 cv: dict | None = None, seed: int = 0, features: str | list = "group", source: str = "synthetic",
                  table: dict | None = None, pool: list[str] | None = None, pool_mode: str = "joint",
-                 finetune_frac: float = 0.3, task_input: bool = False):
+                 finetune_frac: float = 0.3, task_input: bool = False, bodies: list | None = None,
+                 track: list | None = None):
         super().__init__()
         # data.pool: other tasks' trials join training (the test user's never); pool_mode=finetune trains the last
         # finetune_frac of the epochs on the target task alone; task_input adds a task indicator per frame
@@ -99,6 +111,9 @@ class WindowDataModule(L.LightningDataModule):
                             max_bad_fraction=max_bad_fraction, source=source, table=table)
         # data=table: the column map a checkpoint keeps, so annotate and stream read new recordings alike
         self.layout = TableSpec.from_config(table).as_dict() if source == "table" else None
+        # what the models read of the recordings (data.arm, features, bodies, track), checked before any file is
+        self.inputs = inputs_of({"source": source, "table": table, "arm": arm, "features": features,
+                                 "bodies": bodies, "track": track})
         self.cv = dict(cv or {"name": "louo", "fold": "B", "val_frac": 0.1})
         self.data: TaskData | None = None
 
@@ -106,7 +121,6 @@ class WindowDataModule(L.LightningDataModule):
         if self.data is not None:
             return  # idempotent: Lightning calls setup for fit and again for test
         self.data = load_data(self.root, self.task, **self.load_kw)
-        check_mapped(self.data, self.arm, self.features)
         self.pooled = {p: load_data(self.root, p, **self.load_kw) for p in self.pool}  # the target's data stays .data
         for d in self.pooled.values():  # what was repaired or skipped in a pooled task is said with the target's
             self.data.issues = self.data.issues + d.issues
@@ -117,8 +131,8 @@ class WindowDataModule(L.LightningDataModule):
         self.trial_split, self.split = self.make_split()
         if self.trial_split is not None:  # readings no training trial comes near: bad rows, as the reader's NaN rows
             t = self.trial_split
-            columns = [c for c, _, _ in feature_columns(self.arm, self.features)]
-            far = repair_far(trials, [*t.train, *t.val, *t.pool], columns, self.load_kw["max_bad_fraction"])
+            far = repair_far(trials, [*t.train, *t.val, *t.pool], self.inputs.columns,
+                             self.load_kw["max_bad_fraction"])
             if far:
                 self.data.issues = self.data.issues + far
                 self.seqs = self.sequences(trials)  # the same lengths: the split's windows stand
@@ -129,7 +143,7 @@ class WindowDataModule(L.LightningDataModule):
         self.make_sets()
 
     def sequences(self, trials) -> Sequences:
-        seqs = Sequences.from_trials(trials, self.arm, self.hz, self.features)
+        seqs = Sequences.from_trials(trials, self.inputs, self.hz)
         if self.n_task_cols:  # the task indicator: which task each frame is from (the target's is column 0)
             frames = np.repeat(self.task_of, np.diff(seqs.offsets))
             seqs.feats = np.concatenate([seqs.feats, np.eye(self.n_task_cols, dtype=np.float32)[frames]], 1)
@@ -288,7 +302,7 @@ class TrialDataModule(WindowDataModule):
             frames[seqs.rows(i)] = True
         self.feat_norm = Normalizer.fit(seqs.feats[frames])
         self.pos_norm = Normalizer.fit(seqs.pos[frames])
-        cols = Columns(feature_columns(self.arm, self.features))
+        cols = Columns(self.inputs.kinds)
         labels30 = [tr.labels for tr in self.data.trials]
         parts = {"train": t.train + t.pool} | ({"train_target": t.train} if self.reload_each_epoch else {})
         self.sets = {part: TrialDataset(seqs, trials, self.feat_norm, self.pos_norm, cols, self.augment, self.crop,
@@ -308,4 +322,5 @@ class TrialDataModule(WindowDataModule):
         return {part: len(ds) for part, ds in self.sets.items()} | {"test_windows": len(self.split.test)}
 
 
-__all__ = ["TrialDataModule", "WindowDataModule", "input_width", "load_data", "pool_list", "task_columns"]
+__all__ = ["TrialDataModule", "WindowDataModule", "input_width", "inputs_of", "load_data", "pool_list",
+           "task_columns"]

@@ -1,5 +1,5 @@
-"""What the data is, whatever file it came from: the JIGSAWS 76-column kinematics layout (four manipulators of
-19 columns each, positions in metres), the feature sets, and the types every reader returns (`Trial`, `TaskData`,
+"""What the data is, whatever file it came from: the 19 columns of a body (positions in metres), JIGSAWS's 76 (four
+manipulators; surgformer/data/channels.py: any layout), and the types every reader returns (`Trial`, `TaskData`,
 `Issue`, `DataError`)."""
 
 from __future__ import annotations
@@ -15,33 +15,15 @@ N_COLS = 76
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 N_CLASSES = 16  # 0 = frame in no transcription segment, 1..15 = G1..G15
 GESTURE_NAMES = tuple(f"G{k}" for k in range(N_CLASSES))  # each class's name where a dataset gives none
-N_FEATURES = 38  # one arm group: two manipulators x 19
-ARMS = {"mtm": slice(0, 38), "psm": slice(38, 76)}
-# xyz of the left and right tooltip of each arm group (0-based columns)
-POSITION_COLS = {"mtm": [0, 1, 2, 19, 20, 21], "psm": [38, 39, 40, 57, 58, 59]}
 M_TO_MM = 1000.0  # positions are stored in metres; every position the project shows or predicts is in mm
-# the 19 columns of one manipulator (0-based within it), by what they hold
+# the 19 columns of one body (0-based within it), by what they hold (surgformer/data/channels.py: the layout)
 FIELDS = {"pos": range(0, 3), "rot": range(3, 12), "vel": range(12, 15), "angvel": range(15, 18), "grip": range(18, 19)}
 # the largest magnitude a reading of each field can physically have (positions in metres, rotation matrix entries,
 # m/s, rad/s, gripper rad): a value beyond is a corrupted reading, repaired or refused like NaN
 COPY_TOLERANCE = 1e-3  # TaskData.copies: two recordings this close in every column are one
 PLAUSIBLE = {"pos": 10.0, "rot": 1.5, "vel": 100.0, "angvel": 1000.0, "grip": 100.0, "euler": 1e4}
-# data.features: which columns the models read. group: the 38 of data.arm's two manipulators (the paper);
-# dipietro: their tooltip positions, linear velocities and gripper angles (14; DiPietro et al. 2016);
-# both: all 76 (MTM and PSM)
-FEATURE_SETS = {"group": ("pos", "rot", "vel", "angvel", "grip"), "dipietro": ("pos", "vel", "grip")}
 
 
-def feature_columns(arm: str, features: str = "group") -> list[tuple[int, str, int]]:
-    """The kinematics columns a feature set reads, as (0-based column of the 76, field, component)."""
-    groups = {"mtm": [0], "psm": [1]}.get(arm) if features != "both" else [0, 1]
-    if groups is None:
-        raise DataError(f"data.arm must be one of {sorted(ARMS)}, got {arm!r}")
-    fields = FEATURE_SETS.get("group" if features == "both" else features)
-    if fields is None:
-        raise DataError(f"data.features must be one of {sorted([*FEATURE_SETS, 'both'])}, got {features!r}")
-    return [(38 * g + 19 * m + c, f, i) for g in groups for m in (0, 1) for f in fields
-            for i, c in enumerate(FIELDS[f])]
 class DataError(ValueError):
     """Input that cannot be used, with the file (and line) it comes from."""
 
@@ -63,7 +45,7 @@ class Trial:
     task: str
     user: str
     number: int
-    kinematics: np.ndarray  # float32 [frames, 76]
+    kinematics: np.ndarray  # float32 [frames, layout width]: JIGSAWS's 76 columns, or a table's bodies and channels
     labels: np.ndarray | None  # int64 [frames] in 0..15; None when there is no transcription
     skill: str | None = None
     grs: int | None = None
@@ -77,22 +59,6 @@ class Trial:
     def __len__(self) -> int:
         return len(self.kinematics)
 
-    def features(self, arm: str, features: str = "group") -> np.ndarray:
-        return self.kinematics[:, [c for c, _, _ in feature_columns(arm, features)]]
-
-    def positions_mm(self, arm: str) -> np.ndarray:
-        return self.kinematics[:, POSITION_COLS[_arm(arm)]] * M_TO_MM
-
-
-def feature_width(arm: str, features: str = "group") -> int:
-    """How many kinematics columns a feature set reads (38 for one arm group): the encoder width."""
-    return len(feature_columns(arm, features))
-
-
-def _arm(arm: str) -> str:
-    if arm not in ARMS:
-        raise DataError(f"data.arm must be one of {sorted(ARMS)}, got {arm!r}")
-    return arm
 
 
 @dataclass
@@ -103,7 +69,7 @@ class TaskData:
     unlabelled: list[Trial] = field(default_factory=list)
     issues: list[Issue] = field(default_factory=list)
     official_folds: dict[str, str] = field(default_factory=dict)  # trial name -> user letter of its Test fold
-    mapped: set[str] | None = None  # data=table: the manipulators its column map reads (None: all 76 columns)
+    layout: object = None  # the kinematics columns' bodies and channels (data.channels.Layout); None: JIGSAWS's 76
 
     @property
     def users(self) -> list[str]:
@@ -156,11 +122,3 @@ class TaskData:
                 lines += [f"  {i}" for i in issues]
         return "\n".join(lines)
 
-
-def plausible_limits() -> np.ndarray:
-    """[76] the largest plausible magnitude of each column (PLAUSIBLE, by field, for the four manipulators)."""
-    out = np.zeros(N_COLS)
-    for m in range(4):
-        for f, cols in FIELDS.items():
-            out[[19 * m + c for c in cols]] = PLAUSIBLE[f]
-    return out

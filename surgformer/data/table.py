@@ -1,6 +1,7 @@
 """Recordings in other layouts (`data=table`): CSV or Parquet files with a header, one recording each, read
-through a column map and resampled from their own timestamps to JIGSAWS's 30 Hz and 76 columns, so every task,
-model, annotate and stream read them as they read JIGSAWS.
+through a column map and resampled from their own timestamps (or their rate) to 30 Hz and 19 columns a body
+plus one a channel (surgformer/data/channels.py), so every task, model, annotate and stream read them as they
+read JIGSAWS.
 
 A recording at 50 or 100 Hz, with jittered timestamps or dropped samples, becomes a 30 Hz grid from its first
 timestamp: positions, velocities and gripper angles are interpolated linearly, rotations along the shorter arc
@@ -26,13 +27,12 @@ import numpy as np
 from surgformer.data.cache import CACHE_VERSION, cached_parse, default_cache_dir
 from surgformer.data.labels import parse_labels
 from surgformer.data.rotations import angular_velocity, euler_to_matrix, matrix_to_quat, quat_to_matrix, turn_angles
-from surgformer.data.schema import N_COLS, PLAUSIBLE, DataError, Issue, TaskData, Trial, feature_columns
-from surgformer.data.table_map import MANIPULATORS, UNITS, TableSpec
+from surgformer.data.schema import PLAUSIBLE, DataError, Issue, TaskData, Trial
+from surgformer.data.table_map import UNITS, TableSpec
 
 HZ = 30
-# JIGSAWS's order of the 76 columns: four manipulators of 19 (pos 3, rot 9, vel 3, angvel 3, grip 1)
 MAX_TURN_RAD_S = 50.0  # faster than any wrist turns (about 8 turns a second)
-TABLE_VERSION = 3  # bump when parse_table's output changes: cached parses of older versions are not used
+TABLE_VERSION = 4  # bump when parse_table's output changes: cached parses of older versions are not used
 # ---------------------------------------------------------------- reading one table
 
 def _read_csv(path: str, data: bytes, spec: TableSpec) -> tuple[np.ndarray, list[int], list[Issue], dict]:
@@ -106,9 +106,9 @@ def _rows(path: str, data: bytes, spec: TableSpec):
 
 
 def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float = 0.05):
-    """One recording -> (kinematics float32 [frames at 30 Hz, 76], issues, info: t0 (s, the first usable row's
-    time), user, span (s, the first and last row's times, usable or not)). Kept whole: the row checks in the
-    order a reader meets them, each defect named with its line as it is found."""
+    """One recording -> (kinematics float32 [frames at 30 Hz, the layout's width], issues, info: t0 (s, the first
+    usable row's time), user, span (s, the first and last row's times, usable or not)). Kept whole: the row checks
+    in the order a reader meets them, each defect named with its line as it is found."""
     arr, lines, issues, users, where = _rows(path, data, spec)
     if len(users) > 1:
         (u0, _), (u1, no) = list(users.items())[:2]
@@ -150,13 +150,11 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
     grid = t[0] + np.arange(int(math.floor((t[-1] - t[0]) * HZ + 1e-3)) + 1) / HZ  # timestamps are rounded
     if len(grid) < 2:
         raise DataError(f"{path}: the recording spans {t[-1] - t[0]:.3f} s, less than two 30 Hz frames")
-    kin = np.zeros((len(grid), N_COLS))
+    layout = spec.layout
+    kin = np.zeros((len(grid), layout.width))
     col = {n: j for j, n in enumerate(names)}  # a column mapped twice reads the same values
-    for k, m in enumerate(MANIPULATORS):
-        fields = spec.columns.get(m)
-        if not fields:
-            continue
-        base = 19 * k
+    for m, fields in spec.columns.items():
+        base = 19 * layout.bodies.index(m)
         take = {f: np.stack([np.interp(grid, t, arr[:, col[c]]) for c in cs], 1) for f, cs in fields.items()
                 if f not in ("quat", "rot")}
         rot = _rotations(grid, t, arr, col, fields, spec)
@@ -165,6 +163,8 @@ def parse_table(path: str, data: bytes, spec: TableSpec, max_bad_fraction: float
         kin[:, base + 12:base + 15] = take["vel"] if "vel" in take else np.gradient(take["pos"], 1 / HZ, axis=0)
         kin[:, base + 15:base + 18] = take["angvel"] if "angvel" in take else angular_velocity(rot, HZ)
         kin[:, base + 18] = take["grip"][:, 0] if "grip" in take else 0.0
+    for k, c in enumerate((spec.channels or {}).values()):
+        kin[:, 19 * len(layout.bodies) + k] = np.interp(grid, t, arr[:, col[c]])
     user = next(iter(users), None)
     span = (float(clock[0]), float(clock[-1]))
     return kin.astype(np.float32), issues, {"t0": float(t[0]), "user": user, "span": span}
@@ -235,7 +235,7 @@ SUFFIXES = (".csv", ".parquet")
 
 
 def read_any(path: Path, spec: TableSpec | None, max_bad_fraction: float = 0.05):
-    """A recording of either layout -> (76-column kinematics at 30 Hz, issues, info): a CSV/Parquet table
+    """A recording of either layout -> (kinematics at 30 Hz, issues, info): a CSV/Parquet table
     through `spec`, anything else as a JIGSAWS kinematics file (info {})."""
     from surgformer.data.jigsaws import parse_kinematics
 
@@ -262,7 +262,7 @@ def recording_files(root: Path, spec: TableSpec) -> list[Path]:
 
 
 def read_recording(path: str | Path, spec: TableSpec, max_bad_fraction: float = 0.05, cache: Path | None = None):
-    """One recording file (CSV or Parquet) -> (76-column kinematics at 30 Hz, issues, info); parsed through the
+    """One recording file (CSV or Parquet) -> (kinematics at 30 Hz, issues, info); parsed through the
     same content-hash cache as JIGSAWS files, keyed by the column map too."""
     salt = json.dumps(spec.as_dict(), sort_keys=True)
     return cached_parse(Path(path), cache, f"table{TABLE_VERSION}-{salt}-{max_bad_fraction:g}",
@@ -285,8 +285,7 @@ def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str |
              if use_cache else None)
     pattern = re.compile(spec.pattern)
     issues, trials, unlabelled, count = [], [], [], {}
-    for m in MANIPULATORS:
-        fields = spec.columns.get(m)
+    for m, fields in spec.columns.items():
         if fields:
             what = {"vel": "linear velocity (derived from positions)",
                     "angvel": "angular velocity (derived from rotations)", "grip": "gripper angle (0)"}
@@ -338,16 +337,5 @@ def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str |
     if unlabelled:
         issues.append(Issue(str(root), None, f"{len(unlabelled)} recording(s) without a label table: unlabelled, "
                                              "not used for supervised tasks", "note"))
-    return TaskData(root, task, trials, unlabelled, issues, mapped=spec.mapped)
-
-
-def check_mapped(data: TaskData, arm: str, features: str) -> None:
-    """The manipulators the model reads (data.arm, data.features) must be in the column map."""
-    if data.mapped is None:
-        return
-    need = {MANIPULATORS[c // 19] for c, _, _ in feature_columns(arm, features)}
-    if need - data.mapped:
-        raise DataError(f"data.arm={arm} (features={features}) reads {', '.join(sorted(need))}, but "
-                        f"data.table.columns maps {', '.join(sorted(data.mapped)) or 'none'}")
-
+    return TaskData(root, task, trials, unlabelled, issues, layout=spec.layout)
 

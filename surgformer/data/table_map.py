@@ -1,6 +1,7 @@
-"""The column map of data=table (`data.table`): which columns hold each manipulator's position, rotation,
-velocities and gripper, the time column and its unit, how users are read from file names, where labels are;
-checked field by field (`TableSpec.from_config`) before any file is read."""
+"""The column map of data=table (`data.table`): which columns hold each body's position, rotation, velocities
+and gripper (any bodies: JIGSAWS's four manipulators, a hand's sensors), the named scalar channels, the time
+column and its unit, how users are read from file names, where labels are; checked field by field
+(`TableSpec.from_config`) before any file is read."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from surgformer.data.channels import DA_VINCI, Layout
 from surgformer.data.schema import GESTURE_NAMES, N_CLASSES, DataError
 
-MANIPULATORS = ("mtm_left", "mtm_right", "psm_left", "psm_right")
 OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
 WIDTHS = {"pos": 3, "rot": 9, "quat": 4, "euler": 3, "vel": 3, "angvel": 3, "grip": 1}
 UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -22,7 +23,8 @@ DERIVED = {"vel": "derived from the positions", "angvel": "derived from the rota
 class TableSpec:
     """`data.table`: which files, which columns, and how users and labels are found. Checked on creation,
     every problem named by its key."""
-    columns: dict  # manipulator -> {field: column name or list of names}; a manipulator set to null is absent
+    columns: dict  # body -> {field: column name or list of names}, in the layout's order; a body set to null is absent
+    channels: dict | None = None  # a named scalar channel -> its column (force, distance, pedal)
     files: str = "*.csv"
     time: str = "time"
     time_unit: str = "s"
@@ -51,7 +53,7 @@ class TableSpec:
                 raise DataError(f"data.table.columns={cols!r} names no preset (presets: {', '.join(PRESETS)}); "
                                 "or give the map: {psm_left: {pos: [x, y, z], ...}, ...}")
             cols = PRESETS[cols]()
-        spec = cls(**{**d, "columns": _columns(cols)})
+        spec = cls(**{**d, "columns": _columns(cols), "channels": _channels(d.get("channels"))})
         if spec.time_unit not in UNITS:
             raise DataError(f"data.table.time_unit must be one of {', '.join(UNITS)}, got {spec.time_unit!r}")
         try:
@@ -82,7 +84,7 @@ class TableSpec:
             raise DataError("data.table.euler must name three axes, all lowercase (about the fixed axes) or all "
                             f"uppercase (the moving ones), no axis twice in a row (xyz, ZYX, zxz), and "
                             f"data.table.euler_unit deg or rad; got {spec.euler!r}, {spec.euler_unit!r}")
-        if not spec.max_gap_s > 0:
+        if isinstance(spec.max_gap_s, bool) or not isinstance(spec.max_gap_s, (int, float)) or not spec.max_gap_s > 0:
             raise DataError(f"data.table.max_gap_s must be positive seconds, got {spec.max_gap_s!r}")
         return spec
 
@@ -90,6 +92,7 @@ class TableSpec:
     def needed(self) -> list[str]:
         """Every column read, the timestamp first (none with `hz`), the user column (where there is one) last."""
         names = ([] if self.hz else [self.time]) + [c for m in self.columns.values() for f in m.values() for c in f]
+        names += list((self.channels or {}).values())
         return names + ([self.user] if self.user else [])
 
     def missing(self, path: str, header: list[str], line: str = "") -> DataError | None:
@@ -101,9 +104,11 @@ class TableSpec:
         for m, fields in self.columns.items():
             for f, cs in fields.items():
                 key.update({c: f"data.table.columns.{m}.{f}" for c in cs})
+        key.update({c: f"data.table.channels.{n}" for n, c in (self.channels or {}).items()})
         c = absent[0]
         field = key[c].split(".")
-        hint = "" if "columns" not in key[c] else (
+        hint = "; set it to null if that channel is not recorded" if "channels" in key[c] else "" if (
+            "columns" not in key[c]) else (
             f"; set {key[c]}=null if it is not recorded (then {DERIVED[field[4]]})" if field[4] in DERIVED else
             f"; set data.table.columns.{field[3]}=null if that body is not recorded")
         return DataError(f"{path}{line}: no column {c!r} ({key[c]} names it{hint}; {len(absent)} mapped column(s) "
@@ -129,8 +134,13 @@ class TableSpec:
         return base + ([str(g) for g in self.gestures] if self.gestures else list(GESTURE_NAMES[1:]))
 
     @property
-    def mapped(self) -> set[str]:
-        return set(self.columns)
+    def layout(self) -> Layout:
+        """The kinematics columns the recordings become: the mapped bodies in the map's order (da Vinci manipulators
+        only: JIGSAWS's 76 columns, an unmapped one zero), then the channels."""
+        channels = tuple(self.channels or {})
+        if set(self.columns) <= set(DA_VINCI):
+            return Layout(DA_VINCI, channels, tuple(b for b in DA_VINCI if b not in self.columns))
+        return Layout(tuple(self.columns), channels)
 
     def as_dict(self) -> dict:
         """What a checkpoint records, so annotate and stream read new recordings as the model was trained."""
@@ -139,14 +149,15 @@ class TableSpec:
 
 def _columns(cols) -> dict:
     if not isinstance(cols, dict) or not any(v for v in cols.values()):
-        raise DataError("data.table.columns must map at least one manipulator (" + ", ".join(MANIPULATORS)
-                        + ") to its columns, e.g. psm_left: {pos: [x, y, z], quat: [qx, qy, qz, qw], grip: jaw}")
+        raise DataError("data.table.columns must map at least one body (a manipulator, a tool, a sensor: "
+                        + ", ".join(DA_VINCI) + " or your own names) to its columns, e.g. psm_left: {pos: [x, y, "
+                        "z], quat: [qx, qy, qz, qw], grip: jaw}")
     out = {}
     for m, fields in cols.items():
-        if m not in MANIPULATORS:
-            raise DataError(f"data.table.columns.{m}: not a manipulator (expected {', '.join(MANIPULATORS)})")
+        if not isinstance(m, str) or not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", m):
+            raise DataError(f"data.table.columns.{m}: a body's name is letters, digits and _ (e.g. left_index)")
         if not fields:
-            continue  # null: this manipulator is not recorded; its 19 columns stay zero
+            continue  # null: this body is not recorded
         if not isinstance(fields, dict):
             raise DataError(f"data.table.columns.{m} must map fields ({', '.join(WIDTHS)}) to column names")
         got = {}
@@ -168,11 +179,27 @@ def _columns(cols) -> dict:
     return out
 
 
+def _channels(chans) -> dict | None:
+    if chans is None:
+        return None
+    if not isinstance(chans, dict):
+        raise DataError(f"data.table.channels must map a channel's name to its column (force: f_N), got {chans!r}")
+    out = {}
+    for n, c in chans.items():
+        if not isinstance(n, str) or not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", n) or n == "channels":
+            raise DataError(f"data.table.channels.{n}: a channel's name is letters, digits and _ (not 'channels')")
+        if c is not None:
+            if not isinstance(c, str):
+                raise DataError(f"data.table.channels.{n} must name one column, got {c!r}")
+            out[n] = c
+    return out or None
+
+
 def default_columns() -> dict:
     """The column map of the files `python -m surgformer.data --write-table` writes (preset `synthetic`)."""
     return {m: {"pos": [f"{m}_{a}" for a in "xyz"], "quat": [f"{m}_q{a}" for a in "xyzw"],
                 "vel": [f"{m}_v{a}" for a in "xyz"], "angvel": [f"{m}_w{a}" for a in "xyz"], "grip": f"{m}_grip"}
-            for m in MANIPULATORS}
+            for m in DA_VINCI}
 
 
 PRESETS = {"synthetic": default_columns}  # data.table.columns=<name>

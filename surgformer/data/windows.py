@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from surgformer.data.schema import DataError, Trial
+from surgformer.data.channels import Inputs
+from surgformer.data.schema import M_TO_MM, DataError, Trial
 from surgformer.errors import ConfigError
 
 RAW_HZ = 30
@@ -65,7 +66,7 @@ def rate_step(hz: int) -> int:
 class Sequences:
     """All trials of a task at one rate, concatenated (frame arrays plus per-trial offsets)."""
 
-    feats: np.ndarray  # float32 [F, 38] kinematics of the chosen arm group
+    feats: np.ndarray  # float32 [F, n_feat] the columns the model reads (data.Inputs)
     pos: np.ndarray  # float32 [F, 6] tooltip xyz (left, right) in mm
     labels: np.ndarray  # int64 [F]
     offsets: np.ndarray  # int64 [n_trials + 1]
@@ -86,12 +87,13 @@ class Sequences:
         return [f[by] for f in fields]
 
     @classmethod
-    def from_trials(cls, trials: list[Trial], arm: str, hz: int, features: str = "group") -> Sequences:
+    def from_trials(cls, trials: list[Trial], inputs: Inputs, hz: int) -> Sequences:
         step = rate_step(hz)  # 10 Hz keeps every 3rd frame, starting at the first
-        feats = [t.features(arm, features)[::step] for t in trials]
+        feats = [t.kinematics[::step, inputs.columns] for t in trials]
         return cls(
             feats=np.concatenate(feats).astype(np.float32),
-            pos=np.concatenate([t.positions_mm(arm)[::step] for t in trials]).astype(np.float32),
+            pos=np.concatenate([t.kinematics[::step, inputs.position_columns] * M_TO_MM for t in trials]).astype(
+                np.float32),
             labels=np.concatenate([t.labels[::step] for t in trials]),
             offsets=np.cumsum([0] + [len(f) for f in feats]),
             names=[t.name for t in trials],

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+from surgformer.data.channels import DA_VINCI
 from surgformer.data.rotations import matrix_to_quat
 from surgformer.data.schema import Trial
 from surgformer.data.table import HZ
-from surgformer.data.table_map import MANIPULATORS, default_columns  # noqa: F401 (the files' map)
+from surgformer.data.table_map import default_columns  # noqa: F401 (the files' map)
 
 
 def write_table(trial: Trial, out: Path, hz: float = 100.0, jitter: float = 0.0, drop: float = 0.0,
@@ -31,7 +32,7 @@ def write_table(trial: Trial, out: Path, hz: float = 100.0, jitter: float = 0.0,
     keep = np.r_[True, rng.random(len(t) - 2) >= drop, True]
     t = t[keep]
     head, cols = ["time"], [t + start]
-    for k, m in enumerate(MANIPULATORS):
+    for k, m in enumerate(DA_VINCI):
         b = 19 * k
         fields = [("pos", [f"{m}_{a}" for a in "xyz"], kin[:, b:b + 3])]
         r = kin[:, b + 3:b + 12].reshape(n, 3, 3)

@@ -24,7 +24,7 @@ def module_class(task: str, model: dict | None) -> type[TaskModule]:
 
 
 PLAN = {"model", "hz", "t_obs", "t_pred", "n_feat", "n_classes", "ensemble"}  # what the network is built from
-SETUP = PLAN | {"optim", "seed", "arm", "features"}
+SETUP = PLAN | {"optim", "seed", "arm", "features", "bodies", "track", "table"}
 
 
 def make_module(task: str, options: Options | dict | None = None, **setup) -> TaskModule:

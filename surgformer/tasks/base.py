@@ -20,7 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from surgformer.data.schema import GESTURE_NAMES, M_TO_MM, N_CLASSES, N_FEATURES, POSITION_COLS, feature_columns
+from surgformer.data.channels import JIGSAWS, Inputs
+from surgformer.data.schema import GESTURE_NAMES, M_TO_MM, N_CLASSES
 from surgformer.data.table_map import TableSpec
 from surgformer.data.windows import WindowSpec, rate_step, samples
 from surgformer.errors import ConfigError
@@ -48,8 +49,10 @@ class TaskModule(L.LightningModule):
     RIVALS: dict[str, tuple[str, ...]] = {}
 
     def __init__(self, net: nn.Module, shape: Shape, optim: dict | None = None, seed: int = 0, arm: str = "mtm",
-                 features: str = "group"):
-        """`net`: the finished network, built from `shape` by the regime (`surgformer.regimes.make_module`)."""
+                 features: str | list = "group", bodies: list | None = None, track: list | None = None,
+                 table: dict | None = None):
+        """`net`: the finished network, built from `shape` by the regime (`surgformer.regimes.make_module`);
+        `table`: the column map of data=table (None: JIGSAWS's layout), kept so new recordings read alike."""
         super().__init__()
         if type(shape.options) is not self.OPTIONS:
             raise TypeError(f"{type(self).__name__} takes {self.OPTIONS.__name__}, got {type(shape.options).__name__}")
@@ -59,6 +62,7 @@ class TaskModule(L.LightningModule):
                       "weight_decay": 0.0, **(optim or {})}
         self.n_feat, self.n_classes, self.hz = shape.n_feat, shape.n_classes, shape.hz
         self.ensemble = shape.ensemble  # K > 1: K models side by side (surgformer/models/ensemble.py)
+        self.layout = None if table is None else TableSpec.from_config(table).as_dict()
         self.save_hyperparameters(ignore=["net", "shape"])
         self.hparams.update(shape.setup())
         self.net = net
@@ -78,7 +82,7 @@ class TaskModule(L.LightningModule):
 
     @classmethod
     def plan(cls, options: Options | None = None, model: dict | None = None, hz: int = 10, t_obs: float = 1.0,
-             t_pred: float = 1.0, n_feat: int = N_FEATURES, n_classes: int = N_CLASSES, ensemble: int = 1) -> Shape:
+             t_pred: float = 1.0, n_feat: int = 38, n_classes: int = N_CLASSES, ensemble: int = 1) -> Shape:
         """What this task's network is built from: the options as built and the window, checked."""
         if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
             raise ConfigError(f"ensemble must be a whole number of members >= 1, got {ensemble!r}")
@@ -135,20 +139,20 @@ class TaskModule(L.LightningModule):
 
     # -- shared machinery
     @property
-    def columns(self) -> list[int]:
-        """The 76-column kinematics columns the model reads, in order."""
-        return [c for c, _, _ in feature_columns(self.hparams.arm, self.hparams.get("features", "group"))]
+    def inputs(self) -> Inputs:
+        """What the model reads of its recordings' layout (data.arm, features, bodies, track)."""
+        h, layout = self.hparams, TableSpec.from_config(self.layout).layout if self.layout else JIGSAWS
+        return Inputs(layout, h.arm, h.get("features", "group"), h.get("bodies"), h.get("track"))
 
     @property
     def class_names(self) -> list[str]:
         """Each class's name as the dataset writes it (data.table.gestures / background; JIGSAWS: G0..G15)."""
-        layout = getattr(self, "layout", None)
-        return TableSpec.from_config(layout).names() if layout else list(GESTURE_NAMES[: self.n_classes])
+        return TableSpec.from_config(self.layout).names() if self.layout else list(GESTURE_NAMES[: self.n_classes])
 
     @property
     def background(self) -> int | None:
         """Class 0 where the dataset declares a label of no gesture (scored also without it), else None."""
-        return 0 if (getattr(self, "layout", None) or {}).get("background") is not None else None
+        return 0 if (self.layout or {}).get("background") is not None else None
 
     @property
     def rate_step(self) -> int:
@@ -162,7 +166,6 @@ class TaskModule(L.LightningModule):
     def fit_to(self, dm) -> None:
         """What the module takes from its training split before training: the normalisation (tasks add more)."""
         self.set_normalization(dm.feat_norm, dm.pos_norm)
-        self.layout = getattr(dm, "layout", None)  # data=table's column map, kept in the checkpoint
         allowed = getattr(dm, "allowed_classes", None)
         self.class_bias.zero_()
         if allowed is not None:
@@ -198,11 +201,12 @@ class TaskModule(L.LightningModule):
         return logits if self.training else logits + self.class_bias
 
     def normalise_frame(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """A raw 76-column frame -> (normalised model features, normalised tooltip positions)."""
+        """A raw frame of the layout's columns -> (normalised model features, normalised tooltip positions)."""
         exporting = torch.compiler.is_exporting()  # a graph export's tensors must not be kept
         if exporting or not hasattr(self, "_frame_cols"):  # built once: this runs on every streamed frame
-            n_task = self.n_feat - len(self.columns)  # a pooled model's task indicator: this is its target task
-            cols = (torch.tensor(self.columns), torch.tensor(POSITION_COLS[self.hparams.arm]),
+            inp = self.inputs
+            n_task = self.n_feat - inp.width  # a pooled model's task indicator: this is its target task
+            cols = (torch.tensor(inp.columns), torch.tensor(inp.position_columns),
                     torch.eye(n_task)[0] if n_task else None)
             if exporting:
                 return self._normalised(frame, *cols)
@@ -210,7 +214,7 @@ class TaskModule(L.LightningModule):
         return self._normalised(frame, *self._frame_cols)
 
     def _normalised(self, frame, feature_cols, position_cols, task_code):
-        k = frame[..., feature_cols]  # [..., 76]: a frame or a trial
+        k = frame[..., feature_cols]  # [..., n_feat] of a frame or a trial [..., layout width]
         if task_code is not None:
             k = torch.cat([k, task_code.expand(*k.shape[:-1], -1)], -1)
         k = (k - self.feat_mean) / self.feat_std
@@ -274,7 +278,7 @@ class TaskModule(L.LightningModule):
         checkpoint["surgformer"] = {"task": self.NAME, "arm": self.hparams.arm}  # checked when streaming
         if getattr(self, "data_identity", None):  # what it learnt from (run.data_identity): checked on resume
             checkpoint["surgformer"]["data"] = self.data_identity
-        if getattr(self, "layout", None):
+        if self.layout:
             checkpoint["surgformer"]["table"] = self.layout
         if self.calibrated:
             checkpoint["surgformer"]["calibrated"] = self.calibrated

@@ -11,7 +11,6 @@ import numpy as np
 import torch
 
 from surgformer import forecasts, plots
-from surgformer.data.schema import feature_columns
 from surgformer.metrics import D_COLUMNS, tooltip_distance, trajectory_errors, with_distance
 from surgformer.tasks.base import TaskModule
 from surgformer.tasks.options import Options, option
@@ -66,7 +65,7 @@ class TrajectoryPrediction(TaskModule):
         o = self.options
         self.residual, self.relative, self.damped = o.residual or o.relative or o.damped, o.relative, o.damped
         self.register_buffer("damping", torch.tensor(0.0))
-        kinds = feature_columns(self.hparams.arm, self.hparams.get("features", "group"))
+        kinds = self.inputs.kinds  # the layout of data=table is set later (fit_to), but not its kinds' order
         self.register_buffer("pos_feats", torch.tensor([i for i, (_, f, _) in enumerate(kinds) if f == "pos"]),
                              persistent=False)
 
