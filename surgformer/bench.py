@@ -44,8 +44,8 @@ def bench_data(root: Path, task: str) -> dict:
     for name, cls in TASKS.items():
         hz = paper_setting(name)["hz"]
         span = cls.window(hz, 1.0, 1.0).span
-        psm = Inputs(arm="psm")
-        t, n = _timed(lambda hz=hz, span=span, psm=psm: len(Sequences.from_trials(data.trials, psm, hz).starts(span)), 3)
+        seqs = lambda hz=hz: Sequences.from_trials(data.trials, Inputs(arm="psm"), hz)  # noqa: E731
+        t, n = _timed(lambda span=span, seqs=seqs: len(seqs().starts(span)), 3)
         out[f"windows_{name}"] = n
         out[f"window_build_{name}_s"] = round(t, 4)
     return out

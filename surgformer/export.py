@@ -7,8 +7,9 @@ ONNX (`--format onnx`): the same graph with the training normalisation inside it
 `--step` exports instead an online MS-TCN recogniser's per-sample streaming step (one raw frame of the layout,
 76 columns for JIGSAWS, the sample count and the layers' buffers in; logits, probabilities and the updated
 buffers out). Its input contract (the feature columns in order, source layout, rate and decimation,
-normalisation, gesture names, the task, every input and output) is in the file's metadata (`surgformer_contract`) and in a JSON file beside it
-(FILE with .json), so a program without surgformer can build valid inputs (docs/streaming.md shows one).
+normalisation, gesture names, the task, every input and output) is in the file's metadata (`surgformer_contract`)
+and in a JSON file beside it (FILE with .json), so a program without surgformer can build valid inputs
+(docs/streaming.md shows one).
 """
 
 from __future__ import annotations
