@@ -120,7 +120,7 @@ def summary_rows(name: str, labels: np.ndarray, names: list[str] | None = None) 
     return rows
 
 
-def forecasts(labels: np.ndarray, kin: np.ndarray, pipe: Pipeline) -> list[dict]:
+def forecasts(labels: np.ndarray, kin: np.ndarray, pipe: Pipeline, names=GESTURE_NAMES) -> list[dict]:
     """Per frame the predictor samples: the current gesture (the recogniser's label), the first predicted gesture
     that differs from it and when (seconds), the gesture after the current one however far off and the seconds
     until the current one ends (a duration head: docs/streaming.md), and with a
@@ -133,10 +133,10 @@ def forecasts(labels: np.ndarray, kin: np.ndarray, pipe: Pipeline) -> list[dict]
         p = out["prediction"]
         if p is None:
             continue
-        row = {"frame": t + 1, "current": f"G{labels[t]}",
-               "next": "" if p["next_gesture"] is None else f"G{p['next_gesture']}",
+        row = {"frame": t + 1, "current": names[labels[t]],
+               "next": "" if p["next_gesture"] is None else names[p["next_gesture"]],
                "change_in_s": "" if p["change_in_s"] is None else p["change_in_s"],
-               "after": f"G{p['gesture_after']}" if "gesture_after" in p else "",
+               "after": names[p["gesture_after"]] if "gesture_after" in p else "",
                "time_to_change_s": p.get("time_to_change_s", "")}
         if "trajectory" in out:
             end = out["trajectory"]["future_positions_mm"][-1] if out["trajectory"] else [""] * 6
@@ -190,7 +190,7 @@ def annotate(modules, path: Path, out: Path, max_bad_fraction: float,
         scores = segmental.trial_metrics(labels, true, 0 if spec is not None and spec.background is not None else None)
         shown["ground truth"] = true
     if pipe is not None:
-        rows_f = [dict(r, frame=r["frame"] + lead) for r in forecasts(labels, kin, pipe)]
+        rows_f = [dict(r, frame=r["frame"] + lead) for r in forecasts(labels, kin, pipe, names)]
         with open(out / f"{name}.forecast.csv", "w", newline="") as f:
             w = csv.DictWriter(f, list(rows_f[0]) if rows_f else ["frame"])
             w.writeheader()

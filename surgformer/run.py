@@ -192,7 +192,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
         how = f"--table {out / 'config.yaml'}" if cfg.data.source == "table" else f"--task {dm.task}"
         log.warning("data: %d files repaired, %d skipped: see metrics.json (data_issues) or python -m "
                     "surgformer.data %s %s", fixed["repaired"], fixed["skipped"], dm.root or "synthetic", how)
-    log.info("%s on %s (%s, %d Hz): %s; %s", cfg.task.name, dm.where, dm.arm, dm.hz,
+    log.info("%s on %s (%s, %d Hz): %s; %s", cfg.task.name, dm.where, dm.inputs, dm.hz,
              dm.description, ", ".join(f"{k} {v}" for k, v in dm.sizes.items()))
     has_val = dm.sizes["val"] > 0
     callbacks, loggers = _callbacks_and_loggers(cfg, has_val)
@@ -254,7 +254,7 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
             lg.save()
     record = {
         "task": cfg.task.name, "data_task": dm.task, "data_root": str(dm.root) if dm.root else "synthetic",
-        "arm": dm.arm, "hz": dm.hz, "cv": cfg.cv.name,
+        "arm": dm.arm, "inputs": str(dm.inputs), "hz": dm.hz, "cv": cfg.cv.name,
         "fold": str(cfg.cv.fold) if cfg.cv.name in ("louo", "loso", "files", "group_kfold") else None,
         "split": dm.description, "pool": dm.pool_record, "ensemble": module.ensemble, "members": members,
         "seed": seed, "metrics": metrics,
@@ -323,7 +323,8 @@ def summary(record: dict, out: Path) -> str:
     rows = [(k, m[k]) for k in record["headline"] if k in m]
     width = max(len(k) for k, _ in rows) if rows else 0
     data = "synthetic " + record["data_task"] if record["data_root"] == "synthetic" else record["data_task"]
-    lines = [f"surgformer: {record['task']} on {data} ({record['arm']}, {record['hz']} Hz), {record['split']}"]
+    lines = [f"surgformer: {record['task']} on {data} ({record.get('inputs', record['arm'])}, {record['hz']} Hz), "
+             f"{record['split']}"]
     lines += [f"  {k:<{width}}  {v:.4f}" for k, v in rows]
     lines.append(f"  run folder: {out}")
     return "\n".join(lines)

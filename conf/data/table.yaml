@@ -1,5 +1,5 @@
 # Recordings in another layout (surgformer/data/table.py; docs/data.md): a folder of CSV or Parquet files with a
-# header, one recording each, resampled from their timestamps to 30 Hz and JIGSAWS's 76 columns.
+# header, one recording each, resampled from their timestamps (or data.table.hz) to 30 Hz, 19 columns a body.
 #   python train.py data=table data.root=/path/to/recordings data.task=MyTask data.arm=psm
 # The column map below reads what `python -m surgformer.data --write-table DIR` writes (the synthetic set at
 # 100 Hz with quaternions); for your own files name your columns, and set a manipulator you did not record to null.
@@ -28,6 +28,7 @@ table:
   euler_unit: deg            # deg | rad
   hz: null                   # recordings without a time column: their sampling rate (row k at k / hz s)
   columns: synthetic         # the column map: a preset (synthetic: what --write-table writes) or your own map, which
-                             # replaces it whole. Per body: pos [x, y, z] (m); rot (9 matrix entries), quat
-                             # [x, y, z, w] or euler [3 angles]; vel, angvel (derived when left out); grip (0 when left out); a body set
-                             # to null is not recorded (docs/data.md)
+                             # replaces it whole. Bodies of any name (JIGSAWS's manipulators, your sensors), each:
+                             # pos [x, y, z] (m); rot (9 matrix entries), quat [x, y, z, w] or euler [3 angles];
+                             # vel, angvel (derived when left out); grip (0 when left out) (docs/data.md)
+  channels: null             # named scalar channels, each one column: {force: f_N, pedal: clutch}

@@ -159,3 +159,8 @@ class Inputs:
 
     def names(self) -> list[str]:
         return [self.layout.name(c) for c in self.columns]
+
+    def __str__(self) -> str:
+        """What is read, in words: psm_left, psm_right: 38 features."""
+        chans = [self.layout.name(c) for c, f, _ in self.kinds if f == "channel"]
+        return f"{', '.join(self.read_bodies)}{''.join(' + ' + c for c in chans)}: {self.width} features"

@@ -70,6 +70,7 @@ class TaskData:
     issues: list[Issue] = field(default_factory=list)
     official_folds: dict[str, str] = field(default_factory=dict)  # trial name -> user letter of its Test fold
     layout: object = None  # the kinematics columns' bodies and channels (data.channels.Layout); None: JIGSAWS's 76
+    class_names: list[str] | None = None  # each class's name as the dataset writes it (None: G0..G15)
 
     @property
     def users(self) -> list[str]:
@@ -103,12 +104,13 @@ class TaskData:
         gestures = Counter()
         for t in self.trials:
             gestures.update(np.bincount(t.labels, minlength=N_CLASSES).nonzero()[0].tolist())
+        name = (self.class_names or ["G0(unannotated)", *GESTURE_NAMES[1:]]).__getitem__
         lines = [
             f"{self.task} at {self.root}",
             f"labelled trials used: {len(self.trials)} from {len(per_user)} users, {frames} frames",
             "  per user: " + ", ".join(f"{u}={n}" for u, n in sorted(per_user.items())),
             "  gestures present (trials): "
-            + ", ".join(f"{'G' + str(g) if g else 'G0(unannotated)'}={n}" for g, n in sorted(gestures.items())),
+            + ", ".join(f"{name(g)}={n}" for g, n in sorted(gestures.items())),
         ]
         if self.unlabelled:
             lines.append("unlabelled trials (no transcription, not used for supervised tasks): "

@@ -337,5 +337,5 @@ def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str |
     if unlabelled:
         issues.append(Issue(str(root), None, f"{len(unlabelled)} recording(s) without a label table: unlabelled, "
                                              "not used for supervised tasks", "note"))
-    return TaskData(root, task, trials, unlabelled, issues, layout=spec.layout)
+    return TaskData(root, task, trials, unlabelled, issues, layout=spec.layout, class_names=spec.names())
 

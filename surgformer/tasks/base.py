@@ -168,6 +168,7 @@ class TaskModule(L.LightningModule):
         self.set_normalization(dm.feat_norm, dm.pos_norm)
         allowed = getattr(dm, "allowed_classes", None)
         self.class_bias.zero_()
+        self.class_bias[len(self.class_names):] = -1e4  # a dataset of fewer labels: never one it does not have
         if allowed is not None:
             self.class_bias.fill_(-1e4)
             self.class_bias[torch.as_tensor(allowed)] = 0.0

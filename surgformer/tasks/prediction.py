@@ -171,7 +171,7 @@ class GesturePrediction(GestureTask):
                 "offline (forecasts averaged)")
 
     def describe(self, out: dict) -> str:
-        return "next: " + " ".join(f"G{g}" for g in out["future_gestures"])
+        return "next: " + " ".join(self.class_names[g] for g in out["future_gestures"])
 
     # -- baselines
     def training_segments(self, dm) -> tuple[np.ndarray, dict[int, np.ndarray]]:

@@ -121,4 +121,4 @@ class GestureRecognition(GestureTask):
         return torch.stack(out)
 
     def describe(self, out: dict) -> str:
-        return f"G{out['gesture']} p={out['probs'].max():.2f}"
+        return f"{self.class_names[out['gesture']]} p={out['probs'].max():.2f}"

@@ -1,0 +1,149 @@
+"""Channels, not slots: any bodies and named scalar channels, selected by body and kind; JIGSAWS is the layout of
+its four manipulators, its feature sets unchanged; the six-sensor twin (conf/data/sensors.yaml) read, trained,
+swept over its own folds, annotated and streamed."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import surgformer.run as training
+from surgformer.config import run_cli
+from surgformer.data.channels import DA_VINCI, JIGSAWS, Inputs, Layout
+from surgformer.data.schema import DataError
+from surgformer.data.synthetic import write_synthetic
+from surgformer.data.table import load_table
+from surgformer.data.table_map import table_config
+from surgformer.data.write import SENSORS, sensor_name, write_sensor_folds, write_sensors
+from surgformer.files import CONF
+from surgformer.regimes import make_module
+from tests.conftest import compose_cfg
+
+SENSORS_MAP = table_config(str(CONF / "data" / "sensors.yaml"))
+
+
+@pytest.fixture(scope="module")
+def twin(tmp_path_factory):
+    """The six-sensor twin of a small synthetic Suturing: 4 participants x 2 recordings, and its fold lists."""
+    from surgformer.data.jigsaws import load_task
+
+    d = tmp_path_factory.mktemp("sensors")
+    write_synthetic(d / "jigsaws", seed=0, task="Suturing", users="BCDE", trials_per_user=2, max_seconds=40.0)
+    data = load_task(d / "jigsaws", "Suturing", use_cache=False)
+    for i, t in enumerate(data.trials):
+        write_sensors(t, d / "rec", "BCDE", seed=i)
+    write_sensor_folds(d / "rec", "BCDE", k=2)
+    return d / "rec", data
+
+
+def test_the_jigsaws_layout_gives_the_feature_sets_of_before_to_the_column():
+    """group, dipietro and both of either arm: the columns the 76-column formula gave (38 a group, 19 a
+    manipulator; pos 0-2, rot 3-11, vel 12-14, angvel 15-17, grip 18), in its order."""
+    fields = {"pos": range(3), "rot": range(3, 12), "vel": range(12, 15), "angvel": range(15, 18), "grip": [18]}
+    sets = {"group": list(fields), "dipietro": ["pos", "vel", "grip"]}
+    for arm, groups in (("mtm", [0]), ("psm", [1])):
+        for name, kinds in sets.items():
+            want = [38 * g + 19 * m + c for g in groups for m in (0, 1) for f in kinds for c in fields[f]]
+            assert Inputs(JIGSAWS, arm, name).columns == want
+        assert Inputs(JIGSAWS, arm, "both").columns == list(range(76))
+        assert Inputs(JIGSAWS, arm).position_columns == [38 * groups[0] + c for c in (0, 1, 2, 19, 20, 21)]
+    assert JIGSAWS.width == 76 and JIGSAWS.name(38) == "psm_left_x" and JIGSAWS.name(75) == "psm_right_grip"
+
+
+def test_bodies_kinds_and_channels_are_selected_by_name_and_every_mistake_is_named():
+    lay = Layout(SENSORS, ("wrist_gap",))
+    assert lay.width == 6 * 19 + 1 and not lay.da_vinci
+    every = Inputs(lay)
+    assert every.read_bodies == list(SENSORS) and every.width == 6 * 19 + 1  # group: every kind, every channel
+    assert every.tracked == ["left_wrist", "left_thumb"]  # null: the first two bodies read
+    index = Inputs(lay, features=["pos", "vel", "wrist_gap"], bodies=["*_index"], track=["left_index", "right_index"])
+    assert index.names() == [f"{s}_index_{c}" for s in ("left", "right") for c in ("x", "y", "z", "vx", "vy", "vz")] \
+        + ["wrist_gap"]
+    assert index.position_columns == [lay.column(b, "pos", i) for b in ("left_index", "right_index") for i in range(3)]
+    assert str(index) == "left_index, right_index + wrist_gap: 13 features"
+    for kw, msg in [({"bodies": ["*_elbow"]}, "'\\*_elbow' matches no body"),
+                    ({"features": ["pos", "force"]}, "'force' is neither a kind"),
+                    ({"features": "everything"}, "must be one of group, dipietro, both"),
+                    ({"track": ["left_index"]}, "data.track must name two bodies"),
+                    ({"track": ["left_index", "right_elbow"]}, "data.track must name two bodies"),
+                    ({"bodies": "left_index"}, "data.bodies must be a list")]:
+        with pytest.raises(DataError, match=msg):
+            Inputs(lay, **kw)
+    # a table of da Vinci manipulators keeps the 76 columns; reading one it does not map is refused by name
+    psm = Layout(DA_VINCI, (), ("mtm_left", "mtm_right"))
+    assert Inputs(psm, "psm").columns == list(range(38, 76))
+    with pytest.raises(DataError, match="data.arm=mtm .* maps psm_left, psm_right \\(no mtm_left, mtm_right\\)"):
+        Inputs(psm, "mtm")
+
+
+def test_the_twin_reads_as_six_bodies_with_its_euler_angles_as_the_rotations_written(twin):
+    rec, data = twin
+    tasks = load_table(rec, "Sensors", SENSORS_MAP, use_cache=False)
+    assert tasks.layout == Layout(SENSORS, ("wrist_gap",)) and len(tasks.trials) == len(data.trials)
+    assert tasks.users == ["P001", "P002", "P003", "P004"]
+    src = data.trials[0]  # Suturing_B001: P001_tissue1, the same 30 Hz frames
+    got = next(t for t in tasks.trials if t.name == sensor_name(src, "BCDE"))
+    assert got.name == "P001_tissue1" and got.fields == {"condition": "tissue"} and got.number == 1
+    assert tasks.class_names[:3] == ["idle", "reach", "position"]
+    assert not [i for i in tasks.issues if i.action != "note"]  # wrapped Euler angles: no rotation jump
+    lay = tasks.layout
+    for body, psm in (("left_index", 38), ("right_index", 57)):
+        c = lay.column(body, "pos")
+        np.testing.assert_allclose(got.kinematics[:, c:c + 3], src.kinematics[:, psm:psm + 3], atol=1e-6)
+        np.testing.assert_allclose(got.kinematics[:, c + 3:c + 12], src.kinematics[:, psm + 3:psm + 12], atol=1e-5)
+    # labels: frame numbers from 0, ends included, `idle` the background: the frames' own gestures, renumbered
+    ids = {0: 0, **{g: k + 1 for k, g in enumerate((1, 2, 3, 4, 5, 6, 8, 9, 10, 11))}}
+    assert np.array_equal(got.labels, np.vectorize(ids.get)(src.labels))
+
+
+def test_each_bodys_channels_reach_the_network_and_only_the_bodies_read(twin):
+    """A changed reading of one sensor changes the normalised network input exactly in that sensor's features;
+    a model of the wrists alone does not see it."""
+    lay = Layout(SENSORS, ("wrist_gap",))
+    frame = torch.randn(lay.width, dtype=torch.float64).float()
+    for bodies in (None, ["left_wrist", "right_wrist"]):
+        inp = Inputs(lay, bodies=bodies)
+        m = make_module("gesture_recog", model={"name": "mstcn"}, n_feat=inp.width, table=SENSORS_MAP,
+                        bodies=bodies)
+        assert m.inputs == inp
+        for body in SENSORS:
+            moved = frame.clone()
+            c = lay.column(body, "rot", 4)
+            moved[c] += 0.5
+            k0, k1 = m.normalise_frame(frame)[0], m.normalise_frame(moved)[0]
+            changed = torch.nonzero(k0 != k1).flatten().tolist()
+            assert changed == ([inp.columns.index(c)] if body in inp.read_bodies else []), (bodies, body)
+        moved = frame.clone()
+        moved[-1] += 1.0  # the channel: read by both (group reads every channel)
+        assert (m.normalise_frame(frame)[0] != m.normalise_frame(moved)[0]).sum() == 1
+
+
+@pytest.mark.slow
+def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
+    """End to end on the six-sensor twin: a LOUO run and the dataset's fold files as a sweep, annotate in the
+    recording's own frame numbers with its own label names, and the stream of a recording."""
+    rec, _ = twin
+    common = ["data=sensors", f"data.root={rec}", "trainer.max_epochs=2", "trainer.enable_progress_bar=false",
+              "model.stages=1", "model.layers=4", "logger=none"]
+    training.train(compose_cfg(*common, "cv.fold=P002", output_dir=tmp_path / "louo"))
+    m = json.loads((tmp_path / "louo" / "metrics.json").read_text())
+    assert m["gesture_names"][:2] == ["idle", "reach"] and "test/trial/online/frame_acc_no_bg" in m["metrics"]
+    for fold in ("1", "2"):  # sweep=folds runs these; each job is one of them
+        training.train(compose_cfg(*common, "cv=files", f"cv.dir={rec / 'folds'}", f"cv.fold={fold}",
+                                   output_dir=tmp_path / f"fold{fold}"))
+        split = json.loads((tmp_path / f"fold{fold}" / "metrics.json").read_text())["split"]
+        assert ("P001" in split) == (fold == "1") and ("P002" in split) == (fold == "2")
+    from surgformer import stream
+    from surgformer.annotate import main as annotate
+
+    assert run_cli(annotate, ["--ckpt", str(tmp_path / "louo"), "--input", str(rec / "P002_tissue1.csv"),
+                              "--out", str(tmp_path / "ann")]) == 0
+    header = (tmp_path / "ann" / "P002_tissue1.posteriors.csv").read_text().splitlines()[0].split(",")
+    assert header[:3] == ["frame", "time_s", "idle"] and "G7" not in header
+    ckpt = tmp_path / "louo" / "checkpoints" / "last.ckpt"
+    out = tmp_path / "stream.csv"
+    assert run_cli(stream.main, ["--ckpt", str(ckpt), "--replay", str(rec / "P002_tissue1.csv"), "--out",
+                                 str(out)]) == 0
+    rows = out.read_text().splitlines()
+    assert len(rows) > 100 and rows[-1].split(",")[2].split()[0] in SENSORS_MAP["gestures"] + ["idle"]
