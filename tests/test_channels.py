@@ -21,19 +21,20 @@ from surgformer.regimes import make_module
 from tests.conftest import compose_cfg
 
 SENSORS_MAP = table_config(str(CONF / "data" / "sensors.yaml"))
+USERS = "BCDEFG"
 
 
 @pytest.fixture(scope="module")
 def twin(tmp_path_factory):
-    """The six-sensor twin of a small synthetic Suturing: 4 participants x 2 recordings, and its fold lists."""
+    """The six-sensor twin of a small synthetic Suturing: 6 participants x 3 recordings, and 3 fold lists."""
     from surgformer.data.jigsaws import load_task
 
     d = tmp_path_factory.mktemp("sensors")
-    write_synthetic(d / "jigsaws", seed=0, task="Suturing", users="BCDE", trials_per_user=2, max_seconds=40.0)
+    write_synthetic(d / "jigsaws", seed=0, task="Suturing", users=USERS, trials_per_user=3, max_seconds=90.0)
     data = load_task(d / "jigsaws", "Suturing", use_cache=False)
     for i, t in enumerate(data.trials):
-        write_sensors(t, d / "rec", "BCDE", seed=i)
-    write_sensor_folds(d / "rec", "BCDE", k=2)
+        write_sensors(t, d / "rec", USERS, seed=i)
+    write_sensor_folds(d / "rec", USERS, k=3)
     return d / "rec", data
 
 
@@ -81,9 +82,9 @@ def test_the_twin_reads_as_six_bodies_with_its_euler_angles_as_the_rotations_wri
     rec, data = twin
     tasks = load_table(rec, "Sensors", SENSORS_MAP, use_cache=False)
     assert tasks.layout == Layout(SENSORS, ("wrist_gap",)) and len(tasks.trials) == len(data.trials)
-    assert tasks.users == ["P001", "P002", "P003", "P004"]
+    assert tasks.users == [f"P00{i}" for i in range(1, 7)]
     src = data.trials[0]  # Suturing_B001: P001_tissue1, the same 30 Hz frames
-    got = next(t for t in tasks.trials if t.name == sensor_name(src, "BCDE"))
+    got = next(t for t in tasks.trials if t.name == sensor_name(src, USERS))
     assert got.name == "P001_tissue1" and got.fields == {"condition": "tissue"} and got.number == 1
     assert tasks.class_names[:3] == ["idle", "reach", "position"]
     assert not [i for i in tasks.issues if i.action != "note"]  # wrapped Euler angles: no rotation jump
@@ -129,11 +130,11 @@ def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
     training.train(compose_cfg(*common, "cv.fold=P002", output_dir=tmp_path / "louo"))
     m = json.loads((tmp_path / "louo" / "metrics.json").read_text())
     assert m["gesture_names"][:2] == ["idle", "reach"] and "test/trial/online/frame_acc_no_bg" in m["metrics"]
-    for fold in ("1", "2"):  # sweep=folds runs these; each job is one of them
+    for fold in ("1", "2"):  # sweep=folds runs these (3 folds of 2 participants); each job is one of them
         training.train(compose_cfg(*common, "cv=files", f"cv.dir={rec / 'folds'}", f"cv.fold={fold}",
                                    output_dir=tmp_path / f"fold{fold}"))
         split = json.loads((tmp_path / f"fold{fold}" / "metrics.json").read_text())["split"]
-        assert ("P001" in split) == (fold == "1") and ("P002" in split) == (fold == "2")
+        assert ("P001_" in split and "P004_" in split) == (fold == "1") and ("P002_" in split) == (fold == "2")
     from surgformer import stream
     from surgformer.annotate import main as annotate
 
@@ -147,3 +148,20 @@ def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
                                  str(out)]) == 0
     rows = out.read_text().splitlines()
     assert len(rows) > 100 and rows[-1].split(",")[2].split()[0] in SENSORS_MAP["gestures"] + ["idle"]
+
+
+@pytest.mark.slow
+def test_a_recogniser_of_every_sensor_beats_one_of_the_wrists_alone(twin, tmp_path):
+    """The twin's instruments are on the index and thumb sensors, the wrists only drift with the hands: if the
+    other bodies' channels did not reach the model, the two would score alike (measured: 0.80 / 0.69 against
+    0.28 / 0.30 on folds P002 / P003 with these settings; the training users' majority is about 0.27)."""
+    rec, _ = twin
+    common = ["data=sensors", f"data.root={rec}", "cv.fold=P002", "trainer.max_epochs=40", "model.stages=1",
+              "model.layers=4", "trainer.enable_progress_bar=false", "logger=none"]
+    acc = {}
+    for name, bodies in (("every", []), ("wrists", ["data.bodies=[left_wrist,right_wrist]"])):
+        training.train(compose_cfg(*common, *bodies, output_dir=tmp_path / name))
+        rec_ = json.loads((tmp_path / name / "metrics.json").read_text())
+        acc[name] = rec_["metrics"]["test/acc"]
+        assert rec_["inputs"].startswith("left_wrist, " + ("left_thumb" if name == "every" else "right_wrist"))
+    assert acc["every"] > acc["wrists"] + 0.2, acc

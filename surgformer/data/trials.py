@@ -41,7 +41,7 @@ class Augment:
 
 
 class Columns:
-    """Where each field of each manipulator sits in a feature row (from jigsaws.feature_columns)."""
+    """Where each field of each body sits in a feature row (from `Inputs.kinds`)."""
 
     def __init__(self, kinds: list[tuple[int, str, int]]):
         by: dict[tuple[int, str], list[int]] = {}

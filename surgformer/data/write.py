@@ -94,7 +94,7 @@ def write_sensors(trial: Trial, out: Path, users: str, seed: int = 0) -> Path:
     with no time column: position (m) and Euler angles (extrinsic xyz, degrees, wrapped at ±180) a sensor, one
     scalar channel (`wrist_gap`, m), and a label table of 0-based frame numbers, end inclusive, every frame
     labelled (`idle`: no gesture). The index and thumb sensors follow the instrument (the tooltip, and the thumb
-    opening with the gripper); the wrists only drift slowly with the hand (a 3 s average of it plus a random
+    opening with the gripper); the wrists only drift slowly with the hand (a 5 s average of it plus a random
     walk), so a model that reads the wrists alone knows far less than one that reads every sensor."""
     rng = np.random.default_rng(seed)
     kin = trial.kinematics.astype(np.float64)
@@ -105,10 +105,10 @@ def write_sensors(trial: Trial, out: Path, users: str, seed: int = 0) -> Path:
         grip = kin[:, psm + 18]
         tip = kin[:, psm:psm + 3]
         thumb = tip + rot @ np.array([0.0, 0.004, 0.0]) + (rot @ np.array([0.0, 0.01, 0.0])) * grip[:, None]
-        k = np.ones(90) / 90  # 3 s at 30 Hz
-        hand = np.stack([np.convolve(np.pad(kin[:, mtm + i], 45, mode="edge"), k, "same")[45:45 + n]
-                         for i in range(3)], 1) * 0.3
-        wrist = hand + np.cumsum(rng.normal(0, 4e-4, (n, 3)), 0) + np.array([0.0, -0.08, 0.0])
+        k = np.ones(150) / 150  # 5 s at 30 Hz
+        hand = np.stack([np.convolve(np.pad(kin[:, mtm + i], 75, mode="edge"), k, "same")[75:75 + n]
+                         for i in range(3)], 1) * 0.15
+        wrist = hand + np.cumsum(rng.normal(0, 1e-3, (n, 3)), 0) + np.array([0.0, -0.08, 0.0])
         wander = np.cumsum(rng.normal(0, 0.01, (n, 3)), 0)
         wrist_rot = _rodrigues_many(wander)
         wrists.append(wrist)

@@ -51,8 +51,7 @@ class TaskModule(L.LightningModule):
     def __init__(self, net: nn.Module, shape: Shape, optim: dict | None = None, seed: int = 0, arm: str = "mtm",
                  features: str | list = "group", bodies: list | None = None, track: list | None = None,
                  table: dict | None = None):
-        """`net`: the finished network, built from `shape` by the regime (`surgformer.regimes.make_module`);
-        `table`: the column map of data=table (None: JIGSAWS's layout), kept so new recordings read alike."""
+        """`net`: the network the regime built from `shape` (regimes.make_module); `table`: data=table's map."""
         super().__init__()
         if type(shape.options) is not self.OPTIONS:
             raise TypeError(f"{type(self).__name__} takes {self.OPTIONS.__name__}, got {type(shape.options).__name__}")
