@@ -93,6 +93,15 @@ def test_the_twin_reads_as_six_bodies_with_its_euler_angles_as_the_rotations_wri
         c = lay.column(body, "pos")
         np.testing.assert_allclose(got.kinematics[:, c:c + 3], src.kinematics[:, psm:psm + 3], atol=1e-6)
         np.testing.assert_allclose(got.kinematics[:, c + 3:c + 12], src.kinematics[:, psm + 3:psm + 12], atol=1e-5)
+    # what `-m sweep=folds` and `-m sweep=louo cv.by=condition` sweep over on it
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        sweeps = [compose("train", overrides=["data=sensors", f"data.root={rec}", *o], return_hydra_config=True)
+                  for o in (["cv=files", f"cv.dir={rec / 'folds'}", "sweep=folds"], ["sweep=louo", "cv.by=condition"])]
+    assert [OmegaConf.to_container(c.hydra.sweeper.params, resolve=True) for c in sweeps] == [
+        {"cv.fold": "1,2,3"}, {"cv.fold": "balloon,tissue"}]
     # labels: frame numbers from 0, ends included, `idle` the background: the frames' own gestures, renumbered
     ids = {0: 0, **{g: k + 1 for k, g in enumerate((1, 2, 3, 4, 5, 6, 8, 9, 10, 11))}}
     assert np.array_equal(got.labels, np.vectorize(ids.get)(src.labels))
@@ -118,6 +127,13 @@ def test_each_bodys_channels_reach_the_network_and_only_the_bodies_read(twin):
         moved = frame.clone()
         moved[-1] += 1.0  # the channel: read by both (group reads every channel)
         assert (m.normalise_frame(frame)[0] != m.normalise_frame(moved)[0]).sum() == 1
+    # the export's contract names the layout's columns: a program without surgformer builds the frame from it
+    from surgformer import export
+
+    c = export.contract(m, [], [], "window")
+    assert c["width"] == lay.width and c["layout"]["bodies"] == list(SENSORS)
+    assert [f["name"] for f in c["feature_columns"]][:3] == ["left_wrist_x", "left_wrist_y", "left_wrist_z"]
+    assert c["feature_columns"][-1]["name"] == "wrist_gap" and c["gesture_names"][:2] == ["idle", "reach"]
 
 
 @pytest.mark.slow
