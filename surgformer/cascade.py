@@ -293,6 +293,8 @@ def main(argv=None) -> None:
                                                       "switch_margin=0.5 (default: the values each run chose on its "
                                                       "validation trials)")
     p.add_argument("--traj-options", default="", help="the same for the trajectory model, e.g. hypotheses=cover")
+    p.add_argument("--record", metavar="FILE", help="also write the folds as a record (results/NAME.json)")
+    p.add_argument("--command", default="", help="with --record: the commands that made the sweeps")
     p.add_argument("options", nargs="*", help="the recogniser's test-time decoding, e.g. beam=4 start=zeros")
     a = p.parse_intermixed_args(argv)
     options, pred_options = key_values(a.options), key_values(a.pred_options.split(","))
@@ -331,6 +333,11 @@ def main(argv=None) -> None:
     atomic_write_text(Path(a.out) / "cascade.md", stage_table(records) + "\n" + "\n".join(paired_rows(records)))
     print(stage_table(records))
     print(f"written {md} and {Path(a.out) / 'cascade.md'}")
+    if a.record:
+        from surgformer.report.records import record_cascade
+
+        record_cascade(a.out, a.record, a.command)
+        print(f"recorded in {a.record}")
 
 
 if __name__ == "__main__":

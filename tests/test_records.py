@@ -97,3 +97,26 @@ def test_a_sweep_becomes_a_row_with_its_folds(tmp_path):
     rows = records.record_sweep([tmp_path / "sweep", tmp_path / "more"], out, "default", "the default")["rows"]
     assert [r["id"] for r in rows] == ["default", "hold"] and rows[0]["role"] == "default"
     assert rows[0]["folds"] == ["B", "C", "D", "E"] and rows[0]["values"]["test/acc"][0] == pytest.approx(0.75)
+
+
+def test_a_cascade_becomes_its_record_with_the_estimates_paired_against_the_baselines(tmp_path):
+    """Three folds of a cascade's output: each row the mean over folds of its metric, the paired row the
+    estimates minus the baselines fed the same, fold by fold (accuracies in points, errors lower-is-better)."""
+    est = {"B": 0.60, "C": 0.70, "D": 0.65}
+    hold = {"B": 0.58, "C": 0.66, "D": 0.64}
+    fde = {"B": 6.0, "C": 7.0, "D": 8.0}
+    for f in est:
+        m = {"recog/end_to_end/acc": 0.7, "pred/gt_fed/acc": 0.9, "pred/estimate_fed/acc": est[f],
+             "pred/baseline/hold_estimate/acc": hold[f], "traj/estimate_fed/fde": fde[f],
+             "traj/baseline/damped_velocity/fde": fde[f] + 1.0}
+        (tmp_path / f"cv.fold={f}").mkdir()
+        (tmp_path / f"cv.fold={f}" / "metrics.json").write_text(json.dumps(
+            {"fold": f, "data_task": "Needle_Passing", "arm": "psm", "metrics": m}))
+    rec = records.record_cascade(tmp_path, tmp_path / "c.json", "cmd")
+    rows = {r["id"]: r["values"] for r in rec["rows"]}
+    assert rows["est"]["pred"] == pytest.approx(0.65) and rows["est_base"]["pred"] == pytest.approx(1.88 / 3, abs=1e-6)
+    assert rows["gt"] == {"recog": 0.7, "pred": 0.9} and "next" not in rows["est"]  # absent metrics stay out
+    # +2, +4, +1 points: mean +2.33, t(2) interval +-3.79 -> a tie; FDE 1 mm lower on every fold -> better
+    assert rows["paired"]["pred"].startswith("+2.3 [") and rows["paired"]["pred"].endswith(": tie")
+    assert rows["paired"]["fde"] == "-1.00 [-1.00, -1.00]: better"
+    assert json.loads((tmp_path / "c.json").read_text())["title"] == "The three tasks end to end, Needle_Passing LOUO"

@@ -223,6 +223,58 @@ def record_sweep(sweeps, path: str | Path, row: str, label: str, command: str | 
     return rec
 
 
+# the cascade's record (results/<task>_cascade.json): its columns, and each row's metric per column
+CASCADE = {"recog": ("recognition window acc %", "pct"), "pred": ("prediction all steps %", "pct"),
+           "next": ("next gesture %", "pct"), "fde": ("trajectory FDE mm", "f2"), "mae_d": ("MAE d mm", "f2")}
+CASCADE_ROWS = {
+    "gt": ("ground truth (each task alone)", "default", {
+        "recog": "recog/end_to_end/acc", "pred": "pred/gt_fed/acc", "next": "pred/gt_fed/next/acc",
+        "fde": "traj/gt_fed/fde", "mae_d": "traj/gt_fed/mae_d"}),
+    "est": ("estimates (end to end)", "alternative", {
+        "recog": "recog/end_to_end/acc", "pred": "pred/estimate_fed/acc", "next": "pred/estimate_fed/next/acc",
+        "fde": "traj/estimate_fed/fde", "mae_d": "traj/estimate_fed/mae_d"}),
+    "est_base": ("baselines fed the estimates: hold its label, the grammar, damped constant velocity", "baseline", {
+        "pred": "pred/baseline/hold_estimate/acc", "next": "pred/estimate_fed/baseline/grammar/next/acc",
+        "fde": "traj/baseline/damped_velocity/fde", "mae_d": "traj/baseline/damped_velocity/mae_d"})}
+
+
+def record_cascade(out: str | Path, path: str | Path, command: str) -> dict:
+    """A cascade's folds (`python -m surgformer.cascade --out OUT`) as the record at `path`: per stage, fed the
+    ground truth and fed the previous stage's estimates, the baselines fed the same estimates, and the
+    estimates against those baselines fold by fold (accuracies in points)."""
+    from surgformer.report.paired import describe, paired
+
+    runs = [json.loads(f.read_text()) for f in sorted(Path(out).glob("cv.fold=*/metrics.json"))]
+    if not runs:
+        raise ValueError(f"{out}: no cascade fold (cv.fold=*/metrics.json)")
+    folds = [str(r["fold"]) for r in runs]
+    per = {key: {str(r["fold"]): r["metrics"][key] for r in runs if key in r["metrics"]}
+           for _, _, keys in CASCADE_ROWS.values() for key in keys.values()}
+    rows = [{"id": rid, "label": label, "role": role, "folds": folds,
+             "values": {c: round(sum(per[k].values()) / len(per[k]), 6) for c, k in keys.items() if per[k]}}
+            for rid, (label, role, keys) in CASCADE_ROWS.items()]
+    est, base = CASCADE_ROWS["est"][2], CASCADE_ROWS["est_base"][2]
+    pairs = {}
+    for c in base:
+        p = paired(per[base[c]], per[est[c]], lower_better=c in ("fde", "mae_d"))
+        scale, digits = (100, 1) if CASCADE[c][1] == "pct" else (1, 2)
+        pairs[c] = (f"{scale * p['mean']:+.{digits}f} [{scale * p['lo']:+.{digits}f}, {scale * p['hi']:+.{digits}f}]"
+                    f": {p['verdict']}") if p["n"] > 1 else describe(p)
+    rows.append({"id": "paired", "label": f"estimates against the baselines fed the same (model - baseline [95%], "
+                 f"{len(runs)} folds)", "role": "alternative", "folds": folds, "values": pairs})
+    task, arm = runs[0]["data_task"], runs[0]["arm"]
+    rec = {"title": f"The three tasks end to end, {task} LOUO", "first": "fed",
+           "data": f"JIGSAWS {task}, LOUO, {len(runs)} folds, {arm.upper()}; each stage fed the previous stage's "
+                   "estimates (the recogniser's online labels, the predictor's forecasts); baselines fed the same "
+                   "estimates; the shipped defaults (each run calibrated on its validation trials), the trajectory "
+                   "model one MS-TCN",
+           "command": command, "machine": machine(), "date": datetime.date.today().isoformat(), "commit": commit(),
+           "columns": [{"key": k, "name": n, "format": f} for k, (n, f) in CASCADE.items()], "rows": rows}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(Path(path), json.dumps(rec, indent=1) + "\n")
+    return rec
+
+
 SHOWN = {"test/acc": "all steps", "test/change/acc": "change windows", "test/next/acc": "next gesture",
          "test/time_to_change/mae_s": "time to change, s", "test/change_prob/ece": "ECE of a change",
          "test/fde": "FDE mm", "test/ade": "ADE mm"}  # a forecast metric's name in the tables
