@@ -93,7 +93,7 @@ def load_module(path: str | Path, task: str | None = None, arm: str | None = Non
                                   f"(retired: docs/results.md#tried-and-not-adopted)")
     # checkpoints from before models owned their keys carry the task's Transformer sizes for any model: drop them
     hparams["model"] = {k: v for k, v in model.items() if k == "name" or k in model_class(model).KEYS}
-    hparams.setdefault("table", meta.get("table"))  # older checkpoints keep the column map beside the weights only
+    hparams["table"] = meta.get("table")  # the map as trained on (gestures=auto: the names its label tables gave)
     module = make_module(meta["task"], options=options, **hparams)
     missing, unexpected = module.load_state_dict(ckpt["state_dict"], strict=False)
     # a checkpoint from before a buffer was added (e.g. the recogniser's transitions) loads; load_run refits it

@@ -143,9 +143,14 @@ def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
     rec, _ = twin
     common = ["data=sensors", f"data.root={rec}", "trainer.max_epochs=2", "trainer.enable_progress_bar=false",
               "model.stages=1", "model.layers=4", "logger=none"]
-    training.train(compose_cfg(*common, "cv.fold=P002", output_dir=tmp_path / "louo"))
+    # the LOUO run reads its vocabulary from the label tables (gestures=auto): the names travel with the checkpoint
+    training.train(compose_cfg(*common, "cv.fold=P002", "data.table.gestures=auto", output_dir=tmp_path / "louo"))
     m = json.loads((tmp_path / "louo" / "metrics.json").read_text())
-    assert m["gesture_names"][:2] == ["idle", "reach"] and "test/trial/online/frame_acc_no_bg" in m["metrics"]
+    names = ["idle", *sorted(SENSORS_MAP["gestures"])]
+    assert m["gesture_names"] == names and "test/trial/online/frame_acc_no_bg" in m["metrics"]
+    from surgformer.checkpoints import load_module
+
+    assert load_module(tmp_path / "louo" / "checkpoints" / "last.ckpt").class_names == names
     for fold in ("1", "2"):  # sweep=folds runs these (3 folds of 2 participants); each job is one of them
         training.train(compose_cfg(*common, "cv=files", f"cv.dir={rec / 'folds'}", f"cv.fold={fold}",
                                    output_dir=tmp_path / f"fold{fold}"))
@@ -157,7 +162,7 @@ def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
     assert run_cli(annotate, ["--ckpt", str(tmp_path / "louo"), "--input", str(rec / "P002_tissue1.csv"),
                               "--out", str(tmp_path / "ann")]) == 0
     header = (tmp_path / "ann" / "P002_tissue1.posteriors.csv").read_text().splitlines()[0].split(",")
-    assert header[:3] == ["frame", "time_s", "idle"] and "G7" not in header
+    assert header[:3] == ["frame", "time_s", "idle"] and set(header[2:]) <= set(names) and "G7" not in header
     ckpt = tmp_path / "louo" / "checkpoints" / "last.ckpt"
     out = tmp_path / "stream.csv"
     assert run_cli(stream.main, ["--ckpt", str(ckpt), "--replay", str(rec / "P002_tissue1.csv"), "--out",
@@ -181,3 +186,21 @@ def test_a_recogniser_of_every_sensor_beats_one_of_the_wrists_alone(twin, tmp_pa
         acc[name] = rec_["metrics"]["test/acc"]
         assert rec_["inputs"].startswith("left_wrist, " + ("left_thumb" if name == "every" else "right_wrist"))
     assert acc["every"] > acc["wrists"] + 0.2, acc
+
+
+def test_gestures_auto_reads_the_vocabulary_from_the_label_tables(twin, tmp_path):
+    """data.table.gestures=auto: the labels the tables name, the background aside, in natural order; every frame
+    the class of its own label, as with the list given."""
+    from surgformer.data.labels import vocabulary
+    from surgformer.data.table_map import TableSpec
+
+    rec, _ = twin
+    given = load_table(rec, "Sensors", SENSORS_MAP, use_cache=False)
+    auto = load_table(rec, "Sensors", {**SENSORS_MAP, "gestures": "auto"}, use_cache=False)
+    assert auto.class_names == ["idle", *sorted(SENSORS_MAP["gestures"])]
+    for a, g in zip(auto.trials, given.trials):
+        assert [auto.class_names[c] for c in a.labels] == [given.class_names[c] for c in g.labels]
+    for i, rows in enumerate(["0 9 G10\n10 19 G2\n20 29 G0\n", "start,end,label\n0,1,G1\n"]):
+        (tmp_path / f"{i}.txt").write_text(rows)
+    spec = TableSpec.from_config({"columns": {"a": {"pos": ["x", "y", "z"]}}, "background": "G0"})
+    assert vocabulary(sorted(tmp_path.glob("*.txt")), spec) == ["G1", "G2", "G10"]

@@ -18,7 +18,7 @@ table:
                              # whitespace); null: every recording unlabelled
   max_gap_s: 0.5             # a longer gap between samples is reported (and interpolated across)
   gestures: null             # the dataset's label names in class order ([reach, grasp, ...]: classes 1, 2, ...);
-                             # null: JIGSAWS's G1..G15 (or 1..15)
+                             # auto: the label tables' own, natural order; null: JIGSAWS's G1..G15 (or 1..15)
   background: null           # the label that means no gesture (G0, idle): class 0, like unlabelled frames
   label_frames: null         # label tables in frame numbers (start end label) of this base, 0 or 1, at data.table.hz;
                              # null: times in time_unit

@@ -121,6 +121,8 @@ class WindowDataModule(L.LightningDataModule):
         if self.data is not None:
             return  # idempotent: Lightning calls setup for fit and again for test
         self.data = load_data(self.root, self.task, **self.load_kw)
+        if self.layout is not None and self.layout.get("gestures") == "auto":  # read from the label tables
+            self.layout = {**self.layout, "gestures": self.data.class_names[1:]}
         self.pooled = {p: load_data(self.root, p, **self.load_kw) for p in self.pool}  # the target's data stays .data
         for d in self.pooled.values():  # what was repaired or skipped in a pooled task is said with the target's
             self.data.issues = self.data.issues + d.issues

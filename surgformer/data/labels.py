@@ -14,6 +14,27 @@ from surgformer.data.table_map import TableSpec
 from surgformer.data.windows import RAW_HZ as HZ  # the frames labels are read onto
 
 
+def vocabulary(tables: list, spec: TableSpec) -> list[str]:
+    """data.table.gestures=auto: the labels the label tables (paths) name, less the background, in natural order
+    (G2 before G10, reach before release), each a class."""
+    import re
+
+    found = set()
+    for path in tables:
+        rows = [r.split(",") if "," in r else r.split() for r in path.read_text(errors="replace").splitlines()]
+        rows = [r for r in rows if r]
+        header = [h.strip().lower() for h in rows[0]] if rows else []
+        named = "start" in header and bool({"gesture", "label"} & set(header))
+        at = header.index("gesture" if "gesture" in header else "label") if named else 2
+        found |= {r[at].strip() for r in rows[1 if named else 0:] if len(r) > at and r[at].strip()}
+    found.discard(str(spec.background))
+    names = sorted(found, key=lambda n: [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", n)])
+    if not 1 <= len(names) < 16:
+        raise DataError(f"data.table.gestures=auto: the label tables name {len(names)} labels besides the "
+                        f"background ({', '.join(names[:20])}); a model tells 1 to 15 apart: list them")
+    return names
+
+
 def parse_labels(path: str, text: str, t0: float, n_frames: int, unit: float = 1.0,
                  spec: TableSpec | None = None) -> tuple[np.ndarray, list[Issue]]:
     """Per-frame labels from a segment table: rows start, end, label (a header naming start, end and gesture or

@@ -16,6 +16,7 @@ so LOUO works.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from surgformer.data.cache import CACHE_VERSION, cached_parse, default_cache_dir
-from surgformer.data.labels import parse_labels
+from surgformer.data.labels import parse_labels, vocabulary
 from surgformer.data.rotations import angular_velocity, euler_to_matrix, matrix_to_quat, quat_to_matrix, turn_angles
 from surgformer.data.schema import PLAUSIBLE, DataError, Issue, TaskData, Trial
 from surgformer.data.table_map import UNITS, TableSpec
@@ -281,6 +282,9 @@ def load_table(root: str | Path, task: str, table: dict | None, cache_dir: str |
     if not files:
         raise DataError(f"{root}: no file matches data.table.files={spec.files!r} (found "
                         f"{', '.join(sorted(p.name for p in root.iterdir())[:8]) or 'nothing'})")
+    if spec.gestures == "auto":  # the label tables' own names: read them first, then every table through them
+        spec = dataclasses.replace(spec, gestures=vocabulary([p for f in files if (p := f.with_name(
+            f.stem + spec.labels)).is_file()] if spec.labels else [], spec))
     cache = ((Path(cache_dir).expanduser() if cache_dir else default_cache_dir()) / "parsed" / CACHE_VERSION
              if use_cache else None)
     pattern = re.compile(spec.pattern)

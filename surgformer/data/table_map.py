@@ -33,7 +33,8 @@ class TableSpec:
     labels: str | None = ".labels.csv"
     max_gap_s: float = 0.5
     hz: float | None = None  # recordings without a time column: sampled at this rate (row k at k / hz)
-    gestures: list | None = None  # the dataset's label names in class order (class k + 1); null: G1..G15
+    gestures: list | str | None = None  # the label names in class order (class k + 1); auto: the label tables'
+    # own, in natural order (G2 before G10); null: G1..G15
     background: str | None = None  # the label of no gesture (class 0, e.g. G0 or idle)
     label_frames: int | None = None  # label tables in frame numbers of this base (0 or 1) at hz; null: times
     label_end: str = "exclusive"  # a segment's end: exclusive | inclusive
@@ -67,10 +68,11 @@ class TableSpec:
                                     or not 0 < spec.hz < 1e5):
             raise DataError(f"data.table.hz must be a sampling rate in Hz (or null: read data.table.time), got "
                             f"{spec.hz!r}")
-        if spec.gestures is not None and (not isinstance(spec.gestures, (list, tuple)) or not 1 <= len(
+        if spec.gestures not in (None, "auto") and (not isinstance(spec.gestures, (list, tuple)) or not 1 <= len(
                 spec.gestures) < N_CLASSES or len(set(map(str, spec.gestures))) != len(spec.gestures)):
             raise DataError(f"data.table.gestures must list 1 to {N_CLASSES - 1} different label names (class 1, 2, "
-                            f"...; the background label goes in data.table.background), got {spec.gestures!r}")
+                            f"...; the background label goes in data.table.background) or be auto, got "
+                            f"{spec.gestures!r}")
         if spec.label_frames not in (None, 0, 1) or spec.label_end not in ("exclusive", "inclusive"):
             raise DataError("data.table.label_frames must be null (times), 0 or 1 (the first frame's number) and "
                             f"data.table.label_end exclusive or inclusive, got {spec.label_frames!r}, "

@@ -165,10 +165,10 @@ class TaskModule(L.LightningModule):
     def fit_to(self, dm) -> None:
         """What the module takes from its training split before training: the normalisation (tasks add more)."""
         self.set_normalization(dm.feat_norm, dm.pos_norm)
-        allowed = getattr(dm, "allowed_classes", None)
+        self.layout = getattr(dm, "layout", None) or self.layout  # gestures=auto: as the label tables name them
         self.class_bias.zero_()
         self.class_bias[len(self.class_names):] = -1e4  # a dataset of fewer labels: never one it does not have
-        if allowed is not None:
+        if (allowed := getattr(dm, "allowed_classes", None)) is not None:
             self.class_bias.fill_(-1e4)
             self.class_bias[torch.as_tensor(allowed)] = 0.0
 
