@@ -76,6 +76,8 @@ def test_bodies_kinds_and_channels_are_selected_by_name_and_every_mistake_is_nam
     assert Inputs(psm, "psm").columns == list(range(38, 76))
     with pytest.raises(DataError, match="data.arm=mtm .* maps psm_left, psm_right \\(no mtm_left, mtm_right\\)"):
         Inputs(psm, "mtm")
+    with pytest.raises(DataError, match="data.track must name two bodies"):
+        Inputs(psm, "psm", track=["mtm_left", "psm_right"])  # a body the map leaves out has no position
 
 
 def test_the_twin_reads_as_six_bodies_with_its_euler_angles_as_the_rotations_written(twin):

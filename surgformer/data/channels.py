@@ -143,7 +143,7 @@ class Inputs:
     def tracked(self) -> list[str]:
         lay = self.layout
         if self.track is not None:
-            if len(self.track) != 2 or any(b not in lay.bodies for b in self.track):
+            if len(self.track) != 2 or any(b not in lay.bodies or b in lay.unmapped for b in self.track):
                 raise DataError(f"data.track must name two bodies of the recordings (the left and the right tool; "
                                 f"bodies: {', '.join(lay.bodies)}), got {list(self.track)!r}")
             return list(self.track)
