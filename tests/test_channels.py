@@ -21,21 +21,25 @@ from surgformer.regimes import make_module
 from tests.conftest import compose_cfg
 
 SENSORS_MAP = table_config(str(CONF / "data" / "sensors.yaml"))
-USERS = "BCDEFG"
+USERS = "BCDE"
+
+
+def _twin(d, users: str, trials: int, seconds: float, folds: int):
+    """The six-sensor twin of a synthetic Suturing (its trials and the recordings folder)."""
+    from surgformer.data.jigsaws import load_task
+
+    write_synthetic(d / "jigsaws", seed=0, task="Suturing", users=users, trials_per_user=trials, max_seconds=seconds)
+    data = load_task(d / "jigsaws", "Suturing", use_cache=False)
+    for i, t in enumerate(data.trials):
+        write_sensors(t, d / "rec", users, seed=i)
+    write_sensor_folds(d / "rec", users, k=folds)
+    return d / "rec", data
 
 
 @pytest.fixture(scope="module")
 def twin(tmp_path_factory):
-    """The six-sensor twin of a small synthetic Suturing: 6 participants x 3 recordings, and 3 fold lists."""
-    from surgformer.data.jigsaws import load_task
-
-    d = tmp_path_factory.mktemp("sensors")
-    write_synthetic(d / "jigsaws", seed=0, task="Suturing", users=USERS, trials_per_user=3, max_seconds=90.0)
-    data = load_task(d / "jigsaws", "Suturing", use_cache=False)
-    for i, t in enumerate(data.trials):
-        write_sensors(t, d / "rec", USERS, seed=i)
-    write_sensor_folds(d / "rec", USERS, k=3)
-    return d / "rec", data
+    """4 participants x 2 recordings of 40 s, and 2 fold lists."""
+    return _twin(tmp_path_factory.mktemp("sensors"), USERS, 2, 40.0, 2)
 
 
 def test_the_jigsaws_layout_gives_the_feature_sets_of_before_to_the_column():
@@ -84,7 +88,7 @@ def test_the_twin_reads_as_six_bodies_with_its_euler_angles_as_the_rotations_wri
     rec, data = twin
     tasks = load_table(rec, "Sensors", SENSORS_MAP, use_cache=False)
     assert tasks.layout == Layout(SENSORS, ("wrist_gap",)) and len(tasks.trials) == len(data.trials)
-    assert tasks.users == [f"P00{i}" for i in range(1, 7)]
+    assert tasks.users == ["P001", "P002", "P003", "P004"]
     src = data.trials[0]  # Suturing_B001: P001_tissue1, the same 30 Hz frames
     got = next(t for t in tasks.trials if t.name == sensor_name(src, USERS))
     assert got.name == "P001_tissue1" and got.fields == {"condition": "tissue"} and got.number == 1
@@ -103,7 +107,7 @@ def test_the_twin_reads_as_six_bodies_with_its_euler_angles_as_the_rotations_wri
         sweeps = [compose("train", overrides=["data=sensors", f"data.root={rec}", *o], return_hydra_config=True)
                   for o in (["cv=files", f"cv.dir={rec / 'folds'}", "sweep=folds"], ["sweep=louo", "cv.by=condition"])]
     assert [OmegaConf.to_container(c.hydra.sweeper.params, resolve=True) for c in sweeps] == [
-        {"cv.fold": "1,2,3"}, {"cv.fold": "balloon,tissue"}]
+        {"cv.fold": "1,2"}, {"cv.fold": "balloon,tissue"}]
     # labels: frame numbers from 0, ends included, `idle` the background: the frames' own gestures, renumbered
     ids = {0: 0, **{g: k + 1 for k, g in enumerate((1, 2, 3, 4, 5, 6, 8, 9, 10, 11))}}
     assert np.array_equal(got.labels, np.vectorize(ids.get)(src.labels))
@@ -153,11 +157,11 @@ def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
     from surgformer.checkpoints import load_module
 
     assert load_module(tmp_path / "louo" / "checkpoints" / "last.ckpt").class_names == names
-    for fold in ("1", "2"):  # sweep=folds runs these (3 folds of 2 participants); each job is one of them
+    for fold in ("1", "2"):  # sweep=folds runs these (2 folds of 2 participants); each job is one of them
         training.train(compose_cfg(*common, "cv=files", f"cv.dir={rec / 'folds'}", f"cv.fold={fold}",
                                    output_dir=tmp_path / f"fold{fold}"))
         split = json.loads((tmp_path / f"fold{fold}" / "metrics.json").read_text())["split"]
-        assert ("P001_" in split and "P004_" in split) == (fold == "1") and ("P002_" in split) == (fold == "2")
+        assert ("P001_" in split and "P003_" in split) == (fold == "1") and ("P002_" in split) == (fold == "2")
     from surgformer import stream
     from surgformer.annotate import main as annotate
 
@@ -174,11 +178,11 @@ def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_recogniser_of_every_sensor_beats_one_of_the_wrists_alone(twin, tmp_path):
+def test_a_recogniser_of_every_sensor_beats_one_of_the_wrists_alone(tmp_path):
     """The twin's instruments are on the index and thumb sensors, the wrists only drift with the hands: if the
     other bodies' channels did not reach the model, the two would score alike (measured: 0.80 / 0.69 against
     0.28 / 0.30 on folds P002 / P003 with these settings; the training users' majority is about 0.27)."""
-    rec, _ = twin
+    rec, _ = _twin(tmp_path, "BCDEFG", 3, 90.0, 3)  # 6 participants x 3 recordings of 90 s
     common = ["data=sensors", f"data.root={rec}", "cv.fold=P002", "trainer.max_epochs=40", "model.stages=1",
               "model.layers=4", "trainer.enable_progress_bar=false", "logger=none"]
     acc = {}
