@@ -106,7 +106,7 @@ class WindowDataModule(L.LightningDataModule):
         self.pool_mode, self.finetune_frac = pool_mode, float(finetune_frac)
         self.n_task_cols = task_columns(self.pool, task_input)
         self.spec, self.root, self.task, self.arm, self.hz = spec, root, task, arm, hz
-        self.batch_size, self.num_workers, self.seed, self.features = batch_size, num_workers, seed, features
+        self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.load_kw = dict(cache_dir=cache_dir, use_cache=use_cache, synthetic=synthetic,
                             max_bad_fraction=max_bad_fraction, source=source, table=table)
         # data=table: the column map a checkpoint keeps, so annotate and stream read new recordings alike
