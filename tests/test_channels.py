@@ -169,6 +169,11 @@ def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
                               "--out", str(tmp_path / "ann")]) == 0
     header = (tmp_path / "ann" / "P002_tissue1.posteriors.csv").read_text().splitlines()[0].split(",")
     assert header[:3] == ["frame", "time_s", "idle"] and set(header[2:]) <= set(names) and "G7" not in header
+    from surgformer.data.table_map import layout
+
+    auto_map = tmp_path / "auto.yaml"  # a map of gestures=auto given to annotate: the model's names, in its order
+    auto_map.write_text(json.dumps({"table": {**SENSORS_MAP, "gestures": "auto"}}))
+    assert layout(str(auto_map), [load_module(tmp_path / "louo" / "checkpoints" / "last.ckpt")]).names() == names
     ckpt = tmp_path / "louo" / "checkpoints" / "last.ckpt"
     out = tmp_path / "stream.csv"
     assert run_cli(stream.main, ["--ckpt", str(ckpt), "--replay", str(rec / "P002_tissue1.csv"), "--out",

@@ -208,10 +208,14 @@ PRESETS = {"synthetic": default_columns}  # data.table.columns=<name>
 
 
 def layout(table: str | None, modules=()) -> TableSpec | None:
-    """The layout new recordings are read in: --table's map, else the one the (first) model was trained on."""
-    if table:
-        return TableSpec.from_config(table_config(table))
+    """The layout new recordings are read in: --table's map, else the one the (first) model was trained on (a map
+    of gestures=auto takes the model's names: the classes its label tables gave it)."""
     found = [m.layout for m in modules if getattr(m, "layout", None)]
+    if table:
+        d = table_config(table)
+        if d.get("gestures") == "auto" and found:
+            d = {**d, "gestures": found[0]["gestures"]}
+        return TableSpec.from_config(d)
     return TableSpec.from_config(found[0]) if found else None
 
 
