@@ -112,7 +112,7 @@ class WindowDataModule(L.LightningDataModule):
         # data=table: the column map a checkpoint keeps, so annotate and stream read new recordings alike
         self.layout = TableSpec.from_config(table).as_dict() if source == "table" else None
         # what the models read of the recordings (data.arm, features, bodies, track), checked before a file is read
-        self.inputs = inputs_of({"source": source, "table": table, "arm": arm, "features": features,
+        self.inputs = inputs_of({"source": source, "table": self.layout, "arm": arm, "features": features,
                                  "bodies": bodies, "track": track})
         self.cv = dict(cv or {"name": "louo", "fold": "B", "val_frac": 0.1})
         self.data: TaskData | None = None

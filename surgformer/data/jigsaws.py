@@ -54,7 +54,8 @@ def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> 
         arr, issues = _parse_slow(path, lines)
     with np.errstate(invalid="ignore"):
         huge = np.isfinite(arr) & (np.abs(arr) > FLOAT32_MAX)  # finite here, but inf once stored as float32
-        far = np.isfinite(arr) & ~huge & (np.abs(arr) > JIGSAWS.limits()[: arr.shape[1]])  # e.g. 1e30 in metres
+        limits = JIGSAWS.limits()[: arr.shape[1]]
+        far = np.isfinite(arr) & ~huge & (np.abs(arr) > limits)  # e.g. 1e30 in metres
     bad = ~np.isfinite(arr).all(axis=1) | huge.any(axis=1) | far.any(axis=1)
     for start, end in _runs(np.flatnonzero(bad)):
         if not any(i.line is not None and start + 1 <= i.line <= end + 1 for i in issues):
@@ -63,7 +64,7 @@ def parse_kinematics(path: str, data: bytes, max_bad_fraction: float = 0.05) -> 
             elif far[start].any():
                 c = int(np.flatnonzero(far[start])[0])
                 what = (f"implausible value {arr[start, c]:.3g} in column {c + 1} (a {_field(c)} reading beyond "
-                        f"±{JIGSAWS.limits()[c]:g})")
+                        f"±{limits[c]:g})")
             else:
                 what = "non-finite value (NaN/inf)"
             issues.append(Issue(path, start + 1, _rows(start, end) + what, "repaired"))

@@ -12,7 +12,6 @@ from pathlib import Path
 from surgformer.data.channels import DA_VINCI, Layout
 from surgformer.data.schema import GESTURE_NAMES, N_CLASSES, DataError
 
-OFFSETS = {"pos": 0, "rot": 3, "vel": 12, "angvel": 15, "grip": 18}
 WIDTHS = {"pos": 3, "rot": 9, "quat": 4, "euler": 3, "vel": 3, "angvel": 3, "grip": 1}
 UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 DERIVED = {"vel": "derived from the positions", "angvel": "derived from the rotations", "grip": "0",

@@ -84,9 +84,14 @@ def matrix_to_euler_xyz(r: np.ndarray) -> np.ndarray:
     return np.degrees(np.stack([a, b, c], 1))
 
 
+def participant(users: str, user: str) -> str:
+    """The twin's name of a synthetic user: P001 for the first of `users`."""
+    return f"P{users.index(user) + 1:03d}"
+
+
 def sensor_name(trial: Trial, users: str) -> str:
-    """P001_balloon1-like names: the participant (the user's place in `users`), the condition, the trial."""
-    return f"P{users.index(trial.user) + 1:03d}_{('balloon', 'tissue')[trial.number % 2]}{trial.number}"
+    """P001_balloon1-like names: the participant, the condition, the trial."""
+    return f"{participant(users, trial.user)}_{('balloon', 'tissue')[trial.number % 2]}{trial.number}"
 
 
 def write_sensors(trial: Trial, out: Path, users: str, seed: int = 0) -> Path:
@@ -137,5 +142,5 @@ def write_sensor_folds(out: Path, users: str, k: int = 4) -> None:
     for f in range(k):
         d = out / "folds" / str(f + 1)
         d.mkdir(parents=True, exist_ok=True)
-        (d / "test.txt").write_text("".join(f"P{i + 1:03d}\n" for i in range(f, len(users), k)))
+        (d / "test.txt").write_text("".join(participant(users, u) + "\n" for u in users[f::k]))
 

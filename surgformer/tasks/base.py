@@ -20,12 +20,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from surgformer.data.channels import JIGSAWS, Inputs
-from surgformer.data.schema import GESTURE_NAMES, M_TO_MM, N_CLASSES
-from surgformer.data.table_map import TableSpec
+from surgformer.data.schema import N_CLASSES
 from surgformer.data.windows import WindowSpec, rate_step, samples
 from surgformer.errors import ConfigError
 from surgformer.models.ensemble import Ensemble
+from surgformer.tasks.dataset import DatasetView
 from surgformer.tasks.options import Options, check
 from surgformer.tasks.shape import Shape
 
@@ -33,7 +32,7 @@ from surgformer.tasks.shape import Shape
 warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
 
 
-class TaskModule(L.LightningModule):
+class TaskModule(DatasetView, L.LightningModule):
     NAME = ""  # the task's config name
     OPTIONS: type[Options] = Options  # the task's options (surgformer/tasks/options.py), one dataclass per task
     REGIME = ""  # "window" | "trial": set by the regime class (surgformer/regimes/)
@@ -61,7 +60,7 @@ class TaskModule(L.LightningModule):
                       "weight_decay": 0.0, **(optim or {})}
         self.n_feat, self.n_classes, self.hz = shape.n_feat, shape.n_classes, shape.hz
         self.ensemble = shape.ensemble  # K > 1: K models side by side (surgformer/models/ensemble.py)
-        self.layout = None if table is None else TableSpec.from_config(table).as_dict()
+        self.layout = table
         self.save_hyperparameters(ignore=["net", "shape"])
         self.hparams.update(shape.setup())
         self.net = net
@@ -138,22 +137,6 @@ class TaskModule(L.LightningModule):
 
     # -- shared machinery
     @property
-    def inputs(self) -> Inputs:
-        """What the model reads of its recordings' layout (data.arm, features, bodies, track)."""
-        h, layout = self.hparams, TableSpec.from_config(self.layout).layout if self.layout else JIGSAWS
-        return Inputs(layout, h.arm, h.get("features", "group"), h.get("bodies"), h.get("track"))
-
-    @property
-    def class_names(self) -> list[str]:
-        """Each class's name as the dataset writes it (data.table.gestures / background; JIGSAWS: G0..G15)."""
-        return TableSpec.from_config(self.layout).names() if self.layout else list(GESTURE_NAMES[: self.n_classes])
-
-    @property
-    def background(self) -> int | None:
-        """Class 0 where the dataset declares a label of no gesture (scored also without it), else None."""
-        return 0 if (self.layout or {}).get("background") is not None else None
-
-    @property
     def rate_step(self) -> int:
         return rate_step(self.hz)
 
@@ -199,27 +182,6 @@ class TaskModule(L.LightningModule):
         """Gesture logits [..., C] limited to the target task's gestures (pooled training); as is in training,
         where the pooled tasks' frames need all of them."""
         return logits if self.training else logits + self.class_bias
-
-    def normalise_frame(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """A raw frame of the layout's columns -> (normalised model features, normalised tooltip positions)."""
-        exporting = torch.compiler.is_exporting()  # a graph export's tensors must not be kept
-        if exporting or not hasattr(self, "_frame_cols"):  # built once: this runs on every streamed frame
-            inp = self.inputs
-            n_task = self.n_feat - inp.width  # a pooled model's task indicator: this is its target task
-            cols = (torch.tensor(inp.columns), torch.tensor(inp.position_columns),
-                    torch.eye(n_task)[0] if n_task else None)
-            if exporting:
-                return self._normalised(frame, *cols)
-            self._frame_cols = cols
-        return self._normalised(frame, *self._frame_cols)
-
-    def _normalised(self, frame, feature_cols, position_cols, task_code):
-        k = frame[..., feature_cols]  # [..., n_feat] of a frame or a trial [..., layout width]
-        if task_code is not None:
-            k = torch.cat([k, task_code.expand(*k.shape[:-1], -1)], -1)
-        k = (k - self.feat_mean) / self.feat_std
-        p = (frame[..., position_cols] * M_TO_MM - self.pos_mean) / self.pos_std
-        return k, p
 
     def onehot(self, g: torch.Tensor) -> torch.Tensor:
         return self.eye[g]
