@@ -4,14 +4,18 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ARGS ?=
+# Python compiles what it imports on first use and keeps the bytecode (--no-compile below relies on it), also
+# where the environment says not to write it: without the cache every process, each sweep job and test worker
+# among them, would compile torch and Lightning again (12 s an import instead of 5 here).
+unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: install train test test-fast lint bench results clean reproduce
 
 # torch==2.13.0 first: a looser pin would make pip pull a multi-GB CUDA build on CPU machines. setuptools in
 # the venv itself, so the editable install needs no isolated build environment (a download and install less).
-# The stamp is newer than pyproject.toml once installed, so a second run installs nothing. --no-compile: Python
-# compiles what it imports on first use, instead of pip compiling every file of torch up front (a third of a
-# fresh install's time).
+# The stamp is newer than pyproject.toml once installed, so a second run installs nothing. --no-compile: only
+# what is imported gets compiled (see above), instead of pip compiling every file of torch up front (a third of
+# a fresh install's time).
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --no-compile --disable-pip-version-check "torch==2.13.0" "setuptools>=64"
