@@ -3,7 +3,11 @@ ensemble's cost against one member's (streaming and a training epoch), and the e
 onnxruntime against the PyTorch stream; all in one run, one thread.
 
 The floor of a model is its multiply-adds per output (as its exported forward computes them) at the machine's
-single-thread matrix-product throughput measured in the same run: what the arithmetic alone would take.
+single-thread matrix-product throughput measured in the same run: what the arithmetic alone would take. At batch 1
+the products are small and a step is many of them, so the calls into PyTorch's operators cost more than their
+arithmetic: the call floor is an output's operator calls (counted as it streams) at what the cheapest such call
+costs on this machine (a small matrix product for a product, an in-place ReLU of 64 numbers for any other),
+measured in a TorchScript loop in the same run: what the calls alone would take.
 """
 
 from __future__ import annotations
@@ -12,11 +16,13 @@ import gc
 import re
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 import yaml
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from surgformer.data.jigsaws import load_task
 from surgformer.data.synthetic import ensure_synthetic
@@ -40,6 +46,57 @@ def mm_flops(n: int, calls: int = 1) -> float:
     a, b = torch.randn(n, n), torch.randn(n, n)
     torch.mm(a, b)
     return calls * 2 * n**3 / timed(lambda: [torch.mm(a, b) for _ in range(calls)], 5)[0]
+
+
+PRODUCTS = {"mm", "bmm", "addmm", "baddbmm", "matmul", "linear", "mv", "addmv"}
+
+
+class Calls(TorchDispatchMode):
+    """Counts the operator calls made while active, TorchScript's included: `all`, and `products` (matrix
+    products)."""
+
+    def __init__(self):
+        super().__init__()
+        self.all = self.products = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.all += 1
+        self.products += func.__name__.split(".")[0] in PRODUCTS
+        return func(*args, **(kwargs or {}))
+
+
+def _relus(x: torch.Tensor, n: int) -> torch.Tensor:
+    for _ in range(n):
+        x = x.relu_()
+    return x
+
+
+def _products(x: torch.Tensor, w: torch.Tensor, n: int) -> torch.Tensor:
+    for _ in range(n):
+        x = torch.baddbmm(x, x, w)
+    return x
+
+
+def call_costs(n: int = 20000) -> tuple[float, float]:
+    """Seconds a call, one thread, in a TorchScript loop (the fastest of 5): a small matrix product ([1,64] by
+    [64,64] plus [1,64], an online MS-TCN's 1x1 mix) and the cheapest call (an in-place ReLU of 64 numbers)."""
+    x, w = torch.zeros(1, 1, 64), torch.zeros(1, 64, 64)
+    with warnings.catch_warnings():  # torch.jit.script's deprecation notice: it is what runs the streamed steps
+        warnings.simplefilter("ignore", DeprecationWarning)
+        products, relus = torch.jit.script(_products), torch.jit.script(_relus)
+    with torch.inference_mode():
+        product = timed(lambda: products(x, w, n), 5)[0] / n
+        cheap = timed(lambda: relus(x, n), 5)[0] / n
+    return product, cheap
+
+
+def calls_per_output(step, frames, start: int) -> Calls:
+    """The operator calls of the first output step(i, frame) gives from frame `start` on."""
+    for i in range(start, len(frames)):
+        with Calls() as c:
+            if step(i, frames[i]) is not None:
+                return c
+    raise ValueError("no output to count the calls of")
 
 
 def _default(name: str) -> dict:
@@ -101,13 +158,18 @@ def _latencies(step, frames) -> np.ndarray:
     return np.array(lat)
 
 
-def _row(lat: np.ndarray, macs: float, flops: float) -> dict:
+def _row(lat: np.ndarray, macs: float, flops: float, calls: Calls | None = None, costs=(0.0, 0.0)) -> dict:
     floor = 2 * macs / flops * 1000
     p50, p99, half = float(np.percentile(lat, 50)), float(np.percentile(lat, 99)), len(lat) // 2
-    return {"outputs": len(lat), "p50_ms": round(p50, 3), "p99_ms": round(p99, 3),
-            "p50_late_over_early": round(float(np.median(lat[half:]) / np.median(lat[:half])), 2),
-            "macs_per_output": round(macs), "floor_ms": round(floor, 4), "p50_over_floor": round(p50 / floor, 1),
-            "p99_over_floor": round(p99 / floor, 1)}
+    row = {"outputs": len(lat), "p50_ms": round(p50, 3), "p99_ms": round(p99, 3),
+           "p50_late_over_early": round(float(np.median(lat[half:]) / np.median(lat[:half])), 2),
+           "macs_per_output": round(macs), "floor_ms": round(floor, 4), "p50_over_floor": round(p50 / floor, 1),
+           "p99_over_floor": round(p99 / floor, 1)}
+    if calls is not None:
+        call_floor = (calls.products * costs[0] + (calls.all - calls.products) * costs[1]) * 1000
+        row |= {"calls_per_output": calls.all, "products_per_output": calls.products,
+                "call_floor_ms": round(call_floor, 3), "p50_over_call_floor": round(p50 / call_floor, 1)}
+    return row
 
 
 def onnx_step(module, trial):
@@ -152,6 +214,7 @@ def bench_streaming(cache: str, window_modules: dict, frames: int = 900) -> dict
     out = {}
     try:
         flops = mm_flops(256, calls=20)  # one thread: the throughput a per-output floor is set against
+        costs = call_costs()
         for label, module in modules.items():
             s = Streamer(module)
 
@@ -163,7 +226,8 @@ def bench_streaming(cache: str, window_modules: dict, frames: int = 900) -> dict
             _latencies(step, trial.kinematics[:60])  # warm-up: TorchScript optimises on early calls
             s.reset()
             s.frames = 0
-            out[label] = _row(_latencies(step, trial.kinematics[:n]), macs_per_output(module), flops)
+            lat = _latencies(step, trial.kinematics[:n])
+            out[label] = _row(lat, macs_per_output(module), flops, calls_per_output(step, trial.kinematics, n), costs)
         default = modules["gesture_recog, mstcn (online, 10 Hz)"]
         ort_step = onnx_step(default, trial)
         if ort_step is not None:
@@ -173,7 +237,8 @@ def bench_streaming(cache: str, window_modules: dict, frames: int = 900) -> dict
                 _latencies(ort_step, trial.kinematics), macs_per_output(default), flops)
     finally:
         torch.set_num_threads(threads)
-    return {"models": out, "single_thread_mm_GFLOP_per_s": round(flops / 1e9, 1)}
+    return {"models": out, "single_thread_mm_GFLOP_per_s": round(flops / 1e9, 1),
+            "product_call_us": round(costs[0] * 1e6, 2), "cheapest_call_us": round(costs[1] * 1e6, 2)}
 
 
 def bench_ensemble_training(cache: str, k: int = 3, epochs: int = 2) -> dict:
@@ -207,15 +272,22 @@ def bench_ensemble_training(cache: str, k: int = 3, epochs: int = 2) -> dict:
 
 def streaming_tables(r: dict) -> list[str]:
     """The streaming figures as markdown: latency against the floor, then the ensembles against one member."""
-    m = r["streaming"]["models"]
+    st = r["streaming"]
+    m = st["models"]
     lines = [f"Streaming, batch 1, one thread; floor = multiply-adds per output at the single-thread matrix-product "
-             f"rate measured in the same run ({r['streaming']['single_thread_mm_GFLOP_per_s']} GFLOP/s); late / early: "
-             "the median latency of the trial's second half over its first (about 1: the work per output does not "
-             "grow with the trial):", "",
-             "| model | outputs | multiply-adds per output | floor ms | p50 ms | p99 ms | p99 / floor | late / early |",
-             "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {t} | {v['outputs']} | {v['macs_per_output']:,} | {v['floor_ms']} | {v['p50_ms']} | {v['p99_ms']} "
-              f"| {v['p99_over_floor']} | {v['p50_late_over_early']} |" for t, v in m.items()]
+             f"rate measured in the same run ({st['single_thread_mm_GFLOP_per_s']} GFLOP/s); call floor = the "
+             f"operator calls of an output (matrix products among them) at the cheapest call's cost measured in the "
+             f"same run ({st.get('product_call_us')} µs a small product, {st.get('cheapest_call_us')} µs any other "
+             "call); late / early: the median latency of the trial's second half over its first (about 1: the work "
+             "per output does not grow with the trial):", "",
+             "| model | outputs | multiply-adds per output | floor ms | calls (products) per output | call floor ms "
+             "| p50 ms | p99 ms | p99 / floor | p50 / call floor | late / early |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for t, v in m.items():
+        calls = f"{v['calls_per_output']} ({v['products_per_output']})" if "calls_per_output" in v else ""
+        lines.append(f"| {t} | {v['outputs']} | {v['macs_per_output']:,} | {v['floor_ms']} | {calls} "
+                     f"| {v.get('call_floor_ms', '')} | {v['p50_ms']} | {v['p99_ms']} | {v['p99_over_floor']} "
+                     f"| {v.get('p50_over_call_floor', '')} | {v['p50_late_over_early']} |")
     pairs = [("gesture_recog, mstcn x3 ensemble (online, 10 Hz)", "gesture_recog, mstcn (online, 10 Hz)"),
              ("traj_pred, mstcn x3 ensemble (the default, 10 Hz)", "traj_pred, mstcn (10 Hz)"),
              ("gesture_recog, mstcn, exported step in onnxruntime", "gesture_recog, mstcn (online, 10 Hz)")]
