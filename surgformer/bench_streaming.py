@@ -48,6 +48,7 @@ def mm_flops(n: int, calls: int = 1) -> float:
     return calls * 2 * n**3 / timed(lambda: [torch.mm(a, b) for _ in range(calls)], 5)[0]
 
 
+PASSES = 3  # passes over the trial a streamed model's latencies are the median of
 PRODUCTS = {"mm", "bmm", "addmm", "baddbmm", "matmul", "linear", "mv", "addmv"}
 
 
@@ -158,11 +159,15 @@ def _latencies(step, frames) -> np.ndarray:
     return np.array(lat)
 
 
-def _row(lat: np.ndarray, macs: float, flops: float, calls: Calls | None = None, costs=(0.0, 0.0)) -> dict:
+def _row(passes: list[np.ndarray], macs: float, flops: float, calls: Calls | None = None, costs=(0.0, 0.0)) -> dict:
+    """One model's figures from PASSES passes over the trial: each latency the median of the passes' (a shared
+    machine's pauses land in one pass, not in all)."""
     floor = 2 * macs / flops * 1000
-    p50, p99, half = float(np.percentile(lat, 50)), float(np.percentile(lat, 99)), len(lat) // 2
-    row = {"outputs": len(lat), "p50_ms": round(p50, 3), "p99_ms": round(p99, 3),
-           "p50_late_over_early": round(float(np.median(lat[half:]) / np.median(lat[:half])), 2),
+    half = len(passes[0]) // 2
+    p50, p99 = (float(np.median([np.percentile(lat, q) for lat in passes])) for q in (50, 99))
+    late = np.median([np.median(lat[half:]) / np.median(lat[:half]) for lat in passes])
+    row = {"outputs": len(passes[0]), "p50_ms": round(p50, 3), "p99_ms": round(p99, 3),
+           "p50_late_over_early": round(float(late), 2),
            "macs_per_output": round(macs), "floor_ms": round(floor, 4), "p50_over_floor": round(p50 / floor, 1),
            "p99_over_floor": round(p99 / floor, 1)}
     if calls is not None:
@@ -187,7 +192,10 @@ def onnx_step(module, trial):
         opts.intra_op_num_threads = opts.inter_op_num_threads = 1
         session = ort.InferenceSession(str(Path(d) / "step.onnx"), opts, providers=["CPUExecutionProvider"])
     names = [i["name"] for i in c["inputs"] if i["name"].startswith("state_")]
-    state = {"n": 0, "buffers": [np.zeros(i["shape"], np.float32) for i in c["inputs"] if i["name"] in names]}
+    state = {}
+
+    def reset():  # from the trial's start again
+        state.update(n=0, buffers=[np.zeros(i["shape"], np.float32) for i in c["inputs"] if i["name"] in names])
 
     def step(i, frame):
         if i % c["decimation"]:
@@ -197,6 +205,8 @@ def onnx_step(module, trial):
         state["n"], state["buffers"] = state["n"] + 1, out[2:]
         return out[1]
 
+    reset()
+    step.reset = reset
     return step
 
 
@@ -224,17 +234,22 @@ def bench_streaming(cache: str, window_modules: dict, frames: int = 900) -> dict
 
             n = module.stream_frames(len(trial.kinematics), frames)
             _latencies(step, trial.kinematics[:60])  # warm-up: TorchScript optimises on early calls
-            s.reset()
-            s.frames = 0
-            lat = _latencies(step, trial.kinematics[:n])
-            out[label] = _row(lat, macs_per_output(module), flops, calls_per_output(step, trial.kinematics, n), costs)
+            calls = calls_per_output(step, trial.kinematics, 60)
+            passes = []
+            for _ in range(PASSES):
+                s.reset()
+                s.frames = 0
+                passes.append(_latencies(step, trial.kinematics[:n]))
+            out[label] = _row(passes, macs_per_output(module), flops, calls, costs)
         default = modules["gesture_recog, mstcn (online, 10 Hz)"]
         ort_step = onnx_step(default, trial)
         if ort_step is not None:
             _latencies(ort_step, trial.kinematics[:60])
-            ort_step = onnx_step(default, trial)  # from the trial's start again
-            out["gesture_recog, mstcn, exported step in onnxruntime"] = _row(
-                _latencies(ort_step, trial.kinematics), macs_per_output(default), flops)
+            passes = []
+            for _ in range(PASSES):
+                ort_step.reset()
+                passes.append(_latencies(ort_step, trial.kinematics))
+            out["gesture_recog, mstcn, exported step in onnxruntime"] = _row(passes, macs_per_output(default), flops)
     finally:
         torch.set_num_threads(threads)
     return {"models": out, "single_thread_mm_GFLOP_per_s": round(flops / 1e9, 1),
@@ -274,12 +289,13 @@ def streaming_tables(r: dict) -> list[str]:
     """The streaming figures as markdown: latency against the floor, then the ensembles against one member."""
     st = r["streaming"]
     m = st["models"]
-    lines = [f"Streaming, batch 1, one thread; floor = multiply-adds per output at the single-thread matrix-product "
-             f"rate measured in the same run ({st['single_thread_mm_GFLOP_per_s']} GFLOP/s); call floor = the "
-             f"operator calls of an output (matrix products among them) at the cheapest call's cost measured in the "
-             f"same run ({st.get('product_call_us')} µs a small product, {st.get('cheapest_call_us')} µs any other "
-             "call); late / early: the median latency of the trial's second half over its first (about 1: the work "
-             "per output does not grow with the trial):", "",
+    lines = [f"Streaming, batch 1, one thread, each latency the median of {PASSES} passes over the trial; floor = "
+             "multiply-adds per output at the single-thread matrix-product rate measured in the same run "
+             f"({st['single_thread_mm_GFLOP_per_s']} GFLOP/s); call floor = the operator calls of an output "
+             "(matrix products among them) at the cheapest call's cost measured in the same run "
+             f"({st.get('product_call_us')} µs a small product, {st.get('cheapest_call_us')} µs any other call); "
+             "late / early: the median latency of the trial's second half over its first (about 1: the work per "
+             "output does not grow with the trial):", "",
              "| model | outputs | multiply-adds per output | floor ms | calls (products) per output | call floor ms "
              "| p50 ms | p99 ms | p99 / floor | p50 / call floor | late / early |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -309,7 +325,8 @@ def summary_line(r: dict) -> str:
     where = re.sub(r"\d+ threads, ", "", r["machine"])
     text = (f"Streaming ([bench/streaming.md](bench/streaming.md), {r['date']}, {where}, one thread): the online "
             f"MS-TCN recogniser p50 {one['p50_ms']} ms, p99 {one['p99_ms']} ms an output ({one['p99_over_floor']}x its "
-            f"compute floor); an ensemble of 3 costs {three['p50_ms'] / one['p50_ms']:.2f}x one model")
+            f"compute floor, {one.get('p50_over_call_floor', '?')}x its call floor at p50); an ensemble of 3 costs "
+            f"{three['p50_ms'] / one['p50_ms']:.2f}x one model")
     if onnx:
         text += f", the exported ONNX step {onnx['p50_ms'] / one['p50_ms']:.2f}x the PyTorch step"
     if e:
