@@ -116,8 +116,8 @@ def test_a_sweep_rerun_three_times_into_one_folder_trains_each_job_once(tmp_path
 # 5 ------------------------------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path, caplog):
-    # about 130 batches an epoch, so the signal lands inside one
-    args = [*TINY, *FAST, "data.synthetic.max_seconds=60", "task=gesture_pred", "+experiment=window_pred", "model.N=1",
+    # about 80 batches an epoch (2-3 s here), so the signal lands inside one
+    args = [*TINY, *FAST, "data.synthetic.max_seconds=36", "task=gesture_pred", "+experiment=window_pred", "model.N=1",
             "trainer.max_epochs=2", "trainer.limit_test_batches=3", "seed=5"]
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "train.py", *args, f"hydra.run.dir={run}"], cwd=REPO,
