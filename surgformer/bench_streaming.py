@@ -29,6 +29,8 @@ from surgformer.data.synthetic import ensure_synthetic
 from surgformer.regimes import make_module
 
 REPO = Path(__file__).resolve().parents[1]
+PASSES = 3  # passes over the trial a streamed model's latencies are the median of
+PRODUCTS = {"mm", "bmm", "addmm", "baddbmm", "matmul", "linear", "mv", "addmv"}  # the calls priced as products
 
 
 def timed(fn, repeat: int = 1):
@@ -46,10 +48,6 @@ def mm_flops(n: int, calls: int = 1) -> float:
     a, b = torch.randn(n, n), torch.randn(n, n)
     torch.mm(a, b)
     return calls * 2 * n**3 / timed(lambda: [torch.mm(a, b) for _ in range(calls)], 5)[0]
-
-
-PASSES = 3  # passes over the trial a streamed model's latencies are the median of
-PRODUCTS = {"mm", "bmm", "addmm", "baddbmm", "matmul", "linear", "mv", "addmv"}
 
 
 class Calls(TorchDispatchMode):
