@@ -154,9 +154,10 @@ def export_onnx(module: TaskModule, path: str | Path, step: bool = False) -> dic
         names = list(inspect.signature(module.export_forward).parameters)
         graph, args = RawInputs(module, names), module.export_inputs(2)
         out_names = ["output"]
-        batch, samples = torch.export.Dim("batch"), torch.export.Dim("samples")
-        timed = module.REGIME == "trial"  # a whole-trial graph takes any number of samples
-        dynamic = (tuple({0: batch, **({1: samples} if timed and a.dim() > 1 else {})} for a in args),)
+        # DYNAMIC: each range as the graph needs it (a named Dim's default range makes the exporter fail its
+        # first capture on a whole-trial graph, which needs a few samples, and capture again)
+        timed, any_size = module.REGIME == "trial", torch.export.Dim.DYNAMIC  # a whole-trial graph: any length
+        dynamic = (tuple({0: any_size, **({1: any_size} if timed and a.dim() > 1 else {})} for a in args),)
         inputs = [{"name": n, "dtype": INPUTS[n][0], "shape": INPUTS[n][1], "meaning": INPUTS[n][2]} for n in names]
         outputs = [{"name": "output", "meaning": inspect.getdoc(module.export_forward).split("\n")[0]}]
     kind = "stream_step" if step else ("whole_trial" if module.REGIME == "trial" else "window")
@@ -174,11 +175,24 @@ def export_onnx(module: TaskModule, path: str | Path, step: bool = False) -> dic
         module._jit_is_scripting = False
         exporter_log.setLevel(level)
     model = onnx.load(str(path))
+    if dynamic:
+        name_dims(model, ("B", "T"))
     entry = model.metadata_props.add()
     entry.key, entry.value = "surgformer_contract", json.dumps(c)
     onnx.save(model, str(path))
     path.with_suffix(".json").write_text(json.dumps(c, indent=2))
     return c
+
+
+def name_dims(model, names) -> None:
+    """The exporter's symbols for the first input's dynamic axes (s0, s1, ...) -> the contract's names (B, T),
+    on every input, output and intermediate value of the graph."""
+    first = model.graph.input[0].type.tensor_type.shape.dim
+    rename = {d.dim_param: n for d, n in zip(first, names) if d.dim_param}
+    for v in (*model.graph.input, *model.graph.output, *model.graph.value_info):
+        for d in v.type.tensor_type.shape.dim:
+            if d.dim_param in rename:  # (assigning dim_param would clear a fixed dim_value)
+                d.dim_param = rename[d.dim_param]
 
 
 def main(argv=None) -> None:

@@ -37,6 +37,9 @@ def test_onnx_graphs_read_raw_inputs_and_answer_as_pytorch(tmp_path, task, kw):
     torch.manual_seed(0)
     m = _normalised_like_training(make_module(task, hz=10, arm="psm", **kw).eval())
     c = export_onnx(m, tmp_path / "m.onnx")
+    first = onnx.load(str(tmp_path / "m.onnx")).graph.input[0].type.tensor_type.shape.dim
+    dims = [d.dim_param or d.dim_value for d in first]  # the dynamic axes as the contract names them
+    assert dims == (["B", "T", m.n_feat] if m.REGIME == "trial" else ["B", dims[1], m.n_feat])
     s = ort.InferenceSession(str(tmp_path / "m.onnx"))
     for batch in (1, 3):  # not the batch it was exported with
         args = m.export_inputs(batch)
