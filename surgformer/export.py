@@ -154,9 +154,9 @@ def export_onnx(module: TaskModule, path: str | Path, step: bool = False) -> dic
         names = list(inspect.signature(module.export_forward).parameters)
         graph, args = RawInputs(module, names), module.export_inputs(2)
         out_names = ["output"]
-        # DYNAMIC: each range as the graph needs it (a named Dim's default range makes the exporter fail its
-        # first capture on a whole-trial graph, which needs a few samples, and capture again)
-        timed, any_size = module.REGIME == "trial", torch.export.Dim.DYNAMIC  # a whole-trial graph: any length
+        # any batch, and a whole-trial graph any length; DYNAMIC: each range as the graph sets it (a named Dim's
+        # default range made the exporter fail its first capture of a whole-trial graph, and capture again)
+        timed, any_size = module.REGIME == "trial", torch.export.Dim.DYNAMIC
         dynamic = (tuple({0: any_size, **({1: any_size} if timed and a.dim() > 1 else {})} for a in args),)
         inputs = [{"name": n, "dtype": INPUTS[n][0], "shape": INPUTS[n][1], "meaning": INPUTS[n][2]} for n in names]
         outputs = [{"name": "output", "meaning": inspect.getdoc(module.export_forward).split("\n")[0]}]
