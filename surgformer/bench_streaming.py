@@ -63,6 +63,10 @@ class Calls(TorchDispatchMode):
         self.products += func.__name__.split(".")[0] in PRODUCTS
         return func(*args, **(kwargs or {}))
 
+    def floor_ms(self, costs: tuple[float, float]) -> float:
+        """What these calls alone take at `costs` (call_costs: seconds a product, seconds any other call)."""
+        return (self.products * costs[0] + (self.all - self.products) * costs[1]) * 1000
+
 
 def _relus(x: torch.Tensor, n: int) -> torch.Tensor:
     for _ in range(n):
@@ -157,7 +161,8 @@ def _latencies(step, frames) -> np.ndarray:
     return np.array(lat)
 
 
-def _row(passes: list[np.ndarray], macs: float, flops: float, calls: Calls | None = None, costs=(0.0, 0.0)) -> dict:
+def _row(passes: list[np.ndarray], macs: float, flops: float, calls: Calls | None = None,
+         costs: tuple[float, float] | None = None) -> dict:
     """One model's figures from PASSES passes over the trial: each latency the median of the passes' (a shared
     machine's pauses land in one pass, not in all)."""
     floor = 2 * macs / flops * 1000
@@ -169,7 +174,7 @@ def _row(passes: list[np.ndarray], macs: float, flops: float, calls: Calls | Non
            "macs_per_output": round(macs), "floor_ms": round(floor, 4), "p50_over_floor": round(p50 / floor, 1),
            "p99_over_floor": round(p99 / floor, 1)}
     if calls is not None:
-        call_floor = (calls.products * costs[0] + (calls.all - calls.products) * costs[1]) * 1000
+        call_floor = calls.floor_ms(costs)
         row |= {"calls_per_output": calls.all, "products_per_output": calls.products,
                 "call_floor_ms": round(call_floor, 3), "p50_over_call_floor": round(p50 / call_floor, 1)}
     return row

@@ -5,11 +5,12 @@ clipping, overlaps and unknown labels are reported as there."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 
 from surgformer.data.jigsaws import parse_transcription
-from surgformer.data.schema import DataError, Issue
+from surgformer.data.schema import N_CLASSES, DataError, Issue
 from surgformer.data.table_map import TableSpec
 from surgformer.data.windows import RAW_HZ as HZ  # the frames labels are read onto
 
@@ -17,22 +18,32 @@ from surgformer.data.windows import RAW_HZ as HZ  # the frames labels are read o
 def vocabulary(tables: list, spec: TableSpec) -> list[str]:
     """data.table.gestures=auto: the labels the label tables (paths) name, less the background, in natural order
     (G2 before G10, reach before release), each a class."""
-    import re
-
     found = set()
     for path in tables:
-        rows = [r.split(",") if "," in r else r.split() for r in path.read_text(errors="replace").splitlines()]
-        rows = [r for r in rows if r]
-        header = [h.strip().lower() for h in rows[0]] if rows else []
-        named = "start" in header and bool({"gesture", "label"} & set(header))
-        at = header.index("gesture" if "gesture" in header else "label") if named else 2
-        found |= {r[at].strip() for r in rows[1 if named else 0:] if len(r) > at and r[at].strip()}
+        if (read := label_rows(str(path), path.read_text(errors="replace"))) is not None:
+            body, (_, _, g_i) = read
+            found |= {cells[g_i].strip() for _, cells in body if len(cells) > g_i and cells[g_i].strip()}
     found.discard(str(spec.background))
     names = sorted(found, key=lambda n: [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", n)])
-    if not 1 <= len(names) < 16:
+    if not 1 <= len(names) < N_CLASSES:
         raise DataError(f"data.table.gestures=auto: the label tables name {len(names)} labels besides the "
-                        f"background ({', '.join(names[:20])}); a model tells 1 to 15 apart: list them")
+                        f"background ({', '.join(names[:20])}); a model tells 1 to {N_CLASSES - 1} apart: list them")
     return names
+
+
+def label_rows(path: str, text: str) -> tuple[list, tuple[int, int, int]] | None:
+    """A label table's rows [(line number, cells)] (CSV or whitespace) and the columns of start, end and label
+    (a header names them; without one, frame-indexed rows start end label); None for an empty table."""
+    rows = [r.split(",") if "," in r else r.split() for r in text.splitlines()]
+    if not any(rows):
+        return None
+    header = [h.strip().lower() for h in rows[0]]
+    named = "start" in header
+    if named and not ({"start", "end"} <= set(header) and {"gesture", "label"} & set(header)):
+        raise DataError(f"{path}:1: a label table's header names start, end and gesture (or label); got {rows[0]!r}")
+    columns = tuple(header.index(k) for k in ("start", "end", "gesture" if "gesture" in header else "label")) \
+        if named else (0, 1, 2)
+    return list(enumerate(rows[1:] if named else rows, start=2 if named else 1)), columns
 
 
 def parse_labels(path: str, text: str, t0: float, n_frames: int, unit: float = 1.0,
@@ -44,21 +55,15 @@ def parse_labels(path: str, text: str, t0: float, n_frames: int, unit: float = 1
     name of no gesture, class 0) or JIGSAWS's "G3" / "3". Frame k (time t0 + k/30) takes a segment's label when
     start <= t < end. The rows become JIGSAWS transcription lines at the same line numbers, so clipping, overlaps
     and unknown labels are handled (and reported) as in a JIGSAWS transcription."""
-    rows = [r.split(",") if "," in r else r.split() for r in text.splitlines()]
-    if not any(rows):
+    if (read := label_rows(path, text)) is None:
         return np.zeros(n_frames, dtype=np.int64), [Issue(path, None, "empty label table", "skipped")]
-    header = [h.strip().lower() for h in rows[0]]
-    named = "start" in header
-    if named and not ({"start", "end"} <= set(header) and {"gesture", "label"} & set(header)):
-        raise DataError(f"{path}:1: a label table's header names start, end and gesture (or label); got {rows[0]!r}")
-    if not named and (spec is None or spec.label_frames is None):
-        raise DataError(f"{path}:1: a label table's header names start, end and gesture; got {rows[0]!r} (frame-"
+    body, (s_i, e_i, g_i) = read
+    if body and body[0][0] == 1 and (spec is None or spec.label_frames is None):  # no header: frame numbers
+        raise DataError(f"{path}:1: a label table's header names start, end and gesture; got {body[0][1]!r} (frame-"
                         "indexed rows without a header: set data.table.label_frames)")
-    s_i, e_i, g_i = (header.index(k) for k in ("start", "end", "gesture" if "gesture" in header else "label")) \
-        if named else (0, 1, 2)
     to_class = spec.class_of if spec is not None else TableSpec.jigsaws_class
-    lines, issues, unknown = [""] if named else [], [], {}
-    for no, cells in enumerate(rows[1:] if named else rows, start=2 if named else 1):
+    lines, issues, unknown = [""] * (body[0][0] - 1 if body else 0), [], {}  # the header's line kept: same numbers
+    for no, cells in body:
         try:
             start, end = (float(cells[i]) for i in (s_i, e_i))
             if spec is not None and spec.label_frames is not None:  # rows of the recording, at data.table.hz
