@@ -10,12 +10,15 @@ the stream and annotate use them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import hashlib
 import logging
 import math
 
 import lightning as L
 import numpy as np
+import torch
 
 from surgformer.errors import ConfigError
 from surgformer.report.paired import lower_is_better, paired
@@ -68,6 +71,33 @@ def stretch_scores(module, dm) -> dict[str, dict[int, float]]:
     return out
 
 
+@contextlib.contextmanager
+def network_outputs_kept(net):
+    """The network's outputs computed once per input while the test-time options are tried: those options act on
+    what the network returns (decoding, priors, temperatures), never inside it, so every value tried after the
+    first re-reads the validation trials' outputs instead of running the network on them again (inputs told
+    apart by their bytes, not by identity: each loop builds its batches anew)."""
+    forward, kept = net.forward, {}
+
+    def key(v):
+        if isinstance(v, torch.Tensor):
+            return (tuple(v.shape), str(v.dtype), hashlib.blake2b(v.detach().contiguous().cpu().numpy().tobytes(),
+                                                                  digest_size=16).digest())
+        return repr(v)
+
+    def kept_forward(*args, **kw):
+        k = (tuple(map(key, args)), tuple((n, key(v)) for n, v in sorted(kw.items())))
+        if k not in kept:
+            kept[k] = forward(*args, **kw)
+        return kept[k]
+
+    net.forward = kept_forward
+    try:
+        yield
+    finally:
+        del net.forward  # the class's own forward again
+
+
 def calibrate(module, dm, force: bool = False) -> dict:
     """Choose the module's calibrated test-time options on dm's validation trials and set them (module.options,
     module.calibrated); the record metrics.json keeps: per option its value, the value set before, the metric,
@@ -81,22 +111,9 @@ def calibrate(module, dm, force: bool = False) -> dict:
         log.warning("calibration: this run has no validation trials (cv.val_frac=0): the test-time options stay "
                     "as set (%s)", ", ".join(f"{k}={getattr(module.options, k)}" for k, _, _ in steps))
         return {"skipped": "no validation trials"}
-    record, start = {}, module.options
-    for key, values, metric in steps:
-        set_before = getattr(module.options, key)
-        means, units = {}, {}
-        for v in dict.fromkeys((set_before, *values)):
-            module.options = dataclasses.replace(module.options, **{key: v})
-            units[v] = stretch_scores(module, dm)[metric]
-            means[v] = float(np.mean(list(units[v].values()))) if units[v] else math.nan
-        lower = lower_is_better(metric)
-        best = min(means, key=lambda v: (means[v] if lower else -means[v]) if math.isfinite(means[v]) else math.inf)
-        p = paired(units[set_before], units[best], lower)
-        value = best if best != set_before and p["verdict"] == "better" else set_before
-        module.options = dataclasses.replace(module.options, **{key: value})
-        record[key] = {"value": value, "set": set_before, "metric": f"val/{metric}",
-                       "scores": {str(v): m for v, m in means.items()}, "compared": str(best),
-                       **{k: p[k] for k in ("mean", "lo", "hi", "verdict", "n")}}
+    start = module.options
+    with network_outputs_kept(module.net):
+        record = {key: choose(module, dm, key, values, metric) for key, values, metric in steps}
     module.calibrated = {k: r["value"] for k, r in record.items()}
     module.outputs = {}
     on = f"{len(dm.trial_split.val)} validation trials" if dm.trial_split is not None else \
@@ -106,6 +123,24 @@ def calibrate(module, dm, force: bool = False) -> dict:
     if module.options != start:
         log.debug("options before calibration: %s", start)
     return record
+
+
+def choose(module, dm, key: str, values: tuple, metric: str) -> dict:
+    """One option tried over the value set and `values`, the others as calibrated so far: sets the chosen one
+    (module.options) and returns its record."""
+    set_before = getattr(module.options, key)
+    means, units = {}, {}
+    for v in dict.fromkeys((set_before, *values)):
+        module.options = dataclasses.replace(module.options, **{key: v})
+        units[v] = stretch_scores(module, dm)[metric]
+        means[v] = float(np.mean(list(units[v].values()))) if units[v] else math.nan
+    lower = lower_is_better(metric)
+    best = min(means, key=lambda v: (means[v] if lower else -means[v]) if math.isfinite(means[v]) else math.inf)
+    p = paired(units[set_before], units[best], lower)
+    value = best if best != set_before and p["verdict"] == "better" else set_before
+    module.options = dataclasses.replace(module.options, **{key: value})
+    return {"value": value, "set": set_before, "metric": f"val/{metric}", "scores": {str(v): m for v, m in
+            means.items()}, "compared": str(best), **{k: p[k] for k in ("mean", "lo", "hi", "verdict", "n")}}
 
 
 def describe(key: str, r: dict) -> str:

@@ -92,15 +92,29 @@ def survival_baseline(durations: dict[int, np.ndarray], current: np.ndarray, ela
     median, the point forecast of least absolute error), and the fraction of those segments that end within
     the horizon (its chance of a change). A gesture or elapsed time the training users never reached: ends at
     the next sample, change certain. `pace` [N] (see pace()): the durations stretched by r (D -> r D) first."""
-    rem, p = np.ones(len(current)), np.ones(len(current))
-    pace = np.ones(len(current)) if pace is None else pace
-    levels = np.broadcast_to(np.nan if level is None else level, len(current))
-    for i, (g, e, r, q) in enumerate(zip(current, elapsed, pace, levels)):
-        d = r * durations.get(int(g), np.zeros(0))
-        longer = d[d > e] - e  # a segment of D samples, e of them before t: D - e until the next gesture
-        if len(longer):
+    n = len(current)
+    rem, p = np.ones(n), np.ones(n)
+    pace = np.ones(n) if pace is None else np.asarray(pace, float)
+    levels = np.broadcast_to(np.nan if level is None else level, n).astype(float)
+    current, elapsed = np.asarray(current), np.asarray(elapsed, float)
+    for g in np.unique(current):  # each gesture's windows at once, its durations in ascending order
+        ours, D = np.flatnonzero(current == g), np.sort(durations.get(int(g), np.zeros(0)))
+        if not len(D):
+            continue
+        for i in np.array_split(ours, 1 + len(ours) * len(D) // 2 ** 20):  # [windows, segments] in chunks
+            e = elapsed[i, None]
+            longer = pace[i, None] * D[None] - e  # ascending along each row; the segments still on: a suffix
+            on = longer > 0
+            k = on.sum(1)
             left = np.minimum(longer, cap)
-            rem[i], p[i] = left.mean() if np.isnan(q) else np.quantile(left, q), (longer <= horizon).mean()
+            mean = np.where(on, left, 0.0).sum(1) / np.maximum(k, 1)
+            within = (on & (longer <= horizon)).sum(1) / np.maximum(k, 1)
+            h = (k - 1) * np.nan_to_num(levels[i])  # numpy's linear quantile of the suffix, interpolated as numpy's
+            lo, rows = np.floor(h).astype(int), np.arange(len(i))
+            a, b = (left[rows, np.minimum(len(D) - k + lo + j, len(D) - 1)] for j in (0, 1))
+            t, some = h - lo, k > 0
+            quantile = np.where(t >= 0.5, b - (b - a) * (1 - t), a + (b - a) * t)
+            rem[i[some]], p[i[some]] = np.where(np.isnan(levels[i]), mean, quantile)[some], within[some]
     return rem, p
 
 

@@ -13,6 +13,7 @@ import warnings
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
@@ -243,8 +244,8 @@ def _train(cfg: DictConfig, out: Path, t0: float, metric_name: str, console: boo
     metrics.update(extra)
     for lg in loggers:
         if isinstance(lg, TensorBoardLogger):
-            for tag, fig in figures.items():
-                lg.experiment.add_figure(tag, fig)
+            for tag, image in figures.items():
+                lg.experiment.add_image(tag, image, dataformats="HWC")
             lg.log_hyperparams(_flat(OmegaConf.to_container(cfg, resolve=True)),
                                {k: v for k, v in metrics.items() if k.startswith("test/")})
             lg.experiment.flush()  # on disk when train() returns, not when the writer's thread gets to it
@@ -305,16 +306,22 @@ def tested(trainer, module, dm) -> dict:
 
 
 def analyse(module, dm, out: Path) -> tuple[dict, dict]:
-    """The task's test analysis; its figures are written as PNG files into out/plots (and returned)."""
+    """The task's test analysis; its figures are written as PNG files into out/plots and returned as images
+    [H, W, RGBA] (each drawn once, for the file and TensorBoard alike)."""
     import matplotlib.pyplot as plt
+    from PIL import Image
 
     folder = out / "plots"
     folder.mkdir(parents=True, exist_ok=True)
     metrics, figures = module.analyse(dm, out)
+    images = {}
     for tag, fig in figures.items():
-        fig.savefig(folder / f"{tag.removeprefix('test/')}.png", dpi=100)
+        fig.set_dpi(100)
+        fig.canvas.draw()
+        images[tag] = np.asarray(fig.canvas.buffer_rgba()).copy()
+        Image.fromarray(images[tag]).save(folder / f"{tag.removeprefix('test/')}.png")
     plt.close("all")
-    return metrics, figures
+    return metrics, images
 
 
 def summary(record: dict, out: Path) -> str:

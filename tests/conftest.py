@@ -21,6 +21,34 @@ from hydra import compose, initialize_config_dir
 from surgformer.config import register_resolvers
 
 register_resolvers()  # what train.py does before composing: the tests compose configs themselves
+
+
+def _yaml_parsed_once():
+    """The tests compose configs hundreds of times, and Hydra parses each YAML file of conf/ anew each time (a third
+    of a compose): here a text is parsed once and its plain data copied, as OmegaConf.load would build it."""
+    import copy
+
+    import yaml
+    from omegaconf import OmegaConf
+    from omegaconf._utils import get_yaml_loader
+
+    parsed = {}
+
+    def load_once(file_):
+        if not hasattr(file_, "read"):
+            with open(os.path.abspath(file_), encoding="utf-8") as f:
+                return load_once(f)
+        text = file_.read()
+        if text not in parsed:
+            file_.seek(0)  # parsed from the file itself: a syntax error names it as before
+            parsed[text] = yaml.load(file_, Loader=get_yaml_loader())
+        obj = copy.deepcopy(parsed[text])
+        return OmegaConf.create() if obj is None else OmegaConf.create(obj)
+
+    OmegaConf.load = staticmethod(load_once)
+
+
+_yaml_parsed_once()
 if os.environ.get("PYTEST_XDIST_WORKER"):  # `make test` runs two workers on two cores: one thread each, and so
     import torch  # do the trainings they start as subprocesses (they inherit the environment)
 
@@ -113,74 +141,102 @@ def run_python(args, cwd=REPO, env=None, timeout=900) -> subprocess.CompletedPro
     does it: its own process, exit status, stdout and stderr; but forked from this test process, whose torch,
     Lightning and Hydra are imported already (5 of the 6 seconds a fresh interpreter takes for a tiny training).
     Launchers that start interpreters of their own (joblib, submitit, DDP) still do. Where this process runs torch
-    on several threads a fork is not safe: then it is a plain subprocess. Two tests keep a fresh interpreter on
-    purpose (test_train.py's CLI test, test_faults.py's SIGTERM), so train.py's own imports stay checked."""
+    on several threads a fork is not safe: then it is a plain subprocess. One test keeps a fresh interpreter on
+    purpose (test_train.py's CLI test), so train.py's own imports stay checked."""
+    proc = start_python(args, cwd, env)
+    out, err = proc.communicate(timeout=timeout)
+    return subprocess.CompletedProcess(args, proc.returncode, out, err)
+
+
+class Forked:
+    """A script run as __main__ in a child forked from this process (start_python): poll, send_signal and
+    communicate as a subprocess.Popen's, its stdout and stderr read when it has ended."""
+
+    def __init__(self, pid: int, out, err):
+        self.pid, self.out, self.err, self.returncode = pid, out, err, None
+
+    def poll(self) -> int | None:
+        if self.returncode is None and (done := os.waitpid(self.pid, os.WNOHANG))[0]:
+            self.returncode = os.waitstatus_to_exitcode(done[1])
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        os.kill(self.pid, sig)
+
+    def communicate(self, timeout: float = 900) -> tuple[str, str]:
+        deadline = time.monotonic() + timeout
+        while self.poll() is None:
+            if time.monotonic() > deadline:
+                os.kill(self.pid, signal.SIGKILL)
+                os.waitpid(self.pid, 0)
+                raise subprocess.TimeoutExpired(str(self.pid), timeout)
+            time.sleep(0.05)
+        texts = []
+        for f in (self.out, self.err):
+            f.seek(0)
+            texts.append(f.read().decode(errors="replace"))
+            f.close()
+        return texts[0], texts[1]
+
+
+def start_python(args, cwd=REPO, env=None) -> Forked | subprocess.Popen:
+    """run_python's process, started and not waited for."""
     import torch
 
     env = {**os.environ, **(env or {})}
     if torch.get_num_threads() > 1:
-        return subprocess.run([sys.executable, *map(str, args)], cwd=cwd, env=env, capture_output=True, text=True,
-                              timeout=timeout)
+        return subprocess.Popen([sys.executable, *map(str, args)], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
     script = str(Path(cwd, args[0]))
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # Python 3.12+: forking a process with threads
-            pid = os.fork()
-        if pid == 0:  # the child: runs the script as __main__ and never returns into pytest
-            code = 1
-            try:
-                os.dup2(out.fileno(), 1)
-                os.dup2(err.fileno(), 2)
-                sys.stdout, sys.stderr = open(1, "w", closefd=False), open(2, "w", closefd=False)
-                sys.stdin = open(os.devnull)
-                os.chdir(cwd)
-                os.environ.clear()
-                os.environ.update(env)
-                sys.argv = [script, *map(str, args[1:])]
-                sys.path[0:0] = [str(Path(script).parent)]
-                atexit._clear()  # pytest's exit handlers are not the script's
-                signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a fresh interpreter's handlers
-                signal.signal(signal.SIGINT, signal.default_int_handler)
-                import logging
+    out, err = tempfile.TemporaryFile(), tempfile.TemporaryFile()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # Python 3.12+: forking a process with threads
+        pid = os.fork()
+    if pid:
+        return Forked(pid, out, err)
+    code = 1  # the child: runs the script as __main__ and never returns into pytest
+    try:
+        os.dup2(out.fileno(), 1)
+        os.dup2(err.fileno(), 2)
+        sys.stdout, sys.stderr = open(1, "w", closefd=False), open(2, "w", closefd=False)
+        sys.stdin = open(os.devnull)
+        os.chdir(cwd)
+        os.environ.clear()
+        os.environ.update(env)
+        sys.argv = [script, *map(str, args[1:])]
+        sys.path[0:0] = [str(Path(script).parent)]
+        atexit._clear()  # pytest's exit handlers are not the script's
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a fresh interpreter's handlers
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        import logging
 
-                from hydra.core.global_hydra import GlobalHydra
+        from hydra.core.global_hydra import GlobalHydra
 
-                GlobalHydra.instance().clear()
-                root = logging.getLogger()
-                for h in root.handlers[:]:  # pytest's capture handlers: a fresh interpreter has none
-                    root.removeHandler(h)
-                for lg in [root, *logging.Logger.manager.loggerDict.values()]:  # libraries' own console handlers
-                    for h in getattr(lg, "handlers", []):  # (Lightning's), made on import: onto the new stderr
-                        if type(h) is logging.StreamHandler:
-                            h.setStream(sys.stderr)
-                runpy.run_path(script, run_name="__main__")
-                code = 0
-            except SystemExit as e:
-                if isinstance(e.code, str):
-                    print(e.code, file=sys.stderr)
-                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-            except BaseException:
-                traceback.print_exc()
-            finally:
-                try:
-                    atexit._run_exitfuncs()
-                    sys.stdout.flush()
-                    sys.stderr.flush()
-                finally:
-                    os._exit(code)
-        deadline = time.monotonic() + timeout
-        while not (done := os.waitpid(pid, os.WNOHANG))[0]:
-            if time.monotonic() > deadline:
-                os.kill(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
-                raise subprocess.TimeoutExpired(args, timeout)
-            time.sleep(0.05)
-        out.seek(0)
-        err.seek(0)
-        return subprocess.CompletedProcess(args, os.waitstatus_to_exitcode(done[1]),
-                                           out.read().decode(errors="replace"), err.read().decode(errors="replace"))
+        GlobalHydra.instance().clear()
+        root = logging.getLogger()
+        for h in root.handlers[:]:  # pytest's capture handlers: a fresh interpreter has none
+            root.removeHandler(h)
+        for lg in [root, *logging.Logger.manager.loggerDict.values()]:  # libraries' own console handlers
+            for h in getattr(lg, "handlers", []):  # (Lightning's), made on import: onto the new stderr
+                if type(h) is logging.StreamHandler:
+                    h.setStream(sys.stderr)
+        runpy.run_path(script, run_name="__main__")
+        code = 0
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except BaseException:
+        traceback.print_exc()
+    finally:
+        try:
+            atexit._run_exitfuncs()
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(code)
 
 
 def pytest_collection_modifyitems(items):

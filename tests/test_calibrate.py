@@ -3,6 +3,7 @@ duration prior is wired (an untrained predictor forecasts the grammar's next ges
 value only where it beats the one set, the test user is never read, and the chosen values travel with the
 checkpoint to evaluate and the stream."""
 
+import contextlib
 import dataclasses
 import json
 from dataclasses import dataclass
@@ -108,6 +109,7 @@ class _Toy:
 
     def __init__(self, best, noise, rng):
         self.options, self.best, self.noise, self.rng, self.outputs = _Opts(), best, noise, rng, {}
+        self.net = torch.nn.Identity()
 
     def check_test_option(self, key, value):
         pass
@@ -148,13 +150,26 @@ def test_calibration_picks_the_best_value_only_beyond_the_paired_noise(monkeypat
 
 
 @pytest.mark.slow
-def test_calibration_never_reads_the_test_user(tmp_path):
+def test_calibration_never_reads_the_test_user(tmp_path, monkeypatch):
     run = tmp_path / "traj"
     training.train(compose_cfg(*TINY, *ONE, "task=traj_pred", "model.layers=3",
                                "model.stages=1", output_dir=run), console=False)
     module, _, dm = load_run(run)
     start = module.options
+    computed = []  # the network's layers run as often as in one validation loop, not once for every value tried
+    hooks = [layer.register_forward_hook(lambda *_: computed.append(1)) for layer in module.net.modules()
+             if layer is not module.net]
+    cal.run_test(module, dm, "val")
+    once, computed[:] = len(computed), []
     first = cal.calibrate(module, dm, force=True)
+    assert first and once and len(computed) == once
+    for h in hooks:
+        h.remove()
+    module.options = start
+    with monkeypatch.context() as mp:  # and the outputs kept choose exactly what computing them again chooses
+        mp.setattr(cal, "network_outputs_kept", lambda net: contextlib.nullcontext())
+        assert cal.calibrate(module, dm, force=True) == first
+    module.options = start
     before = cal.run_test(module, dm)["test/fde"]
     for i in dm.trial_split.test:  # the test user's recordings made nonsense
         rows = dm.seqs.rows(i)

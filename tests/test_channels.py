@@ -185,10 +185,10 @@ def test_the_twin_trains_sweeps_its_folds_annotates_and_streams(twin, tmp_path):
 @pytest.mark.slow
 def test_a_recogniser_of_every_sensor_beats_one_of_the_wrists_alone(tmp_path):
     """The twin's instruments are on the index and thumb sensors, the wrists only drift with the hands: if the
-    other bodies' channels did not reach the model, the two would score alike (measured: 0.75 against 0.25 with
-    these settings, 0.80 against 0.28 with twice the epochs; the training users' majority is about 0.27)."""
+    other bodies' channels did not reach the model, the two would score alike (measured: 0.65 against 0.27 with
+    these settings, 0.75 against 0.25 with twice the epochs; the training users' majority is about 0.27)."""
     rec, _ = _twin(tmp_path, "BCDEFG", 3, 90.0, 3)  # 6 participants x 3 recordings of 90 s
-    common = ["data=sensors", f"data.root={rec}", "cv.fold=P002", "trainer.max_epochs=20", "model.stages=1",
+    common = ["data=sensors", f"data.root={rec}", "cv.fold=P002", "trainer.max_epochs=10", "model.stages=1",
               "model.layers=4", "trainer.enable_progress_bar=false", "logger=none"]
     acc = {}
     for name, bodies in (("every", []), ("wrists", ["data.bodies=[left_wrist,right_wrist]"])):

@@ -34,8 +34,8 @@ def _normalised_like_training(m, seed=0):
     ("traj_pred", {"model": MSTCN, "ensemble": 2, "relative": True, "damped": True}),
 ])
 def test_onnx_graphs_read_raw_inputs_and_answer_as_pytorch(tmp_path, task, kw):
-    torch.manual_seed(0)
-    m = _normalised_like_training(make_module(task, hz=10, arm="psm", **kw).eval())
+    torch.manual_seed(0)  # at 5 Hz: a window of half the samples, the decoder unrolled over half the steps
+    m = _normalised_like_training(make_module(task, hz=5, arm="psm", **kw).eval())
     c = export_onnx(m, tmp_path / "m.onnx")
     first = onnx.load(str(tmp_path / "m.onnx")).graph.input[0].type.tensor_type.shape.dim
     dims = [d.dim_param or d.dim_value for d in first]  # the dynamic axes as the contract names them
@@ -86,10 +86,11 @@ def test_the_exported_step_of_an_ensemble_streams_as_pytorch_does(tmp_path, synt
 
 
 def test_the_exported_step_streams_a_real_trial_as_pytorch_does(tmp_path, shared_root):
-    """The default's shape (4 stages of 10 layers, 64 wide) on a real Knot_Tying recording, normalised as trained."""
+    """The default's stages (10 layers, 64 wide: dilations up to 512 samples back), two of them (a stage fed by
+    another), on a real Knot_Tying recording, normalised as trained."""
     trial = load_task(shared_root, "Knot_Tying").trials[0]
     torch.manual_seed(2)
-    m = make_module("gesture_recog", hz=10, arm="psm", model={**MSTCN, "stages": 4, "layers": 10, "width": 64})
+    m = make_module("gesture_recog", hz=10, arm="psm", model={**MSTCN, "stages": 2, "layers": 10, "width": 64})
     k, _ = m.normalise_frame(torch.from_numpy(trial.kinematics).float())  # identity so far: fit to this trial
     m.feat_mean.copy_(k.mean(0))
     m.feat_std.copy_(k.std(0).clamp(min=1e-6))

@@ -3,8 +3,6 @@ nothing already loaded or written is lost. Copies live in tmp_path, never in ../
 
 import json
 import signal
-import subprocess
-import sys
 import time
 import zipfile
 
@@ -16,7 +14,7 @@ import surgformer.run as training
 from surgformer.checkpoints import CheckpointError, load_module
 from surgformer.data.jigsaws import load_task, parse_transcription
 from surgformer.errors import ConfigError
-from tests.conftest import REPO, TINY, compose_cfg, run_python, set_value
+from tests.conftest import REPO, TINY, compose_cfg, run_python, set_value, start_python
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=50"]
 ONE = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "model.N=1", "trainer.max_epochs=1",
@@ -120,8 +118,7 @@ def test_sigterm_mid_epoch_exits_143_and_resumes_to_the_same_metrics(tmp_path, c
     args = [*TINY, *FAST, "data.synthetic.max_seconds=36", "task=gesture_pred", "+experiment=window_pred", "model.N=1",
             "trainer.max_epochs=2", "trainer.limit_test_batches=3", "seed=5"]
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "train.py", *args, f"hydra.run.dir={run}"], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_python(["train.py", *args, f"hydra.run.dir={run}"])
     deadline = time.time() + 300
     while not (run / "checkpoints" / "last.ckpt").is_file() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)

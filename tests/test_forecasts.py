@@ -84,6 +84,18 @@ def test_survival_baseline_uses_the_segments_that_outlast_the_time_spent():
     assert med.tolist() == [5, 4] and np.allclose(p3, p[:2])  # the chance of a change stays the share
     q = survival_baseline(durations, current[:2], elapsed[:2], cap=6, horizon=2, level=np.array([0.25, 1.0]))[0]
     assert q.tolist() == [3.5, 6]  # between 2 and 5 a quarter of the way (linear); the largest, 7 capped at 6
+    # all windows at once give what the definition gives window by window (mean, numpy's quantiles, paces)
+    rng = np.random.default_rng(0)
+    durations = {g: rng.integers(1, 60, rng.integers(1, 30)) for g in range(5)}
+    current, elapsed, pace = rng.integers(0, 6, 400), rng.integers(0, 80, 400), rng.uniform(0.5, 2, 400)
+    level = np.where(rng.random(400) < 0.5, np.nan, rng.uniform(0, 1, 400))
+    rem, p = survival_baseline(durations, current, elapsed, 40, 10, pace, level)
+    for i in range(400):
+        d = pace[i] * durations.get(current[i], np.zeros(0))
+        left = np.minimum(d[d > elapsed[i]] - elapsed[i], 40)
+        want = (left.mean() if np.isnan(level[i]) else np.quantile(left, level[i])) if len(left) else 1
+        assert rem[i] == pytest.approx(want, rel=1e-12)
+        assert p[i] == (pytest.approx((left <= 10).mean()) if len(left) else 1)
 
 
 def test_time_to_change_is_the_median_of_the_curve_continued_by_the_training_durations():

@@ -158,7 +158,7 @@ def test_submitit_local_runs_a_two_job_sweep(tmp_path):
 
 @pytest.mark.slow
 def test_optuna_sweeper_runs(tmp_path):
-    sweep = _sweep(tmp_path, "sweep=optuna", "hydra.sweeper.n_trials=2")
+    sweep = _sweep(tmp_path, "sweep=optuna", "hydra.sweeper.n_trials=2", "model.N=1")  # N fixed, the heads searched
     assert len(_records(sweep)) == 2 and (sweep / "optimization_results.yaml").is_file()
 
 
