@@ -18,9 +18,14 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from surgformer.config import register_resolvers
 
-register_resolvers()  # what train.py does before composing: the tests compose configs themselves
+def pytest_configure(config):
+    """What train.py does before composing (the tests compose configs themselves): in the processes that collect
+    and run tests only, so that `make test`'s controller, which runs none, does not import torch and Lightning."""
+    if not (getattr(config.option, "numprocesses", None) and not os.environ.get("PYTEST_XDIST_WORKER")):
+        from surgformer.config import register_resolvers
+
+        register_resolvers()
 
 
 def _yaml_parsed_once():
@@ -66,9 +71,15 @@ WINDOW = {"gesture_recog": "window_recog", "gesture_pred": "window_pred", "traj_
 
 @pytest.fixture(scope="session", autouse=True)
 def _cache(tmp_path_factory):
-    """Every test run parses and generates into its own cache, never the user's ~/.cache."""
+    """Every test run parses and generates into its own cache, never the user's ~/.cache; `make test`'s two workers
+    share it (its entries are written atomically), so a file is parsed and a dataset generated once a run."""
     mp = pytest.MonkeyPatch()
-    mp.setenv("SURGFORMER_CACHE", str(tmp_path_factory.mktemp("cache")))
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # the workers' temporary folders are popen-gw<N> in one folder
+        cache = tmp_path_factory.getbasetemp().parent / "cache"
+        cache.mkdir(exist_ok=True)
+    else:
+        cache = tmp_path_factory.mktemp("cache")
+    mp.setenv("SURGFORMER_CACHE", str(cache))
     yield
     mp.undo()
 

@@ -4,8 +4,6 @@ rotation."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 
@@ -19,19 +17,22 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     """Rotation matrices [n, 3, 3] -> unit quaternions [n, 4] (x, y, z, w), from the largest diagonal term."""
+    r = np.asarray(r, float)
+    diag = np.stack([r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], 1)
+    tr = diag[:, 0] + diag[:, 1] + diag[:, 2]
     out = np.zeros((len(r), 4))
-    for i, m in enumerate(r):
-        tr = np.trace(m)
-        if tr > max(m[0, 0], m[1, 1], m[2, 2]):
-            s = 2 * math.sqrt(1 + tr)
-            out[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-        else:
-            a = int(np.argmax(np.diag(m)))
-            b, c = (a + 1) % 3, (a + 2) % 3
-            s = 2 * math.sqrt(1 + m[a, a] - m[b, b] - m[c, c])
-            v = np.zeros(4)
-            v[a], v[b], v[c], v[3] = s / 4, (m[b, a] + m[a, b]) / s, (m[c, a] + m[a, c]) / s, (m[c, b] - m[b, c]) / s
-            out[i] = v
+    by_trace = tr > diag.max(1)
+    m = r[by_trace]
+    s = 2 * np.sqrt(1 + tr[by_trace])
+    out[by_trace] = np.stack([(m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s,
+                              (m[:, 1, 0] - m[:, 0, 1]) / s, s / 4], 1)
+    largest = np.argmax(diag, 1)
+    for a in range(3):  # the rest: from the largest diagonal term, a
+        rows = ~by_trace & (largest == a)
+        b, c, m = (a + 1) % 3, (a + 2) % 3, r[rows]
+        s = 2 * np.sqrt(1 + m[:, a, a] - m[:, b, b] - m[:, c, c])
+        out[np.ix_(rows, [a, b, c, 3])] = np.stack([s / 4, (m[:, b, a] + m[:, a, b]) / s,
+                                                    (m[:, c, a] + m[:, a, c]) / s, (m[:, c, b] - m[:, b, c]) / s], 1)
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
