@@ -14,8 +14,8 @@ from tests.conftest import TINY, compose_cfg
 
 pytestmark = pytest.mark.slow  # every test here trains models first
 
-ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.limit_test_batches=2",
-       "trainer.enable_progress_bar=false"]
+ONE = ["trainer.max_epochs=1", "trainer.limit_train_batches=5", "trainer.limit_val_batches=2",
+       "trainer.limit_test_batches=2", "trainer.enable_progress_bar=false"]  # models to stream, not to score
 
 
 @pytest.fixture(scope="module")
