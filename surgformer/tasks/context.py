@@ -6,14 +6,16 @@ from __future__ import annotations
 import torch
 
 
-def prefix_max(x: torch.Tensor) -> torch.Tensor:
-    """Running maximum along dim 1 of [B,T] integers; for graph export (ONNX has no cummax) by doubling shifts,
-    exact up to 2**24 samples."""
-    if not (torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting()):
-        return x.cummax(1).values
-    for i in (2**j for j in range(24)):
-        x = torch.maximum(x, torch.cat([torch.zeros_like(x[:, :1]).expand(-1, i), x], 1)[:, : x.shape[1]])
-    return x
+def segment_starts(change: torch.Tensor) -> torch.Tensor:
+    """[B,T] booleans, True where a segment begins (always at t = 0) -> [B,T] the frame its segment began at: each
+    segment's first frame scattered to its number (the running count of starts) and read back by it; a handful
+    of graph operations where a running maximum (ONNX has no cummax) took a hundred."""
+    B, T = change.shape
+    t = torch.arange(T, device=change.device).expand(B, T)
+    k = change.long().cumsum(1)  # [B,T] the segment's number, from 1
+    first = torch.zeros(B, T + 1, dtype=t.dtype, device=change.device)  # (0: where every other frame writes 0)
+    first = first.scatter(1, torch.where(change, k, 0), torch.where(change, t, 0))
+    return first.gather(1, k)
 
 
 def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: int) -> torch.Tensor:
@@ -24,7 +26,7 @@ def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: in
     t = torch.arange(T, device=g.device).expand(B, T)
     change = torch.ones_like(g, dtype=torch.bool)
     change[:, 1:] = g[:, 1:] != g[:, :-1]
-    seg_start = prefix_max(torch.where(change, t, torch.zeros_like(t)))
+    seg_start = segment_starts(change)
     has_prev = seg_start > 0
     prev = g.gather(1, (seg_start - 1).clamp(min=0))
     eye = torch.eye(n_classes, device=g.device)

@@ -224,7 +224,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         """(k [B,T,F], g [B,T], mask [B,T]) -> log-probabilities [B,T,T_pred,16] of the frames each row's
         forecast covers."""
         batch = {"k": k, "mask": mask, "start": torch.zeros_like(k[:, 0, 0], dtype=torch.long)}
-        return self.trial_logprobs(batch, g)[-1]
+        return self.logprobs(self.trial_outputs(batch, g)[-1], g, elapsed(g))  # the last stage's only
 
     def stream_frame_input(self, state, k, p, gesture=None, future=None):
         if "context" not in state:  # the gesture context, and the surgeon's pace over the finished segments
