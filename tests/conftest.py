@@ -152,8 +152,8 @@ def run_python(args, cwd=REPO, env=None, timeout=900) -> subprocess.CompletedPro
     does it: its own process, exit status, stdout and stderr; but forked from this test process, whose torch,
     Lightning and Hydra are imported already (5 of the 6 seconds a fresh interpreter takes for a tiny training).
     Launchers that start interpreters of their own (joblib, submitit, DDP) still do. Where this process runs torch
-    on several threads a fork is not safe: then it is a plain subprocess. One test keeps a fresh interpreter on
-    purpose (test_train.py's CLI test), so train.py's own imports stay checked."""
+    on several threads a fork is not safe: then it is a plain subprocess. train.py's own imports are checked in a
+    fresh interpreter by the DDP sweep's second rank (test_sweeps.py), which Lightning starts as `python train.py`."""
     proc = start_python(args, cwd, env)
     out, err = proc.communicate(timeout=timeout)
     return subprocess.CompletedProcess(args, proc.returncode, out, err)

@@ -165,7 +165,8 @@ def test_optuna_sweeper_runs(tmp_path):
 @pytest.mark.slow
 def test_ddp_jobs_in_a_sweep_write_one_folder_each(tmp_path):
     """Each job runs 2 DDP ranks; rank 1 must run that job in its folder, not the sweep again elsewhere (one job
-    shows it: a second sweep would launch again and write a second folder)."""
+    shows it: a second sweep would launch again and write a second folder). Lightning starts rank 1 as `python
+    train.py ...`, a fresh interpreter: the suite's check of train.py's own imports."""
     r = run_python([REPO / "train.py", "-m", *TINY, "cv.fold=B", "trainer.accelerator=cpu", "trainer.devices=2",
                     "trainer.strategy=ddp"], cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-4000:]

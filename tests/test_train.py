@@ -2,8 +2,6 @@
 
 import contextlib
 import json
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -11,7 +9,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import surgformer.run as training
 from surgformer.errors import ConfigError
-from tests.conftest import REPO, TINY, WINDOW, compose_cfg
+from tests.conftest import TINY, WINDOW, compose_cfg, run_python
 
 FAST = ["trainer.enable_progress_bar=false", "optim.warmup=100"]
 
@@ -157,8 +155,7 @@ def test_seed_none_is_random_and_recorded(tmp_path):
 def test_cli_run_and_multirun(tmp_path):
     common = [*TINY, *FAST, "task=gesture_pred", "+experiment=window_pred", "trainer.max_epochs=1",
               "trainer.limit_train_batches=3", "trainer.limit_test_batches=2", "data.synthetic.max_seconds=6"]
-    r = subprocess.run([sys.executable, "train.py", "-m", "model.N=1,2", f"hydra.sweep.dir={tmp_path}/sweep",
-                        *common], cwd=REPO, capture_output=True, text=True, timeout=600)
+    r = run_python(["train.py", "-m", "model.N=1,2", f"hydra.sweep.dir={tmp_path}/sweep", *common])
     assert r.returncode == 0, r.stderr[-3000:]
     jobs = sorted(p.parent.name for p in (tmp_path / "sweep").glob("*/metrics.json"))
     assert len(jobs) == 2 and all("model.N=" in j and "task=gesture_pred" in j for j in jobs)
