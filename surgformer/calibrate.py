@@ -27,11 +27,16 @@ log = logging.getLogger("surgformer")
 BLOCK_S = 10.0  # the validation trials in stretches of this many seconds: the units values are compared on
 
 
-def run_test(module, dm, split: str = "test") -> dict[str, float]:
+def tester() -> L.Trainer:
+    return L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                     enable_model_summary=False, accelerator="cpu")
+
+
+def run_test(module, dm, split: str = "test", trainer: L.Trainer | None = None) -> dict[str, float]:
     """The module's own test loop on dm's test split (its outputs stay in module.test_outputs()); split="val":
-    on the run's validation trials instead (choosing test-time options without looking at the test user)."""
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, accelerator="cpu")
+    on the run's validation trials instead (choosing test-time options without looking at the test user).
+    `trainer`: one to reuse (calibration's many loops), else a new one."""
+    trainer = trainer or tester()
     if split == "val":
         if not len(dm.sets["val"]):
             raise ConfigError("this run has no validation trials (cv.val_frac=0)")
@@ -54,11 +59,11 @@ def plan(module) -> list[tuple[str, tuple, str]]:
     return out
 
 
-def stretch_scores(module, dm) -> dict[str, dict[int, float]]:
+def stretch_scores(module, dm, trainer: L.Trainer | None = None) -> dict[str, dict[int, float]]:
     """The validation windows' scores (module.tested_windows after a test loop on the validation trials), as the
     mean per stretch of BLOCK_S seconds of a trial: {metric: {stretch: mean}} (stretches a metric does not score,
     e.g. no change window in them, left out)."""
-    run_test(module, dm, "val")
+    run_test(module, dm, "val", trainer)
     scores, t = module.tested_windows(dm)
     trial = dm.seqs.trial_of(t)
     unit = trial * 10 ** 6 + (t - dm.seqs.offsets[trial]) // max(1, round(BLOCK_S * dm.hz))
@@ -113,7 +118,8 @@ def calibrate(module, dm, force: bool = False) -> dict:
         return {"skipped": "no validation trials"}
     start = module.options
     with network_outputs_kept(module.net):
-        record = {key: choose(module, dm, key, values, metric) for key, values, metric in steps}
+        trainer = tester()
+        record = {key: choose(module, dm, trainer, key, values, metric) for key, values, metric in steps}
     module.calibrated = {k: r["value"] for k, r in record.items()}
     module.outputs = {}
     on = f"{len(dm.trial_split.val)} validation trials" if dm.trial_split is not None else \
@@ -125,14 +131,14 @@ def calibrate(module, dm, force: bool = False) -> dict:
     return record
 
 
-def choose(module, dm, key: str, values: tuple, metric: str) -> dict:
+def choose(module, dm, trainer: L.Trainer, key: str, values: tuple, metric: str) -> dict:
     """One option tried over the value set and `values`, the others as calibrated so far: sets the chosen one
     (module.options) and returns its record."""
     set_before = getattr(module.options, key)
     means, units = {}, {}
     for v in dict.fromkeys((set_before, *values)):
         module.options = dataclasses.replace(module.options, **{key: v})
-        units[v] = stretch_scores(module, dm)[metric]
+        units[v] = stretch_scores(module, dm, trainer)[metric]
         means[v] = float(np.mean(list(units[v].values()))) if units[v] else math.nan
     lower = lower_is_better(metric)
     best = min(means, key=lambda v: (means[v] if lower else -means[v]) if math.isfinite(means[v]) else math.inf)

@@ -126,7 +126,7 @@ def _toy_dm():
 
 def test_calibration_picks_the_best_value_only_beyond_the_paired_noise(monkeypatch):
     splits = []
-    monkeypatch.setattr(cal, "run_test", lambda module, dm, split="test": splits.append(split))
+    monkeypatch.setattr(cal, "run_test", lambda module, dm, split="test", trainer=None: splits.append(split))
     rng = np.random.default_rng(0)
     m = _Toy(2.0, rng.normal(0, 0.1, 400), rng)
     rec = cal.calibrate(m, _toy_dm())
