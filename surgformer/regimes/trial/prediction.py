@@ -15,7 +15,7 @@ from surgformer.errors import ConfigError
 from surgformer.models.ensemble import mean_posterior
 from surgformer.regimes.trial import TrialRegime, pad
 from surgformer.tasks import prediction as pred
-from surgformer.tasks.context import ContextState, gesture_context
+from surgformer.tasks.context import ContextState, gesture_context, segment_starts
 from surgformer.tasks.prediction import GesturePrediction, futures, mixture_logprobs
 
 
@@ -32,18 +32,12 @@ def next_gestures(g: torch.Tensor, length: torch.Tensor) -> tuple[torch.Tensor, 
 
 
 def elapsed(g: torch.Tensor) -> torch.Tensor:
-    """[B,T] labels -> [B,T] the samples each frame's gesture had lasted before it in its row (0 at a segment's
-    first frame), as forecasts.segments_of counts them: exact up to pred.HAZARD_SAMPLES, at least that beyond
-    (all the duration prior reads). The segment's first frame is the latest within that many frames, found by
-    doubling (ONNX has no cumulative maximum)."""
-    t = torch.arange(g.shape[-1], device=g.device).expand_as(g)
-    far = -pred.HAZARD_SAMPLES
-    start = torch.where(F.pad(g[..., 1:] != g[..., :-1], (1, 0), value=True), t, far)
-    k = 1
-    while k < pred.HAZARD_SAMPLES:
-        start = torch.maximum(start, F.pad(start, (k, 0), value=far)[..., : start.shape[-1]])
-        k *= 2
-    return t - start
+    """[...,T] labels -> [...,T] the samples each frame's gesture had lasted before it in its row (0 at a segment's
+    first frame), as forecasts.segments_of counts them."""
+    rows = g.reshape(-1, g.shape[-1])
+    change = F.pad(rows[:, 1:] != rows[:, :-1], (1, 0), value=True)
+    t = torch.arange(rows.shape[-1], device=g.device)
+    return (t - segment_starts(change)).reshape(g.shape)
 
 
 class TrialPrediction(TrialRegime, GesturePrediction):
