@@ -22,7 +22,8 @@ from hydra import compose, initialize_config_dir
 def pytest_configure(config):
     """What train.py does before composing (the tests compose configs themselves): in the processes that collect
     and run tests only, so that `make test`'s controller, which runs none, does not import torch and Lightning."""
-    if not (getattr(config.option, "numprocesses", None) and not os.environ.get("PYTEST_XDIST_WORKER")):
+    controller = bool(getattr(config.option, "numprocesses", None)) and "PYTEST_XDIST_WORKER" not in os.environ
+    if not controller:
         from surgformer.config import register_resolvers
 
         register_resolvers()

@@ -484,3 +484,16 @@ def test_the_duration_head_streams_what_comes_next_and_reads_time_to_change_from
     restored.load_state_dict(m.state_dict())
     assert {g: d.tolist() for g, d in restored.kept_durations().items()} == {1: [3, 3], 2: [2, 2]}
     assert restored.transitions[1, 2] == 2 and restored.transitions[2, 1] == 1 and restored.transitions.sum() == 3
+
+
+def test_segment_starts_are_the_running_latest_change_at_any_length():
+    """The scatter that exports to a few graph operations equals its definition, the running maximum of the
+    frames where the label changes, on rows of any length and on one row alone."""
+    from surgformer.tasks.context import segment_starts
+
+    g = torch.randint(0, 3, (4, 3000), generator=torch.Generator().manual_seed(0))
+    g[:, 200:2900] = 1  # a segment longer than any table the duration prior reads
+    change = torch.ones_like(g, dtype=torch.bool)
+    change[:, 1:] = g[:, 1:] != g[:, :-1]
+    want = torch.where(change, torch.arange(3000), 0).cummax(1).values
+    assert torch.equal(segment_starts(g), want) and torch.equal(segment_starts(g[1]), want[1])

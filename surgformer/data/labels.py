@@ -21,7 +21,7 @@ def vocabulary(tables: list, spec: TableSpec) -> list[str]:
     found = set()
     for path in tables:
         if (read := label_rows(str(path), path.read_text(errors="replace"))) is not None:
-            body, (_, _, g_i) = read
+            body, (_, _, g_i), _ = read
             found |= {cells[g_i].strip() for _, cells in body if len(cells) > g_i and cells[g_i].strip()}
     found.discard(str(spec.background))
     names = sorted(found, key=lambda n: [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", n)])
@@ -31,9 +31,9 @@ def vocabulary(tables: list, spec: TableSpec) -> list[str]:
     return names
 
 
-def label_rows(path: str, text: str) -> tuple[list, tuple[int, int, int]] | None:
-    """A label table's rows [(line number, cells)] (CSV or whitespace) and the columns of start, end and label
-    (a header names them; without one, frame-indexed rows start end label); None for an empty table."""
+def label_rows(path: str, text: str) -> tuple[list, tuple[int, int, int], bool] | None:
+    """A label table's rows [(line number, cells)] (CSV or whitespace), the columns of start, end and label and
+    whether a header names them (without one: frame-indexed rows start end label); None for an empty table."""
     rows = [r.split(",") if "," in r else r.split() for r in text.splitlines()]
     if not any(rows):
         return None
@@ -43,7 +43,7 @@ def label_rows(path: str, text: str) -> tuple[list, tuple[int, int, int]] | None
         raise DataError(f"{path}:1: a label table's header names start, end and gesture (or label); got {rows[0]!r}")
     columns = tuple(header.index(k) for k in ("start", "end", "gesture" if "gesture" in header else "label")) \
         if named else (0, 1, 2)
-    return list(enumerate(rows[1:] if named else rows, start=2 if named else 1)), columns
+    return list(enumerate(rows[1:] if named else rows, start=2 if named else 1)), columns, named
 
 
 def parse_labels(path: str, text: str, t0: float, n_frames: int, unit: float = 1.0,
@@ -57,12 +57,12 @@ def parse_labels(path: str, text: str, t0: float, n_frames: int, unit: float = 1
     and unknown labels are handled (and reported) as in a JIGSAWS transcription."""
     if (read := label_rows(path, text)) is None:
         return np.zeros(n_frames, dtype=np.int64), [Issue(path, None, "empty label table", "skipped")]
-    body, (s_i, e_i, g_i) = read
-    if body and body[0][0] == 1 and (spec is None or spec.label_frames is None):  # no header: frame numbers
+    body, (s_i, e_i, g_i), named = read
+    if not named and (spec is None or spec.label_frames is None):
         raise DataError(f"{path}:1: a label table's header names start, end and gesture; got {body[0][1]!r} (frame-"
                         "indexed rows without a header: set data.table.label_frames)")
     to_class = spec.class_of if spec is not None else TableSpec.jigsaws_class
-    lines, issues, unknown = [""] * (body[0][0] - 1 if body else 0), [], {}  # the header's line kept: same numbers
+    lines, issues, unknown = [""] if named else [], [], {}  # the header's line kept: the same line numbers
     for no, cells in body:
         try:
             start, end = (float(cells[i]) for i in (s_i, e_i))

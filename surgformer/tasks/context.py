@@ -6,16 +6,19 @@ from __future__ import annotations
 import torch
 
 
-def segment_starts(change: torch.Tensor) -> torch.Tensor:
-    """[B,T] booleans, True where a segment begins (always at t = 0) -> [B,T] the frame its segment began at: each
-    segment's first frame scattered to its number (the running count of starts) and read back by it; a handful
-    of graph operations where a running maximum (ONNX has no cummax) took a hundred."""
-    B, T = change.shape
-    t = torch.arange(T, device=change.device).expand(B, T)
+def segment_starts(g: torch.Tensor) -> torch.Tensor:
+    """[...,T] labels -> [...,T] the frame each frame's segment began at in its row: each segment's first frame
+    scattered to its number (the running count of changes) and read back by it, exact at any length, a handful of
+    graph operations (ONNX has no cummax)."""
+    rows = g.reshape(-1, g.shape[-1])
+    B, T = rows.shape
+    change = torch.ones_like(rows, dtype=torch.bool)
+    change[:, 1:] = rows[:, 1:] != rows[:, :-1]
+    t = torch.arange(T, device=g.device).expand(B, T)
     k = change.long().cumsum(1)  # [B,T] the segment's number, from 1
-    first = torch.zeros(B, T + 1, dtype=t.dtype, device=change.device)  # (0: where every other frame writes 0)
+    first = torch.zeros(B, T + 1, dtype=t.dtype, device=g.device)  # (0: where every other frame writes 0)
     first = first.scatter(1, torch.where(change, k, 0), torch.where(change, t, 0))
-    return first.gather(1, k)
+    return first.gather(1, k).reshape(g.shape)
 
 
 def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: int) -> torch.Tensor:
@@ -24,9 +27,7 @@ def gesture_context(g: torch.Tensor, start: torch.Tensor, hz: int, n_classes: in
     gesture has lasted / 10, seconds since the trial started / 100. `start`: each row's first frame in its trial."""
     B, T = g.shape
     t = torch.arange(T, device=g.device).expand(B, T)
-    change = torch.ones_like(g, dtype=torch.bool)
-    change[:, 1:] = g[:, 1:] != g[:, :-1]
-    seg_start = segment_starts(change)
+    seg_start = segment_starts(g)
     has_prev = seg_start > 0
     prev = g.gather(1, (seg_start - 1).clamp(min=0))
     eye = torch.eye(n_classes, device=g.device)

@@ -34,10 +34,7 @@ def next_gestures(g: torch.Tensor, length: torch.Tensor) -> tuple[torch.Tensor, 
 def elapsed(g: torch.Tensor) -> torch.Tensor:
     """[...,T] labels -> [...,T] the samples each frame's gesture had lasted before it in its row (0 at a segment's
     first frame), as forecasts.segments_of counts them."""
-    rows = g.reshape(-1, g.shape[-1])
-    change = F.pad(rows[:, 1:] != rows[:, :-1], (1, 0), value=True)
-    t = torch.arange(rows.shape[-1], device=g.device)
-    return (t - segment_starts(change)).reshape(g.shape)
+    return torch.arange(g.shape[-1], device=g.device) - segment_starts(g)
 
 
 class TrialPrediction(TrialRegime, GesturePrediction):
@@ -218,7 +215,7 @@ class TrialPrediction(TrialRegime, GesturePrediction):
         """(k [B,T,F], g [B,T], mask [B,T]) -> log-probabilities [B,T,T_pred,16] of the frames each row's
         forecast covers."""
         batch = {"k": k, "mask": mask, "start": torch.zeros_like(k[:, 0, 0], dtype=torch.long)}
-        return self.logprobs(self.trial_outputs(batch, g)[-1], g, elapsed(g))  # the last stage's only
+        return self.trial_logprobs(batch, g)[-1]
 
     def stream_frame_input(self, state, k, p, gesture=None, future=None):
         if "context" not in state:  # the gesture context, and the surgeon's pace over the finished segments
